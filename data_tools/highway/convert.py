@@ -1,0 +1,79 @@
+"""highway-env state -> drivebet world frame.
+
+highway-env draws x to the right and y *down* the screen: its lanes are stacked towards
++y from left to right in the direction of travel and a positive heading turns towards +y.
+drivebet's world frame is x east, y north, yaw counter-clockwise, so we mirror y:
+``y_world = -y_env``, ``yaw_world = -heading_env``, ``vy_world = -vy_env``. Vehicle
+positions in highway-env are already box centres.
+
+Used by the recorder (offline) and by the closed-loop harness (online), so both see the
+same road and the same boxes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivebet.scenelog import AGENT_TYPES, Lane, Road
+
+LANE_SAMPLE_STEP = 2.0  # m between polyline points on curved lanes
+
+
+def env_to_world_xy(xy_env: np.ndarray) -> np.ndarray:
+    """(…, 2) highway-env positions -> world positions (mirror y)."""
+    out = np.array(xy_env, dtype=np.float64, copy=True)
+    out[..., 1] *= -1.0
+    return out
+
+
+def lane_keys(env_road) -> list[tuple]:
+    """highway-env lane indices (from, to, i) in a fixed order; position = drivebet lane_id."""
+    keys = []
+    for _from in sorted(env_road.network.graph):
+        for _to in sorted(env_road.network.graph[_from]):
+            for i in range(len(env_road.network.graph[_from][_to])):
+                keys.append((_from, _to, i))
+    return keys
+
+
+def road_from_env(env_road) -> Road:
+    """The highway-env road network as drivebet lanes (centre polylines, world frame)."""
+    lanes = []
+    for lane_id, key in enumerate(lane_keys(env_road)):
+        lane = env_road.network.get_lane(key)
+        length = float(lane.length)
+        if type(lane).__name__ == "StraightLane":
+            s = np.array([0.0, length])
+        else:
+            s = np.linspace(0.0, length, max(2, int(np.ceil(length / LANE_SAMPLE_STEP)) + 1))
+        pts = np.array([lane.position(float(si), 0.0) for si in s])
+        lanes.append(Lane(lane_id=lane_id, centerline=env_to_world_xy(pts), width=float(lane.width_at(0.0)),
+                          name=f"{key[0]}->{key[1]}#{key[2]}"))
+    return Road(lanes=lanes)
+
+
+def vehicle_rows(vehicles, lane_id_of: dict[tuple, int]) -> dict[str, np.ndarray]:
+    """World-frame boxes of highway-env vehicles as scene-log columns (no scene/frame/t/agent_id).
+
+    ``lane_id_of`` maps highway-env lane indices to drivebet lane ids (see ``lane_keys``).
+    """
+    n = len(vehicles)
+    pos = np.array([v.position for v in vehicles], dtype=np.float64).reshape(n, 2)
+    heading = np.array([v.heading for v in vehicles], dtype=np.float64)
+    speed = np.array([v.speed for v in vehicles], dtype=np.float64)
+    world = env_to_world_xy(pos)
+    yaw = np.arctan2(np.sin(-heading), np.cos(-heading))
+    return {
+        "x": world[:, 0],
+        "y": world[:, 1],
+        "yaw": yaw,
+        "speed": speed,
+        "vx": speed * np.cos(yaw),
+        "vy": speed * np.sin(yaw),
+        "length": np.array([v.LENGTH for v in vehicles], dtype=np.float64),
+        "width": np.array([v.WIDTH for v in vehicles], dtype=np.float64),
+        "agent_type": np.array([AGENT_TYPES["truck"] if "Truck" in type(v).__name__ else AGENT_TYPES["car"]
+                                for v in vehicles], dtype=np.int8),
+        "lane_id": np.array([lane_id_of.get(tuple(v.lane_index), -1) if v.lane_index is not None else -1
+                             for v in vehicles], dtype=np.int32),
+    }

@@ -1,0 +1,223 @@
+"""The scene log: the one format every data source converts into.
+
+A scene-log folder holds
+
+- ``scenes.json``: ``{"format": "drivebet-scenelog", "version": 1, "scenes": [meta, ...]}``,
+  written last, so a folder without it is unfinished;
+- ``agents/<scene_id>.parquet``: one row per (frame, agent) of that scene with the columns
+  in ``AGENT_COLUMNS`` (world frame: x east, y north, yaw CCW from +x; box centre; SI units).
+
+Per-scene metadata (``SceneMeta``) holds the source, generator config and seed, dt, the
+agents that may serve as ego, whether the recorded ego crashed, and the road: every lane
+as a centre polyline with a width (``Road``), enough for lane index, lateral offset,
+drivable area and off-road.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from drivebet.errors import DataError
+from drivebet.io import atomic_path, write_json
+
+FORMAT = "drivebet-scenelog"
+VERSION = 1
+
+# name -> (numpy dtype, unit / meaning)
+AGENT_COLUMNS: dict[str, tuple[str, str]] = {
+    "scene_id": ("object", "scene identifier (string)"),
+    "frame": ("int32", "frame index, t = frame * dt"),
+    "t": ("float64", "s"),
+    "agent_id": ("int32", "agent identifier, unique within the scene"),
+    "x": ("float64", "m, box centre, world frame"),
+    "y": ("float64", "m, box centre, world frame"),
+    "yaw": ("float64", "rad, CCW from +x"),
+    "speed": ("float64", "m/s"),
+    "vx": ("float64", "m/s, world frame"),
+    "vy": ("float64", "m/s, world frame"),
+    "length": ("float64", "m"),
+    "width": ("float64", "m"),
+    "agent_type": ("int8", "0 car, 1 truck"),
+    "lane_id": ("int32", "lane id in the scene's road, -1 if unknown"),
+}
+FLOAT_COLUMNS = [c for c, (dt, _) in AGENT_COLUMNS.items() if dt.startswith("float")]
+AGENT_TYPES = {"car": 0, "truck": 1}
+
+
+@dataclass
+class Lane:
+    """One lane: centre polyline (P, 2) in world metres, constant width, travel along the polyline."""
+
+    lane_id: int
+    centerline: np.ndarray
+    width: float
+    name: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"lane_id": int(self.lane_id), "name": self.name, "width": float(self.width),
+                "centerline": np.round(np.asarray(self.centerline, dtype=np.float64), 4).tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Lane:
+        return cls(lane_id=int(d["lane_id"]), centerline=np.asarray(d["centerline"], dtype=np.float64),
+                   width=float(d["width"]), name=str(d.get("name", "")))
+
+
+@dataclass
+class Road:
+    """A scene's road: its lanes. ``lanes[i].lane_id`` is what ``lane_id`` columns refer to."""
+
+    lanes: list[Lane]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"lanes": [ln.to_json() for ln in self.lanes]}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Road:
+        return cls(lanes=[Lane.from_json(x) for x in d["lanes"]])
+
+
+@dataclass
+class SceneMeta:
+    """Metadata of one scene (see module docstring)."""
+
+    scene_id: str
+    source: str  # "highway-env" | "sumo" | "highd" | ...
+    dt: float
+    n_frames: int
+    road: Road
+    ego_candidates: list[int]
+    seed: int = 0
+    generator: dict[str, Any] = field(default_factory=dict)
+    recorded_ego: int = -1  # the agent the recorder drove (highway-env), -1 if none
+    crashed: bool = False  # the recorded ego crashed
+    crash_frame: int = -1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["road"] = self.road.to_json()
+        d["ego_candidates"] = [int(x) for x in self.ego_candidates]
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> SceneMeta:
+        d = dict(d)
+        d["road"] = Road.from_json(d["road"])
+        return cls(**d)
+
+
+def agents_frame(columns: dict[str, np.ndarray], scene_id: str) -> pd.DataFrame:
+    """A DataFrame with exactly AGENT_COLUMNS, in order and dtype, sorted by (frame, agent_id)."""
+    n = len(next(iter(columns.values())))
+    data = {}
+    for name, (dtype, _) in AGENT_COLUMNS.items():
+        if name == "scene_id":
+            data[name] = np.full(n, scene_id, dtype=object)
+        else:
+            data[name] = np.asarray(columns[name]).astype(dtype)
+    df = pd.DataFrame(data)
+    return df.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
+
+
+def write_scene_agents(folder: str | Path, scene_id: str, df: pd.DataFrame) -> Path:
+    """Write one scene's agent table to ``folder/agents/<scene_id>.parquet`` atomically."""
+    path = Path(folder) / "agents" / f"{scene_id}.parquet"
+    table = pa.Table.from_pandas(df[list(AGENT_COLUMNS)], preserve_index=False)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return path
+
+
+def write_scenes_index(folder: str | Path, scenes: list[SceneMeta]) -> Path:
+    """Write ``scenes.json`` (last: its presence marks the folder complete)."""
+    path = Path(folder) / "scenes.json"
+    scenes = sorted(scenes, key=lambda s: s.scene_id)
+    write_json(path, {"format": FORMAT, "version": VERSION, "scenes": [s.to_json() for s in scenes]})
+    return path
+
+
+def read_scenes_index(folder: str | Path) -> list[SceneMeta]:
+    """Read and validate ``scenes.json`` of a scene-log folder."""
+    folder = Path(folder)
+    path = folder / "scenes.json"
+    if not folder.is_dir():
+        raise DataError(f"{folder}: scene-log folder not found")
+    if not path.is_file():
+        raise DataError(f"{path}: missing (not a scene-log folder, or its recording did not finish)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: not valid JSON: {e}") from e
+    if data.get("format") != FORMAT:
+        raise DataError(f"{path}: field 'format' is {data.get('format')!r}, expected {FORMAT!r}")
+    scenes = []
+    for i, s in enumerate(data.get("scenes", [])):
+        try:
+            meta = SceneMeta.from_json(s)
+        except (KeyError, TypeError, ValueError) as e:
+            raise DataError(f"{path}: scenes[{i}] is malformed: {e}") from e
+        if not meta.road.lanes:
+            raise DataError(f"{path}: scenes[{i}] ({meta.scene_id}) field 'road.lanes' is empty")
+        scenes.append(meta)
+    if not scenes:
+        raise DataError(f"{path}: field 'scenes' is empty")
+    return scenes
+
+
+def read_scene_agents(folder: str | Path, scene_id: str) -> pd.DataFrame:
+    """Read one scene's agent table, validating columns, dtypes and values.
+
+    Raises DataError naming the file, the column and the first bad row.
+    """
+    path = Path(folder) / "agents" / f"{scene_id}.parquet"
+    if not path.is_file():
+        raise DataError(f"{path}: missing agent table for scene {scene_id}")
+    try:
+        df = pq.read_table(path).to_pandas()
+    except (pa.ArrowException, OSError) as e:
+        raise DataError(f"{path}: unreadable Parquet (truncated or corrupt): {e}") from e
+    return validate_agents(df, str(path))
+
+
+def validate_agents(df: pd.DataFrame, where: str) -> pd.DataFrame:
+    """Check a scene-log agent table; raise DataError naming ``where``, column and first bad row."""
+    for name, (dtype, unit) in AGENT_COLUMNS.items():
+        if name not in df.columns:
+            raise DataError(f"{where}: missing column '{name}' ({unit})")
+        col = df[name]
+        if name == "scene_id":
+            continue
+        if not np.issubdtype(col.dtype, np.number):
+            raise DataError(f"{where}: column '{name}' has dtype {col.dtype}, expected {dtype}")
+        vals = col.to_numpy()
+        bad = ~np.isfinite(vals.astype(np.float64))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise DataError(f"{where}: column '{name}' row {row} is {vals[row]!r} (NaN or inf)")
+    for name in ("length", "width"):
+        bad = df[name].to_numpy() <= 0
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise DataError(f"{where}: column '{name}' row {row} is {df[name].iloc[row]!r}, must be > 0")
+    dup = df.duplicated(["frame", "agent_id"]).to_numpy()
+    if dup.any():
+        row = int(np.flatnonzero(dup)[0])
+        raise DataError(f"{where}: row {row} repeats (frame, agent_id) = "
+                        f"({df['frame'].iloc[row]}, {df['agent_id'].iloc[row]})")
+    return df.astype({k: v for k, (v, _) in AGENT_COLUMNS.items() if k != "scene_id"})
+
+
+def read_scene_log(folder: str | Path) -> tuple[list[SceneMeta], dict[str, pd.DataFrame]]:
+    """Read a whole scene-log folder: (scene metas, {scene_id: agent table})."""
+    scenes = read_scenes_index(folder)
+    return scenes, {s.scene_id: read_scene_agents(folder, s.scene_id) for s in scenes}
