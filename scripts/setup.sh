@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Create .venv and install drivebet with its dependencies. torch==2.13.0 first and
+# explicitly: it is the CPU build on this machine's disk; any other spec makes pip pick a
+# multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+pip_quiet() {  # pip, minus this machine's harmless find-links warnings; keeps pip's exit status
+  python -m pip "$@" 2>&1 | { grep -v "is ignored" || true; }
+  return "${PIPESTATUS[0]}"
+}
+
+[ -x .venv/bin/python ] || python3 -m venv .venv
+. .venv/bin/activate
+if ! python -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null; then
+  pip_quiet install -q torch==2.13.0
+fi
+pip_quiet install -q -e ".[test]"
+python -c "import torch, highway_env, sumo, libsumo, drivebet; print('drivebet installed; torch', torch.__version__)"
