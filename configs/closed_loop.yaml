@@ -1,0 +1,60 @@
+# Closed-loop evaluation (drivebet eval closed-loop / bench closed-loop). Figures: METRICS.md "Closed loop".
+# The simulation runs at 10 Hz (data_tools.highway.env.SIM_HZ, the rate the data was recorded at).
+replan_hz: 2                # planner calls per second (divides 10)
+duration_s: null            # s per episode; null: the env's own "duration" (highway-fast-v0 30 s, highway-v0 40 s)
+default_duration_s: 40.0    # s, for envs without a "duration" (merge-v0 also ends past the ramp)
+torch_threads: 1            # per process, so figures do not depend on --workers
+env:                        # highway-env config overrides (unknown keys are rejected)
+  common: {}                # for every env
+  per_env: {}               # e.g. {highway-v0: {vehicles_count: 30}}
+expert:                     # the IDM/MOBIL expert (--driver expert), as in configs/highway.yaml
+  desired_speed: [22.0, 30.0]
+  politeness: [0.0, 0.5]
+  time_headway: [1.0, 2.0]
+  discretionary_rate: [0.05, 0.15]
+  wish_patience_s: 3.0
+  min_acc_gain: 0.2
+  keep_right_bias: 0.1
+  safe_braking: 2.0
+  min_gap: 2.0
+  min_interval_s: 3.0
+  min_speed: 5.0
+tracker:                    # pure pursuit + P control on speed, inside the plan-tracking ego
+  lookahead_min: 6.0        # m
+  lookahead_time: 0.45      # s: lookahead = max(lookahead_min, lookahead_time * speed)
+  speed_gain: 2.0           # 1/s
+  speed_preview: 0.5        # s ahead on the plan's speed profile (1/speed_gain: ramps followed without lag)
+  max_accel: 3.0            # m/s^2
+  max_decel: 6.0            # m/s^2
+  max_steering: 0.5         # rad
+fallback:
+  decel: 4.0                # m/s^2: a NaN/inf or empty plan is replaced by braking in lane at this rate
+planner:                    # mlp / vqbet without --select
+  greedy: true
+  temperature: 1.0
+  top_k: null
+select:                     # --select K: K sampled plans, scored, the best executed
+  temperature: 1.0
+  top_k: null
+  agent_range: 150.0        # m, agents rolled out at constant velocity
+  progress_tolerance: 0.5   # m: plans this close to the best progress tie; the most probable wins
+metrics:
+  min_lon_accel: -4.05      # m/s^2 (nuPlan comfort bounds)
+  max_lon_accel: 2.40
+  max_abs_lat_accel: 4.89
+  max_abs_yaw_rate: 0.95    # rad/s
+  max_abs_lon_jerk: 4.13    # m/s^3
+  derivative_window: 15     # samples at 10 Hz (Savitzky-Golay, as nuPlan)
+  derivative_order: 2
+  ttc_threshold: 0.95       # s
+  min_progress_ratio: 0.2   # of the expert's progress on the same seed
+  weight_progress: 5.0
+  weight_ttc: 5.0
+  weight_comfort: 2.0
+  lane_change_hold_s: 1.0   # s a new lane must be held to count
+video:
+  episode: 0
+  fps: 10
+  every: 1                  # keep every n-th simulation step
+  screen_width: 900
+  screen_height: 200

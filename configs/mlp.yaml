@@ -1,0 +1,29 @@
+# The MLP regression baseline (AD-MLP analogue) on the same encoded features as VQ-BeT:
+# `drivebet train --config configs/mlp.yaml --data SAMPLES --out RUN`; load it with Planner.load(RUN).
+model: mlp
+encoder:
+  hidden: 128
+  objects: tokens
+  use_command: false
+  dropout: 0.0
+mlp:
+  token_dim: 64
+  hidden: 512
+  layers: 3
+  dropout: 0.1
+  loss: l1                 # l1 or l2 (l2 regresses to the mean of the modes)
+train:
+  seed: 0
+  threads: 2
+  batch_size: 256
+  steps: 4000
+  lr: 0.001
+  min_lr_ratio: 0.05
+  warmup_steps: 200
+  weight_decay: 0.01
+  betas: [0.9, 0.95]
+  grad_clip: 1.0
+  checkpoint_every: 500
+  val_every: 0
+  val_limit: 4096
+  progress: true

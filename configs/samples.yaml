@@ -1,0 +1,23 @@
+# drivebet data build: scene logs -> samples (see data_tools/build.py for every key).
+observation:
+  dt: 0.1                  # scene-log step, s
+  history_s: 2.0           # ego history: 4 poses at t = -2.0, -1.5, -1.0, -0.5 s
+  history_hz: 2.0
+  future_s: 6.0            # target: 12 waypoints at t = 0.5 .. 6.0 s
+  future_hz: 2.0
+  max_objects: 16          # K nearest perceived objects
+  perception_range: 100.0  # m
+  occlusion: false         # true: hide objects whose centre ray crosses a nearer vehicle's box
+  occlusion_candidates: 32
+  kinematics_window_s: 0.5
+anchor_interval_s: 0.5
+min_future_s: 6.0          # keep only anchors with the full 6 s future
+min_history_s: 0.0         # a partial (masked) history is allowed
+max_gt_agents: 32
+gt_range: 150.0
+max_anchors_per_ego: 0       # 0 = all
+max_anchors_per_scene: 4000   # seeded random subset: a 120 s SUMO scene has ~50k anchors, highway-v0 ~3k
+exclude_crash: true
+splits: {train: 0.8, val: 0.1, test: 0.1}
+seed: 0
+batch_size: 1024

@@ -1,0 +1,47 @@
+# VQ-BeT planner, the default run: `drivebet train --data SAMPLES --out RUN`.
+# Sized to train on the default dataset (tens of thousands of samples) in <= 20 min on 2 CPU cores;
+# `drivebet bench model` prints the measured rate and the projected time of this config.
+model: vqbet
+encoder:
+  hidden: 128
+  objects: tokens          # one token per perceived object (pooled: one masked-max token)
+  use_command: false       # the command is derived from the future lane: off, so plans stay multimodal
+  dropout: 0.0
+rvq:
+  num_quantizers: 2
+  codebook_size: 16
+  latent_dim: 32
+  hidden: 256
+  layers: 2
+  ema_decay: 0.95
+  commitment: 0.25
+  dead_code_threshold: 0.5
+gpt:
+  n_layer: 6
+  n_head: 6
+  n_embd: 120
+  dropout: 0.1
+heads:
+  hidden: 256
+  focal_gamma: 2.0
+  primary_weight: 1.0
+  secondary_weight: 0.5
+  offset_weight: 5.0
+  sequential: true
+train:
+  seed: 0
+  threads: 2
+  batch_size: 256
+  rvq_steps: 2000
+  rvq_lr: 0.001
+  steps: 1500
+  lr: 0.0005
+  min_lr_ratio: 0.05
+  warmup_steps: 100
+  weight_decay: 0.01
+  betas: [0.9, 0.95]
+  grad_clip: 1.0
+  checkpoint_every: 250
+  val_every: 0             # once per epoch
+  val_limit: 4096
+  progress: true

@@ -1,0 +1,536 @@
+"""Scene logs -> samples (``drivebet data build``).
+
+For every scene: anchors every ``anchor_interval_s`` for every ego candidate that exists
+at the anchor and has valid waypoints up to ``min_future_s``; the observation from
+``drivebet.observation.build_observation``; the command (keep / left / right) from the
+ego's lane changes during the future horizon; the T-waypoint target (x, y, yaw) in the
+ego frame with a validity mask; the future boxes of the ``max_gt_agents`` agents nearest
+at the anchor (within ``gt_range``) at each waypoint time, for evaluation.
+
+Partial futures: with the default ``min_future_s`` = ``future_s`` only anchors with a full
+future are kept; a smaller value keeps anchors with a shorter (masked) future.
+Crashes: with ``exclude_crash`` the recorded ego of a crashed scene is not used as an ego
+from its crash frame on, so no target contains a crash.
+
+Scenes are split into train / val / test (never samples): scenes are ranked by a hash of
+(seed, scene id) and cut by the configured fractions; with three or more scenes every split
+with a fraction > 0 gets at least one. Vectorised: each scene's table is gathered into dense
+(frames x agents) arrays once and every sample is built by indexing them. Two passes over
+the scenes: the first validates every table and counts anchors (a bad file fails the build
+before anything is written), the second fills per-split arrays memory-mapped in a scratch
+folder beside the output, so the build's memory does not grow with the dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import shutil
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from drivebet.config import default_config_path, load_config, require, to_dict
+from drivebet.errors import DataError
+from drivebet.io import make_temp_dir
+from drivebet.observation import (
+    EGO_HISTORY_FEATURES,
+    EGO_STATE_FEATURES,
+    OBJECT_FEATURES,
+    ObservationConfig,
+    WorldSnapshot,
+    build_observation,
+    observation_features,
+    to_ego_frame,
+)
+from drivebet.road import RoadGeometry, lane_changes, wrap_angle
+from drivebet.samples import ARRAYS, COMMANDS, SPLITS, write_samples
+from drivebet.scenelog import SceneMeta, read_scene_agents, read_scenes_index
+
+STATE_COLUMNS = ("x", "y", "yaw", "speed", "vx", "vy", "length", "width")
+_AGENT_FIELDS = [0, 1, 2, 4, 5, 6, 7]  # STATE_COLUMNS -> WorldSnapshot.agents (x, y, yaw, vx, vy, length, width)
+
+TARGET_FEATURES = [{"name": "x", "unit": "m, ego frame"}, {"name": "y", "unit": "m, ego frame"},
+                   {"name": "yaw", "unit": "rad, ego frame"}]
+BOX_FEATURES = TARGET_FEATURES + [{"name": "length", "unit": "m"}, {"name": "width", "unit": "m"}]
+
+
+@dataclass
+class SplitConfig:
+    """Fractions of scenes per split."""
+
+    train: float = 0.8
+    val: float = 0.1
+    test: float = 0.1
+
+    def __post_init__(self) -> None:
+        require(min(self.train, self.val, self.test) >= 0, "splits", "fractions must be >= 0")
+        require(self.train > 0, "splits.train", "must be > 0")
+        require(abs(self.train + self.val + self.test - 1.0) < 1e-6, "splits", "fractions must sum to 1")
+
+
+@dataclass
+class BuildConfig:
+    """Everything ``drivebet data build`` uses (configs/samples.yaml)."""
+
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    anchor_interval_s: float = 0.5    # time between anchors of one ego, s
+    min_future_s: float = 6.0         # an anchor needs valid waypoints up to this horizon, s
+    min_history_s: float = 0.0        # an anchor needs the ego to exist this long before it, s
+    max_gt_agents: int = 32           # A: agents whose future boxes are stored for evaluation
+    gt_range: float = 150.0           # m, only agents this close at the anchor are stored
+    max_anchors_per_ego: int = 0      # 0 = all; else a seeded random subset per ego
+    max_anchors_per_scene: int = 0    # 0 = all; else a seeded random subset per scene
+    exclude_crash: bool = True        # no ego anchors whose future holds the recorded ego's crash
+    splits: SplitConfig = field(default_factory=SplitConfig)
+    seed: int = 0
+    batch_size: int = 1024            # anchors per batch: small batches keep temporaries in cache
+
+    def __post_init__(self) -> None:
+        o = self.observation
+        stride = self.anchor_interval_s / o.dt
+        require(self.anchor_interval_s > 0 and abs(stride - round(stride)) < 1e-6, "anchor_interval_s",
+                f"must be a positive multiple of observation.dt={o.dt}")
+        require(0 < self.min_future_s <= o.future_s, "min_future_s", f"must be in (0, observation.future_s={o.future_s}]")
+        kmin = self.min_future_s * o.future_hz
+        require(abs(kmin - round(kmin)) < 1e-6, "min_future_s", "must be a multiple of 1/observation.future_hz")
+        require(0 <= self.min_history_s <= o.history_s, "min_history_s", "must be in [0, observation.history_s]")
+        require(self.max_gt_agents >= 1, "max_gt_agents", "must be >= 1")
+        require(self.gt_range > 0, "gt_range", "must be > 0")
+        require(self.max_anchors_per_ego >= 0 and self.max_anchors_per_scene >= 0, "max_anchors_per_ego",
+                "caps must be >= 0 (0 = no cap)")
+        require(self.batch_size >= 1, "batch_size", "must be >= 1")
+
+    @property
+    def anchor_stride(self) -> int:
+        return round(self.anchor_interval_s / self.observation.dt)
+
+
+@dataclass
+class DenseScene:
+    """A scene's agent table gathered into (frames F x agents N) arrays.
+
+    state (F, N, 8) float64 in ``STATE_COLUMNS`` order (world frame), agent_type (F, N) int8,
+    lane_id (F, N) int32, valid (F, N) bool (agent present at that frame), agent_ids (N,).
+    """
+
+    agent_ids: np.ndarray
+    state: np.ndarray
+    agent_type: np.ndarray
+    lane_id: np.ndarray
+    valid: np.ndarray
+    _box_table: tuple[tuple[np.ndarray, ...], np.ndarray] | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return self.valid.shape[0]
+
+    def columns_of(self, ids: list[int] | np.ndarray) -> np.ndarray:
+        """Column indices of the agent ids that appear in the scene (absent ones are skipped)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        ids = ids[np.isin(ids, self.agent_ids)]
+        return np.searchsorted(self.agent_ids, ids)
+
+    def box_table(self) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """Flat (F * N,) float32 columns x, y, yaw, length, width and a bool valid column, with
+        x, y relative to the returned origin (2,) (the mean position, so float32 keeps mm
+        precision); cached."""
+        if self._box_table is None:
+            xy = self.state[..., 0:2][self.valid]
+            origin = np.round(xy.mean(axis=0)) if len(xy) else np.zeros(2)
+            shift = np.array([origin[0], origin[1], 0.0, 0.0, 0.0])
+            cols = (self.state[..., [0, 1, 2, 6, 7]] - shift).astype(np.float32)
+            self._box_table = (tuple(np.ascontiguousarray(cols[..., k]).ravel() for k in range(5))
+                               + (self.valid.ravel(),), origin)
+        return self._box_table
+
+    def alive_columns(self) -> np.ndarray:
+        """(F, Nmax) columns of the agents present at each frame, padded with -1."""
+        nmax = max(int(self.valid.sum(axis=1).max(initial=0)), 1)
+        order = np.argsort(~self.valid, axis=1, kind="stable")[:, :nmax]
+        return np.where(np.take_along_axis(self.valid, order, axis=1), order, -1)
+
+
+def dense_scene(df: pd.DataFrame, n_frames: int, where: str) -> DenseScene:
+    """Gather a validated scene-log agent table into a ``DenseScene`` with at least ``n_frames`` frames."""
+    frame = df["frame"].to_numpy(np.int64)
+    if len(frame) and frame.min() < 0:
+        row = int(np.argmin(frame))
+        raise DataError(f"{where}: column 'frame' row {row} is {frame[row]}, must be >= 0")
+    F = max(n_frames, int(frame.max(initial=-1)) + 1)
+    agent_ids, col = np.unique(df["agent_id"].to_numpy(np.int64), return_inverse=True)
+    N = len(agent_ids)
+    state = np.zeros((F, N, len(STATE_COLUMNS)))
+    state[frame, col] = df[list(STATE_COLUMNS)].to_numpy(np.float64)
+    agent_type = np.zeros((F, N), dtype=np.int8)
+    agent_type[frame, col] = df["agent_type"].to_numpy(np.int8)
+    lane_id = np.full((F, N), -1, dtype=np.int32)
+    lane_id[frame, col] = df["lane_id"].to_numpy(np.int32)
+    valid = np.zeros((F, N), dtype=bool)
+    valid[frame, col] = True
+    return DenseScene(agent_ids, state, agent_type, lane_id, valid)
+
+
+def _scene_rng(seed: int, scene_id: str) -> np.random.Generator:
+    digest = hashlib.sha256(f"{seed}/{scene_id}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int) -> dict[str, list[str]]:
+    """Assign scenes to splits, deterministic in (seed, scene ids).
+
+    Scenes are ranked by a hash of (seed, scene id); the first ``round(n * val)`` go to val,
+    the next ``round(n * test)`` to test, the rest to train. With n >= 3 every split whose
+    fraction is > 0 gets at least one scene (train keeps at least one).
+    """
+    n = len(scene_ids)
+    ranked = sorted(scene_ids, key=lambda s: hashlib.sha256(f"{seed}/{s}".encode()).hexdigest())
+    n_val, n_test = round(n * splits.val), round(n * splits.test)
+    if n >= 3:
+        n_val = max(n_val, 1 if splits.val > 0 else 0)
+        n_test = max(n_test, 1 if splits.test > 0 else 0)
+    while n_val + n_test > n - 1 and n_val + n_test > 0:  # train keeps at least one scene
+        if n_val >= n_test:
+            n_val -= 1
+        else:
+            n_test -= 1
+    return {"val": sorted(ranked[:n_val]), "test": sorted(ranked[n_val:n_val + n_test]),
+            "train": sorted(ranked[n_val + n_test:])}
+
+
+def _select_anchors(meta: SceneMeta, dense: DenseScene, cfg: BuildConfig
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Anchor frames and ego columns of one scene.
+
+    Returns anchor frame (B,), ego column (B,), ego column position in ``ego_cols`` (B,),
+    and ``ego_valid`` (F, E): where each ego candidate may serve as ego.
+    """
+    o = cfg.observation
+    F = dense.n_frames
+    ego_cols = dense.columns_of(meta.ego_candidates)
+    ego_valid = dense.valid[:, ego_cols].copy()
+    if cfg.exclude_crash and meta.crashed and meta.crash_frame >= 0:
+        ego_valid[meta.crash_frame:, np.isin(ego_cols, dense.columns_of([meta.recorded_ego]))] = False
+    af = np.arange(0, F, cfg.anchor_stride)
+    kmin = round(cfg.min_future_s * o.future_hz)
+    wf = af[:, None] + o.future_stride * np.arange(1, kmin + 1)               # (A, kmin)
+    fut_ok = ((wf < F)[..., None] & ego_valid[np.minimum(wf, F - 1)]).all(axis=1)
+    hf = af - round(cfg.min_history_s / o.dt)
+    hist_ok = (hf >= 0)[:, None] & ego_valid[np.maximum(hf, 0)]
+    ok = ego_valid[af] & fut_ok & hist_ok                                     # (A, E)
+    e_pos, a_pos = np.nonzero(ok.T)                                           # ordered by ego, then time
+    keep = np.ones(len(e_pos), dtype=bool)
+    rng = _scene_rng(cfg.seed, meta.scene_id)
+    if cfg.max_anchors_per_ego:
+        order = np.lexsort((rng.random(len(e_pos)), e_pos))
+        first = np.searchsorted(e_pos[order], e_pos[order])                  # group start per sorted row
+        keep[order] = np.arange(len(order)) - first < cfg.max_anchors_per_ego
+    idx = np.flatnonzero(keep)
+    if cfg.max_anchors_per_scene and len(idx) > cfg.max_anchors_per_scene:
+        idx = np.sort(rng.choice(idx, cfg.max_anchors_per_scene, replace=False))
+    return af[a_pos[idx]], ego_cols[e_pos[idx]], e_pos[idx], ego_valid
+
+
+def _commands(geom: RoadGeometry, dense: DenseScene, ego_cols: np.ndarray, ego_valid: np.ndarray,
+              frame: np.ndarray, e_pos: np.ndarray, end_frame: np.ndarray, cfg: BuildConfig) -> np.ndarray:
+    """(B,) int64 command: 1 left / 2 right when the ego's lane changes in (frame, end_frame]
+    sum to a net move left / right, else 0 keep.
+
+    Lane changes are detected on a grid of g frames (g = gcd of the anchor and waypoint
+    strides, so every anchor and waypoint lies on it): a change shows as a jump of one lane
+    width in the offset to the nearest lane (``drivebet.road.lane_changes``).
+    """
+    g = math.gcd(cfg.anchor_stride, cfg.observation.future_stride)
+    gf = np.arange(0, dense.n_frames, g)
+    # project only the grid points inside some sample's window (anchor caps may drop most)
+    need = np.zeros((len(gf) + 1, len(ego_cols)), np.int64)
+    np.add.at(need, (frame // g, e_pos), 1)
+    np.add.at(need, (end_frame // g + 1, e_pos), -1)
+    need = np.cumsum(need, axis=0)[:-1] > 0
+    st = dense.state[gf][:, ego_cols]
+    steps = lane_changes(geom, st[..., 0:2], st[..., 2], ego_valid[gf] & need)  # (G-1, E)
+    cum = np.concatenate([np.zeros((1, len(ego_cols)), np.int64), np.cumsum(steps, axis=0)])
+    net = cum[end_frame // g, e_pos] - cum[frame // g, e_pos]
+    return np.where(net > 0, 1, np.where(net < 0, 2, 0)).astype(np.int64)
+
+
+def _batch_samples(dense: DenseScene, alive: np.ndarray, geom: RoadGeometry, frame: np.ndarray,
+                   ego: np.ndarray, ego_ok: np.ndarray, cfg: BuildConfig) -> dict[str, np.ndarray]:
+    """Observation, target and GT boxes of B anchors (frame, ego column) of one scene.
+
+    ``ego_ok`` (B, T): the ego may serve as ego at each waypoint (target validity).
+    """
+    o = cfg.observation
+    F, T, A = dense.n_frames, o.future_steps, cfg.max_gt_agents
+    S, V = dense.state, dense.valid
+    B = len(frame)
+    hf = frame[:, None] + np.arange(-o.track_len + 1, 1)                      # (B, Th)
+    hfc = np.maximum(hf, 0)
+    cand = alive[frame]                                                       # (B, Nmax)
+    cc = np.maximum(cand, 0)
+    amask = (cand >= 0) & (cand != ego[:, None])
+    snap = WorldSnapshot(
+        ego_track=S[hfc, ego[:, None], 0:4],
+        ego_track_mask=(hf >= 0) & V[hfc, ego[:, None]],
+        ego_size=S[frame, ego, 6:8],
+        agents=S[frame[:, None], cc][..., _AGENT_FIELDS],
+        agents_type=dense.agent_type[frame[:, None], cc],
+        agents_mask=amask,
+    )
+    obs = build_observation(snap, geom, cfg.observation)
+    pose = S[frame, ego, 0:3]
+
+    wf = frame[:, None] + o.future_stride * np.arange(1, T + 1)               # (B, T)
+    wfc = np.minimum(wf, F - 1)
+    wp = S[wfc, ego[:, None]]
+    target = np.concatenate([to_ego_frame(wp[..., 0:2], pose), wrap_angle(wp[..., 2] - pose[:, None, 2])[..., None]],
+                            axis=-1)
+    target = np.where(ego_ok[..., None], target, 0.0)
+
+    rel = to_ego_frame(snap.agents[..., 0:2], pose)
+    d = np.where(amask, np.hypot(rel[..., 0], rel[..., 1]), np.inf)
+    d = np.where(d <= cfg.gt_range, d, np.inf)
+    sel = np.argsort(d, axis=1, kind="stable")[:, :A]                         # (B, <=A)
+    smask = np.isfinite(np.take_along_axis(d, sel, axis=1))
+    cols = np.take_along_axis(cc, sel, axis=1)
+    gt, bmask = _future_boxes(dense, pose, wf, cols, smask)
+    if gt.shape[1] < A:  # fewer agents in the scene than GT slots
+        gt = np.concatenate([gt, np.zeros((B, A - gt.shape[1], T, 5), np.float32)], axis=1)
+        bmask = np.concatenate([bmask, np.zeros((B, A - bmask.shape[1], T), bool)], axis=1)
+    obs.update(target=target.astype(np.float32), target_mask=ego_ok, gt_boxes=gt,
+               gt_boxes_mask=bmask, anchor_pose=pose.astype(np.float64))
+    return obs
+
+
+def _future_boxes(dense: DenseScene, pose: np.ndarray, wf: np.ndarray, cols: np.ndarray,
+                  smask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (B, a, T, 5) float32 x, y, yaw, length, width in the ego frame of ``pose`` (B, 3)
+    of agent columns ``cols`` (B, a) at frames ``wf`` (B, T), and their mask (B, a, T).
+
+    The hot spot of the build (a x T boxes per sample): flat gathers from the scene's
+    per-column float32 tables (positions relative to the scene origin, so float32 keeps mm
+    precision), arithmetic on contiguous arrays, one strided write into the output.
+    """
+    F, N = dense.valid.shape
+    B, a, T = len(pose), cols.shape[1], wf.shape[1]
+    (tx, ty, tyaw, tlen, twid, tvalid), origin = dense.box_table()
+    lin = np.minimum(wf, F - 1)[:, None, :] * N + cols[:, :, None]            # (B, a, T)
+    p = (pose - np.array([origin[0], origin[1], 0.0])).astype(np.float32)
+    x, y, yaw = np.take(tx, lin), np.take(ty, lin), np.take(tyaw, lin)
+    x -= p[:, 0, None, None]
+    y -= p[:, 1, None, None]
+    yaw -= p[:, 2, None, None]
+    yaw -= np.float32(2 * np.pi) * np.round(yaw * np.float32(0.5 / np.pi))
+    c, s = np.cos(p[:, 2])[:, None, None], np.sin(p[:, 2])[:, None, None]
+    out = np.empty((B, a, T, 5), np.float32)
+    np.multiply(c, x, out=out[..., 0])
+    out[..., 0] += s * y
+    np.multiply(c, y, out=out[..., 1])
+    out[..., 1] -= s * x
+    out[..., 2] = yaw
+    out[..., 3] = np.take(tlen, lin)
+    out[..., 4] = np.take(twid, lin)
+    mask = smask[:, :, None] & (wf < F)[:, None, :] & np.take(tvalid, lin)
+    out *= mask[..., None]
+    return out, mask
+
+
+def _scene_anchors(meta: SceneMeta, df: pd.DataFrame, cfg: BuildConfig, where: str
+                   ) -> tuple[DenseScene, RoadGeometry, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Dense arrays, road geometry and ``_select_anchors`` of one scene, after checking its dt and road."""
+    index = Path(where).parent.parent / "scenes.json"
+    if abs(meta.dt - cfg.observation.dt) > 1e-9:
+        raise DataError(f"{index}: scene {meta.scene_id} field 'dt' is {meta.dt}, "
+                        f"but the build config's observation.dt is {cfg.observation.dt}")
+    try:
+        geom = RoadGeometry(meta.road)
+    except DataError as e:
+        raise DataError(f"{index}: scene {meta.scene_id}: {e}") from None
+    dense = dense_scene(df, meta.n_frames, where)
+    return dense, geom, _select_anchors(meta, dense, cfg)
+
+
+def scene_batches(meta: SceneMeta, df: pd.DataFrame, scene_index: int, cfg: BuildConfig,
+                  where: str) -> Iterator[dict[str, np.ndarray]]:
+    """The samples of one scene in batches of ``cfg.batch_size``, each a dict with every key of
+    ``drivebet.samples.ARRAYS`` (nothing when the scene has no anchor)."""
+    o = cfg.observation
+    dense, geom, (frame, ego, e_pos, ego_valid) = _scene_anchors(meta, df, cfg, where)
+    F, T = dense.n_frames, o.future_steps
+    wf = frame[:, None] + o.future_stride * np.arange(1, T + 1)
+    ego_ok = (wf < F) & ego_valid[np.minimum(wf, F - 1), e_pos[:, None]]       # (B, T)
+    last = np.where(ego_ok.any(axis=1), T - np.argmax(ego_ok[:, ::-1], axis=1), 0)
+    ego_cols = dense.columns_of(meta.ego_candidates)
+    command = _commands(geom, dense, ego_cols, ego_valid, frame, e_pos, frame + last * o.future_stride, cfg)
+    alive = dense.alive_columns()
+    for i in range(0, len(frame), cfg.batch_size):
+        sl = slice(i, i + cfg.batch_size)
+        b = _batch_samples(dense, alive, geom, frame[sl], ego[sl], ego_ok[sl], cfg)
+        b.update(command=command[sl], scene_index=np.full(len(frame[sl]), scene_index, np.int32),
+                 ego_id=dense.agent_ids[ego[sl]].astype(np.int32), anchor_t=frame[sl] * o.dt)
+        yield b
+
+
+def scene_samples(meta: SceneMeta, df: pd.DataFrame, scene_index: int, cfg: BuildConfig,
+                  where: str) -> dict[str, np.ndarray]:
+    """All samples of one scene as the arrays of ``drivebet.samples.ARRAYS`` (B may be 0)."""
+    parts = list(scene_batches(meta, df, scene_index, cfg, where))
+    return {k: np.concatenate([p[k] for p in parts]) for k in ARRAYS} if parts else _empty_arrays(cfg)
+
+
+def _row_shapes(cfg: BuildConfig) -> dict[str, tuple[int, ...]]:
+    """Per-sample shape of every samples array."""
+    o = cfg.observation
+    shapes = {"ego_history": (o.history_steps, len(EGO_HISTORY_FEATURES)), "ego_history_mask": (o.history_steps,),
+              "ego_state": (len(EGO_STATE_FEATURES),), "objects": (o.max_objects, len(OBJECT_FEATURES)),
+              "objects_mask": (o.max_objects,), "target": (o.future_steps, 3),
+              "target_mask": (o.future_steps,), "gt_boxes": (cfg.max_gt_agents, o.future_steps, 5),
+              "gt_boxes_mask": (cfg.max_gt_agents, o.future_steps), "anchor_pose": (3,)}
+    return {k: shapes.get(k, ()) for k in ARRAYS}
+
+
+def _empty_arrays(cfg: BuildConfig) -> dict[str, np.ndarray]:
+    return {k: np.zeros((0, *shape), dtype=ARRAYS[k][0]) for k, shape in _row_shapes(cfg).items()}
+
+
+def _stats(x: np.ndarray, mask: np.ndarray) -> dict[str, list]:
+    """Per-feature mean and std (floored at 1e-3) over the rows where ``mask``; x (..., F) or (B, T, 3)."""
+    v = x[mask].astype(np.float64)
+    if len(v) == 0:
+        mean, std = np.zeros(x.shape[mask.ndim:]), np.ones(x.shape[mask.ndim:])
+    else:
+        mean, std = v.mean(axis=0), np.maximum(v.std(axis=0), 1e-3)
+    return {"mean": mean.tolist(), "std": std.tolist()}
+
+
+def train_stats(train: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Normalisation statistics of the train split (see drivebet/samples.py and contracts)."""
+    n = len(train["ego_state"])
+    target_mask = train["target_mask"]
+    tv = train["target"].astype(np.float64)
+    count = np.maximum(target_mask.sum(axis=0), 1)[:, None]
+    tmean = (tv * target_mask[..., None]).sum(axis=0) / count
+    tstd = np.sqrt((((tv - tmean) ** 2) * target_mask[..., None]).sum(axis=0) / count)
+    return {
+        "ego_history": _stats(train["ego_history"], train["ego_history_mask"]),
+        "ego_state": _stats(train["ego_state"], np.ones(n, dtype=bool)),
+        "objects": _stats(train["objects"], train["objects_mask"]),
+        "target": {"mean": tmean.tolist(), "std": np.maximum(tstd, 1e-3).tolist()},
+    }
+
+
+def sample_features(cfg: BuildConfig) -> dict[str, list[dict[str, str]]]:
+    """Feature names and units of every samples array (the manifest's ``features``)."""
+    o = cfg.observation
+    times = [round((k + 1) / o.future_hz, 3) for k in range(o.future_steps)]
+    return {
+        **observation_features(o),
+        "target": TARGET_FEATURES,
+        "target_mask": [{"name": "valid", "unit": f"bool, waypoints at t = {times} s"}],
+        "gt_boxes": BOX_FEATURES,
+        "gt_boxes_mask": [{"name": "valid", "unit": "bool, agent box exists at the waypoint time"}],
+        "scene_index": [{"name": "scene_index", "unit": "index into manifest scenes"}],
+        "ego_id": [{"name": "ego_id", "unit": "agent id in the scene"}],
+        "anchor_t": [{"name": "t", "unit": "s"}],
+        "anchor_pose": [{"name": "x", "unit": "m, world"}, {"name": "y", "unit": "m, world"},
+                        {"name": "yaw", "unit": "rad, world"}],
+    }
+
+
+def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
+                  progress: bool = True) -> dict[str, Any]:
+    """Build a samples folder at ``out`` from scene-log folders; returns the manifest written.
+
+    Raises DataError (naming the file and field) on bad input; nothing is left at ``out``
+    unless the whole build succeeds.
+    """
+    scenes: list[tuple[SceneMeta, Path]] = []
+    seen: dict[str, Path] = {}
+    for d in log_dirs:
+        folder = Path(d).resolve()
+        for meta in read_scenes_index(folder):
+            if meta.scene_id in seen:
+                raise DataError(f"{folder}/scenes.json: scene id {meta.scene_id!r} also appears in "
+                                f"{seen[meta.scene_id]}/scenes.json (scene ids must be unique across --logs)")
+            seen[meta.scene_id] = folder
+            scenes.append((meta, folder))
+    assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed)
+    split_of = {sid: split for split, ids in assignment.items() for sid in ids}
+    tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
+    # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays
+    counts = Counter()
+    for meta, folder, where in tqdm(tables, desc="anchors", unit="scene", disable=not progress):
+        _, _, (frame, *_) = _scene_anchors(meta, read_scene_agents(folder, meta.scene_id), cfg, where)
+        counts[split_of[meta.scene_id]] += len(frame)
+    if counts["train"] == 0:
+        raise DataError(f"{', '.join(str(d) for d in log_dirs)}: no training samples (no ego candidate has "
+                        f"{cfg.min_future_s} s of future; field 'ego_candidates' or the recordings are too short)")
+    scratch = make_temp_dir(Path(out).resolve().parent, prefix=f".{Path(out).name}.scratch-")
+    try:
+        splits = {s: _allocate(scratch / s, counts[s], cfg) for s in SPLITS}
+        filled = Counter()
+        for i, (meta, folder, where) in enumerate(tqdm(tables, desc="build", unit="scene", disable=not progress)):
+            split = split_of[meta.scene_id]
+            for b in scene_batches(meta, read_scene_agents(folder, meta.scene_id), i, cfg, where):
+                n = len(b["command"])
+                for k in ARRAYS:
+                    splits[split][k][filled[split]:filled[split] + n] = b[k]
+                filled[split] += n
+        manifest = _manifest(cfg, scenes, assignment, splits)
+        write_samples(out, splits, manifest)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    manifest["splits"] = {s: dict(v, n=counts[s]) for s, v in manifest["splits"].items()}
+    return manifest
+
+
+def _allocate(folder: Path, n: int, cfg: BuildConfig) -> dict[str, np.ndarray]:
+    """Arrays for ``n`` samples, memory-mapped in ``folder`` so a large build does not need RAM."""
+    if n == 0:
+        return _empty_arrays(cfg)
+    folder.mkdir(parents=True)
+    return {k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="w+", dtype=ARRAYS[k][0], shape=(n, *shape))
+            for k, shape in _row_shapes(cfg).items()}
+
+
+def _manifest(cfg: BuildConfig, scenes: list[tuple[SceneMeta, Path]], assignment: dict[str, list[str]],
+              splits: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    return {
+        "features": sample_features(cfg),
+        "config": to_dict(cfg),
+        "scenes": [{"scene_id": m.scene_id, "source": m.source, "log_dir": str(f)} for m, f in scenes],
+        "stats": train_stats(splits["train"]),
+        "splits": {s: {"scenes": assignment[s],
+                       "commands": {c: int((a["command"] == i).sum()) for i, c in enumerate(COMMANDS)}}
+                   for s, a in splits.items()},
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=str(default_config_path("samples.yaml")),
+                        help="build config YAML (default: configs/samples.yaml)")
+    parser.add_argument("--logs", nargs="+", required=True, metavar="DIR", help="scene-log folders to read")
+    parser.add_argument("--out", required=True, metavar="SAMPLES", help="samples folder to write")
+    parser.add_argument("--seed", type=int, default=None, help="split/anchor-cap seed (overrides the config's seed)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key, e.g. --set observation.occlusion=true (repeatable)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = list(args.set) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    cfg = load_config(args.config, BuildConfig, overrides)
+    manifest = build_samples(args.logs, args.out, cfg, progress=not args.no_progress)
+    for split in SPLITS:
+        info = manifest["splits"][split]
+        cmds = ", ".join(f"{k} {v}" for k, v in info["commands"].items())
+        print(f"{split:<5} {info['n']:>8} samples from {len(info['scenes']):>4} scenes ({cmds})")
+    print(f"wrote {args.out}")
+    return 0

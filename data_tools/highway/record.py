@@ -1,0 +1,181 @@
+"""``drivebet data record-highway``: highway-env episodes driven by the expert, as a scene log.
+
+Each episode is one scene: a fresh env reset with a seed derived from (``--seed``,
+episode index), the expert installed as ego, then one frame per 10 Hz simulation step
+with every vehicle's world-frame box, speed and lane. Agent ids are given in order of
+first appearance (``road.vehicles`` order, so the recorded ego is agent 0 on the shipped
+envs). An episode ends after ``duration_s``, when the expert crashes (recorded, with
+``crashed``/``crash_frame``), or when the env's own termination fires (end of a merge).
+
+Episodes are independent, so the bytes written do not depend on ``--workers``. The whole
+folder is written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
+from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
+from data_tools.highway.expert import ExpertConfig, install_expert
+from drivebet.config import default_config_path, load_config, require, to_dict
+from drivebet.errors import DataError
+from drivebet.io import atomic_path
+from drivebet.scenelog import SceneMeta, agents_frame, write_scene_agents, write_scenes_index
+
+SOURCE = "highway-env"
+
+
+@dataclass
+class HighwayRecordConfig:
+    """What to record: the env, its config overrides, episode length and the expert's ranges."""
+
+    env_id: str = "highway-v0"
+    env_config: dict[str, Any] = field(default_factory=dict)  # overrides of the env's default_config()
+    duration_s: float = 40.0  # s of simulated driving per episode (frames = duration_s * 10 + 1)
+    min_candidate_s: float = 8.0  # s a vehicle must be present to serve as ego (history + future)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self) -> None:
+        check_env_id(self.env_id)
+        check_env_config(self.env_id, self.env_config)
+        require(self.duration_s >= SIM_DT, "duration_s", f"must be >= {SIM_DT} s (one frame)")
+        require(self.min_candidate_s >= 0, "min_candidate_s", "must be >= 0")
+
+
+def scene_id_of(env_id: str, run_seed: int, episode: int) -> str:
+    """``hw-<env>-<seed>-<episode:04d>``, e.g. ``hw-highway-v0-0-0003``."""
+    return f"hw-{env_id}-{run_seed}-{episode:04d}"
+
+
+def episode_seeds(run_seed: int, episode: int) -> tuple[int, int]:
+    """(env seed, expert seed) of one episode: a deterministic function of (run seed, episode index)."""
+    env_seed, expert_seed = np.random.SeedSequence([run_seed, episode]).generate_state(2)
+    return int(env_seed), int(expert_seed)
+
+
+def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tuple[SceneMeta, pd.DataFrame]:
+    """Simulate one episode with the expert ego; return its metadata and scene-log agent table."""
+    env_seed, expert_seed = episode_seeds(run_seed, episode)
+    env = make_env(cfg.env_id, cfg.env_config, env_seed)
+    ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
+    road = env.unwrapped.road
+    lane_id_of = {key: i for i, key in enumerate(lane_keys(road))}
+    agent_of: dict[int, int] = {}  # id(vehicle) -> agent id; vehicles live the whole episode, so ids are not reused
+    frames: list[dict[str, np.ndarray]] = []
+    end, crash_frame = "duration", -1
+    for frame in range(round(cfg.duration_s * SIM_HZ) + 1):
+        terminated = frame > 0 and step_simulation(env)
+        vehicles = road.vehicles
+        cols = vehicle_rows(vehicles, lane_id_of)
+        cols["agent_id"] = np.array([agent_of.setdefault(id(v), len(agent_of)) for v in vehicles], dtype=np.int32)
+        cols["frame"] = np.full(len(vehicles), frame, dtype=np.int32)
+        frames.append(cols)
+        if ego.crashed:
+            end, crash_frame = "crash", frame
+            break
+        if terminated:
+            end = "terminated"
+            break
+    env.close()
+    columns = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+    columns["t"] = columns["frame"] * SIM_DT
+    scene_id = scene_id_of(cfg.env_id, run_seed, episode)
+    ego_id = agent_of[id(ego)]
+    # Another vehicle that crashed is no example of driving; the recorded ego always stays a candidate.
+    crashed = {agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego}
+    present = np.bincount(columns["agent_id"], minlength=len(agent_of))
+    long_enough = np.flatnonzero(present >= round(cfg.min_candidate_s * SIM_HZ) + 1)
+    candidates = sorted({ego_id} | {int(a) for a in long_enough if a not in crashed})
+    meta = SceneMeta(
+        scene_id=scene_id, source=SOURCE, dt=SIM_DT, n_frames=len(frames), road=road_from_env(road),
+        ego_candidates=candidates, seed=env_seed, recorded_ego=ego_id, crashed=bool(ego.crashed),
+        crash_frame=crash_frame,
+        generator={"config": to_dict(cfg), "run_seed": run_seed, "episode": episode, "env_seed": env_seed,
+                   "expert_seed": expert_seed},
+        extra={"expert": ego.params.to_json(), "expert_lane_changes": dict(ego.stats), "end": end},
+    )
+    return meta, agents_frame(columns, scene_id)
+
+
+def _record_into(job: tuple[HighwayRecordConfig, int, int, str]) -> SceneMeta:
+    """Worker: record one episode and write its agent table into the (temporary) output folder."""
+    cfg, run_seed, episode, folder = job
+    meta, df = record_episode(cfg, run_seed, episode)
+    write_scene_agents(folder, meta.scene_id, df)
+    return meta
+
+
+def record_highway(cfg: HighwayRecordConfig, episodes: int, seed: int, out: str | Path, workers: int = 1,
+                   progress: bool = True) -> list[SceneMeta]:
+    """Record ``episodes`` episodes into scene-log folder ``out`` (replaced atomically); return their metas.
+
+    ``workers > 1`` runs episodes in that many 'spawn' processes; the files are the same.
+    """
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
+        raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        jobs = [(cfg, seed, ep, str(tmp)) for ep in range(episodes)]
+        bar = tqdm(total=episodes, desc="record-highway", unit="episode", disable=not progress)
+        if workers <= 1:
+            metas = []
+            for job in jobs:
+                metas.append(_record_into(job))
+                bar.update()
+        else:
+            with mp.get_context("spawn").Pool(min(workers, episodes)) as pool:
+                metas = []
+                for meta in pool.imap(_record_into, jobs):
+                    metas.append(meta)
+                    bar.update()
+        bar.close()
+        write_scenes_index(tmp, metas)
+    return metas
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=str(default_config_path("highway.yaml")),
+                        help="recording config YAML (default: configs/highway.yaml)")
+    parser.add_argument("--episodes", type=_positive_int, default=10, help="number of episodes = scenes (default 10)")
+    parser.add_argument("--seed", type=_seed, default=0, help="run seed; episode seeds derive from it (default 0)")
+    parser.add_argument("--out", default="out/highway", help="output scene-log folder (default out/highway)")
+    parser.add_argument("--workers", type=_positive_int, default=1,
+                        help="worker processes; output is identical for any value (default 1)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key, e.g. --set env_config.vehicles_count=20 (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config, HighwayRecordConfig, args.set)
+    metas = record_highway(cfg, args.episodes, args.seed, args.out, args.workers)
+    frames = sum(m.n_frames for m in metas)
+    left = sum(m.extra["expert_lane_changes"]["left"] for m in metas)
+    right = sum(m.extra["expert_lane_changes"]["right"] for m in metas)
+    crashes = sum(m.crashed for m in metas)
+    print(f"wrote {len(metas)} scenes ({frames} frames, {frames * SIM_DT / 60:.1f} min of expert driving, "
+          f"{left} left / {right} right lane changes, {crashes} crashes) to {args.out}")
+    return 0

@@ -1,0 +1,127 @@
+"""Run folders and checkpoints: ``config.json`` + ``model.safetensors`` + ``stats.json``.
+
+A model folder (the run folder itself, holding the best model by validation L2, or its
+``checkpoint/`` sub-folder, holding the latest training state) is self-contained:
+
+- ``config.json``: ``{"format", "version", "model", "run": <RunConfig>, "dims": {...},
+  "features": {array key: [feature name, ...]}}``
+- ``stats.json``: the train split's normalisation statistics the model was trained with
+- ``model.safetensors``: every parameter and buffer (RVQ codebooks and EMA statistics included)
+
+A training checkpoint adds ``training_state.pt``: optimiser, scheduler, RNG state, step,
+stage and the best validation figure so far, enough to resume to identical results.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from drivebet.config import from_dict, to_dict
+from drivebet.errors import ConfigError, DataError
+from drivebet.io import atomic_path, write_json
+from drivebet.model.mlp import MLPPlanner
+from drivebet.model.vqbet import VQBeT
+from drivebet.train_config import RunConfig
+
+FORMAT = "drivebet-run"
+VERSION = 1
+CONFIG_FILE, STATS_FILE, WEIGHTS_FILE, STATE_FILE = "config.json", "stats.json", "model.safetensors", "training_state.pt"
+
+
+def build_model(cfg: RunConfig, dims: dict[str, int]) -> nn.Module:
+    """The model ``cfg.model`` names, sized for the feature ``dims`` of its samples."""
+    return VQBeT(cfg, dims) if cfg.model == "vqbet" else MLPPlanner(cfg, dims)
+
+
+def run_header(cfg: RunConfig, dims: dict[str, int], features: dict[str, list[str]]) -> dict[str, Any]:
+    """The content of ``config.json``."""
+    return {"format": FORMAT, "version": VERSION, "model": cfg.model, "run": to_dict(cfg),
+            "dims": dims, "features": features}
+
+
+def write_header(folder: Path, header: dict[str, Any], stats: dict[str, Any]) -> None:
+    """Write ``config.json`` and ``stats.json`` (each atomically)."""
+    write_json(folder / CONFIG_FILE, header)
+    write_json(folder / STATS_FILE, stats)
+
+
+def write_weights(folder: Path, model: nn.Module) -> None:
+    """Write ``model.safetensors`` atomically."""
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    with atomic_path(folder / WEIGHTS_FILE) as tmp:
+        save_file(state, str(tmp))
+
+
+def write_checkpoint(folder: Path, header: dict[str, Any], stats: dict[str, Any], model: nn.Module,
+                     state: dict[str, Any]) -> None:
+    """Write a complete training checkpoint folder atomically (all files appear together)."""
+    with atomic_path(folder) as tmp:
+        tmp.mkdir(parents=True)
+        write_header(tmp, header, stats)
+        write_weights(tmp, model)
+        with atomic_path(tmp / STATE_FILE) as f:
+            torch.save(state, f)
+
+
+def read_header(folder: str | Path) -> tuple[dict[str, Any], RunConfig, dict[str, Any]]:
+    """-> (config.json content, its RunConfig, stats) of a run or checkpoint folder."""
+    folder = Path(folder)
+    cpath, spath = folder / CONFIG_FILE, folder / STATS_FILE
+    for p in (cpath, spath):
+        if not p.is_file():
+            raise DataError(f"{p}: missing (not a drivebet run folder, or its training never wrote a model)")
+    try:
+        header = json.loads(cpath.read_text())
+        stats = json.loads(spath.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{folder}: unreadable JSON: {e}") from e
+    if header.get("format") != FORMAT:
+        raise DataError(f"{cpath}: field 'format' is {header.get('format')!r}, expected {FORMAT!r}")
+    for key in ("run", "dims", "features"):
+        if key not in header:
+            raise DataError(f"{cpath}: missing field '{key}'")
+    try:
+        cfg = from_dict(RunConfig, header["run"], "run.")
+    except ConfigError as e:
+        raise DataError(f"{cpath}: {e}") from None
+    return header, cfg, stats
+
+
+def load_model(folder: str | Path) -> tuple[nn.Module, dict[str, Any], RunConfig, dict[str, Any]]:
+    """-> (model in eval mode with its weights, config.json content, RunConfig, stats)."""
+    folder = Path(folder)
+    header, cfg, stats = read_header(folder)
+    model = build_model(cfg, header["dims"])
+    wpath = folder / WEIGHTS_FILE
+    if not wpath.is_file():
+        raise DataError(f"{wpath}: missing")
+    try:
+        weights = load_file(str(wpath))
+    except (SafetensorError, OSError) as e:
+        raise DataError(f"{wpath}: unreadable: {e}") from e
+    try:
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+    except RuntimeError as e:  # a tensor of the wrong shape
+        raise DataError(f"{wpath}: tensors do not match config.json's model: {e}") from None
+    if missing or unexpected:
+        raise DataError(f"{wpath}: tensors do not match config.json's model "
+                        f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    return model.eval(), header, cfg, stats
+
+
+def load_training_state(folder: str | Path) -> dict[str, Any]:
+    """The optimiser / scheduler / RNG / step state of a checkpoint folder."""
+    path = Path(folder) / STATE_FILE
+    if not path.is_file():
+        raise DataError(f"{path}: missing (no checkpoint to resume from)")
+    try:
+        return torch.load(path, weights_only=True)
+    except (RuntimeError, OSError, EOFError) as e:
+        raise DataError(f"{path}: unreadable: {e}") from e

@@ -1,0 +1,106 @@
+"""Model hyperparameters: one dataclass per part, every value with its default.
+
+Feature sizes (history steps, ego / object feature counts, objects K, horizon T) are not
+here: they come from the samples the model is trained on and are stored in the run's
+``config.json`` under ``dims``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from drivebet.config import require
+
+CHANNELS = 3  # target channels per waypoint: x, y, yaw
+
+
+@dataclass
+class EncoderConfig:
+    """Observation encoders: ego MLP, object-set encoder, command embedding."""
+
+    hidden: int = 128                                   # hidden width of the ego / per-object MLPs
+    objects: Literal["tokens", "pooled"] = "tokens"     # one token per object, or one masked-max-pooled token
+    use_command: bool = False                           # add a token for the keep/left/right command
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")
+        require(0.0 <= self.dropout < 1.0, "dropout", f"must be in [0, 1), got {self.dropout}")
+
+
+@dataclass
+class RVQConfig:
+    """Residual VQ-VAE over the whole (T, 3) future chunk."""
+
+    num_quantizers: int = 2          # Nq residual codebooks
+    codebook_size: int = 16          # K codes per codebook
+    latent_dim: int = 32
+    hidden: int = 256                # encoder / decoder MLP width
+    layers: int = 2                  # hidden layers in each of encoder and decoder
+    ema_decay: float = 0.95          # EMA decay of codebook statistics
+    commitment: float = 0.25         # weight of ||z - sg(q)||^2
+    dead_code_threshold: float = 0.5  # a code whose EMA batch count falls below this is re-initialised
+
+    def __post_init__(self) -> None:
+        require(self.num_quantizers >= 1, "num_quantizers", f"must be >= 1, got {self.num_quantizers}")
+        require(self.codebook_size >= 2, "codebook_size", f"must be >= 2, got {self.codebook_size}")
+        require(self.latent_dim > 0, "latent_dim", f"must be > 0, got {self.latent_dim}")
+        require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")
+        require(self.layers >= 1, "layers", f"must be >= 1, got {self.layers}")
+        require(0.0 < self.ema_decay < 1.0, "ema_decay", f"must be in (0, 1), got {self.ema_decay}")
+        require(self.commitment >= 0.0, "commitment", f"must be >= 0, got {self.commitment}")
+        require(self.dead_code_threshold >= 0.0, "dead_code_threshold",
+                f"must be >= 0, got {self.dead_code_threshold}")
+
+
+@dataclass
+class GPTConfig:
+    """Causal MiniGPT over [observation tokens..., action query]."""
+
+    n_layer: int = 6
+    n_head: int = 6
+    n_embd: int = 120
+    dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        require(self.n_layer >= 1, "n_layer", f"must be >= 1, got {self.n_layer}")
+        require(self.n_head >= 1, "n_head", f"must be >= 1, got {self.n_head}")
+        require(self.n_embd % self.n_head == 0, "n_embd",
+                f"{self.n_embd} is not divisible by n_head={self.n_head}")
+        require(0.0 <= self.dropout < 1.0, "dropout", f"must be in [0, 1), got {self.dropout}")
+
+
+@dataclass
+class HeadConfig:
+    """Code heads (focal loss) and the offset head (L1) on the query token."""
+
+    hidden: int = 256
+    focal_gamma: float = 2.0
+    primary_weight: float = 1.0
+    secondary_weight: float = 0.5    # weight of every code layer after the first
+    offset_weight: float = 5.0       # L1 of (decoded chunk + offset) vs target, in normalised units
+    sequential: bool = True          # later code heads see the embedding of the earlier codes
+
+    def __post_init__(self) -> None:
+        require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")
+        require(self.focal_gamma >= 0.0, "focal_gamma", f"must be >= 0, got {self.focal_gamma}")
+        for key in ("primary_weight", "secondary_weight", "offset_weight"):
+            require(getattr(self, key) >= 0.0, key, f"must be >= 0, got {getattr(self, key)}")
+
+
+@dataclass
+class MLPConfig:
+    """The regression baseline: the same encoders, flattened, then an MLP to the chunk."""
+
+    token_dim: int = 64              # width of each encoded observation token
+    hidden: int = 512
+    layers: int = 3
+    dropout: float = 0.1
+    loss: Literal["l1", "l2"] = "l1"
+
+    def __post_init__(self) -> None:
+        require(self.token_dim > 0, "token_dim", f"must be > 0, got {self.token_dim}")
+        require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")
+        require(self.layers >= 1, "layers", f"must be >= 1, got {self.layers}")
+        require(0.0 <= self.dropout < 1.0, "dropout", f"must be in [0, 1), got {self.dropout}")

@@ -1,0 +1,84 @@
+"""VQ-BeT heads on the action-query output: code logits (focal loss) and the chunk offset (L1)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from drivebet.model.config import HeadConfig, RVQConfig
+from drivebet.model.encoders import mlp
+from drivebet.model.rvq import masked_mean
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Mean over N of -(1 - p_t)^gamma * log p_t; logits (N, K), target (N,) class index."""
+    logp_t = F.log_softmax(logits, dim=-1).gather(1, target[:, None])[:, 0]   # (N,)
+    return (-(1.0 - logp_t.exp()).pow(gamma) * logp_t).mean()
+
+
+class CodeHeads(nn.Module):
+    """One logit head per codebook layer, plus an offset head conditioned on the chosen codes."""
+
+    def __init__(self, dim: int, horizon: int, channels: int, rvq: RVQConfig, cfg: HeadConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.nq, self.k = rvq.num_quantizers, rvq.codebook_size
+        self.horizon, self.channels = horizon, channels
+        self.code_embed = nn.ModuleList(nn.Embedding(self.k, dim) for _ in range(self.nq))
+        self.logit_heads = nn.ModuleList(
+            mlp([dim * (2 if i > 0 and cfg.sequential else 1), cfg.hidden, self.k]) for i in range(self.nq))
+        self.offset_head = mlp([2 * dim, cfg.hidden, cfg.hidden, horizon * channels])
+
+    def _embed(self, codes: torch.Tensor, layers: int) -> torch.Tensor:
+        """codes (N, Nq) -> sum of the embeddings of the first ``layers`` codes, (N, D)."""
+        return sum(self.code_embed[j](codes[:, j]) for j in range(layers))
+
+    def code_logits(self, h: torch.Tensor, layer: int, codes: torch.Tensor) -> torch.Tensor:
+        """h (N, D), codes (N, Nq) of which only layers < ``layer`` are read -> logits (N, K)."""
+        if layer > 0 and self.cfg.sequential:
+            h = torch.cat([h, self._embed(codes, layer)], dim=-1)              # (N, 2D)
+        return self.logit_heads[layer](h)
+
+    def offsets(self, h: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """h (N, D), codes (N, Nq) -> correction (N, T, C) added to the decoded chunk."""
+        x = torch.cat([h, self._embed(codes, self.nq)], dim=-1)                # (N, 2D)
+        return self.offset_head(x).view(-1, self.horizon, self.channels)
+
+    def loss(self, h: torch.Tensor, codes: torch.Tensor, decoded: torch.Tensor, target: torch.Tensor,
+             mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Teacher-forced losses given the target's codes (N, Nq) and their decoded chunk (N, T, C)."""
+        logs: dict[str, torch.Tensor] = {}
+        total = torch.zeros(())
+        for i in range(self.nq):
+            focal = focal_loss(self.code_logits(h, i, codes), codes[:, i], self.cfg.focal_gamma)
+            weight = self.cfg.primary_weight if i == 0 else self.cfg.secondary_weight
+            total = total + weight * focal
+            logs[f"code{i}_loss"] = focal
+        offset = masked_mean((decoded + self.offsets(h, codes) - target).abs(), mask)
+        logs["offset_loss"] = offset
+        return total + self.cfg.offset_weight * offset, logs
+
+    def sample(self, h: torch.Tensor, num_samples: int, greedy: bool, temperature: float,
+               top_k: int | None, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """h (B, D) -> codes (B*S, Nq) chosen layer by layer, and their probability (B*S,).
+
+        Samples are drawn from softmax(logits / temperature) restricted to the top_k codes;
+        the reported probability is the model's own (temperature 1, no top-k) of the tuple.
+        """
+        hs = h.repeat_interleave(num_samples, dim=0)                           # (B*S, D)
+        codes = torch.zeros(hs.shape[0], self.nq, dtype=torch.long)
+        prob = torch.ones(hs.shape[0])
+        for i in range(self.nq):
+            logits = self.code_logits(hs, i, codes)                            # (B*S, K)
+            if greedy:
+                pick = logits.argmax(dim=-1)
+            else:
+                scaled = logits / temperature
+                if top_k is not None and top_k < self.k:
+                    kth = scaled.topk(top_k, dim=-1).values[:, -1:]
+                    scaled = scaled.masked_fill(scaled < kth, float("-inf"))
+                pick = torch.multinomial(scaled.softmax(dim=-1), 1, generator=generator)[:, 0]
+            codes[:, i] = pick
+            prob = prob * logits.softmax(dim=-1).gather(1, pick[:, None])[:, 0]
+        return codes, prob

@@ -1,0 +1,46 @@
+"""The regression baseline (AD-MLP analogue): the VQ-BeT encoders, flattened, an MLP to the chunk."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from drivebet.model.config import CHANNELS
+from drivebet.model.encoders import ObservationEncoder, mlp
+from drivebet.model.rvq import masked_mean
+from drivebet.train_config import RunConfig
+
+
+class MLPPlanner(nn.Module):
+    """One deterministic chunk per observation, trained with masked L1 or L2."""
+
+    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+        super().__init__()
+        self.cfg = cfg.mlp
+        self.horizon = dims["horizon"]
+        self.encoder = ObservationEncoder(dims, cfg.mlp.token_dim, cfg.encoder)
+        width = self.encoder.num_tokens * cfg.mlp.token_dim
+        self.net = mlp([width] + [cfg.mlp.hidden] * cfg.mlp.layers + [self.horizon * CHANNELS], cfg.mlp.dropout)
+
+    def policy_parameters(self) -> list[nn.Parameter]:
+        """Every parameter (there is no stage 1)."""
+        return list(self.parameters())
+
+    def predict(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised observation -> normalised chunk (B, T, 3)."""
+        tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
+        x = (tokens * present[..., None]).flatten(1)                           # absent objects contribute 0
+        return self.net(x).view(-1, self.horizon, CHANNELS)
+
+    def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,
+                    mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Masked L1 or L2 between the predicted and the target chunk (normalised units)."""
+        err = self.predict(obs) - target
+        loss = masked_mean(err.abs() if self.cfg.loss == "l1" else err.pow(2), mask)
+        return loss, {f"{self.cfg.loss}_loss": loss}
+
+    def plan(self, obs: dict[str, torch.Tensor], num_samples: int, greedy: bool, temperature: float,
+             top_k: int | None, generator: torch.Generator | None) -> tuple[torch.Tensor, None, None]:
+        """-> the one prediction repeated S times (B, S, T, 3); a regressor has no codes to sample."""
+        chunk = self.predict(obs)
+        return chunk[:, None].expand(-1, num_samples, -1, -1), None, None

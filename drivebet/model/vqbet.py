@@ -1,0 +1,75 @@
+"""VQ-BeT: observation tokens + an action query through a causal GPT, then code and offset heads.
+
+Training has two stages: the RVQ-VAE learns to tokenise future chunks (``rvq_loss``), is
+frozen, and the rest learns to predict the tokens of the expert's chunk plus a continuous
+offset (``policy_loss``). At inference the chosen codes are decoded and the offset added.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from drivebet.model.config import CHANNELS
+from drivebet.model.encoders import ObservationEncoder
+from drivebet.model.gpt import MiniGPT
+from drivebet.model.heads import CodeHeads
+from drivebet.model.rvq import RVQVAE
+from drivebet.train_config import RunConfig
+
+
+class VQBeT(nn.Module):
+    """All parts of the planner; ``rvq`` is stage 1, everything else stage 2."""
+
+    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+        super().__init__()
+        d = cfg.gpt.n_embd
+        self.rvq = RVQVAE(dims["horizon"], CHANNELS, cfg.rvq)
+        self.encoder = ObservationEncoder(dims, d, cfg.encoder)
+        self.query = nn.Parameter(torch.zeros(1, 1, d))
+        nn.init.normal_(self.query, std=0.02)
+        self.gpt = MiniGPT(cfg.gpt)
+        self.heads = CodeHeads(d, dims["horizon"], CHANNELS, cfg.rvq, cfg.heads)
+
+    def policy_parameters(self) -> list[nn.Parameter]:
+        """Parameters trained in stage 2 (all but the RVQ-VAE)."""
+        return [p for name, p in self.named_parameters() if not name.startswith("rvq.")]
+
+    def stage1_parameters(self) -> list[nn.Parameter]:
+        """Parameters trained in stage 1 (the RVQ-VAE's encoder and decoder; codebooks are EMA buffers)."""
+        return list(self.rvq.parameters())
+
+    def query_features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised observation -> the GPT output at the action-query token, (B, D)."""
+        tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
+        b = tokens.shape[0]
+        x = torch.cat([tokens, self.query.expand(b, -1, -1)], dim=1)            # (B, L+1, D)
+        present = torch.cat([present, torch.ones(b, 1, dtype=torch.bool)], dim=1)
+        return self.gpt(x, present)[:, -1]
+
+    def rvq_loss(self, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Stage 1: target (B, T, 3) normalised, mask (B, T) -> loss and logged terms."""
+        out = self.rvq(target, mask)
+        logs = {"recon_loss": out["recon_loss"], "commit_loss": out["commit_loss"]}
+        for i in range(out["usage"].shape[0]):
+            logs[f"usage{i}"] = out["usage"][i]
+            logs[f"perplexity{i}"] = out["perplexity"][i]
+            logs[f"dead{i}"] = out["dead"][i]
+        return out["loss"], logs
+
+    def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,
+                    mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Stage 2: focal losses on the target's codes + L1 of decoded chunk + offset vs target."""
+        with torch.no_grad():
+            codes = self.rvq.codes(target, mask)                               # (B, Nq)
+            decoded = self.rvq.decode_codes(codes)                             # (B, T, 3)
+        return self.heads.loss(self.query_features(obs), codes, decoded, target, mask)
+
+    def plan(self, obs: dict[str, torch.Tensor], num_samples: int, greedy: bool, temperature: float,
+             top_k: int | None, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> normalised chunks (B, S, T, 3), codes (B, S, Nq), probabilities (B, S); one GPT pass."""
+        h = self.query_features(obs)                                           # (B, D)
+        b = h.shape[0]
+        codes, prob = self.heads.sample(h, num_samples, greedy, temperature, top_k, generator)
+        chunk = self.rvq.decode_codes(codes) + self.heads.offsets(h.repeat_interleave(num_samples, 0), codes)
+        return chunk.view(b, num_samples, *chunk.shape[1:]), codes.view(b, num_samples, -1), prob.view(b, num_samples)

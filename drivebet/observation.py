@@ -1,0 +1,339 @@
+"""The observation builder: a world snapshot -> ego-frame planner inputs.
+
+ONE function, ``build_observation``, serves the sample builder (offline, from scene logs),
+the open-loop evaluator (which reads what it wrote) and the closed-loop harness (online,
+from the live highway-env road), so training and driving see identical features.
+
+Frames: the world frame is x east, y north, yaw CCW from +x. The ego frame at the anchor
+has x forward, y left and its origin at the ego box centre.
+
+Partial observation: only other agents whose centre lies within ``perception_range`` of
+the ego centre are perceived; the ``max_objects`` nearest of them fill the object slots,
+nearest first. With ``occlusion`` on, an object is hidden when the straight line from the
+ego centre to the object's centre passes through the box of a nearer perceived vehicle
+(a single centre ray: a car half hidden behind another stays visible). A vehicle whose
+box holds the ego centre (a collision) does not hide anything.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivebet.config import require
+from drivebet.errors import DataError
+from drivebet.road import RoadGeometry, wrap_angle
+from drivebet.scenelog import Road
+
+_OCCLUSION_CHUNK = 1024  # samples per block of the (B, C, C) ray-box test
+
+
+def _is_multiple(a: float, b: float) -> bool:
+    r = a / b
+    return abs(r - round(r)) < 1e-6 and round(r) >= 1
+
+
+@dataclass
+class ObservationConfig:
+    """Observation settings (the ``observation:`` section of configs/samples.yaml)."""
+
+    dt: float = 0.1                  # scene-log step, s
+    history_s: float = 2.0           # ego history length, s
+    history_hz: float = 2.0          # ego history sampling -> H = history_s * history_hz past poses
+    future_s: float = 6.0            # target horizon, s
+    future_hz: float = 2.0           # -> T = future_s * future_hz waypoints
+    max_objects: int = 16            # K object slots
+    perception_range: float = 100.0  # m, centre distance beyond which objects are not perceived
+    occlusion: bool = False          # hide objects behind nearer vehicles (centre ray, see module doc)
+    occlusion_candidates: int = 32   # nearest perceived objects tested for occlusion; farther ones are dropped
+    kinematics_window_s: float = 0.5 # backward finite-difference span for acceleration and yaw rate, s
+
+    def __post_init__(self) -> None:
+        require(self.dt > 0, "dt", "must be > 0")
+        require(self.history_s > 0 and self.history_hz > 0, "history_s", "history_s and history_hz must be > 0")
+        require(_is_multiple(self.history_s, self.dt), "history_s", f"must be a multiple of dt={self.dt}")
+        require(_is_multiple(1.0 / self.history_hz, self.dt), "history_hz", "1/history_hz must be a multiple of dt")
+        require(_is_multiple(self.history_s, 1.0 / self.history_hz), "history_hz",
+                "history_s must be a multiple of 1/history_hz")
+        require(self.future_s > 0 and self.future_hz > 0, "future_s", "future_s and future_hz must be > 0")
+        require(_is_multiple(1.0 / self.future_hz, self.dt), "future_hz", "1/future_hz must be a multiple of dt")
+        require(_is_multiple(self.future_s, 1.0 / self.future_hz), "future_hz",
+                "future_s must be a multiple of 1/future_hz")
+        require(self.max_objects >= 1, "max_objects", "must be >= 1")
+        require(self.perception_range > 0, "perception_range", "must be > 0")
+        require(self.occlusion_candidates >= self.max_objects, "occlusion_candidates", "must be >= max_objects")
+        require(_is_multiple(self.kinematics_window_s, self.dt), "kinematics_window_s", "must be a multiple of dt")
+        require(self.kinematics_window_s <= self.history_s, "kinematics_window_s", "must be <= history_s")
+
+    @property
+    def track_len(self) -> int:
+        """Th: poses in ``WorldSnapshot.ego_track`` (t = -history_s .. 0 every dt)."""
+        return round(self.history_s / self.dt) + 1
+
+    @property
+    def history_stride(self) -> int:
+        """Scene-log frames between ego history poses."""
+        return round(1.0 / (self.history_hz * self.dt))
+
+    @property
+    def history_steps(self) -> int:
+        """H: past poses in ``ego_history`` (t = -history_s .. -1/history_hz)."""
+        return round(self.history_s * self.history_hz)
+
+    @property
+    def future_stride(self) -> int:
+        """Scene-log frames between target waypoints."""
+        return round(1.0 / (self.future_hz * self.dt))
+
+    @property
+    def future_steps(self) -> int:
+        """T: target waypoints (t = 1/future_hz .. future_s)."""
+        return round(self.future_s * self.future_hz)
+
+
+@dataclass
+class WorldSnapshot:
+    """B anchors, all on ONE road; world frame (x east, y north, yaw CCW).
+
+    ego_track (B, Th, 4) float64 x, y, yaw, speed at t = -history_s .. 0 every dt (last = now);
+    ego_track_mask (B, Th) bool; ego_size (B, 2) length, width; agents (B, N, 7) float64
+    x, y, yaw, vx, vy, length, width of the OTHER agents at the anchor; agents_type (B, N)
+    int8 (0 car, 1 truck); agents_mask (B, N) bool.
+    """
+
+    ego_track: np.ndarray
+    ego_track_mask: np.ndarray
+    ego_size: np.ndarray
+    agents: np.ndarray
+    agents_type: np.ndarray
+    agents_mask: np.ndarray
+
+
+EGO_HISTORY_FEATURES = [("x", "m, ego frame"), ("y", "m, ego frame"), ("yaw", "rad, ego frame"), ("speed", "m/s")]
+EGO_STATE_FEATURES = [
+    ("speed", "m/s"),
+    ("accel", "m/s^2, longitudinal (d speed / dt over kinematics_window_s)"),
+    ("yaw_rate", "rad/s, CCW positive"),
+    ("lane_lateral", "m, offset from the lane centre, left positive"),
+    ("lane_yaw", "rad, ego yaw minus lane direction"),
+    ("lane_index", "0 = rightmost lane of the carriageway"),
+    ("n_lanes", "lanes of the carriageway at the ego"),
+    ("dist_left_edge", "m, to the carriageway's left edge"),
+    ("dist_right_edge", "m, to the carriageway's right edge"),
+    ("length", "m"),
+    ("width", "m"),
+]
+OBJECT_FEATURES = [
+    ("x", "m, ego frame"),
+    ("y", "m, ego frame"),
+    ("vx", "m/s, velocity relative to the ego, ego frame"),
+    ("vy", "m/s, velocity relative to the ego, ego frame"),
+    ("cos_yaw", "cos of yaw relative to the ego"),
+    ("sin_yaw", "sin of yaw relative to the ego"),
+    ("length", "m"),
+    ("width", "m"),
+    ("is_truck", "1 truck, 0 car"),
+    ("distance", "m, centre to centre"),
+]
+
+
+def _named(features: list[tuple[str, str]]) -> list[dict[str, str]]:
+    return [{"name": n, "unit": u} for n, u in features]
+
+
+def observation_features(cfg: ObservationConfig) -> dict[str, list[dict[str, str]]]:
+    """Feature column names and units of each observation array (for the samples manifest)."""
+    times = [-cfg.history_s + i / cfg.history_hz for i in range(cfg.history_steps)]
+    return {
+        "ego_history": _named(EGO_HISTORY_FEATURES),
+        "ego_history_mask": [{"name": "valid", "unit": f"bool, poses at t = {[round(t, 3) for t in times]} s"}],
+        "ego_state": _named(EGO_STATE_FEATURES),
+        "objects": _named(OBJECT_FEATURES),
+        "objects_mask": [{"name": "present", "unit": "bool, object slot filled"}],
+        "command": [{"name": "command", "unit": "0 keep, 1 left, 2 right"}],
+    }
+
+
+def to_ego_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World points (B, ..., 2) -> the ego frame of ``pose`` (B, 3) world x, y, yaw."""
+    p = pose.reshape(pose.shape[0], *([1] * (xy.ndim - 2)), 3)
+    dx, dy = xy[..., 0] - p[..., 0], xy[..., 1] - p[..., 1]
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def to_world_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Ego-frame points (B, ..., 2) of ``pose`` (B, 3) -> world points; inverse of ``to_ego_frame``."""
+    p = pose.reshape(pose.shape[0], *([1] * (xy.ndim - 2)), 3)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    return np.stack([p[..., 0] + c * xy[..., 0] - s * xy[..., 1], p[..., 1] + s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+
+def rotate_to_ego(vxy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """World vectors (B, ..., 2) expressed in the ego frame of heading ``yaw`` (B,)."""
+    y = yaw.reshape(yaw.shape[0], *([1] * (vxy.ndim - 2)))
+    c, s = np.cos(y), np.sin(y)
+    return np.stack([c * vxy[..., 0] + s * vxy[..., 1], -s * vxy[..., 0] + c * vxy[..., 1]], axis=-1)
+
+
+def _check_snapshot(snap: WorldSnapshot, cfg: ObservationConfig) -> None:
+    B = snap.ego_track.shape[0]
+    expected = {
+        "ego_track": (B, cfg.track_len, 4),
+        "ego_track_mask": (B, cfg.track_len),
+        "ego_size": (B, 2),
+        "agents": (B, snap.agents.shape[1] if snap.agents.ndim == 3 else -1, 7),
+        "agents_type": (B, snap.agents.shape[1] if snap.agents.ndim == 3 else -1),
+        "agents_mask": (B, snap.agents.shape[1] if snap.agents.ndim == 3 else -1),
+    }
+    for name, shape in expected.items():
+        got = tuple(getattr(snap, name).shape)
+        if got != shape:
+            raise DataError(f"WorldSnapshot.{name}: shape {list(got)}, expected {list(shape)} "
+                            f"(Th = history_s/dt + 1 = {cfg.track_len})")
+    if not snap.ego_track_mask[:, -1].all():
+        raise DataError("WorldSnapshot.ego_track_mask: the last pose (the anchor) must be valid for every sample")
+
+
+def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Longitudinal acceleration and yaw rate (B,) by a backward difference over the window.
+
+    Uses the oldest valid pose inside the window, so a track that just started still gets
+    a difference over what exists; with no earlier pose both are 0.
+    """
+    Th = track.shape[1]
+    lo = Th - 1 - round(cfg.kinematics_window_s / cfg.dt)
+    m = mask[:, lo:Th - 1]
+    has = m.any(axis=1)
+    j = lo + np.argmax(m, axis=1)
+    rows = np.arange(len(track))
+    span = np.maximum(Th - 1 - j, 1) * cfg.dt
+    accel = np.where(has, (track[:, -1, 3] - track[rows, j, 3]) / span, 0.0)
+    yaw_rate = np.where(has, wrap_angle(track[:, -1, 2] - track[rows, j, 2]) / span, 0.0)
+    return accel, yaw_rate
+
+
+def _ray_hits_boxes(target: np.ndarray, box_xy: np.ndarray, box_yaw: np.ndarray,
+                    box_half: np.ndarray) -> np.ndarray:
+    """Does the segment from the origin to each target cross each box?
+
+    target (B, C, 2), box_xy (B, C, 2), box_yaw (B, C), box_half (B, C, 2) half length, half
+    width; all ego frame. Returns hit (B, C_target, C_box) and origin_inside (B, C_box).
+    Slab test in each box's own frame, segment parameter clipped to [0, 1].
+    """
+    c, s = np.cos(box_yaw)[:, None, :], np.sin(box_yaw)[:, None, :]
+    # box-local coordinates of the origin (p0) and of the segment direction (d = target)
+    ox, oy = -box_xy[..., 0][:, None, :], -box_xy[..., 1][:, None, :]
+    p0 = np.stack([c * ox + s * oy, -s * ox + c * oy], axis=-1)             # (B, 1, Cb, 2)
+    tx, ty = target[..., 0][:, :, None], target[..., 1][:, :, None]
+    d = np.stack([c * tx + s * ty, -s * tx + c * ty], axis=-1)              # (B, Ct, Cb, 2)
+    h = box_half[:, None, :, :]
+    flat = np.abs(d) < 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-h - p0) / d
+        t2 = (h - p0) / d
+    inside = np.abs(p0) <= h
+    lo = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    hi = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    tmin = np.maximum(np.maximum(lo[..., 0], lo[..., 1]), 0.0)
+    tmax = np.minimum(np.minimum(hi[..., 0], hi[..., 1]), 1.0)
+    return tmin <= tmax, inside[:, 0].all(axis=-1)
+
+
+def _occluded(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray, dist: np.ndarray,
+              present: np.ndarray) -> np.ndarray:
+    """(B, C) bool: the centre ray to object i crosses the box of a nearer present object j."""
+    out = np.zeros(present.shape, dtype=bool)
+    C = present.shape[1]
+    not_self = ~np.eye(C, dtype=bool)[None]
+    for i in range(0, len(xy), _OCCLUSION_CHUNK):  # blocks of samples bound the (B, C, C) memory
+        sl = slice(i, i + _OCCLUSION_CHUNK)
+        hit, origin_inside = _ray_hits_boxes(xy[sl], xy[sl], yaw[sl], 0.5 * size[sl])
+        occluder = present[sl] & ~origin_inside                                # (b, Cb)
+        nearer = dist[sl][:, None, :] < dist[sl][:, :, None]                   # box j nearer than target i
+        out[sl] = (hit & nearer & occluder[:, None, :] & not_self).any(axis=2)
+    return out & present
+
+
+def _gather(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
+
+
+def _objects(snap: WorldSnapshot, pose: np.ndarray, ego_speed: np.ndarray,
+             cfg: ObservationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Perceived objects (B, K, Fo) float64 nearest first, and their mask (B, K)."""
+    B, N = snap.agents_mask.shape
+    K = cfg.max_objects
+    ag = snap.agents
+    rel = to_ego_frame(ag[..., 0:2], pose)                                     # (B, N, 2)
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    perceived = snap.agents_mask & (dist <= cfg.perception_range)
+    C = min(N, cfg.occlusion_candidates if cfg.occlusion else K)
+    order = np.argsort(np.where(perceived, dist, np.inf), axis=1, kind="stable")[:, :C]
+    present = _gather(perceived, order)
+    rel, dist, ag = _gather(rel, order), _gather(dist, order), _gather(ag, order)
+    is_truck = _gather(snap.agents_type, order) == 1
+    ryaw = wrap_angle(ag[..., 2] - pose[:, None, 2])
+    if cfg.occlusion and C > 1:
+        present &= ~_occluded(rel, ryaw, ag[..., 5:7], dist, present)
+        # visible objects first, keeping nearest-first order among them
+        keep = np.argsort(~present, axis=1, kind="stable")[:, :K]
+        present, rel, dist, ag, ryaw, is_truck = (
+            _gather(x, keep) for x in (present, rel, dist, ag, ryaw, is_truck))
+    ego_v = ego_speed[:, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], axis=-1)
+    rel_v = rotate_to_ego(ag[..., 3:5] - ego_v[:, None, :], pose[:, 2])
+    feats = np.concatenate([rel, rel_v, np.cos(ryaw)[..., None], np.sin(ryaw)[..., None], ag[..., 5:7],
+                            is_truck[..., None], dist[..., None]], axis=-1)
+    feats = np.where(present[..., None], feats, 0.0)
+    n = feats.shape[1]
+    if n < K:  # fewer agents than slots: pad empty slots
+        feats = np.concatenate([feats, np.zeros((B, K - n, feats.shape[2]))], axis=1)
+        present = np.concatenate([present, np.zeros((B, K - n), dtype=bool)], axis=1)
+    return feats, present
+
+
+def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: ObservationConfig,
+                      command: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """World snapshot of B anchors on one road -> planner observation arrays.
+
+    ``road`` may be a ``Road`` or its precomputed ``RoadGeometry`` (callers that build many
+    batches on one road pass the geometry once). Returns, in the ego frame at each anchor:
+    ego_history (B, H, 4) float32 x, y, yaw, speed of the past poses (oldest first, zeros
+    where missing); ego_history_mask (B, H) bool; ego_state (B, 11) float32 (see
+    ``EGO_STATE_FEATURES``); objects (B, K, 10) float32 (see ``OBJECT_FEATURES``), nearest
+    first; objects_mask (B, K) bool; command (B,) int64 (0 keep, 1 left, 2 right; zeros when
+    None). Vectorised over B and N.
+    """
+    _check_snapshot(snap, cfg)
+    geom = road if isinstance(road, RoadGeometry) else RoadGeometry(road)
+    track, tmask = snap.ego_track, snap.ego_track_mask
+    B = track.shape[0]
+    pose = track[:, -1, :3]
+    speed = track[:, -1, 3]
+
+    idx = np.arange(cfg.history_steps) * cfg.history_stride
+    hist = track[:, idx]                                                       # (B, H, 4)
+    hmask = tmask[:, idx]
+    hxy = to_ego_frame(hist[..., 0:2], pose)
+    hyaw = wrap_angle(hist[..., 2] - pose[:, None, 2])
+    ego_history = np.concatenate([hxy, hyaw[..., None], hist[..., 3:4]], axis=-1)
+    ego_history = np.where(hmask[..., None], ego_history, 0.0)
+
+    accel, yaw_rate = _kinematics(track, tmask, cfg)
+    lane = geom.project(pose[:, 0:2], pose[:, 2])
+    ego_state = np.stack([
+        speed, accel, yaw_rate, lane["lateral"], wrap_angle(pose[:, 2] - lane["heading"]),
+        lane["lane_index"], lane["n_lanes"], lane["dist_left_edge"], lane["dist_right_edge"],
+        snap.ego_size[:, 0], snap.ego_size[:, 1]], axis=-1)
+
+    objects, objects_mask = _objects(snap, pose, speed, cfg)
+    cmd = np.zeros(B, dtype=np.int64) if command is None else np.asarray(command, dtype=np.int64).reshape(B)
+    return {
+        "ego_history": ego_history.astype(np.float32),
+        "ego_history_mask": hmask.astype(bool),
+        "ego_state": ego_state.astype(np.float32),
+        "objects": objects.astype(np.float32),
+        "objects_mask": objects_mask,
+        "command": cmd,
+    }

@@ -1,0 +1,89 @@
+"""The inference API every evaluator codes against: ``Planner.load(run_dir).plan(obs)``.
+
+``obs`` is exactly what the observation builder produces (or ``load_samples`` returns; extra
+keys are ignored). Trajectories are in the ego frame at the anchor: x forward (m), y left
+(m), yaw (rad), at the samples' waypoint times (0.5 .. 6.0 s by default).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from drivebet.checkpoint import load_model
+from drivebet.errors import ConfigError, DataError
+from drivebet.normalize import Normalizer, feature_dims
+from drivebet.samples import OBS_KEYS
+from drivebet.train_config import RunConfig
+
+
+@dataclass
+class Plan:
+    trajectories: np.ndarray   # (B, S, T, 3) float32 ego frame x, y, yaw
+    codes: np.ndarray | None   # (B, S, Nq) int64 chosen codes (None for non-VQ planners)
+    probs: np.ndarray | None   # (B, S) float32 probability of the chosen code tuple
+
+
+class Planner:
+    """A trained model with its normalisation; ``name`` is ``"vqbet"`` or ``"mlp"``."""
+
+    def __init__(self, model: nn.Module, cfg: RunConfig, dims: dict[str, int], stats: dict[str, Any]):
+        self.model = model.eval()
+        self.cfg = cfg
+        self.dims = dims
+        self.normalizer = Normalizer(stats)
+        self.name: str = cfg.model
+
+    @classmethod
+    def load(cls, run_dir: str | Path) -> Planner:
+        """Read ``run_dir/config.json``, ``model.safetensors`` and ``stats.json`` (any model kind)."""
+        model, header, cfg, stats = load_model(run_dir)
+        return cls(model, cfg, header["dims"], stats)
+
+    def observation_tensors(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """Check shapes against the model's feature layout; numpy -> normalised torch tensors."""
+        missing = [k for k in OBS_KEYS if k not in obs]
+        if missing:
+            raise DataError(f"observation: missing array '{missing[0]}' (need {list(OBS_KEYS)})")
+        have = feature_dims(obs)
+        for key, want in self.dims.items():
+            if key != "horizon" and have[key] != want:
+                raise DataError(f"observation: '{key}' is {have[key]} but the model was trained with {want}")
+        b = obs["ego_state"].shape[0]
+        for key in OBS_KEYS:
+            if obs[key].shape[0] != b:
+                raise DataError(f"observation: array '{key}' has {obs[key].shape[0]} rows, 'ego_state' has {b}")
+        raw = {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in OBS_KEYS}
+        raw = {k: v.float() if v.is_floating_point() else v for k, v in raw.items()}
+        return self.normalizer.observation(raw)
+
+    def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1, greedy: bool = False,
+             temperature: float = 1.0, top_k: int | None = None, seed: int | None = None) -> Plan:
+        """Plan S trajectories for each of B observations in one batched forward pass.
+
+        greedy: the most likely code at each layer (deterministic; every sample equal).
+        Otherwise codes are drawn from softmax(logits / temperature) over the top_k codes, with a
+        private generator seeded by ``seed`` (reproducible) or torch's global one when None.
+        The MLP baseline returns its one prediction S times, with ``codes`` and ``probs`` None.
+        """
+        if num_samples < 1:
+            raise ConfigError(f"num_samples: must be >= 1, got {num_samples}")
+        if not temperature > 0.0:
+            raise ConfigError(f"temperature: must be > 0, got {temperature}")
+        if top_k is not None and top_k < 1:
+            raise ConfigError(f"top_k: must be >= 1 or None, got {top_k}")
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        with torch.inference_mode():
+            x = self.observation_tensors(obs)
+            chunk, codes, probs = self.model.plan(x, num_samples, greedy, temperature, top_k, generator)
+            traj = self.normalizer.untarget(chunk)                             # (B, S, T, 3)
+        return Plan(
+            trajectories=traj.numpy().astype(np.float32),
+            codes=None if codes is None else codes.numpy().astype(np.int64),
+            probs=None if probs is None else probs.numpy().astype(np.float32),
+        )

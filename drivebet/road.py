@@ -1,0 +1,299 @@
+"""Road geometry: vectorised projection of world points onto a scene's lanes.
+
+``RoadGeometry(road)`` packs every lane's centre polyline into padded segment arrays
+(L lanes x P segments) once, so that projecting M points costs a few (M, L, P) array
+operations and no Python loop over points.
+
+Definitions used by every caller (sample builder, open-loop metrics, closed-loop harness):
+
+- Only lanes within ``reach`` m of a point take part (all lanes when none is that close).
+- A point is assigned to the nearest lane among those that *overlap it longitudinally*
+  (its projection falls between the lane's two ends) and whose direction *aligns* with the
+  given yaw (cos of the angle > ``align_cos``); without a yaw, the direction of the nearest
+  (preferably overlapping) lane is used. If no lane overlaps, the nearest aligned lane
+  (then the nearest lane) is used.
+- The carriageway at the point is the set of overlapping, aligned lanes laterally
+  contiguous with the assigned lane (a lateral gap of more than ``gap_factor`` lane widths
+  between neighbouring lane centres separates carriageways, e.g. a ramp running beside the
+  main road). Lanes whose centres lie within half a lane width of each other (consecutive
+  lanes meeting at a joint, overlapping junction lanes) count once.
+- ``lane_index`` 0 is the rightmost lane of that carriageway in the direction of travel.
+- ``lateral`` is positive when the point is left of the lane centre (CCW normal of travel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from drivebet.errors import DataError
+from drivebet.scenelog import Road
+
+_CHUNK = 2048  # points per block: bounds the (M, L, P) temporaries to a few tens of MB
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass
+class _Segments:
+    """Padded segment arrays of a subset of lanes: (Lk, P) per lane ``lanes[k]`` of the road."""
+
+    lanes: np.ndarray      # (Lk,) lane positions in road.lanes
+    a: np.ndarray          # (Lk, P, 2) segment start points
+    u: np.ndarray          # (Lk, P, 2) unit directions
+    length: np.ndarray     # (Lk, P)
+    s0: np.ndarray         # (Lk, P) arc length of the lane at the segment start
+    heading: np.ndarray    # (Lk, P)
+    valid: np.ndarray      # (Lk, P) bool
+
+    def arrays(self, index: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """(a, u, length, s0, heading, valid) with a leading axis: 1 (shared, ``index`` None) or
+        one entry per point (stacked cells, ``index`` = each point's cell)."""
+        if index is None:
+            return self.a[None], self.u[None], self.length[None], self.s0[None], self.heading[None], self.valid[None]
+        return (self.a[index], self.u[index], self.length[index], self.s0[index], self.heading[index],
+                self.valid[index])
+
+
+def _stack(cells: list[_Segments], n_lanes: int) -> _Segments:
+    """Stack per-cell segment sets into (C, Lm, Pm) arrays; padded lanes point at lane ``n_lanes``."""
+    C, Lm, Pm = len(cells), max(len(c.lanes) for c in cells), max(c.valid.shape[1] for c in cells)
+    out = _Segments(np.full((C, Lm), n_lanes, np.int64), np.zeros((C, Lm, Pm, 2)), np.zeros((C, Lm, Pm, 2)),
+                    np.zeros((C, Lm, Pm)), np.zeros((C, Lm, Pm)), np.zeros((C, Lm, Pm)), np.zeros((C, Lm, Pm), bool))
+    for k, c in enumerate(cells):
+        n, p = c.valid.shape
+        out.lanes[k, :n] = c.lanes
+        out.a[k, :n, :p], out.u[k, :n, :p], out.length[k, :n, :p] = c.a, c.u, c.length
+        out.s0[k, :n, :p], out.heading[k, :n, :p], out.valid[k, :n, :p] = c.s0, c.heading, c.valid
+    return out
+
+
+def _pack(rows: dict[int, list[int]], a: list[np.ndarray], u: list[np.ndarray], length: list[np.ndarray],
+          s0: list[np.ndarray]) -> _Segments:
+    """Pack the segments ``rows[lane] = [segment indices]`` of per-lane arrays into a ``_Segments``."""
+    lanes = np.array(sorted(rows), dtype=np.int64)
+    P = max(len(rows[i]) for i in lanes)
+    out = _Segments(lanes, np.zeros((len(lanes), P, 2)), np.zeros((len(lanes), P, 2)), np.zeros((len(lanes), P)),
+                    np.zeros((len(lanes), P)), np.zeros((len(lanes), P)), np.zeros((len(lanes), P), bool))
+    for k, i in enumerate(lanes):
+        j = np.array(rows[i], dtype=np.int64)
+        n = len(j)
+        out.a[k, :n], out.u[k, :n], out.length[k, :n], out.s0[k, :n] = a[i][j], u[i][j], length[i][j], s0[i][j]
+        out.valid[k, :n] = True
+    out.heading = np.arctan2(out.u[..., 1], out.u[..., 0])
+    return out
+
+
+class RoadGeometry:
+    """Precomputed lane segment arrays of one ``Road`` for vectorised projection and off-road tests.
+
+    Roads with many segments (curved SUMO lanes) are also bucketed on a grid of ``cell`` m
+    (None: never):
+    a point is only tested against the segments passing within ``reach`` m of its cell, so
+    the cost per point stays flat as the road grows. Lanes farther than ``reach`` from a
+    point do not take part in its lane assignment or carriageway (``reach`` >> road width).
+    """
+
+    _FULL_LIMIT = 64  # segments below which bucketing does not pay
+
+    def __init__(self, road: Road, align_cos: float = 0.5, gap_factor: float = 1.5,
+                 cell: float | None = 20.0, reach: float = 30.0):
+        self.road = road
+        self.align_cos = float(align_cos)
+        self.gap_factor = float(gap_factor)
+        self.cell = cell
+        self.reach = float(reach)
+        lanes = road.lanes
+        self.lane_ids = np.array([ln.lane_id for ln in lanes], dtype=np.int64)
+        self.widths = np.array([ln.width for ln in lanes], dtype=np.float64)
+        a, u, length, s0 = [], [], [], []
+        for ln in lanes:
+            pts = np.asarray(ln.centerline, dtype=np.float64).reshape(-1, 2)
+            d = np.diff(pts, axis=0)
+            seg_len = np.hypot(d[:, 0], d[:, 1])
+            keep = seg_len > 1e-9  # repeated points would give undefined directions
+            if not keep.any():
+                raise DataError(f"road lane {ln.lane_id} ({ln.name!r}): field 'centerline' needs at least "
+                                f"2 distinct points, has {len(pts)}")
+            a.append(pts[:-1][keep])
+            u.append(d[keep] / seg_len[keep, None])
+            length.append(seg_len[keep])
+            s0.append(np.concatenate([[0.0], np.cumsum(seg_len[keep])[:-1]]))
+        self.lane_len = np.array([x.sum() for x in length])
+        self._all = _pack({i: list(range(len(x))) for i, x in enumerate(length)}, a, u, length, s0)
+        self._grid: np.ndarray | None = None           # (nx, ny) cell number, -1 where no lane passes
+        if cell is not None and sum(len(x) for x in length) > self._FULL_LIMIT:
+            rows: dict[tuple[int, int], dict[int, list[int]]] = {}
+            for i in range(len(lanes)):
+                end = a[i] + u[i] * length[i][:, None]
+                lo = np.floor((np.minimum(a[i], end) - reach) / cell).astype(int)
+                hi = np.floor((np.maximum(a[i], end) + reach) / cell).astype(int)
+                for j in range(len(length[i])):
+                    for cx in range(lo[j, 0], hi[j, 0] + 1):
+                        for cy in range(lo[j, 1], hi[j, 1] + 1):
+                            rows.setdefault((cx, cy), {}).setdefault(i, []).append(j)
+            keys = np.array(sorted(rows), dtype=np.int64)
+            self._grid_origin = keys.min(axis=0)
+            self._grid = np.full(keys.max(axis=0) - self._grid_origin + 1, -1, dtype=np.int64)
+            self._grid[tuple((keys - self._grid_origin).T)] = np.arange(len(keys))
+            self._cells = _stack([_pack(rows[tuple(k)], a, u, length, s0) for k in keys.tolist()], len(lanes))
+        self._area = None
+
+    @property
+    def drivable_area(self) -> shapely.Geometry:
+        """Union of lane polygons (centre line buffered by width/2, flat caps), world frame."""
+        if self._area is None:
+            polys = [shapely.LineString(np.asarray(ln.centerline, dtype=np.float64)).buffer(
+                ln.width / 2.0, cap_style="flat") for ln in self.road.lanes]
+            self._area = shapely.union_all(polys)
+            shapely.prepare(self._area)
+        return self._area
+
+    def on_road(self, xy: np.ndarray) -> np.ndarray:
+        """(M, 2) world points -> (M,) bool: inside the drivable area (union of lane polygons)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        return shapely.contains_xy(self.drivable_area, xy[:, 0], xy[:, 1])
+
+    def project(self, xy: np.ndarray, yaw: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Project world points onto the lanes (see module docstring for the definitions).
+
+        xy: (M, 2) world metres; yaw: (M,) rad or None. Returns a dict of (M,) arrays:
+        ``lane_id`` (int64, the road's lane id), ``lane_index`` (int64, 0 = rightmost of the
+        carriageway), ``n_lanes`` (int64), ``lateral`` (m, left of the lane centre positive),
+        ``s`` (m along the assigned lane; below 0 or above its length beyond its ends),
+        ``heading`` (rad, lane direction at the projection), ``width`` (m, assigned lane),
+        ``dist_left_edge`` / ``dist_right_edge`` (m from the point to the carriageway's left /
+        right edge, negative once beyond it), ``overlaps`` (bool, some lane overlaps the point).
+        """
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        yaw_arr = None if yaw is None else np.asarray(yaw, dtype=np.float64).reshape(-1)
+        parts = [self._project_chunk(xy[i:i + _CHUNK], None if yaw_arr is None else yaw_arr[i:i + _CHUNK])
+                 for i in range(0, max(len(xy), 1), _CHUNK)]
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def _per_lane(self, xy: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Nearest segment of every lane for every point -> (M, L) dist, lateral, s, heading.
+
+        With the grid, lanes outside a point's cell get dist = inf and s = -inf (never
+        overlapping); a point with no lane within ``reach`` is tested against every lane.
+        """
+        if self._grid is None:
+            return self._nearest_segments(xy, *self._all.arrays(None))
+        M, L = len(xy), len(self.lane_ids)
+        dist, lateral = np.full((M, L + 1), np.inf), np.zeros((M, L + 1))   # column L absorbs padded lanes
+        s, heading = np.full((M, L + 1), -np.inf), np.zeros((M, L + 1))
+        cxy = np.floor(xy / self.cell).astype(np.int64) - self._grid_origin
+        inside = ((cxy >= 0) & (cxy < self._grid.shape)).all(axis=1)
+        cell = np.full(M, -1)
+        cell[inside] = self._grid[cxy[inside, 0], cxy[inside, 1]]
+        hit = np.flatnonzero(cell >= 0)
+        if len(hit):
+            c = cell[hit]
+            ix = (hit[:, None], self._cells.lanes[c])
+            dist[ix], lateral[ix], s[ix], heading[ix] = self._nearest_segments(xy[hit], *self._cells.arrays(c))
+        dist, lateral, s, heading = dist[:, :L], lateral[:, :L], s[:, :L], heading[:, :L]
+        lost = np.flatnonzero(~(dist <= self.reach).any(axis=1))  # far off the road: fall back to every lane
+        if len(lost):
+            dist[lost], lateral[lost], s[lost], heading[lost] = self._nearest_segments(xy[lost], *self._all.arrays(None))
+        return dist, lateral, s, heading
+
+    @staticmethod
+    def _nearest_segments(xy: np.ndarray, a: np.ndarray, u: np.ndarray, length: np.ndarray, s0: np.ndarray,
+                          heading: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(m, Lk) dist, lateral, s (unclamped: tells lane ends apart), heading of each lane's nearest segment.
+
+        Segment arrays broadcast against (m, Lk, P): a leading axis of 1 (shared) or m (per point).
+        """
+        rx = xy[:, 0, None, None] - a[..., 0]                               # (m, Lk, P)
+        ry = xy[:, 1, None, None] - a[..., 1]
+        ux, uy = u[..., 0], u[..., 1]
+        t = rx * ux + ry * uy                                               # along-segment coordinate
+        tc = np.clip(t, 0.0, length)
+        px, py = rx - tc * ux, ry - tc * uy
+        d2 = np.where(valid, px * px + py * py, np.inf)
+        best = np.argmin(d2, axis=2)[..., None]                             # (m, Lk, 1)
+
+        def take(x: np.ndarray) -> np.ndarray:
+            return np.take_along_axis(np.broadcast_to(x, d2.shape), best, axis=2)[..., 0]
+
+        return np.sqrt(take(d2)), take(ux * ry - uy * rx), take(s0 + t), take(heading)
+
+    def _project_chunk(self, xy: np.ndarray, yaw: np.ndarray | None) -> dict[str, np.ndarray]:
+        M = len(xy)
+        rows = np.arange(M)
+        dist, lateral, s, heading = self._per_lane(xy)                      # (M, L)
+        # lanes beyond reach take no part, unless no lane is within reach (then the nearest counts)
+        near = dist <= self.reach
+        near |= ~near.any(axis=1, keepdims=True)
+        overlap = near & (s >= -1e-6) & (s <= self.lane_len[None] + 1e-6)
+        if yaw is None:
+            ref = heading[rows, np.argmin(dist + 1e6 * ~overlap + 1e8 * ~near, axis=1)]
+        else:
+            ref = yaw
+        aligned = np.cos(heading - ref[:, None]) > self.align_cos
+        # nearest lane, preferring (overlapping and aligned) > aligned > any
+        score = dist + 1e6 * ~overlap + 1e7 * ~aligned + 1e8 * ~near
+        a = np.argmin(score, axis=1)                                        # (M,) assigned lane
+        lat_a = lateral[rows, a]
+
+        # carriageway grouping on the sorted lateral offsets of overlapping aligned lanes
+        cand = overlap & aligned
+        cand[rows, a] = True
+        order = np.argsort(np.where(cand, lateral, np.inf), axis=1, kind="stable")
+        v = np.take_along_axis(lateral, order, axis=1)                      # ascending: leftmost lane first
+        w = self.widths[order]
+        valid = np.take_along_axis(cand, order, axis=1)                     # candidates come first
+        pos_a = np.argmax(order == a[:, None], axis=1)
+        spacing = np.diff(v, axis=1) / (0.5 * (w[:, 1:] + w[:, :-1]))       # centre gap in lane widths
+        spacing = np.where(valid[:, 1:], spacing, np.inf)
+        group = np.concatenate([np.zeros((M, 1), int), np.cumsum(spacing > self.gap_factor, axis=1)], axis=1)
+        in_group = valid & (group == group[rows, pos_a][:, None])
+        start = np.concatenate([np.ones((M, 1), bool), spacing >= 0.5], axis=1)
+        cluster = np.cumsum(start, axis=1)
+        c_a = cluster[rows, pos_a]
+        c_max = np.where(in_group, cluster, -1).max(axis=1)
+        c_min = np.where(in_group, cluster, np.iinfo(np.int64).max).min(axis=1)
+        left_edge = np.where(in_group, 0.5 * w - v, -np.inf).max(axis=1)
+        right_edge = np.where(in_group, 0.5 * w + v, -np.inf).max(axis=1)
+        return {
+            "lane_id": self.lane_ids[a],
+            "lane_index": (c_max - c_a).astype(np.int64),
+            "n_lanes": (c_max - c_min + 1).astype(np.int64),
+            "lateral": lat_a,
+            "s": s[rows, a],
+            "heading": heading[rows, a],
+            "width": self.widths[a],
+            "dist_left_edge": left_edge,
+            "dist_right_edge": right_edge,
+            "overlaps": overlap.any(axis=1),
+        }
+
+
+def lane_changes(geom: RoadGeometry, xy: np.ndarray, yaw: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Lane changes between consecutive frames of tracks.
+
+    xy (F, N, 2), yaw (F, N) world frame; valid (F, N) agent present. Between two frames the
+    assigned (nearest aligned) lane may switch; the lateral offset of the new lane's centre
+    from the old one is the agent's own lateral motion (across the old lane direction) minus
+    the change of its offset to the assigned lane. It is about +one lane width for a change to
+    the left, -one width to the right, and about 0 when the agent passes onto the next lane of
+    the same row (lanes meeting at a joint), which is therefore not counted. Works at any
+    frame spacing whose lateral motion stays well below a lane width per step.
+    Returns (F-1, N) int8: +1 a change to the left between frame f and f+1, -1 to the right, 0 none.
+    """
+    F, N = valid.shape
+    lateral, width, heading = np.zeros((F, N)), np.ones((F, N)), np.zeros((F, N))
+    if valid.any():
+        p = geom.project(xy[valid], yaw[valid])
+        lateral[valid], width[valid], heading[valid] = p["lateral"], p["width"], p["heading"]
+    d = np.diff(xy, axis=0)
+    motion = np.cos(heading[:-1]) * d[..., 1] - np.sin(heading[:-1]) * d[..., 0]   # left of the old lane direction
+    shift = motion - np.diff(lateral, axis=0)                                      # new lane centre, left positive
+    half = 0.25 * (width[1:] + width[:-1])
+    both = valid[1:] & valid[:-1]
+    return (np.where(both & (shift > half), 1, 0) + np.where(both & (shift < -half), -1, 0)).astype(np.int8)

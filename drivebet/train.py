@@ -1,0 +1,353 @@
+"""``drivebet train``: stage 1 RVQ-VAE, then encoders + GPT + heads (or the MLP baseline).
+
+The run folder RUN gets
+
+- ``config.json``, ``stats.json``, ``model.safetensors``: the best model so far by validation
+  L2 (mean of L2 at 1..6 s of the greedy plan), what ``Planner.load(RUN)`` reads;
+- ``checkpoint/``: the latest training state (the same three files + ``training_state.pt``),
+  written atomically every ``train.checkpoint_every`` steps, what ``--resume`` continues from;
+- ``log.jsonl``: one record per step (each loss term, lr, grad norm, codebook usage,
+  perplexity and dead codes) and one per validation (``"split": "val"``);
+- ``best.json``: the validation figures of the model in ``model.safetensors``.
+
+Batches are a pure function of (seed, stage, step), dropout and dead-code re-initialisation
+draw from torch's global RNG, which every checkpoint saves: a resumed run reproduces an
+uninterrupted one bit for bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from drivebet.checkpoint import (
+    build_model,
+    load_model,
+    load_training_state,
+    read_header,
+    run_header,
+    write_checkpoint,
+    write_header,
+    write_weights,
+)
+from drivebet.config import apply_overrides, default_config_path, from_dict, load_config, to_dict
+from drivebet.errors import ConfigError, DataError
+from drivebet.io import write_json, write_text
+from drivebet.model.config import CHANNELS
+from drivebet.normalize import STAT_KEYS, Normalizer, check_layout, compare_layout, feature_dims
+from drivebet.samples import ARRAYS, OBS_KEYS, TARGET_KEYS, load_samples, read_manifest
+from drivebet.train_config import RunConfig
+
+CHECKPOINT_DIR = "checkpoint"
+LOG_FILE = "log.jsonl"
+# keys a resumed run may change: bookkeeping, and train.steps to extend a finished run
+RESUMABLE_KEYS = ("train.progress", "train.threads", "train.checkpoint_every", "train.steps")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None,
+                        help="run config YAML (default: configs/vqbet.yaml; with --resume: the run's own config)")
+    parser.add_argument("--data", required=True, help="samples folder written by `drivebet data build`")
+    parser.add_argument("--out", required=True, help="run folder to create (or to continue with --resume)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set train.steps=200 (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = resolve_config(args.config, args.out, args.resume, args.overrides)
+    summary = train(cfg, args.data, args.out, resume=args.resume)
+    best = summary["best"]
+    if best:
+        figures = "  ".join(f"{k[3:]}={best[k]:.3f}" for k in best if k.startswith("l2_") and k != "l2_avg")
+        print(f"best val L2 (m, greedy, at t): {figures}  avg={best['l2_avg']:.3f} at step {best['step']}")
+    print(f"{summary['steps']} steps in {summary['seconds']:.1f} s "
+          f"({summary['samples_per_s']:.0f} samples/s); run folder {args.out}")
+    return 0
+
+
+def resolve_config(path: str | None, out: str | Path, resume: bool, overrides: list[str]) -> RunConfig:
+    """The config to train with: --config (default configs/vqbet.yaml), or a resumed run's own."""
+    if resume and path is None:
+        _, cfg, _ = read_header(Path(out) / CHECKPOINT_DIR)
+        data = apply_overrides(to_dict(cfg), overrides)
+        try:
+            return from_dict(RunConfig, data)
+        except ConfigError as e:
+            raise ConfigError(f"--set: {e}") from None
+    return load_config(path or default_config_path("vqbet.yaml"), RunConfig, overrides)
+
+
+def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = False) -> dict[str, Any]:
+    """Train ``cfg`` on the samples folder ``data`` into run folder ``out``; see the module docstring.
+
+    Returns {"best": validation figures of the best model, "steps" run now, "seconds" (wall),
+    "stage_seconds" ({stage: seconds spent in its optimisation steps}), "samples_per_s"}.
+    """
+    torch.set_num_threads(cfg.train.threads)
+    data, out = Path(data), Path(out)
+    manifest = read_manifest(data)
+    train_arrays = _load_split(data, "train", None)
+    val_arrays = _load_split(data, "val", cfg.train.val_limit)
+    features = check_layout(manifest, train_arrays, str(data))
+    dims = feature_dims(train_arrays)
+    stats = {k: manifest["stats"][k] for k in STAT_KEYS}
+    header = run_header(cfg, dims, features)
+
+    torch.manual_seed(cfg.train.seed)
+    model = build_model(cfg, dims)
+    state: dict[str, Any] | None = None
+    if resume:
+        state = _resume(model, cfg, header, stats, out, data)
+    elif out.exists() and any(out.iterdir()):
+        raise DataError(f"{out}: run folder exists and is not empty (pass --resume to continue it)")
+    out.mkdir(parents=True, exist_ok=True)
+    write_header(out, header, stats)
+
+    normalizer = Normalizer(stats)
+    trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"])
+    return trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state)
+
+
+def _load_split(data: Path, split: str, limit: int | None) -> dict[str, np.ndarray]:
+    """The observation and target arrays of one split, checked for dtype and a common length."""
+    arrays = load_samples(data, split, limit=limit, keys=OBS_KEYS + TARGET_KEYS, mmap=True)
+    where = f"{data}/{split}"
+    n = arrays["ego_state"].shape[0]
+    if n == 0:
+        raise DataError(f"{where}: split has no samples (training needs train and val samples)")
+    for key, a in arrays.items():
+        dtype, ndim = ARRAYS[key]
+        if a.dtype != np.dtype(dtype) or a.ndim != ndim or a.shape[0] != n:
+            raise DataError(f"{where}: array '{key}' is {a.dtype}{list(a.shape)}, expected {dtype} "
+                            f"with {ndim} dims and {n} samples")
+    if arrays["target"].shape[-1] != CHANNELS:
+        raise DataError(f"{where}: array 'target' has {arrays['target'].shape[-1]} channels, expected "
+                        f"{CHANNELS} (x, y, yaw)")
+    return arrays
+
+
+def _tensors(arrays: dict[str, np.ndarray], normalizer: Normalizer) -> dict[str, torch.Tensor]:
+    """Normalised tensors of a whole split: the observation keys plus target, target_mask, target_raw."""
+    raw = {k: torch.from_numpy(np.array(arrays[k])) for k in OBS_KEYS + TARGET_KEYS}
+    out = normalizer.observation(raw)
+    out["target_raw"] = raw["target"]
+    out["target"] = normalizer.target(raw["target"])
+    out["target_mask"] = raw["target_mask"]
+    return out
+
+
+def _resume(model: nn.Module, cfg: RunConfig, header: dict[str, Any], stats: dict[str, Any],
+            out: Path, data: Path) -> dict[str, Any]:
+    """Load the latest checkpoint's weights into ``model``; check config and data match the run."""
+    ckpt = out / CHECKPOINT_DIR
+    saved, saved_cfg, saved_stats = read_header(ckpt)
+    compare_layout(header["dims"], saved["dims"], str(data), f"run {out}")
+    compare_layout(header["features"], saved["features"], str(data), f"run {out}")
+    if saved_stats != stats:
+        raise DataError(f"{data}: manifest 'stats' differ from those run {out} was trained with "
+                        f"(resume needs the same samples)")
+    want, have = _flatten(to_dict(saved_cfg)), _flatten(to_dict(cfg))
+    for key in sorted(set(want) | set(have)):
+        if key not in RESUMABLE_KEYS and want.get(key) != have.get(key):
+            raise ConfigError(f"{key}: is {have.get(key)!r} but run {out} was trained with {want.get(key)!r} "
+                              f"(drop --config/--set to resume with the run's own config)")
+    loaded, _, _, _ = load_model(ckpt)
+    model.load_state_dict(loaded.state_dict())
+    return load_training_state(ckpt)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            flat.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            flat[f"{prefix}{k}"] = v
+    return flat
+
+
+def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """Linear warmup over ``warmup`` steps, then cosine from 1 to ``min_ratio`` at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def batch_indices(seed: int, stage: int, step: int, n: int, batch_size: int) -> np.ndarray:
+    """The sample indices of ``step`` within ``stage``: epoch-wise permutations, no partial batches."""
+    bs = min(batch_size, n)
+    per_epoch = n // bs
+    epoch, pos = divmod(step, per_epoch)
+    perm = np.random.default_rng([seed, stage, epoch]).permutation(n)
+    return perm[pos * bs:(pos + 1) * bs]
+
+
+def waypoint_horizons(manifest: dict[str, Any], horizon: int) -> dict[str, int]:
+    """{"1s": waypoint index, ...} for each whole second the T waypoints reach (2 Hz unless the
+    manifest's observation config says otherwise)."""
+    hz = float(manifest["config"].get("observation", {}).get("future_hz", 2.0))
+    seconds = int(horizon / hz + 1e-9)
+    return {f"{s}s": round(s * hz) - 1 for s in range(1, seconds + 1)}
+
+
+class _Trainer:
+    """One run's loop state: model, optimiser of the current stage, log, best validation figure."""
+
+    def __init__(self, cfg: RunConfig, model: nn.Module, header: dict[str, Any], stats: dict[str, Any],
+                 normalizer: Normalizer, out: Path, manifest: dict[str, Any], horizon: int):
+        self.cfg, self.tc = cfg, cfg.train
+        self.model, self.header, self.stats, self.normalizer, self.out = model, header, stats, normalizer, out
+        self.stage1_steps = self.tc.rvq_steps if cfg.model == "vqbet" else 0
+        self.total = self.stage1_steps + self.tc.steps
+        self.horizons = waypoint_horizons(manifest, horizon)
+        self.best: dict[str, Any] = {}
+
+    def fit(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
+            state: dict[str, Any] | None) -> dict[str, Any]:
+        n = train["target"].shape[0]
+        bs = min(self.tc.batch_size, n)
+        val_interval = self.tc.val_every or max(1, n // bs)
+        start = 0
+        opt = sched = None
+        if state is not None:
+            start, self.best = state["step"], state["best"]
+            torch.set_rng_state(state["rng"])
+            if start < self.total:
+                opt, sched = self._optimiser(self._stage(start))
+                if state["stage"] == self._stage(start) and state["optimizer"] is not None:
+                    opt.load_state_dict(state["optimizer"])
+                    sched.load_state_dict(state["scheduler"])
+        self._truncate_log(start)
+        t0 = time.perf_counter()
+        stage_seconds: dict[int, float] = {}
+        bar = tqdm(total=self.total, initial=start, desc=f"train {self.cfg.model}", disable=not self.tc.progress)
+        with (self.out / LOG_FILE).open("a") as log:
+            for step in range(start, self.total):
+                stage = self._stage(step)
+                local = step - (self.stage1_steps if stage == 2 else 0)
+                if local == 0 or opt is None:
+                    opt, sched = self._optimiser(stage)
+                self._set_mode(stage, training=True)
+                t_step = time.perf_counter()
+                idx = torch.from_numpy(batch_indices(self.tc.seed, stage, local, n, bs))
+                if stage == 1:
+                    loss, logs = self.model.rvq_loss(train["target"][idx], train["target_mask"][idx])
+                else:
+                    loss, logs = self.model.policy_loss({k: train[k][idx] for k in OBS_KEYS},
+                                                        train["target"][idx], train["target_mask"][idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                params = [p for g in opt.param_groups for p in g["params"]]
+                clip = self.tc.grad_clip if self.tc.grad_clip > 0 else float("inf")
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
+                opt.step()
+                lr = opt.param_groups[0]["lr"]
+                sched.step()
+                stage_seconds[stage] = stage_seconds.get(stage, 0.0) + time.perf_counter() - t_step
+                record = {"step": step + 1, "stage": stage, "loss": float(loss.detach()), "lr": lr,
+                          "grad_norm": float(grad_norm), **{k: float(v.detach()) for k, v in logs.items()}}
+                _write_record(log, record)
+                bar.update(1)
+                bar.set_postfix({k: f"{v:.3g}" for k, v in record.items()
+                                 if k in ("loss", "recon_loss", "code0_loss", "offset_loss", "usage0", "usage1")})
+                stage_steps = self.stage1_steps if stage == 1 else self.tc.steps
+                if (local + 1) % val_interval == 0 or local + 1 == stage_steps:
+                    _write_record(log, self._validate(stage, step + 1, val))
+                if (step + 1) % self.tc.checkpoint_every == 0 or step + 1 in (self.stage1_steps, self.total):
+                    stage_done = local + 1 == stage_steps
+                    self._checkpoint(step + 1, stage, None if stage_done else opt, None if stage_done else sched)
+        bar.close()
+        seconds = time.perf_counter() - t0
+        done = self.total - start
+        return {"best": self.best, "steps": done, "seconds": seconds, "stage_seconds": stage_seconds,
+                "samples_per_s": done * bs / seconds if seconds > 0 else 0.0}
+
+    def _stage(self, step: int) -> int:
+        return 1 if step < self.stage1_steps else 2
+
+    def _set_mode(self, stage: int, training: bool) -> None:
+        self.model.train(training)
+        if stage == 2 and hasattr(self.model, "rvq"):
+            self.model.rvq.eval()          # frozen: no EMA codebook updates in stage 2
+
+    def _optimiser(self, stage: int) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+        """AdamW over the stage's parameters (decay on matrices only) with warmup + cosine."""
+        if stage == 1:
+            params, lr, steps = self.model.stage1_parameters(), self.tc.rvq_lr, self.stage1_steps
+        else:
+            if hasattr(self.model, "rvq"):
+                self.model.rvq.requires_grad_(False)
+            params, lr, steps = self.model.policy_parameters(), self.tc.lr, self.tc.steps
+        groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": self.tc.weight_decay},
+                  {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]
+        opt = torch.optim.AdamW(groups, lr=lr, betas=self.tc.betas)
+        warmup, ratio = min(self.tc.warmup_steps, steps // 2), self.tc.min_lr_ratio
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup, steps, ratio))
+        return opt, sched
+
+    @torch.no_grad()
+    def _validate(self, stage: int, step: int, val: dict[str, torch.Tensor]) -> dict[str, Any]:
+        """Stage 1: reconstruction error and code usage; stage 2: loss and greedy-plan L2 at 1..6 s."""
+        self._set_mode(stage, training=False)
+        record: dict[str, Any] = {"step": step, "stage": stage, "split": "val"}
+        mask = val["target_mask"]
+        if stage == 1:
+            _, logs = self.model.rvq_loss(val["target"], mask)
+            record.update({k: float(v) for k, v in logs.items()})
+            chunk = self.model.rvq(val["target"], mask)["recon"]
+            record["recon_ade_m"] = float(_masked_l2(self.normalizer.untarget(chunk), val["target_raw"], mask)
+                                          .sum() / mask.sum().clamp_min(1))
+            return record
+        obs = {k: val[k] for k in OBS_KEYS}
+        loss, logs = self.model.policy_loss(obs, val["target"], mask)
+        record["loss"] = float(loss)
+        record.update({k: float(v) for k, v in logs.items()})
+        chunk, _, _ = self.model.plan(obs, 1, True, 1.0, None, None)
+        err = _masked_l2(self.normalizer.untarget(chunk[:, 0]), val["target_raw"], mask)   # (B, T)
+        per_step = err.sum(0) / mask.sum(0).clamp_min(1)                                  # (T,)
+        for name, k in self.horizons.items():
+            record[f"l2_{name}"] = float(per_step[k])
+        record["l2_avg"] = float(np.mean([record[f"l2_{name}"] for name in self.horizons]))
+        if not self.best or record["l2_avg"] < self.best["l2_avg"]:
+            self.best = {k: v for k, v in record.items() if k != "split"}
+            write_weights(self.out, self.model)
+            write_json(self.out / "best.json", self.best)
+        return record
+
+    def _checkpoint(self, step: int, stage: int, opt: torch.optim.Optimizer | None,
+                    sched: torch.optim.lr_scheduler.LambdaLR | None) -> None:
+        state = {"step": step, "stage": stage, "best": self.best, "rng": torch.get_rng_state(),
+                 "optimizer": None if opt is None else opt.state_dict(),
+                 "scheduler": None if sched is None else sched.state_dict()}
+        write_checkpoint(self.out / CHECKPOINT_DIR, self.header, self.stats, self.model, state)
+
+    def _truncate_log(self, step: int) -> None:
+        """Drop log records after ``step`` (a killed run may have logged past its last checkpoint)."""
+        path = self.out / LOG_FILE
+        if not path.is_file():
+            return
+        keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+        write_text(path, "".join(line + "\n" for line in keep))
+
+
+def _masked_l2(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, T, 3) plans and targets in metres -> (B, T) x-y distance, 0 where mask is False."""
+    return torch.linalg.vector_norm(pred[..., :2] - target[..., :2], dim=-1) * mask
+
+
+def _write_record(log, record: dict[str, Any]) -> None:
+    log.write(json.dumps(record) + "\n")
+    log.flush()
+

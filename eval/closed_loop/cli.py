@@ -1,0 +1,125 @@
+"""``drivebet eval closed-loop``: drive seeded highway-env episodes and report METRICS.md's figures.
+
+Example: ``drivebet eval closed-loop --driver expert cv mlp vqbet --run runs/mlp runs/vqbet
+--data out/samples --env highway-fast-v0 --episodes 50 --seed 0 --select 8 --out out/closed_loop``.
+Each ``--run`` folder's model kind (from its config.json) says which driver it serves.
+The report folder (metrics.json, report.md, PNG plots, GIFs with ``--video``) is written
+under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from data_tools.highway.env import SUPPORTED_ENVS
+from drivebet.config import default_config_path, load_config, to_dict
+from drivebet.errors import ConfigError, DataError
+from drivebet.io import atomic_path
+from eval.closed_loop.config import ClosedLoopConfig
+from eval.closed_loop.drivers import DRIVERS
+from eval.closed_loop.evaluate import DriverSpec, evaluate, make_driver
+from eval.closed_loop.report import write_report
+from eval.closed_loop.video import record_video
+
+SAMPLING_DRIVERS = ("vqbet",)  # the MLP returns one plan S times: nothing to select from
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def seed_arg(text: str) -> int:
+    """argparse type: a seed, an integer >= 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--driver", nargs="+", choices=DRIVERS, default=["expert", "cv"],
+                        help="drivers to compare in one report (default: expert cv)")
+    parser.add_argument("--run", nargs="+", default=[],
+                        help="trained run folder(s) for mlp/vqbet; each folder's model kind picks its driver")
+    parser.add_argument("--data", default=None,
+                        help="samples folder the runs were trained on: its manifest gives the observation config "
+                             "when the run folder holds none")
+    parser.add_argument("--env", default="highway-fast-v0", choices=SUPPORTED_ENVS,
+                        help="highway-env id (default highway-fast-v0)")
+    parser.add_argument("--episodes", type=positive_int, default=50, help="episodes per driver (default 50)")
+    parser.add_argument("--seed", type=seed_arg, default=0,
+                        help="run seed; episode i uses record-highway's seeds of (seed, i) (default 0)")
+    parser.add_argument("--out", default="out/closed_loop", help="report folder (default out/closed_loop)")
+    parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
+                        help="closed-loop config YAML (default configs/closed_loop.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key, e.g. --set env.common.vehicles_count=10 (repeatable)")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="'spawn' worker processes; figures are identical for any value (default 1)")
+    parser.add_argument("--video", action="store_true",
+                        help="also write a GIF of episode video.episode per driver with the plan drawn on it")
+    parser.add_argument("--select", type=positive_int, default=None, metavar="K",
+                        help="add vqbet with sample-and-select: K plans sampled in one pass, the best by "
+                             "collision / off-road / progress executed")
+
+
+def runs_by_kind(runs: list[str]) -> dict[str, str]:
+    """Map each run folder to its model kind ("mlp" / "vqbet") read from its config.json."""
+    out: dict[str, str] = {}
+    for run in runs:
+        cpath = Path(run) / "config.json"
+        if not cpath.is_file():
+            raise DataError(f"{cpath}: missing (not a drivebet run folder)")
+        try:
+            kind = json.loads(cpath.read_text()).get("model")
+        except json.JSONDecodeError as e:
+            raise DataError(f"{cpath}: not valid JSON: {e}") from e
+        if kind not in ("mlp", "vqbet"):
+            raise DataError(f"{cpath}: field 'model' is {kind!r}, expected 'mlp' or 'vqbet'")
+        if kind in out:
+            raise ConfigError(f"--run: two {kind} runs given ({out[kind]}, {run}); one per kind")
+        out[kind] = run
+    return out
+
+
+def driver_specs(drivers: list[str], runs: list[str], data: str | None, select: int | None) -> list[DriverSpec]:
+    """The DriverSpecs the options ask for, in order (select variants after their plain driver)."""
+    by_kind = runs_by_kind(runs)
+    specs = []
+    for kind in dict.fromkeys(drivers):
+        run = by_kind.get(kind)
+        if kind in ("mlp", "vqbet") and run is None:
+            raise ConfigError(f"--driver {kind}: no --run folder holds a {kind} model")
+        specs.append(DriverSpec(kind, run, data))
+        if select and kind in SAMPLING_DRIVERS:
+            specs.append(DriverSpec(kind, run, data, select))
+    if select and not any(s.select_k for s in specs):
+        raise ConfigError(f"--select: needs a sampling driver ({', '.join(SAMPLING_DRIVERS)}) in --driver")
+    return specs
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config, ClosedLoopConfig, args.set)
+    specs = driver_specs(args.driver, args.run, args.data, args.select)
+    result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=args.workers)
+    result["config"] = to_dict(cfg)
+    result["config_path"] = args.config
+    out = Path(args.out)
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        if args.video:
+            result["videos"] = []
+            for spec in specs:
+                path = tmp / f"video_{spec.label}.gif"
+                record_video(make_driver(spec, cfg), args.env, args.seed, cfg, path)
+                result["videos"].append(str(out / path.name))
+        report = write_report(result, tmp)
+        print(report.read_text())
+    print(f"wrote {out / 'report.md'}, metrics.json and plots")
+    return 0

@@ -1,0 +1,176 @@
+"""Configuration of the closed-loop harness (``configs/closed_loop.yaml``).
+
+Every value a user tunes is a key with a default here, validated on load: simulation and
+replanning rates, the environment overrides, the tracker gains, the fallback, the
+sample-and-select scorer and the episode metrics' thresholds (METRICS.md "Closed loop").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from data_tools.highway.env import SIM_HZ, SUPPORTED_ENVS, check_env_config
+from data_tools.highway.expert import ExpertConfig
+from drivebet.config import require
+
+
+@dataclass
+class EnvConfig:
+    """highway-env config overrides: ``common`` for every env, ``per_env[env_id]`` on top of it.
+
+    The simulation/policy frequencies are fixed at 10 Hz by ``make_env``; unknown keys of an
+    env are rejected when that env is made.
+    """
+
+    common: dict[str, Any] = field(default_factory=dict)
+    per_env: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for env_id, over in self.per_env.items():
+            require(env_id in SUPPORTED_ENVS, f"env.per_env.{env_id}",
+                    f"unknown env (known: {', '.join(SUPPORTED_ENVS)})")
+            require(isinstance(over, dict), f"env.per_env.{env_id}", "expected a mapping")
+            check_env_config(env_id, self.for_env(env_id), f"env.per_env.{env_id}")
+
+    def for_env(self, env_id: str) -> dict[str, Any]:
+        """The merged overrides for one env id."""
+        return {**self.common, **self.per_env.get(env_id, {})}
+
+
+@dataclass
+class TrackerConfig:
+    """Pure pursuit on the plan's path plus a P controller on speed."""
+
+    lookahead_min: float = 6.0      # m, smallest pure-pursuit lookahead
+    lookahead_time: float = 0.45    # s, lookahead grows with speed: max(min, time * v)
+    speed_gain: float = 2.0         # 1/s, acceleration per m/s of speed error
+    speed_preview: float = 0.5      # s, the speed target is read this far ahead (1/speed_gain: no ramp lag)
+    max_accel: float = 3.0          # m/s^2
+    max_decel: float = 6.0          # m/s^2, a positive number
+    max_steering: float = 0.5       # rad, front wheel angle
+
+    def __post_init__(self) -> None:
+        require(self.lookahead_min > 0, "tracker.lookahead_min", "must be > 0")
+        require(self.lookahead_time >= 0, "tracker.lookahead_time", "must be >= 0")
+        require(self.speed_gain > 0, "tracker.speed_gain", "must be > 0")
+        require(self.max_accel > 0 and self.max_decel > 0, "tracker.max_accel", "limits must be > 0")
+        require(0 < self.max_steering < 1.5, "tracker.max_steering", "must be in (0, 1.5) rad")
+
+
+@dataclass
+class FallbackConfig:
+    """Braking in lane when a plan is unusable (NaN/inf, or no valid waypoint)."""
+
+    decel: float = 4.0              # m/s^2 target deceleration of the braking plan
+
+    def __post_init__(self) -> None:
+        require(self.decel > 0, "fallback.decel", "must be > 0")
+
+
+@dataclass
+class PlannerConfig:
+    """How learned planners (mlp / vqbet) are queried when not selecting."""
+
+    greedy: bool = True
+    temperature: float = 1.0
+    top_k: int | None = None
+
+    def __post_init__(self) -> None:
+        require(self.temperature > 0, "planner.temperature", "must be > 0")
+        require(self.top_k is None or self.top_k >= 1, "planner.top_k", "must be >= 1 or null")
+
+
+@dataclass
+class SelectConfig:
+    """Sample-and-select (``--select K``): K sampled plans, scored, the best executed."""
+
+    temperature: float = 1.0
+    top_k: int | None = None
+    agent_range: float = 150.0      # m, only agents this close are rolled out
+    progress_tolerance: float = 0.5  # m: plans within this much of the best progress tie on progress
+
+    def __post_init__(self) -> None:
+        require(self.temperature > 0, "select.temperature", "must be > 0")
+        require(self.top_k is None or self.top_k >= 1, "select.top_k", "must be >= 1 or null")
+        require(self.agent_range > 0, "select.agent_range", "must be > 0")
+        require(self.progress_tolerance >= 0, "select.progress_tolerance", "must be >= 0")
+
+
+@dataclass
+class MetricsConfig:
+    """Episode metric thresholds (METRICS.md "Closed loop"; nuPlan comfort bounds)."""
+
+    min_lon_accel: float = -4.05    # m/s^2
+    max_lon_accel: float = 2.40     # m/s^2
+    max_abs_lat_accel: float = 4.89  # m/s^2
+    max_abs_yaw_rate: float = 0.95  # rad/s
+    max_abs_lon_jerk: float = 4.13  # m/s^3
+    derivative_window: int = 15     # samples (10 Hz) of the Savitzky-Golay derivative filter, as nuPlan
+    derivative_order: int = 2
+    ttc_threshold: float = 0.95     # s
+    min_progress_ratio: float = 0.2  # of the expert's progress on the same seed
+    weight_progress: float = 5.0
+    weight_ttc: float = 5.0
+    weight_comfort: float = 2.0
+    lane_change_hold_s: float = 1.0  # s a new lane must be held to count as a lane change
+    wilson_z: float = 1.959963984540054  # 95% two-sided
+
+    def __post_init__(self) -> None:
+        require(self.min_lon_accel < 0 < self.max_lon_accel, "metrics.min_lon_accel", "bounds must straddle 0")
+        require(self.derivative_window >= 3 and self.derivative_window % 2 == 1, "metrics.derivative_window",
+                "must be an odd number >= 3")
+        require(0 <= self.derivative_order < self.derivative_window, "metrics.derivative_order",
+                "must be >= 0 and < derivative_window")
+        require(self.derivative_order >= 2, "metrics.derivative_order", "jerk needs order >= 2")
+        require(self.ttc_threshold > 0, "metrics.ttc_threshold", "must be > 0")
+        require(self.lane_change_hold_s >= 0, "metrics.lane_change_hold_s", "must be >= 0")
+
+
+@dataclass
+class VideoConfig:
+    """``--video``: a GIF of one episode per driver with the current plan drawn on it."""
+
+    episode: int = 0                # index of the episode recorded
+    fps: int = 10
+    every: int = 1                  # keep one frame in this many simulation steps
+    screen_width: int = 900         # px
+    screen_height: int = 200        # px
+
+    def __post_init__(self) -> None:
+        require(self.episode >= 0, "video.episode", "must be >= 0")
+        require(self.fps >= 1 and self.every >= 1, "video.fps", "fps and every must be >= 1")
+
+
+@dataclass
+class ClosedLoopConfig:
+    """The whole closed-loop run: rates, env, expert, tracker, fallback, planner, select, metrics, video.
+
+    The simulation runs at ``data_tools.highway.env.SIM_HZ`` (10 Hz, the rate the data was
+    recorded at), so the closed-loop dynamics are the recorded ones.
+    """
+
+    replan_hz: int = 2              # planner calls per second; divides SIM_HZ (10 Hz, fixed by make_env)
+    duration_s: float | None = None  # episode length; None: the env's own "duration" (else default_duration_s)
+    default_duration_s: float = 40.0  # for envs without a "duration" key (merge-v0 ends past the ramp)
+    torch_threads: int = 1          # per process, so results do not depend on --workers
+    env: EnvConfig = field(default_factory=EnvConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    fallback: FallbackConfig = field(default_factory=FallbackConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    select: SelectConfig = field(default_factory=SelectConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    video: VideoConfig = field(default_factory=VideoConfig)
+
+    def __post_init__(self) -> None:
+        require(self.replan_hz >= 1 and SIM_HZ % self.replan_hz == 0, "replan_hz",
+                f"must be >= 1 and divide the simulation rate ({SIM_HZ} Hz)")
+        require(self.duration_s is None or self.duration_s > 0, "duration_s", "must be > 0 or null")
+        require(self.default_duration_s > 0, "default_duration_s", "must be > 0")
+        require(self.torch_threads >= 1, "torch_threads", "must be >= 1")
+
+    @property
+    def steps_per_replan(self) -> int:
+        """Simulation steps between two planner calls."""
+        return SIM_HZ // self.replan_hz

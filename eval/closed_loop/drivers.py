@@ -1,0 +1,127 @@
+"""The drivers the harness compares: the IDM/MOBIL expert, constant velocity and learned planners.
+
+A driver installs its ego vehicle into a freshly reset env (``install``) and, every
+replanning step, returns a ``Decision`` (``decide``): a plan of T waypoints in the ego
+frame that the harness hands to the plan-tracking ego. The expert drives itself and
+returns no plan; the others all go through the same tracker, so their figures compare
+controllers on equal terms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from data_tools.highway.expert import ExpertConfig, install_expert
+from drivebet.observation import ObservationConfig, build_observation
+from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
+from eval.closed_loop.ego import install_tracking_ego
+from eval.closed_loop.lane_plan import distances_at, lane_plan
+from eval.closed_loop.select import choose, propose, rollout_constant_velocity, score_proposals
+from eval.closed_loop.world import EgoTrack, LiveScene
+
+DRIVERS = ("expert", "cv", "mlp", "vqbet")
+
+
+@dataclass
+class Decision:
+    """One replanning step's output.
+
+    trajectory: (T, 3) ego-frame x, y, yaw to execute, or None when the driver drives itself;
+    proposals: (K, T, 3) the sampled plans under sample-and-select (else None);
+    chosen: index of the executed proposal.
+    """
+
+    trajectory: np.ndarray | None
+    proposals: np.ndarray | None = None
+    chosen: int = 0
+
+
+def plan_seed(episode_seed: int, replan: int) -> int:
+    """The sampling seed of one replanning step: a deterministic function of (episode seed, step)."""
+    return int(np.random.SeedSequence([episode_seed, replan]).generate_state(1)[0])
+
+
+class ExpertDriver:
+    """The IDM/MOBIL expert of the recorder (``data_tools.highway.expert``), its parameters seeded per episode."""
+
+    name = "expert"
+    tracks_plans = False
+
+    def __init__(self, cfg: ExpertConfig, obs_cfg: ObservationConfig) -> None:
+        self.cfg = cfg
+        self.obs_cfg = obs_cfg
+
+    def install(self, env, tracker: TrackerConfig, expert_seed: int):
+        """Replace the env's ego by an expert whose parameters come from ``expert_seed``."""
+        return install_expert(env, np.random.default_rng(expert_seed), self.cfg)
+
+    def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+        """The expert plans inside its own vehicle: no plan to hand over."""
+        return Decision(trajectory=None)
+
+
+class TrackingDriver:
+    """Base of the drivers whose plans the plan-tracking ego executes."""
+
+    tracks_plans = True
+
+    def __init__(self, obs_cfg: ObservationConfig) -> None:
+        self.obs_cfg = obs_cfg
+        self.times = np.arange(1, obs_cfg.future_steps + 1) / obs_cfg.future_hz   # (T,) s after the anchor
+
+    def install(self, env, tracker: TrackerConfig, expert_seed: int):
+        """Replace the env's ego by a plan-tracking ego in the same state."""
+        return install_tracking_ego(env, tracker)
+
+
+class ConstantVelocityDriver(TrackingDriver):
+    """Holds its lane at its current speed: a plan along the current lane's centre at constant speed."""
+
+    name = "cv"
+
+    def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+        ego = scene.ego
+        state = scene.ego_state()
+        plan = lane_plan(ego.lane, state[:3], ego.position, distances_at(self.times, state[3]))
+        return Decision(trajectory=plan)
+
+
+class PlannerDriver(TrackingDriver):
+    """A learned planner (``Planner.load(run).plan``) on observations from the shared builder.
+
+    With ``select_k`` > 0, K plans are sampled in one pass and the best by
+    ``eval.closed_loop.select`` is executed; otherwise one plan (greedy by default).
+    """
+
+    def __init__(self, planner, obs_cfg: ObservationConfig, planner_cfg: PlannerConfig,
+                 select_cfg: SelectConfig, select_k: int = 0) -> None:
+        super().__init__(obs_cfg)
+        self.planner = planner
+        self.name = planner.name if select_k <= 0 else f"{planner.name}+select{select_k}"
+        self.planner_cfg = planner_cfg
+        self.select_cfg = select_cfg
+        self.select_k = int(select_k)
+
+    def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+        snap = scene.snapshot(track)
+        obs = build_observation(snap, scene.geometry, self.obs_cfg)
+        sample_seed = plan_seed(seed, replan)
+        if self.select_k <= 0:
+            pc = self.planner_cfg
+            plan = self.planner.plan(obs, num_samples=1, greedy=pc.greedy, temperature=pc.temperature,
+                                     top_k=pc.top_k, seed=sample_seed)
+            return Decision(trajectory=np.asarray(plan.trajectories[0, 0], dtype=np.float64))
+        plans, probs = propose(self.planner, obs, self.select_k, self.select_cfg, sample_seed)
+        pose = snap.ego_track[0, -1, :3]
+        agents = snap.agents[0]
+        near = np.hypot(agents[:, 0] - pose[0], agents[:, 1] - pose[1]) <= self.select_cfg.agent_range
+        boxes = rollout_constant_velocity(agents[near], self.times)
+        # Non-finite plans cannot be scored; they rank last (the harness would brake on them anyway).
+        finite = np.isfinite(plans).all(axis=(1, 2))
+        scores = score_proposals(np.where(finite[:, None, None], plans, 0.0), pose, snap.ego_size[0], boxes,
+                                 scene.geometry)
+        scores.safe_fraction = np.where(finite, scores.safe_fraction, -1.0)
+        best = choose(scores, probs, self.select_cfg.progress_tolerance)
+        return Decision(trajectory=plans[best], proposals=plans, chosen=best)

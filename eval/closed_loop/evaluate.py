@@ -1,0 +1,165 @@
+"""Run every (driver, episode) of a closed-loop evaluation, in-process or in 'spawn' workers.
+
+Drivers are described by ``DriverSpec`` (kind, run folder, ``--select`` K) and built in
+the process that drives them, so a worker loads a planner once and reuses it. Every
+episode is a deterministic function of (driver, env, run seed, episode index), so the
+figures do not depend on the number of workers; wall-clock timings are kept apart from
+them (``timing``).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from drivebet.config import from_dict
+from drivebet.errors import ConfigError, DataError
+from drivebet.observation import ObservationConfig, observation_features
+from drivebet.samples import read_manifest
+from eval.closed_loop.config import ClosedLoopConfig
+from eval.closed_loop.drivers import DRIVERS, ConstantVelocityDriver, ExpertDriver, PlannerDriver
+from eval.closed_loop.harness import run_episode
+from eval.closed_loop.metrics import aggregate, episode_metrics
+
+TIMING_KEYS = ("plan_s", "sim_s", "wall_s")  # wall-clock, kept out of the (reproducible) episode figures
+
+
+@dataclass(frozen=True)
+class DriverSpec:
+    """What to drive: ``kind`` in DRIVERS, the run folder for mlp/vqbet, the samples folder
+    holding the run's observation config when the run folder lacks it, and ``select_k``
+    (sample-and-select with K plans; 0 = off)."""
+
+    kind: str
+    run: str | None = None
+    data: str | None = None
+    select_k: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in DRIVERS:
+            raise ConfigError(f"--driver: unknown driver {self.kind!r} (known: {', '.join(DRIVERS)})")
+        learned = self.kind in ("mlp", "vqbet")
+        if learned and not self.run:
+            raise ConfigError(f"--driver {self.kind}: needs --run RUN (a trained run folder)")
+        if self.select_k and not learned:
+            raise ConfigError(f"--select: needs a learned planner (mlp or vqbet), not {self.kind!r}")
+        if self.select_k < 0:
+            raise ConfigError(f"--select: must be >= 1, got {self.select_k}")
+
+    @property
+    def label(self) -> str:
+        """The driver's name in reports: kind, plus ``+selectK``."""
+        return self.kind if not self.select_k else f"{self.kind}+select{self.select_k}"
+
+
+def observation_config(run: str | Path, data: str | Path | None) -> tuple[ObservationConfig, str]:
+    """The ObservationConfig the run was trained with, and where it was read.
+
+    ``RUN/config.json`` is read first (key ``observation``); run folders written by
+    ``drivebet train`` do not hold it, so it then comes from the samples manifest
+    (``config.observation``) of ``data``. The run's feature names must match the builder's.
+    """
+    cpath = Path(run) / "config.json"
+    if not cpath.is_file():
+        raise DataError(f"{cpath}: missing (not a drivebet run folder)")
+    header = json.loads(cpath.read_text())
+    if "observation" in header:
+        cfg, source = from_dict(ObservationConfig, header["observation"], "observation."), str(cpath)
+    elif data is not None:
+        manifest = read_manifest(data)
+        obs = manifest["config"].get("observation")
+        if obs is None:
+            raise DataError(f"{Path(data) / 'manifest.json'}: field 'config.observation' is missing")
+        cfg, source = from_dict(ObservationConfig, obs, "observation."), str(Path(data) / "manifest.json")
+    else:
+        raise ConfigError(f"{cpath} holds no observation config: pass --data SAMPLES, the samples folder the "
+                          f"run was trained on, so observations are built exactly as in training")
+    want = header.get("features", {})
+    have = {k: [f["name"] for f in v] for k, v in observation_features(cfg).items()}
+    for key in ("ego_history", "ego_state", "objects"):
+        if key in want and want[key] != have[key]:
+            raise DataError(f"{cpath}: features '{key}' {want[key]} differ from the observation builder's "
+                            f"{have[key]} (config from {source})")
+    return cfg, source
+
+
+def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
+    """Build the driver a spec names (loads the planner for mlp/vqbet)."""
+    if spec.kind == "expert":
+        return ExpertDriver(cfg.expert, ObservationConfig())
+    if spec.kind == "cv":
+        return ConstantVelocityDriver(ObservationConfig())
+    import torch
+
+    from drivebet.planner import Planner
+
+    torch.set_num_threads(cfg.torch_threads)
+    planner = Planner.load(spec.run)
+    if planner.name != spec.kind:
+        raise ConfigError(f"--driver {spec.kind}: run {spec.run} holds a {planner.name!r} model")
+    obs_cfg, _ = observation_config(spec.run, spec.data)
+    return PlannerDriver(planner, obs_cfg, cfg.planner, cfg.select, spec.select_k)
+
+
+_DRIVERS: dict[DriverSpec, Any] = {}  # per process: drivers built so far
+
+
+def run_job(job: tuple[DriverSpec, str, int, int, ClosedLoopConfig]) -> tuple[DriverSpec, dict[str, Any]]:
+    """Drive one episode and return its metrics (the unit of work of a worker)."""
+    spec, env_id, seed, episode, cfg = job
+    if spec not in _DRIVERS:
+        _DRIVERS[spec] = make_driver(spec, cfg)
+    log = run_episode(_DRIVERS[spec], env_id, seed, episode, cfg)
+    return spec, episode_metrics(log, cfg.metrics)
+
+
+def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg: ClosedLoopConfig,
+             workers: int = 1, progress: bool = True, reference: bool = True) -> dict[str, Any]:
+    """Drive ``episodes`` seeded episodes per driver; return per-driver episodes, aggregates and timing.
+
+    With ``reference`` the expert is always driven, because the score's progress ratio is
+    measured against the expert on the same seeds; without it (benchmarks) no score is given
+    unless the expert is among ``specs``.
+    """
+    specs = list(dict.fromkeys(specs))
+    expert = DriverSpec("expert")
+    drive = specs if expert in specs or not reference else [expert, *specs]
+    jobs = [(spec, env_id, seed, ep, cfg) for spec in drive for ep in range(episodes)]
+    results: dict[DriverSpec, dict[int, dict[str, Any]]] = {s: {} for s in drive}
+    bar = tqdm(total=len(jobs), desc=f"closed-loop {env_id}", unit="episode", disable=not progress)
+    if workers <= 1:
+        for job in jobs:
+            spec, m = run_job(job)
+            results[spec][m["episode"]] = m
+            bar.update()
+    else:
+        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            for spec, m in pool.imap_unordered(run_job, jobs):
+                results[spec][m["episode"]] = m
+                bar.update()
+    bar.close()
+    expert_progress = {ep: m["progress_m"] for ep, m in results[expert].items()} if expert in results else None
+    drivers: dict[str, Any] = {}
+    for spec in drive:
+        eps = [results[spec][ep] for ep in range(episodes)]
+        timing = {k: sum(m.pop(k) for m in eps) for k in TIMING_KEYS}
+        timing["steps"] = sum(m["steps"] for m in eps)
+        timing["replans"] = sum(m["replans"] for m in eps)
+        timing["steps_per_s"] = timing["steps"] / max(timing["wall_s"], 1e-9)
+        timing["planner_share"] = timing["plan_s"] / max(timing["wall_s"], 1e-9)
+        timing["ms_per_replan"] = 1000.0 * timing["plan_s"] / max(timing["replans"], 1)
+        drivers[spec.label] = {
+            "spec": {"kind": spec.kind, "run": spec.run, "data": spec.data, "select_k": spec.select_k},
+            "requested": spec in specs,
+            "aggregate": aggregate(eps, expert_progress, cfg.metrics),
+            "episodes": eps,
+            "timing": timing,
+        }
+    # ``order``: the drivers in report order (JSON objects are written with sorted keys)
+    return {"env_id": env_id, "episodes": episodes, "seed": seed,
+            "reference": expert.label if expert in results else None, "order": list(drivers), "drivers": drivers}

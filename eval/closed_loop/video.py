@@ -1,0 +1,91 @@
+"""``--video``: a GIF of one episode with the plan being tracked drawn on every frame.
+
+Frames come from highway-env's own renderer (``render_mode="rgb_array"``, off-screen);
+the plan (red) and, under sample-and-select, the other proposals (light blue) are drawn
+on the image with highway-env's world-to-pixel mapping of that frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+from drivebet.io import atomic_path
+from eval.closed_loop.config import ClosedLoopConfig, EnvConfig
+from eval.closed_loop.drivers import Decision
+from eval.closed_loop.frames import ego_to_world
+from eval.closed_loop.harness import EpisodeLog, run_episode
+
+PLAN_COLOUR = np.array([230, 30, 30], dtype=np.uint8)
+PROPOSAL_COLOUR = np.array([90, 170, 255], dtype=np.uint8)
+
+
+def world_to_pixels(xy_world: np.ndarray, origin: np.ndarray, scaling: float) -> np.ndarray:
+    """(P, 2) world points -> (P, 2) float pixel (column, row) of a highway-env surface.
+
+    highway-env's frame is the world's with y mirrored; a surface maps (x, y) to
+    ((x - origin_x) * scaling, (y - origin_y) * scaling).
+    """
+    env_xy = np.column_stack([xy_world[:, 0], -xy_world[:, 1]])
+    return (env_xy - origin[None]) * scaling
+
+
+def draw_polyline(image: np.ndarray, pixels: np.ndarray, colour: np.ndarray, thickness: int = 2) -> None:
+    """Draw the polyline through (P, 2) pixel points onto ``image`` (H, W, 3) in place, clipped to it."""
+    if len(pixels) < 2:
+        return
+    seg = np.diff(pixels, axis=0)
+    n = np.maximum(np.ceil(np.abs(seg).max(axis=1)).astype(int), 1)
+    # one dot per pixel of length along every segment
+    idx = np.repeat(np.arange(len(seg)), n)
+    frac = np.concatenate([np.arange(k) / k for k in n])
+    pts = pixels[idx] + seg[idx] * frac[:, None]
+    offsets = np.arange(thickness) - thickness // 2
+    cols = (np.round(pts[:, 0])[:, None, None] + offsets[None, :, None]).astype(int)
+    rows = (np.round(pts[:, 1])[:, None, None] + offsets[None, None, :]).astype(int)
+    cols, rows = np.broadcast_arrays(cols, rows)
+    h, w = image.shape[:2]
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    image[rows[inside], cols[inside]] = colour
+
+
+class FrameRecorder:
+    """``run_episode`` step callback: renders every ``every``-th step and draws the plans on it."""
+
+    def __init__(self, every: int) -> None:
+        self.every = every
+        self.count = 0
+        self.frames: list[np.ndarray] = []
+
+    def __call__(self, env, decision: Decision, anchor: np.ndarray | None, plan: np.ndarray | None) -> None:
+        self.count += 1
+        if (self.count - 1) % self.every:
+            return
+        image = np.array(env.render(), dtype=np.uint8)
+        surface = env.unwrapped.viewer.sim_surface
+        origin, scaling = np.asarray(surface.origin, dtype=np.float64), float(surface.scaling)
+        if anchor is not None and decision.proposals is not None:
+            for i, p in enumerate(decision.proposals):
+                if i != decision.chosen and np.isfinite(p).all():
+                    draw_polyline(image, world_to_pixels(ego_to_world(p, anchor)[:, :2], origin, scaling),
+                                  PROPOSAL_COLOUR, 1)
+        if anchor is not None and plan is not None:
+            path = np.vstack([anchor[None], ego_to_world(plan, anchor)])
+            draw_polyline(image, world_to_pixels(path[:, :2], origin, scaling), PLAN_COLOUR, 2)
+        self.frames.append(image)
+
+
+def record_video(driver, env_id: str, run_seed: int, cfg: ClosedLoopConfig, out: str | Path) -> EpisodeLog:
+    """Drive episode ``cfg.video.episode`` with rendering on and write it as a GIF at ``out``."""
+    v = cfg.video
+    screen = {"screen_width": v.screen_width, "screen_height": v.screen_height}
+    render_cfg = dataclasses.replace(cfg, env=EnvConfig(common={**cfg.env.common, **screen},
+                                                        per_env=cfg.env.per_env))
+    recorder = FrameRecorder(v.every)
+    log = run_episode(driver, env_id, run_seed, v.episode, render_cfg, render=True, on_step=recorder)
+    with atomic_path(out) as tmp:
+        iio.imwrite(tmp, np.stack(recorder.frames), extension=".gif", duration=1000.0 / v.fps, loop=0)
+    return log

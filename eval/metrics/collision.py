@@ -1,0 +1,196 @@
+"""Ego-versus-agent collision at each waypoint, in the two modes of METRICS.md.
+
+Shapes: B samples, T waypoints, A ground-truth agents. Boxes are (x, y, yaw, length, width)
+with (x, y) the box centre, all in one frame (the ego frame at the anchor for open-loop
+samples, the world frame for closed-loop use); metres and radians.
+
+- **grid** (faithful to the UniAD / ST-P3 code): agents' boxes rasterised onto a BEV grid
+  of ``cell``-metre cells, an unrotated ego box placed ``offset`` metres ahead of the
+  waypoint; a waypoint collides if any cell of the ego box is occupied. A cell belongs to
+  a box when its centre lies inside the box (boundary included), so we test only the few
+  cells of each ego box that lie near an agent instead of drawing a full grid per sample:
+  the answer is the same as rasterising, at a fraction of the memory.
+- **exact** (our default): oriented ego box, heading from consecutive waypoint deltas,
+  tested against oriented agent boxes by the separating-axis theorem (strict overlap:
+  boxes that only touch do not collide).
+
+Both modes first keep only (sample, agent, waypoint) triples whose bounding circles
+meet, then run the detailed test on those, so cost grows with close encounters, not with
+B * A * T.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# nuScenes ego size the public code uses for every sample, m
+NUSCENES_EGO_LENGTH = 4.084
+NUSCENES_EGO_WIDTH = 1.85
+
+
+@dataclass(frozen=True)
+class Grid:
+    """BEV occupancy grid in the ego frame: cell size and extent, m (x forward, y left)."""
+
+    cell: float = 0.5
+    x_min: float = -60.0
+    x_max: float = 240.0
+    y_min: float = -30.0
+    y_max: float = 30.0
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(cells along x, cells along y)."""
+        return round((self.x_max - self.x_min) / self.cell), round((self.y_max - self.y_min) / self.cell)
+
+
+def headings_from_deltas(xy: np.ndarray, min_step: float = 1.0, initial: float = 0.0) -> np.ndarray:
+    """Heading of each waypoint from the step that reaches it, rad: xy (B, T, 2) -> (B, T).
+
+    The first step starts at the origin (the ego at the anchor, heading ``initial``). Where a
+    step is shorter than ``min_step`` metres its direction is noise, so the previous heading
+    is kept (forward fill, vectorised).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    prev = np.concatenate([np.zeros_like(xy[:, :1]), xy[:, :-1]], axis=1)
+    step = xy - prev
+    raw = np.arctan2(step[..., 1], step[..., 0])
+    ok = np.hypot(step[..., 0], step[..., 1]) >= min_step
+    t = xy.shape[1]
+    last = np.maximum.accumulate(np.where(ok, np.arange(t), -1), axis=1)
+    filled = np.take_along_axis(raw, np.maximum(last, 0), axis=1)
+    return np.where(last >= 0, filled, initial)
+
+
+def _near_pairs(centre: np.ndarray, radius: np.ndarray, boxes: np.ndarray, boxes_mask: np.ndarray,
+                valid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(b, a, t) indices of valid agent boxes whose bounding circle meets the ego's.
+
+    centre (B, T, 2), radius (B,) bounding radius of the ego shape, boxes (B, A, T, 5).
+    The one pass over all B * A * T triples is a longitudinal cut against the largest
+    possible reach (most agents are far ahead or behind); the circle test runs on the rest.
+    """
+    centre = centre.astype(boxes.dtype, copy=False)
+    dx = boxes[..., 0] - centre[:, None, :, 0]                        # (B, A, T)
+    reach_max = radius.max(initial=0.0) + 0.5 * (boxes[..., 3].max(initial=0.0) + boxes[..., 4].max(initial=0.0))
+    cand = (np.abs(dx) <= reach_max) & boxes_mask
+    if valid is not None:
+        cand &= valid[:, None, :]
+    flat = np.flatnonzero(cand)
+    b, a, k = np.unravel_index(flat, cand.shape)
+    box = boxes[b, a, k]
+    ddx = dx.ravel()[flat].astype(np.float64)
+    ddy = box[:, 1].astype(np.float64) - centre[b, k, 1]
+    reach = radius[b] + 0.5 * np.hypot(box[:, 3], box[:, 4])
+    keep = ddx * ddx + ddy * ddy <= reach * reach
+    return b[keep], a[keep], k[keep]
+
+
+def _aabb_half(box: np.ndarray) -> np.ndarray:
+    """(M, 5) oriented boxes -> (M, 2) half extents of their axis-aligned bounding boxes."""
+    c, s = np.abs(np.cos(box[:, 2])), np.abs(np.sin(box[:, 2]))
+    return 0.5 * np.stack([box[:, 3] * c + box[:, 4] * s, box[:, 3] * s + box[:, 4] * c], axis=1)
+
+
+def _ego_sizes(ego_size: np.ndarray | tuple[float, float], n: int) -> np.ndarray:
+    """(B, 2) length, width from a per-sample array or one (length, width) pair."""
+    return np.broadcast_to(np.asarray(ego_size, dtype=np.float64), (n, 2))
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test of oriented boxes: a (M, 5), b (M, 5) -> (M,) True where they overlap.
+
+    Strict: boxes that only touch along an edge do not overlap.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    ca, sa, cb, sb = np.cos(a[:, 2]), np.sin(a[:, 2]), np.cos(b[:, 2]), np.sin(b[:, 2])
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    overlap = np.ones(len(a), dtype=bool)
+    # the four candidate separating axes: each box's length and width directions
+    for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        ra = 0.5 * (a[:, 3] * np.abs(ca * nx + sa * ny) + a[:, 4] * np.abs(-sa * nx + ca * ny))
+        rb = 0.5 * (b[:, 3] * np.abs(cb * nx + sb * ny) + b[:, 4] * np.abs(-sb * nx + cb * ny))
+        overlap &= np.abs(dx * nx + dy * ny) < ra + rb
+    return overlap
+
+
+def collisions_exact(ego_xy: np.ndarray, ego_yaw: np.ndarray, ego_size: np.ndarray | tuple[float, float],
+                     boxes: np.ndarray, boxes_mask: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Exact mode: oriented ego box vs oriented agent boxes at the same waypoint time.
+
+    ego_xy (B, T, 2) box centres, ego_yaw (B, T) rad, ego_size (B, 2) or (2,) length, width;
+    boxes (B, A, T, 5), boxes_mask (B, A, T); valid (B, T) restricts which waypoints are
+    tested. Returns (B, T) bool: the ego box overlaps at least one agent box.
+    """
+    n, t = ego_xy.shape[:2]
+    size = _ego_sizes(ego_size, n)
+    b, a, k = _near_pairs(ego_xy, 0.5 * np.hypot(size[:, 0], size[:, 1]), boxes, boxes_mask, valid)
+    ego = np.column_stack([ego_xy[b, k, 0], ego_xy[b, k, 1], ego_yaw[b, k], size[b, 0], size[b, 1]])
+    hit = boxes_overlap(ego, boxes[b, a, k])
+    out = np.zeros((n, t), dtype=bool)
+    out[b[hit], k[hit]] = True
+    return out
+
+
+def collisions_grid(ego_xy: np.ndarray, boxes: np.ndarray, boxes_mask: np.ndarray, grid: Grid = Grid(),
+                    ego_size: np.ndarray | tuple[float, float] = (NUSCENES_EGO_LENGTH, NUSCENES_EGO_WIDTH),
+                    offset: float = 0.5, valid: np.ndarray | None = None) -> np.ndarray:
+    """Grid mode: unrotated ego box, centre ``offset`` m ahead of the waypoint (+x), on the BEV grid.
+
+    ego_xy (B, T, 2) waypoints in the grid's frame, boxes (B, A, T, 5), boxes_mask (B, A, T),
+    ego_size (2,) or (B, 2) length, width (default the nuScenes ego). A waypoint collides if a
+    grid cell whose centre lies inside the ego box also has its centre inside an agent box;
+    cells outside the grid extent are neither occupied nor part of the ego box.
+    Returns (B, T) bool.
+    """
+    n, t = ego_xy.shape[:2]
+    size = _ego_sizes(ego_size, n)
+    centre = np.asarray(ego_xy, dtype=np.float64) + np.array([offset, 0.0])
+    b, a, k = _near_pairs(centre, 0.5 * np.hypot(size[:, 0], size[:, 1]), boxes, boxes_mask, valid)
+    box = boxes[b, a, k].astype(np.float64)                           # (M, 5)
+    half = 0.5 * size[b]                                              # (M, 2) unrotated ego box
+    c = centre[b, k]                                                  # (M, 2)
+    # second cut: the unrotated ego box must meet the agent's axis-aligned bounding box
+    keep = (np.abs(box[:, :2] - c) <= half + _aabb_half(box)).all(axis=1)
+    b, k, box, half, c = b[keep], k[keep], box[keep], half[keep], c[keep]
+    out = np.zeros((n, t), dtype=bool)
+    if len(b) == 0:
+        return out
+    lo_edge = np.array([grid.x_min, grid.y_min])
+    # cells whose centre lo_edge + (i + 0.5) * cell lies in [c - half, c + half], clipped to the grid
+    lo = np.ceil((c - half - lo_edge) / grid.cell - 0.5).astype(np.int64)
+    hi = np.floor((c + half - lo_edge) / grid.cell - 0.5).astype(np.int64)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, np.array(grid.shape) - 1)
+    span = np.floor(2.0 * size.max(axis=0) / grid.cell).astype(np.int64) + 1  # most cells per axis
+    ii = lo[:, :1] + np.arange(span[0])                               # (M, nx) cell columns
+    jj = lo[:, 1:] + np.arange(span[1])                               # (M, ny) cell rows
+    # cell centres relative to the agent box, in its frame: the rotation is separable in i and j,
+    # so u = U_i + V_j and v = P_i + Q_j. Cells past the ego box's last one get an infinite offset,
+    # which makes u or v infinite or NaN (inf * 0), and both fail the inside test.
+    dx = np.where(ii <= hi[:, :1], grid.x_min + (ii + 0.5) * grid.cell - box[:, :1], np.inf)
+    dy = np.where(jj <= hi[:, 1:], grid.y_min + (jj + 0.5) * grid.cell - box[:, 1:2], np.inf)
+    cos, sin = np.cos(box[:, 2:3]), np.sin(box[:, 2:3])
+    with np.errstate(invalid="ignore"):
+        u = (dx * cos)[:, :, None] + (dy * sin)[:, None, :]           # (M, nx, ny)
+        v = (-dx * sin)[:, :, None] + (dy * cos)[:, None, :]
+        inside = (np.abs(u) <= 0.5 * box[:, 3, None, None]) & (np.abs(v) <= 0.5 * box[:, 4, None, None])
+    hit = inside.any(axis=(1, 2))
+    out[b[hit], k[hit]] = True
+    return out
+
+
+def collision_rate(collide: np.ndarray, gt_collide: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per-waypoint collision rate, %: (B, T) plan collisions, GT-ego collisions, validity -> (T,).
+
+    Waypoints where the ground-truth ego itself collides are not counted as collisions, but
+    the denominator stays every valid sample at that waypoint (as in the public code).
+    NaN where no sample is valid.
+    """
+    count = valid.sum(axis=0)
+    hits = (collide & ~gt_collide & valid).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, 100.0 * hits / np.maximum(count, 1), np.nan)

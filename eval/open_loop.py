@@ -1,0 +1,493 @@
+"""Open-loop evaluation: plan on a samples split, score against the logged future (METRICS.md).
+
+``evaluate_open_loop(planners, data, split, cfg)`` returns the metrics (and BEV examples);
+``write_open_loop_report(out, result)`` writes ``metrics.json``, ``report.md`` and PNG plots
+into one folder atomically. The CLI (``drivebet eval open-loop``) wires both.
+
+Per sample the greedy plan is scored for L2 (both conventions), collision (grid and exact
+modes) and off-road; K sampled plans for minADE_K / minFDE_K / miss rate / diversity.
+Figures about the ground-truth ego (its own collisions, which are excluded from the
+count) are computed once per batch and shared by every planner.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from drivebet.config import default_config_path, load_config, require, to_dict
+from drivebet.errors import ConfigError, DataError, DrivebetError
+from drivebet.io import atomic_path, write_json, write_text
+from drivebet.samples import OBS_KEYS, feature_names, load_samples, read_manifest
+from eval.metrics import (
+    Grid,
+    SceneRoads,
+    ade_fde,
+    average_up_to,
+    code_entropy,
+    collision_rate,
+    collisions_exact,
+    collisions_grid,
+    displacement,
+    endpoint_diversity,
+    headings_from_deltas,
+    horizon_indices,
+    l2_at_t,
+    masked_mean,
+    offroad_flags,
+)
+from eval.planners import PLANNER_KINDS, load_planner
+
+MODES = ("grid", "exact")
+CONVENTIONS = {
+    "at_t": "L2 at t (UniAD convention): mean over samples of the x, y error at the waypoint at t",
+    "avg_up_to_t": "L2 averaged up to t (ST-P3 / VAD / AD-MLP convention): mean of the per-waypoint "
+                   "figures over every waypoint up to t",
+}
+MODE_TEXT = {
+    "grid": "grid (faithful to the UniAD / ST-P3 code): GT agent boxes on a BEV occupancy grid, unrotated "
+            "nuScenes-size ego box 0.5 m ahead of the waypoint",
+    "exact": "exact (our default): oriented ego box of the ego's own size, heading from waypoint deltas, "
+             "separating-axis test against oriented GT boxes",
+}
+
+
+@dataclass
+class GridConfig:
+    """Grid collision mode (METRICS.md): BEV grid in the ego frame and the unrotated ego box."""
+
+    cell: float = 0.5                                   # m
+    x_range: tuple[float, float] = (-60.0, 240.0)       # m, must cover 6 s at highway speed
+    y_range: tuple[float, float] = (-30.0, 30.0)        # m
+    ego_length: float = 4.084                           # m, nuScenes ego of the public code
+    ego_width: float = 1.85                             # m
+    offset: float = 0.5                                 # m, box centre ahead of the waypoint
+    own_size: bool = False                              # True: the ego's own size instead of the nuScenes ego
+
+    def __post_init__(self):
+        require(self.cell > 0, "grid.cell", "must be > 0")
+        require(self.x_range[1] > self.x_range[0], "grid.x_range", "must be (min, max) with min < max")
+        require(self.y_range[1] > self.y_range[0], "grid.y_range", "must be (min, max) with min < max")
+        require(self.ego_length > 0 and self.ego_width > 0, "grid.ego_length", "ego size must be > 0")
+
+    @property
+    def bev(self) -> Grid:
+        return Grid(self.cell, *self.x_range, *self.y_range)
+
+
+@dataclass
+class ExactConfig:
+    """Exact collision mode: heading from waypoint deltas, kept where a step is shorter than this."""
+
+    min_step: float = 1.0                               # m
+
+    def __post_init__(self):
+        require(self.min_step >= 0, "exact.min_step", "must be >= 0")
+
+
+@dataclass
+class EvalConfig:
+    """Open-loop evaluation settings (configs/eval.yaml)."""
+
+    batch_size: int = 1024                  # samples per planner call
+    num_samples: int = 6                    # K sampled plans per sample (multimodality)
+    temperature: float = 1.0
+    top_k: int | None = None
+    seed: int = 0                           # sampled plans of the batch starting at sample i use seed + i
+    waypoint_dt: float = 0.5                # s between waypoints (must match the samples)
+    nuscenes_horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0)
+    extended_horizons_s: tuple[float, ...] = (4.0, 5.0, 6.0)
+    miss_threshold: float = 2.0             # m, minFDE_K above this is a miss
+    n_examples: int = 4                     # BEV example panels per planner
+    grid: GridConfig = field(default_factory=GridConfig)
+    exact: ExactConfig = field(default_factory=ExactConfig)
+
+    def __post_init__(self):
+        require(self.batch_size >= 1, "batch_size", "must be >= 1")
+        require(self.num_samples >= 1, "num_samples", "must be >= 1")
+        require(self.temperature > 0, "temperature", "must be > 0")
+        require(self.top_k is None or self.top_k >= 1, "top_k", "must be >= 1 or null")
+        require(self.waypoint_dt > 0, "waypoint_dt", "must be > 0")
+        require(len(self.nuscenes_horizons_s) > 0, "nuscenes_horizons_s", "must not be empty")
+        require(self.miss_threshold > 0, "miss_threshold", "must be > 0")
+        require(self.n_examples >= 0, "n_examples", "must be >= 0")
+
+    @property
+    def horizons_s(self) -> tuple[float, ...]:
+        return tuple(self.nuscenes_horizons_s) + tuple(self.extended_horizons_s)
+
+
+@dataclass
+class SampleSpec:
+    """What the evaluation reads from a samples split, checked once: columns and waypoint times."""
+
+    num_waypoints: int
+    dt: float
+    horizon_index: list[int]                # 0-based waypoint index of each cfg.horizons_s
+    speed_column: int
+    size_columns: tuple[int, int]           # ego_state columns of length, width
+
+
+@dataclass
+class OpenLoopResult:
+    """Metrics (JSON-ready) and the BEV examples (per planner) of one evaluation."""
+
+    metrics: dict[str, Any]
+    examples: dict[str, list[dict[str, np.ndarray]]]
+
+
+def check_eval_samples(arrays: dict[str, np.ndarray], manifest: dict[str, Any], where: str,
+                       cfg: EvalConfig) -> SampleSpec:
+    """Check that a loaded split holds what open-loop evaluation needs; DataError naming the field."""
+    b, t = arrays["target"].shape[:2]
+    expect = {"target": (b, t, 3), "target_mask": (b, t), "anchor_pose": (b, 3)}
+    a = arrays["gt_boxes"].shape[1]
+    expect.update(gt_boxes=(b, a, t, 5), gt_boxes_mask=(b, a, t))
+    for key, shape in expect.items():
+        if arrays[key].shape != shape:
+            raise DataError(f"{where}: array '{key}' has shape {list(arrays[key].shape)}, expected {list(shape)}")
+    hz = manifest.get("config", {}).get("observation", {}).get("future_hz")
+    if hz is not None and abs(1.0 / float(hz) - cfg.waypoint_dt) > 1e-9:
+        raise DataError(f"{where}: manifest field 'config.observation.future_hz' is {hz} "
+                        f"(waypoints every {1.0 / float(hz)} s) but the evaluation expects waypoint_dt {cfg.waypoint_dt} s")
+    if max(cfg.horizons_s) > t * cfg.waypoint_dt + 1e-9:
+        raise DataError(f"{where}: array 'target' has {t} waypoints ({t * cfg.waypoint_dt} s), "
+                        f"shorter than the {max(cfg.horizons_s)} s horizon")
+    names = feature_names(manifest, "ego_state")
+    if len(names) != arrays["ego_state"].shape[1]:
+        raise DataError(f"{where}: array 'ego_state' has {arrays['ego_state'].shape[1]} columns but manifest "
+                        f"field 'features.ego_state' names {len(names)}")
+    for col in ("speed", "length", "width"):
+        if col not in names:
+            raise DataError(f"{where}: manifest field 'features.ego_state' has no '{col}' column (have {names})")
+    sizes = np.asarray(arrays["ego_state"][:, [names.index("length"), names.index("width")]])
+    if len(sizes) and not (sizes > 0).all():
+        row = int(np.argwhere(~(sizes > 0))[0, 0])
+        raise DataError(f"{where}: array 'ego_state' columns length/width must be > 0, sample {row} has {sizes[row].tolist()}")
+    scene = np.asarray(arrays["scene_index"])
+    n_scenes = len(manifest["scenes"])
+    if len(scene) and (scene.min() < 0 or scene.max() >= n_scenes):
+        raise DataError(f"{where}: array 'scene_index' holds {int(scene.min())}..{int(scene.max())}, "
+                        f"outside manifest field 'scenes' ({n_scenes} scenes)")
+    try:
+        index = horizon_indices(cfg.horizons_s, cfg.waypoint_dt, t)
+    except ConfigError as e:
+        raise DataError(f"{where}: {e}") from None
+    return SampleSpec(num_waypoints=t, dt=cfg.waypoint_dt, horizon_index=index,
+                      speed_column=names.index("speed"),
+                      size_columns=(names.index("length"), names.index("width")))
+
+
+def ground_truth_records(batch: dict[str, np.ndarray], spec: SampleSpec, cfg: EvalConfig,
+                         roads: SceneRoads | dict | None, modes: tuple[str, ...] = MODES) -> dict[str, np.ndarray]:
+    """Planner-independent per-waypoint figures of one batch: validity, GT-ego collisions, GT off-road."""
+    valid = np.asarray(batch["target_mask"], dtype=bool)
+    target = np.asarray(batch["target"])
+    out = {"valid": valid}
+    size = np.asarray(batch["ego_state"])[:, list(spec.size_columns)]
+    if "grid" in modes:
+        out["gt_grid"] = _grid_collisions(target[..., :2], batch, size, cfg, valid)
+    if "exact" in modes:
+        # the logged ego box has its logged heading; only plans need headings from their deltas
+        out["gt_exact"] = collisions_exact(target[..., :2], target[..., 2], size, batch["gt_boxes"],
+                                           batch["gt_boxes_mask"], valid)
+    if roads is not None:
+        out["gt_offroad"] = offroad_flags(target[..., :2], batch["anchor_pose"], batch["scene_index"], roads) & valid
+    return out
+
+
+def _grid_collisions(xy: np.ndarray, batch: dict[str, np.ndarray], own_size: np.ndarray, cfg: EvalConfig,
+                     valid: np.ndarray) -> np.ndarray:
+    g = cfg.grid
+    size = own_size if g.own_size else (g.ego_length, g.ego_width)
+    return collisions_grid(xy, batch["gt_boxes"], batch["gt_boxes_mask"], g.bev, size, g.offset, valid)
+
+
+def plan_records(greedy: np.ndarray, sampled: np.ndarray, codes: np.ndarray | None, batch: dict[str, np.ndarray],
+                 spec: SampleSpec, cfg: EvalConfig, roads: SceneRoads | dict | None,
+                 modes: tuple[str, ...] = MODES) -> dict[str, np.ndarray]:
+    """Per-sample figures of one planner on one batch.
+
+    greedy (B, T, 3) and sampled (B, S, T, 3) ego-frame plans, codes (B, S, Nq) or None.
+    Returns (B, T) ``dist``, ``col_grid``, ``col_exact``, ``offroad`` (per ``modes``/roads),
+    (B,) ``ade``, ``fde`` (greedy), ``min_ade``, ``min_fde``, ``diversity``, and (B, S)
+    ``primary`` codes when the planner has codes.
+    """
+    valid = np.asarray(batch["target_mask"], dtype=bool)
+    target = np.asarray(batch["target"])
+    size = np.asarray(batch["ego_state"])[:, list(spec.size_columns)]
+    out = {"dist": displacement(greedy, target)}
+    if "grid" in modes:
+        out["col_grid"] = _grid_collisions(greedy[..., :2], batch, size, cfg, valid)
+    if "exact" in modes:
+        yaw = headings_from_deltas(greedy[..., :2], cfg.exact.min_step)
+        out["col_exact"] = collisions_exact(greedy[..., :2], yaw, size, batch["gt_boxes"], batch["gt_boxes_mask"], valid)
+    if roads is not None:
+        out["offroad"] = offroad_flags(greedy[..., :2], batch["anchor_pose"], batch["scene_index"], roads) & valid
+    ade, fde = ade_fde(greedy[:, None], target, valid)
+    out["ade"], out["fde"] = ade[:, 0], fde[:, 0]
+    ade_k, fde_k = ade_fde(sampled, target, valid)
+    out["min_ade"], out["min_fde"] = ade_k.min(axis=1), fde_k.min(axis=1)
+    out["diversity"] = endpoint_diversity(sampled)
+    if codes is not None:
+        out["primary"] = np.asarray(codes)[..., 0]
+    return out
+
+
+def _horizon_figures(per_waypoint: np.ndarray, spec: SampleSpec, cfg: EvalConfig) -> dict[str, dict[str, float]]:
+    """(T,) per-waypoint figure -> both conventions at every horizon, plus Avg (nuScenes horizons) and Avg6."""
+    n_nus = len(cfg.nuscenes_horizons_s)
+    out: dict[str, dict[str, float]] = {}
+    for conv, series in (("at_t", per_waypoint), ("avg_up_to_t", average_up_to(per_waypoint))):
+        vals = [float(series[i]) for i in spec.horizon_index]
+        row = {f"{h:g}s": v for h, v in zip(cfg.horizons_s, vals, strict=True)}
+        row["Avg"] = _mean_finite(vals[:n_nus])
+        row[f"Avg{len(vals):d}"] = _mean_finite(vals)
+        out[conv] = row
+    out["per_waypoint"] = [float(x) for x in per_waypoint]
+    return out
+
+
+def _mean_finite(values: Any) -> float:
+    """Mean of the finite entries (NaN marks "no valid sample"); NaN when there are none."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def _rate_pct(flags: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(B, T) flags over valid waypoints -> (T,) rate in %."""
+    return 100.0 * masked_mean(flags.astype(np.float64), valid, axis=0)
+
+
+def aggregate(rec: dict[str, np.ndarray], gt: dict[str, np.ndarray], spec: SampleSpec, cfg: EvalConfig) -> dict[str, Any]:
+    """Concatenated per-sample records of one planner (+ the GT records) -> that planner's metrics."""
+    valid = gt["valid"]
+    out: dict[str, Any] = {"l2_m": _horizon_figures(l2_at_t(rec["dist"], valid), spec, cfg)}
+    for mode in MODES:
+        if f"col_{mode}" in rec:
+            rate = collision_rate(rec[f"col_{mode}"], gt[f"gt_{mode}"], valid)
+            out[f"collision_{mode}_pct"] = _horizon_figures(rate, spec, cfg)
+    if "offroad" in rec:
+        per_wp = _rate_pct(rec["offroad"], valid)
+        out["offroad_pct"] = {"all_waypoints": 100.0 * _mean_finite(rec["offroad"][valid]),
+                              **_horizon_figures(per_wp, spec, cfg)}
+    fde_ok = np.isfinite(rec["min_fde"])
+    mm = {
+        "K": int(cfg.num_samples),
+        "ade_m": _mean_finite(rec["ade"]), "fde_m": _mean_finite(rec["fde"]),
+        "min_ade_m": _mean_finite(rec["min_ade"]), "min_fde_m": _mean_finite(rec["min_fde"]),
+        "miss_rate_pct": 100.0 * _mean_finite(np.where(fde_ok, rec["min_fde"] > cfg.miss_threshold, np.nan)),
+        "miss_threshold_m": cfg.miss_threshold,
+        "endpoint_diversity_m": _mean_finite(rec["diversity"]),
+        "primary_code_entropy_bits": code_entropy(rec["primary"]) if "primary" in rec else None,
+        "primary_codes_used": int(len(np.unique(rec["primary"]))) if "primary" in rec else None,
+        "n_ade": int(np.isfinite(rec["ade"]).sum()), "n_fde": int(fde_ok.sum()),
+    }
+    out["multimodal"] = mm
+    return out
+
+
+def _check_plan(plan: Any, name: str, n: int, s: int, t: int) -> None:
+    traj = plan.trajectories
+    if traj.shape != (n, s, t, 3):
+        raise DrivebetError(f"planner {name!r} returned trajectories {list(traj.shape)}, expected {[n, s, t, 3]}")
+    if not np.isfinite(traj).all():
+        raise DrivebetError(f"planner {name!r} returned NaN/inf waypoints")
+    if plan.codes is not None and plan.codes.shape[:2] != (n, s):
+        raise DrivebetError(f"planner {name!r} returned codes {list(plan.codes.shape)}, expected [{n}, {s}, Nq]")
+
+
+def example_indices(n: int, count: int, seed: int) -> np.ndarray:
+    """Sorted indices of ``count`` BEV example samples, drawn with ``seed``."""
+    return np.sort(np.random.default_rng(seed).choice(n, size=min(count, n), replace=False))
+
+
+def evaluate_open_loop(planners: dict[str, Any], data: str | Path, split: str = "test", cfg: EvalConfig | None = None,
+                       limit: int | None = None, progress: bool = True,
+                       descriptions: dict[str, dict[str, Any]] | None = None) -> OpenLoopResult:
+    """Score every planner on one samples split. ``planners``: name -> object with ``plan(...)``.
+
+    ``descriptions``: optional name -> {"kind", "run"} recorded in the metrics.
+    Raises DataError for a malformed or mismatched samples folder.
+    """
+    cfg = cfg or EvalConfig()
+    if not planners:
+        raise ConfigError("no planner to evaluate")
+    manifest = read_manifest(data)
+    arrays = load_samples(data, split, limit=limit, mmap=True)
+    where = f"{data}/{split}"
+    spec = check_eval_samples(arrays, manifest, where, cfg)
+    n = len(arrays["target"])
+    if n == 0:
+        raise DataError(f"{where}: split has no samples")
+    roads = SceneRoads(manifest, data)
+    picks = example_indices(n, cfg.n_examples, cfg.seed)
+    gt_parts: list[dict[str, np.ndarray]] = []
+    parts: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in planners}
+    examples: dict[str, list[dict[str, np.ndarray]]] = {name: [] for name in planners}
+    s, t = cfg.num_samples, spec.num_waypoints
+    with tqdm(total=n * len(planners), unit="sample", desc="open-loop", disable=not progress) as bar:
+        for start in range(0, n, cfg.batch_size):
+            stop = min(start + cfg.batch_size, n)
+            batch = {k: np.array(v[start:stop]) for k, v in arrays.items()}  # in memory, writable
+            obs = {k: batch[k] for k in OBS_KEYS}
+            gt_parts.append(ground_truth_records(batch, spec, cfg, roads))
+            here = picks[(picks >= start) & (picks < stop)] - start
+            for name, planner in planners.items():
+                greedy = planner.plan(obs, num_samples=1, greedy=True)
+                sampled = planner.plan(obs, num_samples=s, greedy=False, temperature=cfg.temperature,
+                                       top_k=cfg.top_k, seed=cfg.seed + start)
+                _check_plan(greedy, name, stop - start, 1, t)
+                _check_plan(sampled, name, stop - start, s, t)
+                parts[name].append(plan_records(greedy.trajectories[:, 0], sampled.trajectories, sampled.codes,
+                                                batch, spec, cfg, roads))
+                examples[name].extend(_example(batch, i, start, greedy.trajectories[i, 0], sampled.trajectories[i], spec)
+                                      for i in here)
+                bar.update(stop - start)
+    gt = {k: np.concatenate([p[k] for p in gt_parts]) for k in gt_parts[0]}
+    valid = gt["valid"]
+    desc = descriptions or {}
+    metrics = {
+        "data": str(data), "split": split, "n_samples": n, "n_valid_waypoints": int(valid.sum()),
+        "waypoint_dt_s": spec.dt, "num_waypoints": spec.num_waypoints, "horizons_s": list(cfg.horizons_s),
+        "conventions": CONVENTIONS, "collision_modes": MODE_TEXT, "config": to_dict(cfg),
+        "ground_truth": {
+            "collision_grid_pct": _horizon_figures(_rate_pct(gt["gt_grid"], valid), spec, cfg),
+            "collision_exact_pct": _horizon_figures(_rate_pct(gt["gt_exact"], valid), spec, cfg),
+            "offroad_pct": 100.0 * _mean_finite(gt["gt_offroad"][valid]),
+        },
+        "planners": {},
+    }
+    for name in planners:
+        rec = {k: np.concatenate([p[k] for p in parts[name]]) for k in parts[name][0]}
+        about = desc.get(name, {"kind": getattr(planners[name], "name", name), "run": None})
+        metrics["planners"][name] = {**about, **aggregate(rec, gt, spec, cfg)}
+    return OpenLoopResult(metrics=_json_ready(metrics), examples=examples)
+
+
+def _example(batch: dict[str, np.ndarray], i: int, start: int, greedy: np.ndarray, sampled: np.ndarray,
+             spec: SampleSpec) -> dict[str, np.ndarray]:
+    return {"index": np.array(start + i), "target": batch["target"][i], "target_mask": batch["target_mask"][i],
+            "gt_boxes": batch["gt_boxes"][i], "gt_boxes_mask": batch["gt_boxes_mask"][i],
+            "ego_size": batch["ego_state"][i, list(spec.size_columns)], "greedy": greedy, "sampled": sampled}
+
+
+def _json_ready(obj: Any) -> Any:
+    """NaN (a figure with no valid sample) -> None, so metrics.json is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def write_open_loop_report(out: str | Path, result: OpenLoopResult) -> Path:
+    """Write ``metrics.json``, ``report.md`` and ``plots/*.png`` into folder ``out`` atomically."""
+    from eval.plots import plot_bev_examples, plot_l2_vs_horizon
+    from eval.report import render_report
+
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        (tmp / "plots").mkdir(parents=True)
+        write_json(tmp / "metrics.json", result.metrics)
+        plot_l2_vs_horizon(result.metrics, tmp / "plots" / "l2_vs_horizon.png")
+        for name, examples in result.examples.items():
+            if examples:
+                plot_bev_examples(examples, name, tmp / "plots" / f"bev_{_slug(name)}.png")
+        write_text(tmp / "report.md", render_report(result.metrics, plots=sorted(
+            p.name for p in (tmp / "plots").glob("*.png"))))
+    return out
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def parse_planner_specs(planners: list[str] | None, runs: list[str] | None,
+                        compare: list[str] | None) -> list[tuple[str, str, str | None]]:
+    """(name, kind, run) of every planner to evaluate.
+
+    ``--planner``/``--run``: the i-th run goes with the i-th non-cv planner (``--run`` alone
+    means vqbet); ``--compare NAME=KIND:RUN`` (``NAME=cv`` for the baseline) adds named ones.
+    """
+    runs = list(runs or [])
+    kinds = list(planners or (["vqbet"] * len(runs)))
+    for k in kinds:
+        if k not in PLANNER_KINDS:
+            raise ConfigError(f"--planner {k!r} is not one of {list(PLANNER_KINDS)}")
+    learned = [k for k in kinds if k != "cv"]
+    if len(learned) != len(runs):
+        raise ConfigError(f"{len(learned)} --planner value(s) need a run ({', '.join(learned) or 'none'}) "
+                          f"but {len(runs)} --run given")
+    specs: list[tuple[str, str, str | None]] = []
+    it = iter(runs)
+    for k in kinds:
+        specs.append((k, k, None if k == "cv" else next(it)))
+    for item in compare or []:
+        name, sep, rest = item.partition("=")
+        kind, _, run = rest.partition(":")
+        if not sep or not name or kind not in PLANNER_KINDS or (kind != "cv" and not run):
+            raise ConfigError(f"--compare {item!r}: expected NAME=KIND:RUN (KIND one of "
+                              f"{list(PLANNER_KINDS)}; NAME=cv for constant velocity)")
+        specs.append((name, kind, run or None))
+    if not specs:
+        raise ConfigError("nothing to evaluate: give --run RUN [--planner KIND], --planner cv, or --compare NAME=KIND:RUN")
+    names = [s[0] for s in specs]
+    if len(set(names)) != len(names):
+        # the same kind twice from --planner: tell them apart by run folder
+        specs = [(f"{n}:{Path(r).name}" if names.count(n) > 1 and r else n, k, r) for n, k, r in specs]
+        names = [s[0] for s in specs]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"planner names repeat: {names}; name them with --compare NAME=KIND:RUN")
+    return specs
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="samples folder (drivebet data build output)")
+    parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
+    parser.add_argument("--out", required=True, help="report folder to write (metrics.json, report.md, plots/)")
+    parser.add_argument("--run", action="append", help="trained run folder; repeat to pair with several --planner")
+    parser.add_argument("--planner", action="append", choices=PLANNER_KINDS,
+                        help="planner kind; repeatable, the i-th learned one takes the i-th --run (default: vqbet)")
+    parser.add_argument("--compare", action="append", metavar="NAME=KIND:RUN",
+                        help="add a named planner, e.g. mlp=mlp:runs/mlp or cv=cv; repeatable")
+    parser.add_argument("--samples", type=int, help="K sampled plans per sample (overrides num_samples)")
+    parser.add_argument("--limit", type=int, help="evaluate only the first N samples of the split")
+    parser.add_argument("--config", default=str(default_config_path("eval.yaml")),
+                        help="evaluation config YAML (default: configs/eval.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key, e.g. --set batch_size=256")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = list(args.set) + ([f"num_samples={args.samples}"] if args.samples is not None else [])
+    cfg = load_config(args.config, EvalConfig, overrides)
+    specs = parse_planner_specs(args.planner, args.run, args.compare)
+    manifest = read_manifest(args.data)
+    target = load_samples(args.data, args.split, keys=("target",), mmap=True)["target"]
+    if target.ndim != 3:
+        raise DataError(f"{args.data}/{args.split}: array 'target' has shape {list(target.shape)}, expected (B, T, 3)")
+    t = target.shape[1]
+    planners = {name: load_planner(kind, run_dir, manifest["features"], t, cfg.waypoint_dt)
+                for name, kind, run_dir in specs}
+    desc = {name: {"kind": kind, "run": run_dir} for name, kind, run_dir in specs}
+    result = evaluate_open_loop(planners, args.data, args.split, cfg, limit=args.limit,
+                                progress=not args.no_progress, descriptions=desc)
+    out = write_open_loop_report(args.out, result)
+    from eval.report import render_tables
+    print(render_tables(result.metrics))
+    print(f"wrote {out}/metrics.json, report.md, plots/")
+    return 0
+

@@ -1,0 +1,160 @@
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from synthetic import known_scene, write_known_log, write_log
+
+from data_tools.build import BuildConfig, SplitConfig, build_samples, split_scenes
+from drivebet.cli import main
+from drivebet.config import default_config_path
+from drivebet.errors import DataError
+from drivebet.samples import SPLITS, load_samples, read_manifest
+
+TINY = str(default_config_path("tiny/samples.yaml"))
+
+
+def _build(logs, out, *extra):
+    return main(["data", "build", "--config", TINY, "--logs", *map(str, logs), "--out", str(out), "--no-progress",
+                 *extra])
+
+
+def test_build_cli_splits_by_scene_with_manifest(known_log, tmp_path):
+    out = tmp_path / "samples"
+    assert _build([known_log], out) == 0
+    m = read_manifest(out)
+    scene_sets = [set(m["splits"][s]["scenes"]) for s in SPLITS]
+    assert all(scene_sets) and set.union(*scene_sets) == {f"known-{i:03d}" for i in range(4)}
+    assert sum(len(s) for s in scene_sets) == 4  # no scene in two splits
+    ids = [s["scene_id"] for s in m["scenes"]]
+    assert all(Path(s["log_dir"]).is_absolute() and Path(s["log_dir"]) == known_log.resolve() for s in m["scenes"])
+    for split in SPLITS:
+        a = load_samples(out, split)
+        assert {ids[i] for i in np.unique(a["scene_index"])} == set(m["splits"][split]["scenes"])
+        n_scenes = len(m["splits"][split]["scenes"])
+        # 6 agents x 48 anchors (frames 0..235 have a full 6 s future in 300 frames) per scene
+        assert len(a["command"]) == m["splits"][split]["n"] == 288 * n_scenes
+        assert m["splits"][split]["commands"] == {"keep": 264 * n_scenes, "left": 12 * n_scenes,
+                                                  "right": 12 * n_scenes}
+        for key in ("ego_history", "ego_state", "objects", "target", "gt_boxes", "anchor_pose"):
+            assert len(m["features"][key]) == a[key].shape[-1], key
+    st = m["stats"]
+    assert len(st["ego_state"]["mean"]) == 11 and len(st["objects"]["std"]) == 10
+    assert np.array(st["target"]["mean"]).shape == (12, 3) and min(np.ravel(st["target"]["std"])) >= 1e-3
+    assert m["config"]["observation"]["max_objects"] == 16
+
+
+def test_same_seed_gives_identical_files(known_log, tmp_path):
+    assert _build([known_log], tmp_path / "a") == 0
+    assert _build([known_log], tmp_path / "b") == 0
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert len(files) == 1 + 3 * 14
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def test_split_scenes_is_deterministic_disjoint_and_fills_every_split():
+    ids = [f"s{i:02d}" for i in range(20)]
+    a = split_scenes(ids, SplitConfig(), seed=3)
+    assert a == split_scenes(list(reversed(ids)), SplitConfig(), seed=3)
+    assert [len(a[s]) for s in SPLITS] == [16, 2, 2]
+    assert sorted(sum(a.values(), [])) == ids
+    assert a != split_scenes(ids, SplitConfig(), seed=4)
+    three = split_scenes(ids[:3], SplitConfig(), seed=0)
+    assert [len(three[s]) for s in SPLITS] == [1, 1, 1]
+    assert split_scenes(ids[:1], SplitConfig(), seed=0) == {"train": ["s00"], "val": [], "test": []}
+    two = split_scenes(ids[:2], SplitConfig(train=0.5, val=0.5, test=0.0), seed=0)
+    assert [len(two[s]) for s in SPLITS] == [1, 1, 0]
+
+
+def test_partial_futures_are_kept_masked_when_allowed(known_log, tmp_path):
+    cfg = BuildConfig(min_future_s=3.0, splits=SplitConfig(1.0, 0.0, 0.0))
+    full = BuildConfig(splits=SplitConfig(1.0, 0.0, 0.0))
+    build_samples([known_log], tmp_path / "p", cfg, progress=False)
+    build_samples([known_log], tmp_path / "f", full, progress=False)
+    p, f = load_samples(tmp_path / "p"), load_samples(tmp_path / "f")
+    assert f["target_mask"].all()
+    n_valid = p["target_mask"].sum(axis=1)
+    # anchors at frames 240..265 keep 11..6 valid waypoints (frame 299 is the last)
+    assert len(p["command"]) == len(f["command"]) + 4 * 6 * 6 and n_valid.min() == 6
+    partial = n_valid < 12
+    assert np.all(p["target"][partial][~p["target_mask"][partial]] == 0)
+
+
+def test_crashed_ego_future_is_excluded(tmp_path):
+    meta, df = known_scene("crash-000")
+    meta.crashed, meta.crash_frame, meta.recorded_ego = True, 150, 0
+    write_log(tmp_path / "logs", [(meta, df)])
+    build_samples([tmp_path / "logs"], tmp_path / "s", BuildConfig(), progress=False)
+    a = load_samples(tmp_path / "s")
+    t0 = a["anchor_t"][a["ego_id"] == 0]
+    assert len(t0) and t0.max() == pytest.approx(8.5)  # the last anchor whose 6 s future ends before frame 150
+    assert (a["anchor_t"][a["ego_id"] == 1]).max() == pytest.approx(23.5)
+
+
+def test_anchor_caps(known_log, tmp_path):
+    cfg = BuildConfig(max_anchors_per_ego=5, splits=SplitConfig(1.0, 0.0, 0.0))
+    build_samples([known_log], tmp_path / "a", cfg, progress=False)
+    a = load_samples(tmp_path / "a")
+    assert len(a["command"]) == 4 * 6 * 5
+    cfg = BuildConfig(max_anchors_per_scene=7, splits=SplitConfig(1.0, 0.0, 0.0))
+    build_samples([known_log], tmp_path / "b", cfg, progress=False)
+    assert np.bincount(load_samples(tmp_path / "b")["scene_index"]).tolist() == [7, 7, 7, 7]
+
+
+def test_duplicate_scene_ids_across_logs_are_rejected(known_log, tmp_path):
+    other = write_known_log(tmp_path / "other", n_scenes=1)
+    with pytest.raises(DataError, match=r"scene id 'known-000' also appears"):
+        build_samples([known_log, other], tmp_path / "s", BuildConfig(), progress=False)
+
+
+def _corrupt(folder: Path, how: str) -> str:
+    """Damage a known log; return the message expected on stderr (a regex)."""
+    path = folder / "agents" / "known-001.parquet"
+    if how == "missing column":
+        pq.write_table(pq.read_table(path).drop(["speed"]), path)
+        return r"known-001\.parquet: missing column 'speed'"
+    if how == "nan":
+        t = pq.read_table(path).to_pandas()
+        t.loc[7, "yaw"] = np.nan
+        pq.write_table(pa.Table.from_pandas(t, preserve_index=False), path)
+        return r"known-001\.parquet: column 'yaw' row 7"
+    if how == "truncated":
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+        return r"known-001\.parquet: unreadable Parquet"
+    if how == "bad dt":
+        index = json.loads((folder / "scenes.json").read_text())
+        index["scenes"][1]["dt"] = 0.04
+        (folder / "scenes.json").write_text(json.dumps(index))
+        return r"known-001 field 'dt' is 0.04"
+    raise AssertionError(how)
+
+
+@pytest.mark.parametrize("how", ["missing column", "nan", "truncated", "bad dt"])
+def test_bad_input_fails_cleanly(tmp_path, capsys, how):
+    logs = write_known_log(tmp_path / "logs", n_scenes=3)
+    pattern = _corrupt(logs, how)
+    out = tmp_path / "out" / "samples"
+    assert _build([logs], out) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("drivebet: error: ") and re.search(pattern, err), err
+    assert not out.exists()
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_empty_folder_fails_cleanly(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert _build([tmp_path / "empty"], tmp_path / "samples") == 2
+    assert "empty/scenes.json: missing" in capsys.readouterr().err
+    assert not (tmp_path / "samples").exists()
+
+
+def test_no_training_samples_is_an_error(tmp_path, capsys):
+    write_known_log(tmp_path / "logs", n_scenes=1, n_frames=40)  # 4 s: no anchor has a 6 s future
+    assert _build([tmp_path / "logs"], tmp_path / "samples") == 2
+    assert "no training samples" in capsys.readouterr().err
+    assert not (tmp_path / "samples").exists()

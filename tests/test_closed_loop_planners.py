@@ -1,0 +1,55 @@
+"""Learned planners in the closed loop: a tiny MLP and VQ-BeT trained here, driven through the CLI."""
+
+import json
+
+import pytest
+
+from drivebet.cli import main
+from drivebet.config import default_config_path
+
+TINY = str(default_config_path("tiny/closed_loop.yaml"))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """(samples folder, mlp run, vqbet run) from 2 tiny recorded highway-fast-v0 episodes (one train, one val)."""
+    root = tmp_path_factory.mktemp("closed_loop_planners")
+    assert main(["data", "record-highway", "--config", str(default_config_path("tiny/highway.yaml")),
+                 "--episodes", "2", "--seed", "2", "--out", str(root / "logs")]) == 0
+    assert main(["data", "build", "--config", str(default_config_path("tiny/samples.yaml")),
+                 "--set", "splits={train: 0.5, val: 0.5, test: 0.0}",
+                 "--logs", str(root / "logs"), "--out", str(root / "samples"), "--no-progress"]) == 0
+    for kind in ("mlp", "vqbet"):
+        assert main(["train", "--config", str(default_config_path(f"tiny/{kind}.yaml")), "--data",
+                     str(root / "samples"), "--out", str(root / kind), "--set", "train.steps=40",
+                     "--set", "train.rvq_steps=40"]) == 0
+    return root / "samples", root / "mlp", root / "vqbet"
+
+
+def _drive(samples, mlp, vqbet, out, extra=()):
+    return main(["eval", "closed-loop", "--driver", "mlp", "vqbet", "--run", str(vqbet), str(mlp), "--data",
+                 str(samples), "--episodes", "2", "--seed", "1", "--config", TINY, "--set", "duration_s=3.0",
+                 "--select", "4", "--out", str(out), *extra])
+
+
+def test_mlp_vqbet_and_select_drive_and_repeat_exactly(trained, tmp_path):
+    samples, mlp, vqbet = trained
+    assert _drive(samples, mlp, vqbet, tmp_path / "a") == 0
+    assert _drive(samples, mlp, vqbet, tmp_path / "b") == 0
+    a = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert a["order"] == ["expert", "mlp", "vqbet", "vqbet+select4"]
+    for label in a["order"]:
+        eps = a["drivers"][label]["episodes"]
+        assert len(eps) == 2 and all(m["replans"] == 6 or m["collided"] for m in eps)
+        # sampled plans are seeded per (episode, replan): a rerun repeats every figure
+        assert eps == b["drivers"][label]["episodes"]
+    assert a["drivers"]["vqbet+select4"]["spec"]["select_k"] == 4
+
+
+def test_run_without_observation_config_needs_the_samples(trained, tmp_path, capsys):
+    samples, mlp, _ = trained
+    rc = main(["eval", "closed-loop", "--driver", "mlp", "--run", str(mlp), "--config", TINY,
+               "--episodes", "1", "--out", str(tmp_path / "r")])
+    assert rc == 2
+    assert "holds no observation config: pass --data SAMPLES" in capsys.readouterr().err

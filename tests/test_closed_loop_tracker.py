@@ -1,0 +1,86 @@
+"""The plan tracker: pure pursuit + speed profile inside the plan-tracking highway-env ego."""
+
+import numpy as np
+import pytest
+
+from data_tools.highway.env import SIM_DT, make_env, step_simulation
+from eval.closed_loop.config import TrackerConfig
+from eval.closed_loop.ego import PlanTrackingVehicle, install_tracking_ego
+from eval.closed_loop.frames import ego_to_world, world_to_ego
+from eval.closed_loop.tracker import reference_from_plan, speed_target, steering_for_curvature
+
+SPEED = 25.0
+DURATION = 4.0  # s of the lane change
+WIDTH = 4.0  # m, highway-env lane width
+
+
+def lane_change_path(p0: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """World (x, y, yaw) of a smooth (cosine) change one lane to the left at SPEED, from pose p0 (yaw 0)."""
+    t = np.asarray(t, dtype=np.float64)
+    phase = np.clip(t / DURATION, 0.0, 1.0)
+    y = 0.5 * WIDTH * (1.0 - np.cos(np.pi * phase))
+    dy = np.where(t < DURATION, 0.5 * WIDTH * np.pi / DURATION * np.sin(np.pi * phase), 0.0)
+    return np.stack([p0[0] + SPEED * t, p0[1] + y, np.arctan2(dy, SPEED)], axis=-1)
+
+
+def test_tracker_follows_lane_change_plan_within_0_3_m():
+    env = make_env("highway-fast-v0", {"vehicles_count": 0}, seed=0)
+    ego = install_tracking_ego(env, TrackerConfig())
+    ego.speed = SPEED
+    p0 = ego.world_pose
+    lane_before = ego.lane_index
+    dense = lane_change_path(p0, np.linspace(0.0, 8.0, 4001))
+    times = 0.5 * np.arange(1, 13)
+    errors = []
+    for step in range(60):  # 6 s, replanning at 2 Hz as the harness does
+        if step % 5 == 0:
+            # the plan the harness would hand over: the path's next 6 s, in the ego frame at the anchor
+            pose = ego.world_pose
+            plan = world_to_ego(lane_change_path(p0, step * SIM_DT + times), pose)
+            ego.follow(reference_from_plan(ego_to_world(plan, pose), pose, ego.speed, 0.5))
+        step_simulation(env)
+        xy = ego.world_pose[:2]
+        errors.append(np.min(np.hypot(*(dense[:, :2] - xy).T)))
+    assert max(errors) < 0.3
+    # it really changed lane: one lane to the left (world +y; highway-env lane index - 1) at the plan's speed
+    assert ego.world_pose[1] == pytest.approx(p0[1] + WIDTH, abs=0.3)
+    assert ego.lane_index[2] == lane_before[2] - 1
+    assert ego.speed == pytest.approx(SPEED, abs=0.2)
+    env.close()
+
+
+def test_steering_for_curvature_gives_that_yaw_rate_in_highway_env():
+    env = make_env("highway-fast-v0", {"vehicles_count": 0}, seed=0)
+    ego = install_tracking_ego(env, TrackerConfig())
+    kappa = 0.02  # 1/m, a left turn in the world frame
+    delta = steering_for_curvature(kappa, ego.LENGTH)
+    # by hand: sin(beta) = kappa L / 2 = 0.05, delta = atan(2 tan(beta))
+    assert delta == pytest.approx(np.arctan(2 * np.tan(np.arcsin(0.05))), rel=1e-12)
+    yaw0 = -ego.heading
+    ego.action = {"steering": -delta, "acceleration": 0.0}  # highway-env's frame is mirrored
+    ego.step(0.1)
+    assert (-ego.heading - yaw0) / 0.1 == pytest.approx(ego.speed * kappa, rel=1e-9)
+    env.close()
+
+
+def test_reference_speed_profile_from_waypoint_spacing():
+    # waypoints 10 m apart every 0.5 s -> 20 m/s; the anchor drives at 10 m/s
+    wp = np.stack([10.0 * np.arange(1, 13), np.zeros(12), np.zeros(12)], axis=1)
+    ref = reference_from_plan(wp, np.zeros(3), 10.0, 0.5)
+    # profile: 10 m/s at t = 0, then 20 m/s at every segment's mid time (0.25, 0.75, ...)
+    assert speed_target(ref, 0.0) == pytest.approx(10.0)
+    assert speed_target(ref, 0.125) == pytest.approx(15.0)
+    assert speed_target(ref, 3.0) == pytest.approx(20.0)
+    assert speed_target(ref, 99.0) == pytest.approx(20.0)
+
+
+def test_tracking_ego_replaces_the_env_ego_in_place():
+    env = make_env("highway-fast-v0", {"vehicles_count": 3}, seed=1)
+    old = env.unwrapped.vehicle
+    index = env.unwrapped.road.vehicles.index(old)
+    ego = install_tracking_ego(env, TrackerConfig())
+    assert isinstance(ego, PlanTrackingVehicle)
+    assert env.unwrapped.vehicle is ego and env.unwrapped.road.vehicles[index] is ego
+    np.testing.assert_array_equal(ego.position, old.position)
+    assert (ego.heading, ego.speed) == (old.heading, old.speed)
+    env.close()

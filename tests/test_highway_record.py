@@ -1,0 +1,154 @@
+"""``drivebet data record-highway``: schema, 10 Hz timing, lane changes, determinism, crashes, bad input."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+import data_tools.highway.record as record
+from data_tools.highway.expert import ExpertVehicle
+from drivebet.cli import main
+from drivebet.config import load_config
+from drivebet.errors import DataError
+from drivebet.scenelog import AGENT_COLUMNS, read_scene_log
+
+TINY = Path(__file__).resolve().parent.parent / "configs" / "tiny" / "highway.yaml"
+EPISODES = 3
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg():
+    return load_config(TINY, record.HighwayRecordConfig)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, tiny_cfg):
+    out = tmp_path_factory.mktemp("hw") / "logs"
+    record.record_highway(tiny_cfg, EPISODES, seed=0, out=out, workers=1, progress=False)
+    metas, tables = read_scene_log(out)
+    return out, metas, tables
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_recorded_scene_log_reads_back_with_the_full_schema(recorded, tiny_cfg):
+    out, metas, tables = recorded
+    assert [m.scene_id for m in metas] == [f"hw-highway-fast-v0-0-{e:04d}" for e in range(EPISODES)]
+    n_vehicles = tiny_cfg.env_config["vehicles_count"] + 1
+    for m in metas:
+        df = tables[m.scene_id]
+        assert list(df.columns) == list(AGENT_COLUMNS)
+        assert m.source == "highway-env" and m.dt == pytest.approx(0.1)
+        assert m.n_frames == df["frame"].max() + 1 == round(tiny_cfg.duration_s * 10) + 1
+        assert len(df) == m.n_frames * n_vehicles  # every vehicle in every frame
+        assert m.recorded_ego == 0 and not m.crashed and m.crash_frame == -1
+        # 12 s episodes, 8 s needed: every vehicle is a candidate.
+        assert m.ego_candidates == list(range(n_vehicles))
+        assert [ln.lane_id for ln in m.road.lanes] == [0, 1, 2]
+        assert set(df["lane_id"].unique()) <= {0, 1, 2}
+        np.testing.assert_allclose(df["t"], df["frame"] * 0.1)
+        assert m.extra["end"] == "duration"
+
+
+def test_one_frame_is_one_0p1_s_simulation_step(recorded):
+    _, metas, tables = recorded
+    df = tables[metas[0].scene_id].sort_values(["agent_id", "frame"])
+    for _, track in df.groupby("agent_id"):
+        # highway-env's bicycle model moves a car by exactly its pre-step speed x dt.
+        moved = np.hypot(np.diff(track["x"].to_numpy()), np.diff(track["y"].to_numpy()))
+        np.testing.assert_allclose(moved, track["speed"].to_numpy()[:-1] * 0.1, rtol=0, atol=1e-9)
+        assert moved.min() > 1.0  # highway speeds: > 10 m/s
+
+
+def test_expert_changes_lanes_both_left_and_right(recorded):
+    _, metas, tables = recorded
+    left = right = 0
+    for m in metas:
+        df = tables[m.scene_id]
+        lanes = df[df["agent_id"] == m.recorded_ego].sort_values("frame")["lane_id"].to_numpy()
+        steps = np.diff(lanes)
+        assert np.abs(steps).max() <= 1  # one lane at a time
+        # Lane 0 is the leftmost in highway-env's indexing (kept as lane_id): a decrease is a left change.
+        left += int((steps < 0).sum())
+        right += int((steps > 0).sum())
+        assert (int((steps < 0).sum()), int((steps > 0).sum())) == (
+            m.extra["expert_lane_changes"]["left"], m.extra["expert_lane_changes"]["right"])
+    assert left >= 1 and right >= 1
+
+
+def test_same_seed_gives_identical_bytes_for_any_worker_count(recorded, tiny_cfg, tmp_path):
+    out, _, _ = recorded
+    again = tmp_path / "again"
+    record.record_highway(tiny_cfg, EPISODES, seed=0, out=again, workers=2, progress=False)
+    assert _files(again) == _files(out)
+    other = tmp_path / "other"
+    record.record_highway(tiny_cfg, 1, seed=1, out=other, workers=1, progress=False)
+    assert (other / "agents" / "hw-highway-fast-v0-1-0000.parquet").read_bytes() != (
+        out / "agents" / "hw-highway-fast-v0-0-0000.parquet").read_bytes()
+
+
+def test_expert_crash_is_recorded_and_ends_the_episode(tiny_cfg, tmp_path, monkeypatch):
+    idm = ExpertVehicle.acceleration
+
+    def flat_out(self, ego_vehicle, front_vehicle=None, rear_vehicle=None):
+        return self.ACC_MAX if ego_vehicle is self else idm(self, ego_vehicle, front_vehicle, rear_vehicle)
+
+    monkeypatch.setattr(ExpertVehicle, "acceleration", flat_out)
+    out = tmp_path / "crash"
+    record.record_highway(tiny_cfg, 1, seed=0, out=out, progress=False)
+    (meta,), tables = read_scene_log(out)
+    df = tables[meta.scene_id]
+    assert meta.crashed and meta.extra["end"] == "crash"
+    assert 0 < meta.crash_frame == meta.n_frames - 1 == df["frame"].max() < 120
+    assert meta.recorded_ego in meta.ego_candidates
+
+    def box(r):
+        c, s = np.cos(r.yaw), np.sin(r.yaw)
+        corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [r.length / 2, r.width / 2]
+        return Polygon(corners @ [[c, s], [-s, c]] + [r.x, r.y])
+
+    # highway-env flags a crash when boxes would overlap within the step and pushes them apart: in contact.
+    last = df[df["frame"] == meta.crash_frame]
+    ego = box(last[last["agent_id"] == meta.recorded_ego].iloc[0])
+    gap, hit = min((ego.distance(box(r)), r.agent_id) for r in last[last["agent_id"] != meta.recorded_ego].itertuples())
+    assert gap < 0.05
+    assert hit not in meta.ego_candidates  # the car that was hit crashed too: no example of driving
+    before = df[df["frame"] == meta.crash_frame - 5]
+    ego_before = box(before[before["agent_id"] == meta.recorded_ego].iloc[0])
+    assert min(ego_before.distance(box(r)) for r in before[before["agent_id"] != meta.recorded_ego].itertuples()) > 1.0
+
+
+def test_unknown_env_id_exits_2_and_leaves_no_folder(tmp_path, capsys):
+    out = tmp_path / "logs"
+    rc = main(["data", "record-highway", "--config", str(TINY), "--set", "env_id=nope-v0", "--episodes", "1",
+               "--out", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "env_id" in err and "'nope-v0'" in err and "highway-fast-v0" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupted_recording_leaves_nothing_that_looks_finished(tiny_cfg, tmp_path, monkeypatch):
+    real = record.record_episode
+
+    def dies_on_second(cfg, run_seed, episode):
+        if episode == 1:
+            raise KeyboardInterrupt
+        return real(cfg, run_seed, episode)
+
+    monkeypatch.setattr(record, "record_episode", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        record.record_highway(tiny_cfg, 3, seed=0, out=tmp_path / "logs", progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_refuses_to_replace_a_folder_that_is_not_a_scene_log(tiny_cfg, tmp_path):
+    precious = tmp_path / "notes"
+    precious.mkdir()
+    (precious / "thesis.txt").write_text("keep me")
+    with pytest.raises(DataError, match="not a scene-log folder"):
+        record.record_highway(tiny_cfg, 1, seed=0, out=precious, progress=False)
+    assert (precious / "thesis.txt").read_text() == "keep me"

@@ -1,0 +1,48 @@
+"""MiniGPT causality and presence masking; the object-set encoder ignores absent objects."""
+
+import torch
+
+from drivebet.model.config import EncoderConfig, GPTConfig
+from drivebet.model.encoders import ObjectSetEncoder
+from drivebet.model.gpt import MiniGPT
+
+
+def _gpt() -> MiniGPT:
+    torch.manual_seed(0)
+    return MiniGPT(GPTConfig(n_layer=2, n_head=2, n_embd=16, dropout=0.1)).eval()
+
+
+def test_gpt_is_causal_a_later_token_never_changes_earlier_outputs():
+    gpt = _gpt()
+    x = torch.randn(2, 7, 16)
+    y = x.clone()
+    y[:, 4] += torch.randn(2, 16)
+    a, b = gpt(x), gpt(y)
+    assert torch.equal(a[:, :4], b[:, :4])
+    assert not torch.allclose(a[:, 4:], b[:, 4:])
+
+
+def test_gpt_never_reads_absent_tokens():
+    gpt = _gpt()
+    x = torch.randn(1, 6, 16)
+    present = torch.tensor([[True, True, False, True, True, True]])
+    y = x.clone()
+    y[:, 2] = 100.0
+    a, b = gpt(x, present), gpt(y, present)
+    keep = present[0].clone()
+    keep[2] = False
+    assert torch.allclose(a[:, keep], b[:, keep], atol=1e-6)
+
+
+def test_pooled_object_encoder_ignores_absent_objects():
+    torch.manual_seed(0)
+    enc = ObjectSetEncoder(5, 8, EncoderConfig(hidden=16, objects="pooled"))
+    objs = torch.randn(2, 4, 5)
+    mask = torch.tensor([[True, True, False, False], [False, False, False, False]])
+    changed = objs.clone()
+    changed[:, 2:] = 50.0
+    changed[1] = -7.0
+    a, b = enc(objs, mask), enc(changed, mask)
+    assert a.shape == (2, 1, 8)
+    assert torch.equal(a, b)
+    assert torch.equal(a[1], torch.zeros(1, 8))
