@@ -4,7 +4,7 @@
 model: vqbet
 encoder:
   hidden: 128
-  objects: tokens          # one token per perceived object (pooled: one masked-max token)
+  objects: pooled          # one masked-max token over all objects (tokens: one per object, ~4x slower)
   use_command: false       # the command is derived from the future lane: off, so plans stay multimodal
   dropout: 0.0
 rvq:
@@ -34,7 +34,7 @@ train:
   batch_size: 256
   rvq_steps: 2000
   rvq_lr: 0.001
-  steps: 1500
+  steps: 3000
   lr: 0.0005
   min_lr_ratio: 0.05
   warmup_steps: 100

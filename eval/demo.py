@@ -4,22 +4,26 @@ record highway-env + SUMO -> build samples -> train VQ-BeT and the MLP baseline 
 open-loop report (VQ-BeT, MLP, CV) -> closed-loop episodes in highway-env (expert, CV,
 MLP, VQ-BeT, VQ-BeT + sample-and-select) -> DIR/report.md.
 
-Every stage is the same CLI subcommand a user would run (called in-process), writing to
-its own folder under DIR. A stage whose output is complete is skipped on a rerun;
-training resumes from its last checkpoint.
+Every stage is the CLI subcommand a user would run (called in-process, printed as it
+runs), writing to its own folder under DIR. A stage whose output is complete is skipped
+on a rerun; an interrupted training run resumes from its last checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from drivebet.config import default_config_path, load_config, require, to_dict
-from drivebet.errors import DrivebetError
+from drivebet.errors import DataError, DrivebetError
 from drivebet.io import write_json, write_text
+
+STAGES_FILE = "stages.json"
 
 
 @dataclass
@@ -36,13 +40,20 @@ class TrainStage:
 
 
 @dataclass
+class OpenLoopStage:
+    config: str = "eval.yaml"
+    samples: int = 6  # K sampled plans per test sample (minADE_K, ...)
+
+
+@dataclass
 class ClosedLoopStage:
     config: str = "closed_loop.yaml"
     env: str = "highway-fast-v0"
     episodes: int = 20
-    select: int = 8
+    select: int = 8  # K for VQ-BeT with sample-and-select; 0 leaves it out
     workers: int = 2
     video: bool = True
+    overrides: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -53,23 +64,40 @@ class DemoConfig:
     samples: str = "samples.yaml"
     vqbet: TrainStage = field(default_factory=TrainStage)
     mlp: TrainStage = field(default_factory=lambda: TrainStage("mlp.yaml"))
-    open_loop_config: str = "eval.yaml"
-    open_loop_samples: int = 6
+    open_loop: OpenLoopStage = field(default_factory=OpenLoopStage)
     closed_loop: ClosedLoopStage = field(default_factory=ClosedLoopStage)
 
     def __post_init__(self):
         require(self.highway.count >= 1, "highway.count", "need at least one episode")
         require(self.sumo.count >= 0, "sumo.count", "must be >= 0")
-        require(self.open_loop_samples >= 1, "open_loop_samples", "must be >= 1")
+        require(self.highway.count + self.sumo.count >= 3, "highway.count",
+                "need >= 3 scenes in all (highway + sumo) so train, val and test each get one")
+        require(self.open_loop.samples >= 1, "open_loop.samples", "must be >= 1")
         require(self.closed_loop.episodes >= 1, "closed_loop.episodes", "must be >= 1")
+        require(self.closed_loop.select >= 0, "closed_loop.select", "must be >= 0")
 
 
-def _resolve(cfg_path: str, base: Path) -> str:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="demo folder; rerun with the same folder to reuse finished stages")
+    parser.add_argument("--config", default=None, help="demo config YAML (default: configs/demo.yaml)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a demo config key, e.g. --set closed_loop.episodes=10 (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.config) if args.config else default_config_path("demo.yaml")
+    cfg = load_config(path, DemoConfig, args.overrides)
+    summary = run_demo(cfg, Path(args.out), path.parent)
+    print("\n" + summary)
+    return 0
+
+
+def _resolve(name: str, base: Path) -> str:
     """A config named in the demo config: relative to the demo config's folder, else configs/."""
-    p = Path(cfg_path)
-    if p.is_absolute():
+    p = Path(name)
+    if p.is_absolute() or p.is_file():
         return str(p)
-    return str(base / p) if (base / p).is_file() else str(default_config_path(cfg_path))
+    return str(base / p) if (base / p).is_file() else str(default_config_path(name))
 
 
 def _cli(argv: list[str]) -> None:
@@ -78,4 +106,144 @@ def _cli(argv: list[str]) -> None:
     print(f"\n$ drivebet {' '.join(argv)}", flush=True)
     rc = main(argv)
     if rc != 0:
-        raise DrivebetError(f"stage 'drivebet {' '.join(argv[:2])}' failed with exit code {rc}")
+        raise DrivebetError(f"demo stage `drivebet {' '.join(argv[:2])}` failed with exit code {rc}")
+
+
+class _Stages:
+    """Runs named stages once: a stage whose ``done`` marker exists is skipped; wall times are kept."""
+
+    def __init__(self, out: Path):
+        self.path = out / STAGES_FILE
+        self.times: dict[str, float] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    def run(self, name: str, done: Path, argv: list[str], always: bool = False) -> None:
+        if done.exists() and not always:
+            print(f"[demo] {name}: done already ({done}), skipped", flush=True)
+            return
+        print(f"[demo] {name} ...", flush=True)
+        t0 = time.perf_counter()
+        _cli(argv)
+        self.times[name] = self.times.get(name, 0.0) * always + time.perf_counter() - t0
+        write_json(self.path, self.times)
+
+
+def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
+    """Run (or finish) every stage into ``out``; write ``out/report.md``; return the summary table."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "demo_config.json", to_dict(cfg))
+    st = _Stages(out)
+    seed = str(cfg.seed)
+    logs = [out / "logs" / "highway"]
+    st.run("record highway-env", logs[0] / "scenes.json",
+           ["data", "record-highway", "--config", _resolve(cfg.highway.config, base), "--episodes",
+            str(cfg.highway.count), "--seed", seed, "--workers", str(cfg.highway.workers), "--out", str(logs[0])])
+    if cfg.sumo.count:
+        logs.append(out / "logs" / "sumo")
+        st.run("record SUMO", logs[1] / "scenes.json",
+               ["data", "record-sumo", "--config", _resolve(cfg.sumo.config, base), "--scenes", str(cfg.sumo.count),
+                "--seed", seed, "--workers", str(cfg.sumo.workers), "--out", str(logs[1])])
+    samples = out / "samples"
+    st.run("build samples", samples / "manifest.json",
+           ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), "--out", str(samples)])
+    runs = {}
+    for name, stage in (("vqbet", cfg.vqbet), ("mlp", cfg.mlp)):
+        run_dir = out / "runs" / name
+        runs[name] = run_dir
+        finished = run_dir / "train_done.json"
+        argv = ["train", "--data", str(samples), "--out", str(run_dir)]
+        if (run_dir / "checkpoint").exists():
+            argv.append("--resume")  # the run's own config; continue from the last checkpoint
+        else:
+            argv += ["--config", _resolve(stage.config, base)]
+            for o in stage.overrides:
+                argv += ["--set", o]
+        st.run(f"train {name}", finished, argv)
+        if not finished.exists():
+            write_json(finished, {"run": str(run_dir)})
+    ol = out / "open_loop"
+    ol_argv = ["eval", "open-loop", "--data", str(samples), "--split", "test", "--out", str(ol),
+               "--config", _resolve(cfg.open_loop.config, base), "--samples", str(cfg.open_loop.samples),
+               "--compare", f"vqbet=vqbet:{runs['vqbet']}", "--compare", f"mlp=mlp:{runs['mlp']}",
+               "--compare", "cv=cv"]
+    st.run("open-loop evaluation", ol / "metrics.json", ol_argv)
+    cl = out / "closed_loop"
+    c = cfg.closed_loop
+    cl_argv = ["eval", "closed-loop", "--driver", "expert", "cv", "mlp", "vqbet",
+               "--run", str(runs["mlp"]), str(runs["vqbet"]), "--data", str(samples), "--env", c.env,
+               "--episodes", str(c.episodes), "--seed", seed, "--out", str(cl),
+               "--config", _resolve(c.config, base), "--workers", str(c.workers)]
+    if c.select:
+        cl_argv += ["--select", str(c.select)]
+    if c.video:
+        cl_argv.append("--video")
+    for o in c.overrides:
+        cl_argv += ["--set", o]
+    st.run("closed-loop driving", cl / "metrics.json", cl_argv)
+    summary = summary_table(out)
+    write_text(out / "report.md", _report(out, cfg, st.times, summary))
+    print(f"[demo] wrote {out / 'report.md'}", flush=True)
+    return summary
+
+
+def _read(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise DataError(f"{path}: missing (the stage that writes it did not finish)")
+    return json.loads(path.read_text())
+
+
+def _fmt(x: Any, digits: int = 2) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
+
+
+def summary_table(out: Path) -> str:
+    """Markdown tables of the headline figures of a finished demo folder."""
+    ol = _read(out / "open_loop" / "metrics.json")
+    lines = ["Open loop, test split (L2 in m; UniAD convention = L2 at t; ST-P3 convention = L2 averaged up to t; "
+             "collision = exact oriented boxes, % of valid samples, averaged up to t):", "",
+             "| planner | L2@1s | L2@2s | L2@3s | Avg (UniAD) | Avg (ST-P3) | L2@6s | Avg6 (UniAD) | ADE | minADE_K | "
+             "miss rate % | collision Avg % | collision Avg6 % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, m in ol["planners"].items():
+        at, avg = m["l2_m"]["at_t"], m["l2_m"]["avg_up_to_t"]
+        col = m.get("collision_exact_pct", {}).get("avg_up_to_t", {})
+        mm = m["multimodal"]
+        lines.append(f"| {name} | {_fmt(at['1s'])} | {_fmt(at['2s'])} | {_fmt(at['3s'])} | {_fmt(at['Avg'])} | "
+                     f"{_fmt(avg['Avg'])} | {_fmt(at['6s'])} | {_fmt(at['Avg6'])} | {_fmt(mm['ade_m'])} | "
+                     f"{_fmt(mm['min_ade_m'])} (K={mm['K']}) | {_fmt(mm['miss_rate_pct'], 1)} | "
+                     f"{_fmt(col.get('Avg'))} | {_fmt(col.get('Avg6'))} |")
+    cl = _read(out / "closed_loop" / "metrics.json")
+    lines += ["", f"Closed loop, {cl.get('env', 'highway-env')} (per-driver means over the same seeded episodes; "
+              "score: nuPlan-style, progress relative to the expert):", "",
+              "| driver | episodes | collision rate [95% Wilson] | mean speed m/s | progress m | score | comfort | "
+              "lane changes | fallbacks |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, d in cl["drivers"].items():
+        a = d["aggregate"]
+        lo, hi = a["collision_rate_ci95"]
+        lines.append(f"| {label} | {a['episodes']} | {100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | "
+                     f"{_fmt(a['mean_speed'], 1)} | {_fmt(a['mean_progress_m'], 0)} | {_fmt(a.get('score'))} | "
+                     f"{100 * a['comfort_rate']:.0f}% | {_fmt(a['mean_lane_changes'], 1)} | {a['fallbacks']} |")
+    return "\n".join(lines)
+
+
+def _report(out: Path, cfg: DemoConfig, times: dict[str, float], summary: str) -> str:
+    gifs = sorted(p.relative_to(out).as_posix() for p in (out / "closed_loop").rglob("*.gif"))
+    plots = sorted(p.relative_to(out).as_posix() for p in out.glob("*_loop/**/*.png"))
+    total = sum(times.values())
+    stage_rows = "\n".join(f"| {k} | {v:.0f} |" for k, v in times.items())
+    parts = [
+        "# drivebet demo report", "",
+        f"Seed {cfg.seed}. Every figure below can be reproduced stage by stage with the commands printed by "
+        "`drivebet demo` (also in the linked reports).", "",
+        "## Summary", "", summary, "",
+        "## Reports", "",
+        "- [open-loop report](open_loop/report.md) (nuScenes layout, both L2 conventions, both collision modes, "
+        "multimodality) — [metrics.json](open_loop/metrics.json)",
+        "- [closed-loop report](closed_loop/report.md) — [metrics.json](closed_loop/metrics.json)",
+        "- training logs: [VQ-BeT](runs/vqbet/log.jsonl), [MLP](runs/mlp/log.jsonl)", "",
+        "## Plots", "", *[f"![{p}]({p})" for p in plots], "",
+        "## Episodes", "", *([f"![{g}]({g})" for g in gifs] or ["(no video: closed_loop.video is off)"]), "",
+        "## Stage wall times", "", "| stage | seconds |", "|---|---|", stage_rows, f"| **total** | {total:.0f} |", "",
+    ]
+    return "\n".join(parts)

@@ -86,3 +86,14 @@ def test_mlp_baseline_loads_through_the_same_api(runs):
 def test_run_folder_without_weights_is_a_clear_error(tmp_path):
     with pytest.raises(DataError, match="config.json"):
         Planner.load(tmp_path)
+
+
+def test_training_log_shows_both_codebooks_in_use_and_val_l2_falling(runs):
+    records = [json.loads(line) for line in (runs["vqbet"] / "log.jsonl").read_text().splitlines()]
+    steps = [r for r in records if "split" not in r]
+    assert [r["step"] for r in steps] == list(range(1, 201))
+    last_rvq = [r for r in steps if r["stage"] == 1][-1]
+    assert last_rvq["usage0"] > 0.5 and last_rvq["usage1"] > 0.5
+    val = [r for r in records if r.get("split") == "val" and r["stage"] == 2]
+    assert len(val) == 2 and val[-1]["l2_avg"] < val[0]["l2_avg"]
+    assert all(k in steps[-1] for k in ("loss", "lr", "grad_norm", "code0_loss", "code1_loss", "offset_loss"))

@@ -2,6 +2,7 @@
 model: vqbet
 encoder:
   hidden: 32
+  objects: tokens          # the default is pooled; tiny runs exercise the per-object path
 rvq:
   num_quantizers: 2
   codebook_size: 8

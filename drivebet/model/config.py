@@ -20,7 +20,7 @@ class EncoderConfig:
     """Observation encoders: ego MLP, object-set encoder, command embedding."""
 
     hidden: int = 128                                   # hidden width of the ego / per-object MLPs
-    objects: Literal["tokens", "pooled"] = "tokens"     # one token per object, or one masked-max-pooled token
+    objects: Literal["tokens", "pooled"] = "pooled"     # one masked-max-pooled token, or one token per object
     use_command: bool = False                           # add a token for the keep/left/right command
     dropout: float = 0.0
 

@@ -96,6 +96,9 @@ def driver_specs(drivers: list[str], runs: list[str], data: str | None, select: 
         run = by_kind.get(kind)
         if kind in ("mlp", "vqbet") and run is None:
             raise ConfigError(f"--driver {kind}: no --run folder holds a {kind} model")
+        if run is None:
+            specs.append(DriverSpec(kind))
+            continue
         specs.append(DriverSpec(kind, run, data))
         if select and kind in SAMPLING_DRIVERS:
             specs.append(DriverSpec(kind, run, data, select))

@@ -127,7 +127,10 @@ def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg
     unless the expert is among ``specs``.
     """
     specs = list(dict.fromkeys(specs))
-    expert = DriverSpec("expert")
+    labels = [s.label for s in specs]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"--driver: two drivers would share a label in {labels}")
+    expert = next((s for s in specs if s.kind == "expert"), DriverSpec("expert"))
     drive = specs if expert in specs or not reference else [expert, *specs]
     jobs = [(spec, env_id, seed, ep, cfg) for spec in drive for ep in range(episodes)]
     results: dict[DriverSpec, dict[int, dict[str, Any]]] = {s: {} for s in drive}

@@ -25,6 +25,7 @@ import numpy as np
 
 from data_tools.highway.env import SIM_DT, SIM_HZ, make_env, step_simulation
 from data_tools.highway.record import episode_seeds
+from drivebet.errors import ConfigError
 from drivebet.scenelog import Road
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import Decision
@@ -118,12 +119,14 @@ def run_episode(driver, env_id: str, run_seed: int, episode: int, cfg: ClosedLoo
     ``on_step`` (see ``OnStep``) lets the video writer draw the plan being tracked.
     """
     obs_cfg = driver.obs_cfg
+    log_stride = round(obs_cfg.dt * SIM_HZ)
+    if log_stride < 1 or abs(obs_cfg.dt * SIM_HZ - log_stride) > 1e-6:
+        raise ConfigError(f"observation.dt: {obs_cfg.dt} s is not a multiple of the simulation step {SIM_DT} s")
     env_seed, expert_seed = episode_seeds(run_seed, episode)
     env = make_env(env_id, cfg.env.for_env(env_id), env_seed, render=render)
     ego = driver.install(env, cfg.tracker, expert_seed)
     scene = LiveScene(env)
     track = EgoTrack(obs_cfg.track_len)
-    log_stride = round(obs_cfg.dt * SIM_HZ)
     times = np.arange(1, obs_cfg.future_steps + 1) / obs_cfg.future_hz
     n_steps = round(episode_duration(env, cfg) * SIM_HZ)
 

@@ -1,0 +1,29 @@
+# `drivebet demo --out DIR`: the whole pipeline on a small default dataset, <= 30 min on 2 cores.
+# Config files named here are looked up next to this file first, then in configs/.
+seed: 0
+highway:
+  config: highway.yaml      # highway-v0, 4 lanes, 50 vehicles, 40 s episodes
+  count: 24                 # episodes
+  workers: 2
+sumo:
+  config: sumo.yaml
+  count: 6                  # scenes
+  workers: 2
+samples: samples.yaml
+vqbet:
+  config: vqbet.yaml
+  overrides: []
+mlp:
+  config: mlp.yaml
+  overrides: []
+open_loop:
+  config: eval.yaml
+  samples: 6                # K sampled plans per test sample
+closed_loop:
+  config: closed_loop.yaml
+  env: highway-fast-v0
+  episodes: 20
+  select: 8                 # VQ-BeT with sample-and-select over 8 plans
+  workers: 2
+  video: true
+  overrides: []

@@ -1,0 +1,25 @@
+# The demo smoke test: every stage on tiny configs, in well under 3 minutes.
+seed: 0
+highway:
+  config: highway.yaml      # configs/tiny/highway.yaml
+  count: 3
+  workers: 1
+sumo:
+  config: sumo.yaml
+  count: 1
+  workers: 1
+samples: samples.yaml
+vqbet:
+  config: vqbet.yaml
+mlp:
+  config: mlp.yaml
+open_loop:
+  config: eval.yaml
+  samples: 4
+closed_loop:
+  config: closed_loop.yaml
+  env: highway-fast-v0
+  episodes: 2
+  select: 4
+  workers: 1
+  video: true
