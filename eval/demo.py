@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,6 +155,8 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
         if (run_dir / "checkpoint").exists():
             argv.append("--resume")  # the run's own config; continue from the last checkpoint
         else:
+            if run_dir.exists() and not finished.exists():
+                shutil.rmtree(run_dir)  # interrupted before its first checkpoint: nothing to keep
             argv += ["--config", _resolve(stage.config, base)]
             for o in stage.overrides:
                 argv += ["--set", o]

@@ -1,0 +1,65 @@
+"""The demo smoke test: the whole pipeline on configs/tiny, then a rerun that reuses every stage."""
+
+import json
+import math
+from pathlib import Path
+
+from drivebet.cli import main
+from drivebet.config import default_config_path
+
+
+def _finite_numbers(obj):
+    if isinstance(obj, dict):
+        for v in obj.values():
+            yield from _finite_numbers(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _finite_numbers(v)
+    elif isinstance(obj, float):
+        yield obj
+
+
+def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--config", str(default_config_path("tiny/demo.yaml")), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| vqbet |" in printed and "| expert |" in printed  # the summary table
+
+    for rel in ["logs/highway/scenes.json", "logs/sumo/scenes.json", "samples/manifest.json",
+                "runs/vqbet/model.safetensors", "runs/mlp/model.safetensors", "open_loop/metrics.json",
+                "open_loop/report.md", "open_loop/plots/l2_vs_horizon.png", "closed_loop/metrics.json",
+                "closed_loop/report.md", "report.md"]:
+        assert (out / rel).is_file(), rel
+    assert list((out / "closed_loop").rglob("*.gif")), "no episode GIF"
+
+    ol = json.loads((out / "open_loop" / "metrics.json").read_text())
+    assert set(ol["planners"]) == {"vqbet", "mlp", "cv"}
+    for name, m in ol["planners"].items():
+        l2 = [m["l2_m"]["at_t"][f"{h}s"] for h in range(1, 7)]
+        assert all(math.isfinite(x) and x >= 0 for x in l2), (name, l2)
+        assert l2[-1] > l2[0], (name, l2)  # error grows with the horizon
+    cl = json.loads((out / "closed_loop" / "metrics.json").read_text())
+    assert {"expert", "cv", "mlp", "vqbet"} <= set(cl["drivers"])
+    for label, d in cl["drivers"].items():
+        a = d["aggregate"]
+        assert a["episodes"] == 2 and math.isfinite(a["mean_speed"]) and a["mean_speed"] > 0, label
+
+    report = (out / "report.md").read_text()
+    for link in ["open_loop/report.md", "closed_loop/report.md", ".gif"]:
+        assert link in report
+    # every figure the report links is present, and none is NaN
+    assert all(math.isfinite(x) for x in _finite_numbers(ol["planners"]["cv"]["l2_m"]))
+
+    stamps = {p: p.stat().st_mtime_ns for p in [out / "samples" / "manifest.json", out / "runs" / "vqbet" / "model.safetensors"]}
+    assert main(["demo", "--config", str(default_config_path("tiny/demo.yaml")), "--out", str(out)]) == 0
+    rerun = capsys.readouterr().out
+    assert rerun.count("skipped") >= 6, rerun
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+def test_demo_rejects_an_impossible_config(tmp_path, capsys):
+    bad = tmp_path / "demo.yaml"
+    bad.write_text("highway:\n  count: 0\n")
+    assert main(["demo", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert "highway.count" in capsys.readouterr().err
+    assert not Path(tmp_path / "x").exists()
