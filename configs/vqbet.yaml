@@ -34,7 +34,7 @@ train:
   batch_size: 256
   rvq_steps: 2000
   rvq_lr: 0.001
-  steps: 3000
+  steps: 6000
   lr: 0.0005
   min_lr_ratio: 0.05
   warmup_steps: 100

@@ -18,7 +18,7 @@ class TrainConfig:
     batch_size: int = 256
     rvq_steps: int = 2000            # stage 1; ignored by the MLP baseline
     rvq_lr: float = 1e-3
-    steps: int = 3000                # stage 2: encoders + GPT + heads (or the MLP)
+    steps: int = 6000                # stage 2: encoders + GPT + heads (or the MLP)
     lr: float = 5e-4
     min_lr_ratio: float = 0.05       # cosine decays to lr * min_lr_ratio
     warmup_steps: int = 100          # linear warmup, per stage

@@ -4,6 +4,8 @@ import json
 
 from drivebet.cli import main
 from drivebet.config import default_config_path
+from eval.closed_loop.cli import driver_specs
+from eval.closed_loop.evaluate import DriverSpec
 
 TINY = str(default_config_path("tiny/closed_loop.yaml"))
 
@@ -39,3 +41,8 @@ def test_cli_rejects_learned_driver_without_run_and_select_without_sampler(tmp_p
     assert main(["eval", "closed-loop", "--config", TINY, "--set", "env.common.lanes_cnt=2", "--out", str(out)]) == 2
     assert "lanes_cnt" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_reference_drivers_are_not_driven_twice_when_samples_are_given():
+    specs = driver_specs(["expert", "cv"], [], "some/samples", None)
+    assert specs == [DriverSpec("expert"), DriverSpec("cv")]

@@ -20,6 +20,7 @@ from eval.closed_loop.evaluate import evaluate
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The benchmark's options."""
     parser.add_argument("--driver", choices=DRIVERS, default="cv", help="driver to time (default cv)")
     parser.add_argument("--run", nargs="*", default=[], help="run folder for mlp / vqbet")
     parser.add_argument("--data", default=None,
@@ -35,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Time the variants and print one line of figures per variant."""
     cfg = load_config(args.config, ClosedLoopConfig, args.set)
     specs = driver_specs([args.driver], args.run, args.data, args.select)
     result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=1, reference=False)

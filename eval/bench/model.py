@@ -121,10 +121,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=30, help="steps timed per training stage")
     parser.add_argument("--samples", type=int, default=6, help="S for the sampled-plan latency")
     parser.add_argument("--repeats", type=int, default=200, help="timed plan calls at batch 1")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set encoder.objects=tokens (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, RunConfig)
+    cfg = load_config(args.config, RunConfig, args.overrides)
     for line in benchmark(cfg, args.data, args.train_steps, args.samples, args.repeats):
         print(line)
     return 0

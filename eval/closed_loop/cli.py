@@ -43,6 +43,7 @@ def seed_arg(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The subcommand's options (see the module docstring for an example)."""
     parser.add_argument("--driver", nargs="+", choices=DRIVERS, default=["expert", "cv"],
                         help="drivers to compare in one report (default: expert cv)")
     parser.add_argument("--run", nargs="+", default=[],
@@ -108,6 +109,7 @@ def driver_specs(drivers: list[str], runs: list[str], data: str | None, select: 
 
 
 def run(args: argparse.Namespace) -> int:
+    """Drive every requested driver, then write the report folder atomically; 0 on success."""
     cfg = load_config(args.config, ClosedLoopConfig, args.set)
     specs = driver_specs(args.driver, args.run, args.data, args.select)
     result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=args.workers)

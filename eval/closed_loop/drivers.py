@@ -82,6 +82,7 @@ class ConstantVelocityDriver(TrackingDriver):
     name = "cv"
 
     def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+        """A plan along the current lane at the current speed."""
         ego = scene.ego
         state = scene.ego_state()
         plan = lane_plan(ego.lane, state[:3], ego.position, distances_at(self.times, state[3]))
@@ -105,6 +106,11 @@ class PlannerDriver(TrackingDriver):
         self.select_k = int(select_k)
 
     def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+        """Observation from the live scene -> the planner's plan (or the best of K sampled ones).
+
+        ``replan`` counts the episode's replanning steps and ``seed`` is the episode's env seed:
+        together they seed the sampling, so an episode repeats exactly.
+        """
         snap = scene.snapshot(track)
         obs = build_observation(snap, scene.geometry, self.obs_cfg)
         sample_seed = plan_seed(seed, replan)
