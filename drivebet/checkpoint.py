@@ -40,10 +40,18 @@ def build_model(cfg: RunConfig, dims: dict[str, int]) -> nn.Module:
     return VQBeT(cfg, dims) if cfg.model == "vqbet" else MLPPlanner(cfg, dims)
 
 
-def run_header(cfg: RunConfig, dims: dict[str, int], features: dict[str, list[str]]) -> dict[str, Any]:
-    """The content of ``config.json``."""
-    return {"format": FORMAT, "version": VERSION, "model": cfg.model, "run": to_dict(cfg),
-            "dims": dims, "features": features}
+def run_header(cfg: RunConfig, dims: dict[str, int], features: dict[str, list[str]],
+               observation: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The content of ``config.json``.
+
+    ``observation`` is the observation-builder config of the training samples: online callers
+    (the closed-loop harness) must build features exactly as they were built for training.
+    """
+    header = {"format": FORMAT, "version": VERSION, "model": cfg.model, "run": to_dict(cfg),
+              "dims": dims, "features": features}
+    if observation is not None:
+        header["observation"] = observation
+    return header
 
 
 def write_header(folder: Path, header: dict[str, Any], stats: dict[str, Any]) -> None:

@@ -102,7 +102,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     features = check_layout(manifest, train_arrays, str(data))
     dims = feature_dims(train_arrays)
     stats = {k: manifest["stats"][k] for k in STAT_KEYS}
-    header = run_header(cfg, dims, features)
+    header = run_header(cfg, dims, features, manifest["config"].get("observation"))
 
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg, dims)

@@ -1,6 +1,7 @@
 """Learned planners in the closed loop: a tiny MLP and VQ-BeT trained here, driven through the CLI."""
 
 import json
+import shutil
 
 import pytest
 
@@ -47,9 +48,24 @@ def test_mlp_vqbet_and_select_drive_and_repeat_exactly(trained, tmp_path):
     assert a["drivers"]["vqbet+select4"]["spec"]["select_k"] == 4
 
 
-def test_run_without_observation_config_needs_the_samples(trained, tmp_path, capsys):
+def test_run_carries_its_observation_config_so_no_samples_are_needed(trained, tmp_path, capsys):
     samples, mlp, _ = trained
+    header = json.loads((mlp / "config.json").read_text())
+    manifest = json.loads((samples / "manifest.json").read_text())
+    assert header["observation"] == manifest["config"]["observation"]
     rc = main(["eval", "closed-loop", "--driver", "mlp", "--run", str(mlp), "--config", TINY,
+               "--set", "duration_s=2.0", "--episodes", "1", "--out", str(tmp_path / "ok")])
+    assert rc == 0 and (tmp_path / "ok" / "metrics.json").is_file()
+
+
+def test_run_without_observation_config_needs_the_samples(trained, tmp_path, capsys):
+    _, mlp, _ = trained
+    old = tmp_path / "old_run"
+    shutil.copytree(mlp, old)
+    header = json.loads((old / "config.json").read_text())
+    del header["observation"]  # a run folder written before runs carried their observation config
+    (old / "config.json").write_text(json.dumps(header))
+    rc = main(["eval", "closed-loop", "--driver", "mlp", "--run", str(old), "--config", TINY,
                "--episodes", "1", "--out", str(tmp_path / "r")])
     assert rc == 2
     assert "holds no observation config: pass --data SAMPLES" in capsys.readouterr().err

@@ -60,9 +60,9 @@ class DriverSpec:
 def observation_config(run: str | Path, data: str | Path | None) -> tuple[ObservationConfig, str]:
     """The ObservationConfig the run was trained with, and where it was read.
 
-    ``RUN/config.json`` is read first (key ``observation``); run folders written by
-    ``drivebet train`` do not hold it, so it then comes from the samples manifest
-    (``config.observation``) of ``data``. The run's feature names must match the builder's.
+    ``RUN/config.json`` is read first (key ``observation``, which ``drivebet train`` copies
+    from the samples manifest); for a run folder without it, it comes from the samples
+    manifest (``config.observation``) of ``data``. The run's feature names must match the builder's.
     """
     cpath = Path(run) / "config.json"
     if not cpath.is_file():
