@@ -347,8 +347,8 @@ def evaluate_open_loop(planners: dict[str, Any], data: str | Path, split: str = 
                 _check_plan(sampled, name, stop - start, s, t)
                 parts[name].append(plan_records(greedy.trajectories[:, 0], sampled.trajectories, sampled.codes,
                                                 batch, spec, cfg, roads))
-                examples[name].extend(_example(batch, i, start, greedy.trajectories[i, 0], sampled.trajectories[i], spec)
-                                      for i in here)
+                examples[name].extend(_example(batch, i, start, greedy.trajectories[i, 0], sampled.trajectories[i], spec,
+                                               roads) for i in here)
                 bar.update(stop - start)
     gt = {k: np.concatenate([p[k] for p in gt_parts]) for k in gt_parts[0]}
     valid = gt["valid"]
@@ -372,10 +372,11 @@ def evaluate_open_loop(planners: dict[str, Any], data: str | Path, split: str = 
 
 
 def _example(batch: dict[str, np.ndarray], i: int, start: int, greedy: np.ndarray, sampled: np.ndarray,
-             spec: SampleSpec) -> dict[str, np.ndarray]:
+             spec: SampleSpec, roads: SceneRoads) -> dict[str, Any]:
     return {"index": np.array(start + i), "target": batch["target"][i], "target_mask": batch["target_mask"][i],
             "gt_boxes": batch["gt_boxes"][i], "gt_boxes_mask": batch["gt_boxes_mask"][i],
-            "ego_size": batch["ego_state"][i, list(spec.size_columns)], "greedy": greedy, "sampled": sampled}
+            "ego_size": batch["ego_state"][i, list(spec.size_columns)], "greedy": greedy, "sampled": sampled,
+            "road": roads[int(batch["scene_index"][i])].road, "anchor_pose": batch["anchor_pose"][i]}
 
 
 def _json_ready(obj: Any) -> Any:

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from data_tools.plot import box_corners, draw_lanes  # noqa: E402
 from eval.metrics.l2 import average_up_to  # noqa: E402
 
 
@@ -36,12 +37,9 @@ def plot_l2_vs_horizon(metrics: dict[str, Any], path: str | Path) -> None:
     plt.close(fig)
 
 
-def _box_corners(box: np.ndarray) -> np.ndarray:
+def _corners(box: np.ndarray) -> np.ndarray:
     """(5,) x, y, yaw, length, width -> (4, 2) corners."""
-    x, y, yaw, length, width = box
-    c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
-    return local @ np.array([[c, s], [-s, c]]) + [x, y]
+    return box_corners(*np.asarray(box, dtype=np.float64))
 
 
 def _from_origin(traj: np.ndarray) -> np.ndarray:
@@ -51,15 +49,18 @@ def _from_origin(traj: np.ndarray) -> np.ndarray:
 
 def plot_bev_examples(examples: list[dict[str, np.ndarray]], planner: str, path: str | Path) -> None:
     """BEV panels (ego frame, x forward drawn to the right, y left drawn up), one per example:
-    the ego box at the anchor, other agents' GT boxes (solid at the first waypoint time, faint
+    the lanes of the scene's road (when the example holds ``road`` and ``anchor_pose``), the ego
+    box at the anchor, other agents' GT boxes (solid at the first waypoint time, faint
     at 6 s), the GT trajectory (valid waypoints), K sampled plans and the greedy plan."""
     n = len(examples)
     fig, axes = plt.subplots(n, 1, figsize=(12, 2.6 * n), squeeze=False)
     for ax, ex in zip(axes.ravel(), examples, strict=False):
-        ax.add_patch(Polygon(_box_corners(np.array([0, 0, 0, *ex["ego_size"]])), color="tab:blue", alpha=0.8))
+        if ex.get("road") is not None:
+            draw_lanes(ax, ex["road"], np.asarray(ex["anchor_pose"], dtype=np.float64))
+        ax.add_patch(Polygon(_corners(np.array([0, 0, 0, *ex["ego_size"]])), color="tab:blue", alpha=0.8))
         for k, alpha, label in ((0, 0.6, "agents, first waypoint"), (-1, 0.15, "agents, last waypoint")):
             for j, box in enumerate(ex["gt_boxes"][ex["gt_boxes_mask"][:, k], k]):
-                ax.add_patch(Polygon(_box_corners(box), color="grey", alpha=alpha, label=None if j else label))
+                ax.add_patch(Polygon(_corners(box), color="grey", alpha=alpha, label=None if j else label))
         for s, plan in enumerate(ex["sampled"]):
             plan = _from_origin(plan)
             ax.plot(plan[:, 0], plan[:, 1], color="tab:orange", alpha=0.5, lw=1,

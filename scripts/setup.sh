@@ -10,6 +10,18 @@ pip_quiet() {  # pip, minus this machine's harmless find-links warnings; keeps p
   return "${PIPESTATUS[0]}"
 }
 
+# System libraries the SUMO binaries (sumo, netconvert, duarouter) link against.
+missing=()
+for pkg in libx11-6 libxext6 libxrender1 libgl1 libxcb1 libexpat1 libatomic1 libbsd0; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "installing system libraries: ${missing[*]}"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq
+  apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
 [ -x .venv/bin/python ] || python3 -m venv .venv
 . .venv/bin/activate
 if ! python -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null; then
