@@ -2,8 +2,8 @@
 # Config files named here are looked up next to this file first, then in configs/.
 seed: 0
 highway:
-  config: highway.yaml      # highway-v0, 4 lanes, 50 vehicles, 40 s episodes
-  count: 24                 # episodes
+  config: highway-fast.yaml # highway-fast-v0 traffic (3 lanes, 20 vehicles, 30 s), as driven closed-loop
+  count: 80                 # episodes
   workers: 2
 sumo:
   config: sumo.yaml
@@ -22,6 +22,7 @@ open_loop:
 closed_loop:
   config: closed_loop.yaml
   env: highway-fast-v0
+  seed: 1000                # closed-loop episodes start from traffic the recordings never saw
   episodes: 20
   select: 8                 # VQ-BeT with sample-and-select over 8 plans
   workers: 2

@@ -50,6 +50,7 @@ class OpenLoopStage:
 class ClosedLoopStage:
     config: str = "closed_loop.yaml"
     env: str = "highway-fast-v0"
+    seed: int = 1000  # not the recording seed: closed-loop episodes must not replay training scenes
     episodes: int = 20
     select: int = 8  # K for VQ-BeT with sample-and-select; 0 leaves it out
     workers: int = 2
@@ -173,7 +174,7 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     c = cfg.closed_loop
     cl_argv = ["eval", "closed-loop", "--driver", "expert", "cv", "mlp", "vqbet",
                "--run", str(runs["mlp"]), str(runs["vqbet"]), "--data", str(samples), "--env", c.env,
-               "--episodes", str(c.episodes), "--seed", seed, "--out", str(cl),
+               "--episodes", str(c.episodes), "--seed", str(c.seed), "--out", str(cl),
                "--config", _resolve(c.config, base), "--workers", str(c.workers)]
     if c.select:
         cl_argv += ["--select", str(c.select)]
@@ -237,7 +238,8 @@ def _report(out: Path, cfg: DemoConfig, times: dict[str, float], summary: str) -
     stage_rows = "\n".join(f"| {k} | {v:.0f} |" for k, v in times.items())
     parts = [
         "# drivebet demo report", "",
-        f"Seed {cfg.seed}. Every figure below can be reproduced stage by stage with the commands printed by "
+        f"Recording/build/training seed {cfg.seed}; closed-loop episodes seeded from {cfg.closed_loop.seed} "
+        f"({cfg.closed_loop.env}, traffic the recordings never saw). Every figure below can be reproduced stage by stage with the commands printed by "
         "`drivebet demo` (also in the linked reports).", "",
         "## Summary", "", summary, "",
         "## Reports", "",

@@ -19,6 +19,7 @@ open_loop:
 closed_loop:
   config: closed_loop.yaml
   env: highway-fast-v0
+  seed: 1000
   episodes: 2
   select: 4
   workers: 1

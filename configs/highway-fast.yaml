@@ -1,0 +1,19 @@
+# drivebet data record-highway --config configs/highway-fast.yaml: the traffic that
+# `drivebet eval closed-loop --env highway-fast-v0` drives in (3 lanes, 20 IDM/MOBIL vehicles,
+# density 1, 30 s episodes), recorded at 10 Hz with the expert ego. The demo trains on it.
+env_id: highway-fast-v0
+env_config: {}         # highway-fast-v0's own defaults, as in the closed loop
+duration_s: 30.0       # s simulated per episode (the env's "duration")
+min_candidate_s: 8.0   # s a vehicle must be present to serve as ego (2 s history + 6 s future)
+expert:                # per-episode parameters drawn uniformly from [low, high]
+  desired_speed: [22.0, 30.0]       # m/s (clipped to the 30 m/s speed limit)
+  politeness: [0.0, 0.5]            # MOBIL p
+  time_headway: [1.0, 2.0]          # s, IDM T
+  discretionary_rate: [0.05, 0.15]  # 1/s, rate of wishing a change to a random adjacent lane
+  wish_patience_s: 3.0              # s a wish waits for a safe gap
+  min_acc_gain: 0.2                 # m/s^2, MOBIL threshold
+  keep_right_bias: 0.1              # m/s^2
+  safe_braking: 2.0                 # m/s^2, the most braking any change may impose
+  min_gap: 2.0                      # m bumper-to-bumper
+  min_interval_s: 3.0               # s between lane changes
+  min_speed: 5.0                    # m/s
