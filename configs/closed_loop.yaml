@@ -36,8 +36,11 @@ planner:                    # mlp / vqbet without --select
 select:                     # --select K: K sampled plans, scored, the best executed
   temperature: 1.0
   top_k: null
-  agent_range: 150.0        # m, agents rolled out at constant velocity
+  agent_range: 150.0        # m, agents rolled out (constant velocity, and following their lane)
   progress_tolerance: 0.5   # m: plans this close to the best progress tie; the most probable wins
+  substeps: 5               # collision/off-road checks per waypoint interval (5: every 0.1 s)
+  margin_length: 2.0        # m added to the ego's length in the collision check (1 m ahead, 1 m behind)
+  margin_width: 0.4         # m added to the ego's width (0.2 m each side)
 metrics:
   min_lon_accel: -4.05      # m/s^2 (nuPlan comfort bounds)
   max_lon_accel: 2.40

@@ -87,14 +87,20 @@ class SelectConfig:
 
     temperature: float = 1.0
     top_k: int | None = None
-    agent_range: float = 150.0      # m, only agents this close are rolled out
+    agent_range: float = 150.0      # m, only agents this close are rolled out (both predictions)
     progress_tolerance: float = 0.5  # m: plans within this much of the best progress tie on progress
+    substeps: int = 5               # collision/off-road checks per waypoint interval (5: every 0.1 s)
+    margin_length: float = 2.0      # m added to the ego's length in the check (1 m ahead, 1 m behind)
+    margin_width: float = 0.4       # m added to the ego's width (0.2 m each side)
 
     def __post_init__(self) -> None:
         require(self.temperature > 0, "select.temperature", "must be > 0")
         require(self.top_k is None or self.top_k >= 1, "select.top_k", "must be >= 1 or null")
         require(self.agent_range > 0, "select.agent_range", "must be > 0")
         require(self.progress_tolerance >= 0, "select.progress_tolerance", "must be >= 0")
+        require(self.substeps >= 1, "select.substeps", "must be >= 1")
+        require(self.margin_length >= 0, "select.margin_length", "must be >= 0")
+        require(self.margin_width >= 0, "select.margin_width", "must be >= 0")
 
 
 @dataclass

@@ -18,7 +18,14 @@ from drivebet.observation import ObservationConfig, build_observation
 from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
 from eval.closed_loop.ego import install_tracking_ego
 from eval.closed_loop.lane_plan import distances_at, lane_plan
-from eval.closed_loop.select import choose, propose, rollout_constant_velocity, score_proposals
+from eval.closed_loop.select import (
+    check_times,
+    choose,
+    propose,
+    rollout_constant_velocity,
+    rollout_lane_aware,
+    score_proposals,
+)
 from eval.closed_loop.world import EgoTrack, LiveScene
 
 DRIVERS = ("expert", "cv", "mlp", "vqbet")
@@ -122,12 +129,16 @@ class PlannerDriver(TrackingDriver):
         plans, probs = propose(self.planner, obs, self.select_k, self.select_cfg, sample_seed)
         pose = snap.ego_track[0, -1, :3]
         agents = snap.agents[0]
-        near = np.hypot(agents[:, 0] - pose[0], agents[:, 1] - pose[1]) <= self.select_cfg.agent_range
-        boxes = rollout_constant_velocity(agents[near], self.times)
+        sc = self.select_cfg
+        near = np.hypot(agents[:, 0] - pose[0], agents[:, 1] - pose[1]) <= sc.agent_range
+        times = check_times(self.times, sc.substeps)
+        # Safe only if safe under both predictions of the others (see eval.closed_loop.select).
+        boxes = np.concatenate([rollout_constant_velocity(agents[near], times),
+                                rollout_lane_aware(agents[near], times, scene.geometry)])
         # Non-finite plans cannot be scored; they rank last (the harness would brake on them anyway).
         finite = np.isfinite(plans).all(axis=(1, 2))
         scores = score_proposals(np.where(finite[:, None, None], plans, 0.0), pose, snap.ego_size[0], boxes,
-                                 scene.geometry)
+                                 scene.geometry, sc.substeps, (sc.margin_length, sc.margin_width))
         scores.safe_fraction = np.where(finite, scores.safe_fraction, -1.0)
-        best = choose(scores, probs, self.select_cfg.progress_tolerance)
+        best = choose(scores, probs, sc.progress_tolerance)
         return Decision(trajectory=plans[best], proposals=plans, chosen=best)
