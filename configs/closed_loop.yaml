@@ -41,6 +41,9 @@ select:                     # --select K: K sampled plans, scored, the best exec
   substeps: 5               # collision/off-road checks per waypoint interval (5: every 0.1 s)
   margin_length: 2.0        # m added to the ego's length in the collision check (1 m ahead, 1 m behind)
   margin_width: 0.4         # m added to the ego's width (0.2 m each side)
+  headway_s: 1.0            # s: time gap kept to a car ahead along the plan (ego box stretched by speed x it)
+  consistency_weight: 5.0   # m of progress worth 1 m of lateral deviation from the previous plan (anti-weaving)
+  brake_decel: 4.0          # m/s^2: every sampled path is also scored driven braking at this rate (0: off)
 metrics:
   min_lon_accel: -4.05      # m/s^2 (nuPlan comfort bounds)
   max_lon_accel: 2.40

@@ -25,6 +25,8 @@ from drivebet.errors import DataError, DrivebetError
 from drivebet.io import write_json, write_text
 
 STAGES_FILE = "stages.json"
+STAGE_ORDER = ("record highway-env", "record SUMO", "build samples", "train vqbet", "train mlp",
+               "open-loop evaluation", "closed-loop driving")
 
 
 @dataclass
@@ -235,7 +237,7 @@ def _report(out: Path, cfg: DemoConfig, times: dict[str, float], summary: str) -
     gifs = sorted(p.relative_to(out).as_posix() for p in (out / "closed_loop").rglob("*.gif"))
     plots = sorted(p.relative_to(out).as_posix() for p in out.glob("*_loop/**/*.png"))
     total = sum(times.values())
-    stage_rows = "\n".join(f"| {k} | {v:.0f} |" for k, v in times.items())
+    stage_rows = "\n".join(f"| {k} | {times[k]:.0f} |" for k in STAGE_ORDER if k in times)
     parts = [
         "# drivebet demo report", "",
         f"Recording/build/training seed {cfg.seed}; closed-loop episodes seeded from {cfg.closed_loop.seed} "

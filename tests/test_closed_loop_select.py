@@ -124,10 +124,13 @@ def test_plans_and_agents_meet_in_the_world_frame():
     assert s.safe_fraction[0] == pytest.approx(12 / 60)
 
 
-def _scores(safe, off, progress):
+def _scores(safe, off, progress, short=None, deviation=None):
+    zeros = np.zeros(len(safe))
     return ProposalScores(safe_fraction=np.array(safe, float), off_road_fraction=np.array(off, float),
                           collides=np.array(safe) < 1.0, off_road=np.array(off) > 0.0,
-                          progress=np.array(progress, float))
+                          progress=np.array(progress, float),
+                          short_gap_fraction=zeros if short is None else np.array(short, float),
+                          deviation=zeros if deviation is None else np.array(deviation, float))
 
 
 def test_choice_ranks_collision_then_off_road_then_progress_and_probability():
@@ -140,6 +143,13 @@ def test_choice_ranks_collision_then_off_road_then_progress_and_probability():
     # a collision-free plan that grazes the road edge beats one that stays on the road and collides
     s = _scores([0.4, 1.0], [0.0, 0.1], [120.0, 110.0])
     assert choose(s, None, 0.5) == 1
+    # less time under the headway beats progress; it ranks after off-road
+    s = _scores([1.0, 1.0, 1.0], [0.0, 0.0, 0.1], [120.0, 100.0, 90.0], short=[0.5, 0.0, 0.0])
+    assert choose(s, None, 0.5) == 1
+    # consistency: 5 m of progress per m of deviation; 101 - 5 * 3 < 100 - 0
+    s = _scores([1.0, 1.0], [0.0, 0.0], [100.0, 101.0], deviation=[0.0, 3.0])
+    assert choose(s, None, 0.5, consistency_weight=5.0) == 0
+    assert choose(s, None, 0.5, consistency_weight=0.0) == 1
 
 
 def test_selection_refuses_to_merge_into_a_car_cutting_into_the_same_lane():
@@ -247,5 +257,7 @@ def test_select_keeps_its_lane_when_a_car_cuts_into_the_target_lane():
     log = run_episode(select, "highway-fast-v0", 0, 0, cfg,
                       on_step=lambda env, decision, anchor, plan: chosen.append(decision.chosen))
     assert not log.crashed and log.end == "duration"
-    assert all(c % 2 == 0 for c in chosen)                               # every replan: keep (an even sample)
-    assert log.state[-1, 1] == pytest.approx(log.state[0, 1], abs=0.3)   # still in its lane
+    # while the car cuts in (4 s), every replan keeps the lane: an even sample, or (from index 4) one of
+    # them braked, which opens the 1 s headway to the car; past it the middle lane behind the car is free
+    assert all(c % 2 == 0 for c in chosen[:40]) and 4 in chosen
+    assert log.state[40, 1] == pytest.approx(log.state[0, 1], abs=0.3)   # still in its lane

@@ -92,6 +92,9 @@ class SelectConfig:
     substeps: int = 5               # collision/off-road checks per waypoint interval (5: every 0.1 s)
     margin_length: float = 2.0      # m added to the ego's length in the check (1 m ahead, 1 m behind)
     margin_width: float = 0.4       # m added to the ego's width (0.2 m each side)
+    headway_s: float = 1.0          # s: time gap to keep to a car ahead along the plan (0: not checked)
+    consistency_weight: float = 5.0  # m of progress worth 1 m of lateral deviation from the previous plan
+    brake_decel: float = 4.0        # m/s^2: each sampled path is also scored driven braking at this rate (0: off)
 
     def __post_init__(self) -> None:
         require(self.temperature > 0, "select.temperature", "must be > 0")
@@ -101,6 +104,9 @@ class SelectConfig:
         require(self.substeps >= 1, "select.substeps", "must be >= 1")
         require(self.margin_length >= 0, "select.margin_length", "must be >= 0")
         require(self.margin_width >= 0, "select.margin_width", "must be >= 0")
+        require(self.headway_s >= 0, "select.headway_s", "must be >= 0")
+        require(self.consistency_weight >= 0, "select.consistency_weight", "must be >= 0")
+        require(self.brake_decel >= 0, "select.brake_decel", "must be >= 0")
 
 
 @dataclass

@@ -17,10 +17,13 @@ from data_tools.highway.expert import ExpertConfig, install_expert
 from drivebet.observation import ObservationConfig, build_observation
 from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
 from eval.closed_loop.ego import install_tracking_ego
+from eval.closed_loop.frames import ego_to_world
 from eval.closed_loop.lane_plan import distances_at, lane_plan
 from eval.closed_loop.select import (
+    brake_along,
     check_times,
     choose,
+    consistency_deviation,
     propose,
     rollout_constant_velocity,
     rollout_lane_aware,
@@ -36,7 +39,8 @@ class Decision:
     """One replanning step's output.
 
     trajectory: (T, 3) ego-frame x, y, yaw to execute, or None when the driver drives itself;
-    proposals: (K, T, 3) the sampled plans under sample-and-select (else None);
+    proposals: (C, T, 3) the candidates under sample-and-select (else None): the K sampled
+    plans, then (with ``select.brake_decel`` > 0) the same K paths driven braking;
     chosen: index of the executed proposal.
     """
 
@@ -99,8 +103,10 @@ class ConstantVelocityDriver(TrackingDriver):
 class PlannerDriver(TrackingDriver):
     """A learned planner (``Planner.load(run).plan``) on observations from the shared builder.
 
-    With ``select_k`` > 0, K plans are sampled in one pass and the best by
-    ``eval.closed_loop.select`` is executed; otherwise one plan (greedy by default).
+    With ``select_k`` > 0, K plans are sampled in one pass, each also driven braking, and the
+    best candidate by ``eval.closed_loop.select`` is executed (headway-checked, and scored for
+    consistency with the plan chosen at the previous replan, which the driver keeps);
+    otherwise one plan (greedy by default).
     """
 
     def __init__(self, planner, obs_cfg: ObservationConfig, planner_cfg: PlannerConfig,
@@ -111,6 +117,8 @@ class PlannerDriver(TrackingDriver):
         self.planner_cfg = planner_cfg
         self.select_cfg = select_cfg
         self.select_k = int(select_k)
+        # the plan executed at the previous replan, world frame (T, 3), and when it was chosen
+        self._previous: tuple[np.ndarray, float] | None = None
 
     def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
         """Observation from the live scene -> the planner's plan (or the best of K sampled ones).
@@ -130,6 +138,13 @@ class PlannerDriver(TrackingDriver):
         pose = snap.ego_track[0, -1, :3]
         agents = snap.agents[0]
         sc = self.select_cfg
+        finite = np.isfinite(plans).all(axis=(1, 2))
+        if sc.brake_decel > 0:
+            # each sampled path also driven braking: a way out when every sampled speed profile is unsafe
+            braked = brake_along(np.where(finite[:, None, None], plans, 0.0), float(scene.ego_state()[3]),
+                                 self.times, sc.brake_decel)
+            plans = np.concatenate([plans, np.where(finite[:, None, None], braked, np.nan)])
+            probs = None if probs is None else np.concatenate([probs, probs])
         near = np.hypot(agents[:, 0] - pose[0], agents[:, 1] - pose[1]) <= sc.agent_range
         times = check_times(self.times, sc.substeps)
         # Safe only if safe under both predictions of the others (see eval.closed_loop.select).
@@ -137,8 +152,15 @@ class PlannerDriver(TrackingDriver):
                                 rollout_lane_aware(agents[near], times, scene.geometry)])
         # Non-finite plans cannot be scored; they rank last (the harness would brake on them anyway).
         finite = np.isfinite(plans).all(axis=(1, 2))
-        scores = score_proposals(np.where(finite[:, None, None], plans, 0.0), pose, snap.ego_size[0], boxes,
-                                 scene.geometry, sc.substeps, (sc.margin_length, sc.margin_width))
+        scored = np.where(finite[:, None, None], plans, 0.0)
+        scores = score_proposals(scored, pose, snap.ego_size[0], boxes, scene.geometry, sc.substeps,
+                                 (sc.margin_length, sc.margin_width), sc.headway_s, float(self.times[0]))
         scores.safe_fraction = np.where(finite, scores.safe_fraction, -1.0)
-        best = choose(scores, probs, sc.progress_tolerance)
+        now = float(scene.env.time)   # s since reset (highway-env steps at the policy rate, SIM_HZ)
+        if replan == 0:
+            self._previous = None
+        previous, shift = (None, 0.0) if self._previous is None else (self._previous[0], now - self._previous[1])
+        scores.deviation = consistency_deviation(scored, previous, pose, self.times, shift)
+        best = choose(scores, probs, sc.progress_tolerance, sc.consistency_weight)
+        self._previous = (ego_to_world(plans[best], pose), now)
         return Decision(trajectory=plans[best], proposals=plans, chosen=best)

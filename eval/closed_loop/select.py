@@ -1,6 +1,8 @@
 """Multimodal sample-and-select, built like tuplan_garage's PDM planner from parts with one job each.
 
 - ``propose``: K plans from the planner in ONE batched, seeded pass (ego frame).
+- ``brake_along``: each plan's path driven braking from the ego's speed: the candidates
+  that keep a sampled path but give up speed when every sampled speed profile is unsafe.
 - ``rollout_constant_velocity`` / ``rollout_lane_aware``: the other vehicles' boxes at the
   check times (world frame), under two hypotheses: each keeps its current velocity, or
   each follows its lane and finishes the lane change it has begun. A plan is safe only
@@ -12,9 +14,16 @@
   ``substeps`` times per waypoint interval so that fast encounters between two waypoints
   are not missed), how much of the horizon a corner of its box spends off the drivable
   area (``RoadGeometry.on_road``) and how far it gets along the road.
+  It also counts the check times at which the plan keeps less than ``headway_s`` of time
+  gap to a car ahead (the ego box stretched forward by speed x headway overlaps one): a
+  plan that closes on a slow leader is collision-free over the horizon but not safe.
+- ``consistency_deviation``: how far (m, laterally) each plan strays from the plan executed
+  at the previous replan, shifted by the replan interval: a lane change begun at one replan
+  and abandoned at the next is what makes a sampling planner weave.
 - ``choose``: the plan that stays collision-free longest, then spends the least time off
-  the road, then makes the most progress; plans within ``progress_tolerance`` of the best
-  progress tie, and the planner's most probable one wins. Off-road is ranked after, not
+  the road, then the least time under the headway, then makes the most progress less
+  ``consistency_weight`` x its deviation; plans within ``progress_tolerance`` of the best
+  tie, and the planner's most probable one wins. Off-road is ranked after, not
   merged into, the collision time: once the ego is off the road every plan starts off it,
   and the one that returns soonest must still win.
 """
@@ -27,7 +36,8 @@ import numpy as np
 
 from drivebet.road import RoadGeometry
 from eval.closed_loop.config import SelectConfig
-from eval.closed_loop.frames import ego_to_world
+from eval.closed_loop.frames import ego_to_world, world_to_ego
+from eval.closed_loop.lane_plan import distances_at
 from eval.metrics.collision import collisions_exact, headings_from_deltas
 
 
@@ -35,13 +45,16 @@ from eval.metrics.collision import collisions_exact, headings_from_deltas
 class ProposalScores:
     """Per proposal (K,): safe_fraction of the horizon before the first colliding check time
     (1.0 = none), off_road_fraction of the check times with a box corner off the road,
-    collides / off_road anywhere, progress along the road (m)."""
+    collides / off_road anywhere, progress along the road (m), short_gap_fraction of the
+    check times under the headway to a car ahead, deviation (m) from the previous plan."""
 
     safe_fraction: np.ndarray
     off_road_fraction: np.ndarray
     collides: np.ndarray
     off_road: np.ndarray
     progress: np.ndarray
+    short_gap_fraction: np.ndarray
+    deviation: np.ndarray
 
 
 def propose(planner, obs: dict[str, np.ndarray], k: int, cfg: SelectConfig,
@@ -50,6 +63,27 @@ def propose(planner, obs: dict[str, np.ndarray], k: int, cfg: SelectConfig,
     plan = planner.plan(obs, num_samples=k, greedy=False, temperature=cfg.temperature, top_k=cfg.top_k, seed=seed)
     probs = None if plan.probs is None else np.asarray(plan.probs[0], dtype=np.float64)
     return np.asarray(plan.trajectories[0], dtype=np.float64), probs
+
+
+def brake_along(plans: np.ndarray, speed: float, times: np.ndarray, decel: float) -> np.ndarray:
+    """(K, T, 3) ego-frame plans -> the same paths driven from ``speed`` m/s braking at ``decel`` m/s^2.
+
+    Waypoint k lies ``distances_at(times, speed, decel)[k]`` m along the path (polyline from
+    the ego-frame origin through the waypoints), capped at the path's end; x, y and yaw are
+    interpolated linearly in arc length (yaw 0 at the origin).
+    """
+    k = len(plans)
+    xyz = np.concatenate([np.zeros((k, 1, 3)), plans], axis=1)                      # (K, T + 1, 3)
+    arc = np.concatenate([np.zeros((k, 1)), np.cumsum(np.linalg.norm(np.diff(xyz[..., :2], axis=1), axis=-1),
+                                                      axis=1)], axis=1)
+    want = np.minimum(distances_at(times, speed, decel)[None, :], arc[:, -1:])      # (K, T)
+    # one np.interp for all K rows: row r is offset by r * span so the stacked arcs stay increasing
+    span = arc[:, -1].max() + 1.0
+    offset = span * np.arange(k)[:, None]
+    out = np.empty_like(plans)
+    for c in range(3):
+        out[..., c] = np.interp((want + offset).ravel(), (arc + offset).ravel(), xyz[..., c].ravel()).reshape(k, -1)
+    return out
 
 
 def check_times(times: np.ndarray, substeps: int) -> np.ndarray:
@@ -113,16 +147,56 @@ def box_corners(poses: np.ndarray, size: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+def short_gaps(world: np.ndarray, speed: np.ndarray, ego_size: np.ndarray, agent_boxes: np.ndarray,
+               headway_s: float) -> np.ndarray:
+    """(K, Td) bool: at each check time the plan keeps less than ``headway_s`` s of time gap ahead.
+
+    ``world`` (K, Td, 3) ego box poses and ``speed`` (K, Td) m/s along the plan; the ego box
+    of ``ego_size`` (length, width) m is stretched forward by speed x headway (its rear kept
+    where it is) and tested against (N, Td, 5) ``agent_boxes``: a car overlapping the stretch
+    is closer than the headway along the ego's own path.
+    """
+    k, td = speed.shape
+    reach = np.maximum(speed, 0.0) * headway_s                                      # (K, Td) m
+    centre = world[..., :2] + 0.5 * reach[..., None] * np.stack([np.cos(world[..., 2]), np.sin(world[..., 2])], -1)
+    size = np.stack([ego_size[0] + reach, np.full_like(reach, ego_size[1])], axis=-1).reshape(k * td, 2)
+    # one check time per row: the stretch differs per plan and time, and collisions_exact sizes per row
+    boxes = np.broadcast_to(np.moveaxis(agent_boxes, 1, 0)[None], (k, td) + agent_boxes.shape[:1] + (5,))
+    hits = collisions_exact(centre.reshape(k * td, 1, 2), world[..., 2].reshape(k * td, 1), size,
+                            boxes.reshape(k * td, -1, 1, 5), np.ones((k * td, len(agent_boxes), 1), dtype=bool))
+    return hits.reshape(k, td)
+
+
+def consistency_deviation(plans: np.ndarray, previous: np.ndarray | None, ego_pose: np.ndarray,
+                          times: np.ndarray, shift_s: float) -> np.ndarray:
+    """(K,) mean lateral distance, m, of (K, T, 3) ego-frame plans from the previously executed plan.
+
+    ``previous`` (T, 3) world poses at ``times`` (T,) s after the previous replan, which was
+    ``shift_s`` s ago; it is compared, in the current ego frame, at ``times + shift_s`` with
+    the plans at ``times``, over the times both cover. None (the first replan): zeros.
+    """
+    if previous is None:
+        return np.zeros(len(plans))
+    times = np.asarray(times, dtype=np.float64)
+    overlap = times + shift_s <= times[-1] + 1e-9
+    old = world_to_ego(previous, ego_pose)                                          # (T, 3)
+    old_y = np.interp(times[overlap] + shift_s, times, old[:, 1])
+    return np.abs(plans[:, overlap, 1] - old_y[None]).mean(axis=1)
+
+
 def score_proposals(plans: np.ndarray, ego_pose: np.ndarray, ego_size: np.ndarray, agent_boxes: np.ndarray,
                     geometry: RoadGeometry, substeps: int = 1,
-                    margin: tuple[float, float] = (0.0, 0.0)) -> ProposalScores:
+                    margin: tuple[float, float] = (0.0, 0.0), headway_s: float = 0.0,
+                    waypoint_dt: float = 0.5) -> ProposalScores:
     """Score (K, T, 3) ego-frame plans of the ego at world ``ego_pose`` against (N, T * substeps, 5)
     world agent boxes at ``check_times(times, substeps)``.
 
     Between waypoints (and from the anchor, the ego-frame origin, to the first one) the ego
     moves on straight lines at constant speed; its box heading on each interval is the
     direction of that step, as in the open-loop exact collision metric. ``ego_size`` is
-    (length, width) m; ``margin`` (m) is added to both before the overlap test.
+    (length, width) m; ``margin`` (m) is added to both before the overlap test. The headway
+    check (``short_gaps``, ``headway_s`` s; 0 turns it off) uses the speed of each interval
+    of ``waypoint_dt`` s. ``deviation`` is left at zero (see ``consistency_deviation``).
     """
     k, t = plans.shape[:2]
     xy = plans[..., :2]
@@ -136,6 +210,11 @@ def score_proposals(plans: np.ndarray, ego_pose: np.ndarray, ego_size: np.ndarra
     boxes = np.broadcast_to(agent_boxes[None], (k,) + agent_boxes.shape)             # (K, N, Td, 5)
     hits = collisions_exact(world[..., :2], world[..., 2], size + np.asarray(margin, dtype=np.float64), boxes,
                             np.ones(boxes.shape[:3], dtype=bool))                   # (K, Td)
+    if headway_s > 0.0 and len(agent_boxes):
+        speed = np.repeat(np.linalg.norm(xy - prev, axis=-1) / waypoint_dt, substeps, axis=1)
+        short = short_gaps(world, speed, size, agent_boxes, headway_s).mean(axis=1)
+    else:
+        short = np.zeros(k)
     corners_on = geometry.on_road(box_corners(world, size).reshape(-1, 2)).reshape(k, t * substeps, 4)
     off = ~corners_on.all(axis=2)
     first_hit = np.where(hits.any(axis=1), np.argmax(hits, axis=1), t * substeps)
@@ -143,16 +222,21 @@ def score_proposals(plans: np.ndarray, ego_pose: np.ndarray, ego_size: np.ndarra
     direction = np.array([np.cos(heading), np.sin(heading)])
     progress = (world[:, -1, :2] - ego_pose[:2]) @ direction
     return ProposalScores(safe_fraction=first_hit / (t * substeps), off_road_fraction=off.mean(axis=1),
-                          collides=hits.any(axis=1), off_road=off.any(axis=1), progress=progress)
+                          collides=hits.any(axis=1), off_road=off.any(axis=1), progress=progress,
+                          short_gap_fraction=short, deviation=np.zeros(k))
 
 
-def choose(scores: ProposalScores, probs: np.ndarray | None, progress_tolerance: float) -> int:
-    """Index of the plan to execute (see module docstring for the order of preference)."""
+def choose(scores: ProposalScores, probs: np.ndarray | None, progress_tolerance: float,
+           consistency_weight: float = 0.0) -> int:
+    """Index of the plan to execute (see module docstring for the order of preference);
+    ``consistency_weight`` is metres of progress worth one metre of deviation."""
     safest = scores.safe_fraction == scores.safe_fraction.max()
-    off = np.where(safest, scores.off_road_fraction, np.inf)
-    safest &= off == off.min()
-    best = np.where(safest, scores.progress, -np.inf).max()
-    near = safest & (scores.progress >= best - progress_tolerance)
+    for cost in (scores.off_road_fraction, scores.short_gap_fraction):
+        masked = np.where(safest, cost, np.inf)
+        safest &= masked == masked.min()
+    value = scores.progress - consistency_weight * scores.deviation
+    best = np.where(safest, value, -np.inf).max()
+    near = safest & (value >= best - progress_tolerance)
     if probs is None:
-        return int(np.flatnonzero(near)[np.argmax(scores.progress[near])])
+        return int(np.flatnonzero(near)[np.argmax(value[near])])
     return int(np.argmax(np.where(near, probs, -np.inf)))
