@@ -26,6 +26,7 @@ from tqdm import tqdm
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
 from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
+from drivebet.cliargs import positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import atomic_path
@@ -143,27 +144,13 @@ def record_highway(cfg: HighwayRecordConfig, episodes: int, seed: int, out: str 
     return metas
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=str(default_config_path("highway.yaml")),
                         help="recording config YAML (default: configs/highway.yaml)")
-    parser.add_argument("--episodes", type=_positive_int, default=10, help="number of episodes = scenes (default 10)")
-    parser.add_argument("--seed", type=_seed, default=0, help="run seed; episode seeds derive from it (default 0)")
+    parser.add_argument("--episodes", type=positive_int, default=10, help="number of episodes = scenes (default 10)")
+    parser.add_argument("--seed", type=seed_arg, default=0, help="run seed; episode seeds derive from it (default 0)")
     parser.add_argument("--out", default="out/highway", help="output scene-log folder (default out/highway)")
-    parser.add_argument("--workers", type=_positive_int, default=1,
+    parser.add_argument("--workers", type=positive_int, default=1,
                         help="worker processes; output is identical for any value (default 1)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key, e.g. --set env_config.vehicles_count=20 (repeatable)")

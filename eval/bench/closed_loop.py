@@ -12,8 +12,9 @@ from __future__ import annotations
 import argparse
 
 from data_tools.highway.env import SUPPORTED_ENVS
+from drivebet.cliargs import positive_int, seed_arg
 from drivebet.config import default_config_path, load_config
-from eval.closed_loop.cli import driver_specs, positive_int, seed_arg
+from eval.closed_loop.cli import driver_specs
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import DRIVERS
 from eval.closed_loop.evaluate import evaluate

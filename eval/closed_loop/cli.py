@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from data_tools.highway.env import SUPPORTED_ENVS
+from drivebet.cliargs import positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path
@@ -24,22 +25,6 @@ from eval.closed_loop.report import write_report
 from eval.closed_loop.video import record_video
 
 SAMPLING_DRIVERS = ("vqbet",)  # the MLP returns one plan S times: nothing to select from
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def seed_arg(text: str) -> int:
-    """argparse type: a seed, an integer >= 0."""
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
