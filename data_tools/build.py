@@ -51,7 +51,7 @@ from drivebet.observation import (
     to_ego_frame,
 )
 from drivebet.road import RoadGeometry, lane_changes, wrap_angle
-from drivebet.samples import ARRAYS, COMMANDS, SPLITS, write_samples
+from drivebet.samples import ARRAYS, COMMANDS, SPLITS, allocate_split, commit_samples
 from drivebet.scenelog import SceneMeta, read_scene_agents, read_scenes_index
 
 STATE_COLUMNS = ("x", "y", "yaw", "speed", "vx", "vy", "length", "width")
@@ -444,6 +444,9 @@ def sample_features(cfg: BuildConfig) -> dict[str, list[dict[str, str]]]:
     }
 
 
+KEEP_TABLE_ROWS = 4_000_000  # agent rows kept in memory between the two build passes (≈ 0.5 GB)
+
+
 def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
                   progress: bool = True) -> dict[str, Any]:
     """Build a samples folder at ``out`` from scene-log folders; returns the manifest written.
@@ -465,39 +468,40 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
     split_of = {sid: split for split, ids in assignment.items() for sid in ids}
     tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
     # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays
+    # (tables are kept from pass 1 up to a row budget, so small and medium builds read each file once)
     counts = Counter()
+    kept: dict[str, Any] = {}
+    rows = 0
     for meta, folder, where in tqdm(tables, desc="anchors", unit="scene", disable=not progress):
-        _, _, (frame, *_) = _scene_anchors(meta, read_scene_agents(folder, meta.scene_id), cfg, where)
+        agents = read_scene_agents(folder, meta.scene_id)
+        _, _, (frame, *_) = _scene_anchors(meta, agents, cfg, where)
         counts[split_of[meta.scene_id]] += len(frame)
+        rows += len(agents)
+        if rows <= KEEP_TABLE_ROWS:
+            kept[meta.scene_id] = agents
     if counts["train"] == 0:
         raise DataError(f"{', '.join(str(d) for d in log_dirs)}: no training samples (no ego candidate has "
                         f"{cfg.min_future_s} s of future; field 'ego_candidates' or the recordings are too short)")
     scratch = make_temp_dir(Path(out).resolve().parent, prefix=f".{Path(out).name}.scratch-")
     try:
-        splits = {s: _allocate(scratch / s, counts[s], cfg) for s in SPLITS}
+        splits = {s: allocate_split(scratch, s, counts[s], _row_shapes(cfg)) for s in SPLITS}
         filled = Counter()
         for i, (meta, folder, where) in enumerate(tqdm(tables, desc="build", unit="scene", disable=not progress)):
             split = split_of[meta.scene_id]
-            for b in scene_batches(meta, read_scene_agents(folder, meta.scene_id), i, cfg, where):
+            agents = kept.pop(meta.scene_id, None)
+            if agents is None:
+                agents = read_scene_agents(folder, meta.scene_id)
+            for b in scene_batches(meta, agents, i, cfg, where):
                 n = len(b["command"])
                 for k in ARRAYS:
                     splits[split][k][filled[split]:filled[split] + n] = b[k]
                 filled[split] += n
         manifest = _manifest(cfg, scenes, assignment, splits)
-        write_samples(out, splits, manifest)
+        commit_samples(scratch, out, splits, manifest)  # the scratch folder becomes ``out``
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     manifest["splits"] = {s: dict(v, n=counts[s]) for s, v in manifest["splits"].items()}
     return manifest
-
-
-def _allocate(folder: Path, n: int, cfg: BuildConfig) -> dict[str, np.ndarray]:
-    """Arrays for ``n`` samples, memory-mapped in ``folder`` so a large build does not need RAM."""
-    if n == 0:
-        return _empty_arrays(cfg)
-    folder.mkdir(parents=True)
-    return {k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="w+", dtype=ARRAYS[k][0], shape=(n, *shape))
-            for k, shape in _row_shapes(cfg).items()}
 
 
 def _manifest(cfg: BuildConfig, scenes: list[tuple[SceneMeta, Path]], assignment: dict[str, list[str]],

@@ -32,6 +32,8 @@ train split (``stats``: per array, per feature mean and std).
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -93,18 +95,55 @@ def write_samples(out: str | Path, splits: dict[str, dict[str, np.ndarray]], man
     counts are filled in here.
     """
     out = Path(out)
-    manifest = dict(manifest, format=FORMAT, version=VERSION)
-    manifest["splits"] = dict(manifest.get("splits", {}))
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
-        for split, arrays in splits.items():
-            n = check_arrays(arrays, f"{out}/{split}")
-            (tmp / split).mkdir()
-            for key in ARRAYS:
-                np.save(tmp / split / f"{key}.npy", np.ascontiguousarray(arrays[key]), allow_pickle=False)
-            manifest["splits"].setdefault(split, {})["n"] = n
-        write_json(tmp / "manifest.json", manifest)
+        _write_folder(tmp, out, splits, manifest)
     return out
+
+
+def commit_samples(folder: str | Path, out: str | Path, splits: dict[str, dict[str, np.ndarray]],
+                   manifest: dict[str, Any]) -> Path:
+    """Turn a temporary ``folder`` whose split arrays were filled in place into the samples folder ``out``.
+
+    Arrays that are memory maps of ``folder/<split>/<key>.npy`` (``allocate_split``) are flushed
+    where they lie instead of being written again; any other array is saved. Then the arrays are
+    checked, ``manifest.json`` written, and ``folder`` renamed onto ``out`` (replacing it).
+    """
+    folder, out = Path(folder), Path(out)
+    _write_folder(folder, out, splits, manifest)
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
+    if out.exists():
+        os.replace(out, old)
+    os.replace(folder, out)
+    if old.exists():
+        shutil.rmtree(old)
+    return out
+
+
+def allocate_split(folder: str | Path, split: str, n: int, row_shapes: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
+    """Memory-mapped, zero-filled ``.npy`` arrays for ``n`` samples of one split inside ``folder``,
+    to be filled in place and committed with ``commit_samples``; ``row_shapes`` per array key."""
+    (Path(folder) / split).mkdir(parents=True, exist_ok=True)
+    if n == 0:  # an empty file cannot be memory-mapped; commit_samples saves these
+        return {k: np.zeros((0, *row_shapes[k]), dtype=ARRAYS[k][0]) for k in ARRAYS}
+    return {k: np.lib.format.open_memmap(Path(folder) / split / f"{k}.npy", mode="w+", dtype=ARRAYS[k][0],
+                                         shape=(n, *row_shapes[k])) for k in ARRAYS}
+
+
+def _write_folder(folder: Path, out: Path, splits: dict[str, dict[str, np.ndarray]], manifest: dict[str, Any]) -> None:
+    manifest = dict(manifest, format=FORMAT, version=VERSION)
+    manifest["splits"] = {k: dict(v) for k, v in manifest.get("splits", {}).items()}
+    for split, arrays in splits.items():
+        n = check_arrays(arrays, f"{out}/{split}")
+        (folder / split).mkdir(exist_ok=True)
+        for key in ARRAYS:
+            a, path = arrays[key], folder / split / f"{key}.npy"
+            if isinstance(a, np.memmap) and a.filename is not None and Path(a.filename) == path.resolve():
+                a.flush()
+            else:
+                np.save(path, np.ascontiguousarray(a), allow_pickle=False)
+        manifest["splits"].setdefault(split, {})["n"] = n
+    write_json(folder / "manifest.json", manifest)
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:
