@@ -24,9 +24,10 @@ tracker:                    # pure pursuit + P control on speed, inside the plan
   lookahead_time: 0.45      # s: lookahead = max(lookahead_min, lookahead_time * speed)
   speed_gain: 2.0           # 1/s
   speed_preview: 0.5        # s ahead on the plan's speed profile (1/speed_gain: ramps followed without lag)
-  max_accel: 3.0            # m/s^2
+  max_accel: 2.2            # m/s^2 (under nuPlan's comfort bound of 2.40)
   max_decel: 6.0            # m/s^2
   max_steering: 0.5         # rad
+  max_jerk: 4.0             # m/s^3: the acceleration command changes at most this fast per step (0: unlimited)
 fallback:
   decel: 4.0                # m/s^2: a NaN/inf or empty plan is replaced by braking in lane at this rate
 planner:                    # mlp / vqbet without --select

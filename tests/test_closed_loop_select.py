@@ -257,7 +257,8 @@ def test_select_keeps_its_lane_when_a_car_cuts_into_the_target_lane():
     log = run_episode(select, "highway-fast-v0", 0, 0, cfg,
                       on_step=lambda env, decision, anchor, plan: chosen.append(decision.chosen))
     assert not log.crashed and log.end == "duration"
-    # while the car cuts in (4 s), every replan keeps the lane: an even sample, or (from index 4) one of
+    # while the car cuts in (3 s), every replan keeps the lane: an even sample, or (from index 4) one of
     # them braked, which opens the 1 s headway to the car; past it the middle lane behind the car is free
-    assert all(c % 2 == 0 for c in chosen[:40]) and 4 in chosen
-    assert log.state[40, 1] == pytest.approx(log.state[0, 1], abs=0.3)   # still in its lane
+    # (with the tracker's jerk limit the braking ramps in, and the ego moves over behind the car at 3 s)
+    assert all(c % 2 == 0 for c in chosen[:30]) and 4 in chosen
+    assert log.state[30, 1] == pytest.approx(log.state[0, 1], abs=0.3)   # still in its lane

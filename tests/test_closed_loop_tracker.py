@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 from data_tools.highway.env import SIM_DT, make_env, step_simulation
-from eval.closed_loop.config import TrackerConfig
+from eval.closed_loop.config import MetricsConfig, TrackerConfig
 from eval.closed_loop.ego import PlanTrackingVehicle, install_tracking_ego
 from eval.closed_loop.frames import ego_to_world, world_to_ego
-from eval.closed_loop.tracker import reference_from_plan, speed_target, steering_for_curvature
+from eval.closed_loop.metrics import comfort
+from eval.closed_loop.tracker import control, reference_from_plan, speed_target, steering_for_curvature
 
 SPEED = 25.0
 DURATION = 4.0  # s of the lane change
@@ -84,3 +85,60 @@ def test_tracking_ego_replaces_the_env_ego_in_place():
     np.testing.assert_array_equal(ego.position, old.position)
     assert (ego.heading, ego.speed) == (old.heading, old.speed)
     env.close()
+
+
+def test_control_moves_the_acceleration_by_at_most_max_jerk_dt():
+    # a plan at 30 m/s for an ego at 20 m/s: P control alone asks 2 * 10 = 20 -> max_accel 3 m/s^2
+    wp = np.stack([15.0 * np.arange(1, 13), np.zeros(12), np.zeros(12)], axis=1)
+    ref = reference_from_plan(wp, np.zeros(3), 30.0, 0.5)
+    cfg = TrackerConfig(max_accel=3.0, max_jerk=4.0)
+    pose = np.zeros(3)
+    _, free = control(ref, pose, 20.0, 0.0, 5.0, cfg)
+    assert free == pytest.approx(3.0)
+    # from a 0 m/s^2 command: 0.4 m/s^2 per 0.1 s step, so 0.4, 0.8, 1.2 and then the 3.0 cap
+    _, a1 = control(ref, pose, 20.0, 0.0, 5.0, cfg, previous_accel=0.0, dt=0.1)
+    assert a1 == pytest.approx(0.4)
+    _, braking = control(ref, pose, 20.0, 0.0, 5.0, cfg, previous_accel=-2.0, dt=0.1)
+    assert braking == pytest.approx(-1.6)
+    _, capped = control(ref, pose, 20.0, 0.0, 5.0, cfg, previous_accel=2.9, dt=0.1)
+    assert capped == pytest.approx(3.0)
+    # max_jerk 0 turns the limit off
+    _, off = control(ref, pose, 20.0, 0.0, 5.0, TrackerConfig(max_accel=3.0, max_jerk=0.0), previous_accel=0.0, dt=0.1)
+    assert off == pytest.approx(3.0)
+
+
+def drive_alternating_plans(cfg: TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """8 s of a tracking ego at 2 Hz replans alternating a plan at 30 m/s with a stop in 10 m:
+    every replan asks for a step in acceleration. -> ((F,) commands m/s^2, (F, 4) world x, y, yaw, speed)."""
+    env = make_env("highway-fast-v0", {"vehicles_count": 0}, seed=0)
+    ego = install_tracking_ego(env, cfg)
+    ego.speed = 20.0
+    commands, states = [], []
+    for step in range(80):
+        if step % 5 == 0:
+            pose = ego.world_pose
+            d = 15.0 * np.arange(1, 13) if step % 10 == 0 else np.minimum(2.0 * np.arange(1, 13), 10.0)
+            plan = np.stack([d, np.zeros(12), np.zeros(12)], axis=1)
+            ego.follow(reference_from_plan(ego_to_world(plan, pose), pose, ego.speed, 0.5))
+        step_simulation(env)
+        commands.append(ego.accel_command)
+        states.append(np.append(ego.world_pose, ego.speed))
+    env.close()
+    return np.array(commands), np.array(states)
+
+
+def test_tracking_ego_never_steps_its_acceleration_by_more_than_max_jerk_dt():
+    commands, _ = drive_alternating_plans(TrackerConfig(max_jerk=4.0))
+    steps = np.abs(np.diff(commands))
+    assert steps.max() <= 4.0 * SIM_DT + 1e-9
+    assert steps.max() == pytest.approx(4.0 * SIM_DT)   # the limit was reached, so it was what held
+
+
+def test_jerk_limited_tracker_keeps_the_nuplan_jerk_and_accel_bounds():
+    bounds = MetricsConfig()
+    _, states = drive_alternating_plans(TrackerConfig())
+    verdict = comfort(states, SIM_DT, bounds)["within"]
+    assert verdict["lon_jerk"] and verdict["lon_accel"]
+    # the same replans without the jerk limit (and with the old 3 m/s^2 cap) break the jerk bound
+    _, states = drive_alternating_plans(TrackerConfig(max_accel=3.0, max_jerk=0.0))
+    assert not comfort(states, SIM_DT, bounds)["within"]["lon_jerk"]

@@ -46,11 +46,13 @@ class TrackerConfig:
     lookahead_time: float = 0.45    # s, lookahead grows with speed: max(min, time * v)
     speed_gain: float = 2.0         # 1/s, acceleration per m/s of speed error
     speed_preview: float = 0.5      # s, the speed target is read this far ahead (1/speed_gain: no ramp lag)
-    max_accel: float = 3.0          # m/s^2
+    max_accel: float = 2.2          # m/s^2, under nuPlan's comfort bound of 2.40
     max_decel: float = 6.0          # m/s^2, a positive number
     max_steering: float = 0.5       # rad, front wheel angle
+    max_jerk: float = 4.0           # m/s^3, the acceleration command changes at most this fast (0: unlimited)
 
     def __post_init__(self) -> None:
+        require(self.max_jerk >= 0, "tracker.max_jerk", "must be >= 0")
         require(self.lookahead_min > 0, "tracker.lookahead_min", "must be > 0")
         require(self.lookahead_time >= 0, "tracker.lookahead_time", "must be >= 0")
         require(self.speed_gain > 0, "tracker.speed_gain", "must be > 0")

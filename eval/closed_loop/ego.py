@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
+from data_tools.highway.env import SIM_DT
 from eval.closed_loop.config import TrackerConfig
 from eval.closed_loop.tracker import Reference, control
 
@@ -24,6 +25,8 @@ class PlanTrackingVehicle(Vehicle):
         self.tracker = tracker or TrackerConfig()
         self.reference: Reference | None = None
         self.plan_elapsed = 0.0  # s since the reference's anchor
+        self.accel_command: float | None = None  # m/s^2, the last acceleration commanded (jerk limit)
+        self._step_dt = SIM_DT    # s, the simulation step (updated by step())
 
     @classmethod
     def replacing(cls, vehicle: Vehicle, tracker: TrackerConfig) -> PlanTrackingVehicle:
@@ -50,13 +53,15 @@ class PlanTrackingVehicle(Vehicle):
             self.action = {"steering": 0.0, "acceleration": 0.0}
             return
         steering, accel = control(self.reference, self.world_pose, float(self.speed), self.plan_elapsed,
-                                  self.LENGTH, self.tracker)
+                                  self.LENGTH, self.tracker, self.accel_command, self._step_dt)
+        self.accel_command = accel
         self.action = {"steering": -steering, "acceleration": accel}
 
     def step(self, dt: float) -> None:
         """Integrate highway-env's bicycle model for ``dt`` s and advance the plan clock."""
         super().step(dt)
         self.plan_elapsed += dt
+        self._step_dt = dt
 
 
 def install_tracking_ego(env, tracker: TrackerConfig) -> PlanTrackingVehicle:

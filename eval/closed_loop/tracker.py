@@ -89,7 +89,7 @@ def steering_for_curvature(curvature: float, length: float) -> float:
 
 
 def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: float,
-            cfg: TrackerConfig) -> tuple[float, float]:
+            cfg: TrackerConfig, previous_accel: float | None = None, dt: float = 0.1) -> tuple[float, float]:
     """(steering rad, acceleration m/s^2) to follow ``ref`` from world ``pose`` at ``t`` s after its anchor.
 
     Pure pursuit: aim at the path point ``max(lookahead_min, lookahead_time * v)`` ahead of
@@ -97,7 +97,10 @@ def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: fl
     towards the profile ``speed_preview`` s ahead; with the preview equal to 1 / ``speed_gain``
     a speed ramp is followed without steady-state lag. No feed-forward of the profile's slope:
     right after a replan that slope also holds the plan's correction of the ego's position
-    error, which the P term handles.
+    error, which the P term handles. With ``previous_accel`` (the last command, m/s^2) and
+    ``cfg.max_jerk`` > 0 the command moves from it by at most ``max_jerk * dt`` (``dt`` s
+    per step): a replan's new speed profile would otherwise step the acceleration, the
+    jerk the comfort metric measures.
     """
     lookahead = max(cfg.lookahead_min, cfg.lookahead_time * max(speed, 0.0))
     s_ego, _ = project_on_path(ref.path, ref.s, pose[:2])
@@ -109,5 +112,8 @@ def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: fl
     steering = steering_for_curvature(2.0 * local_y / dist2, length)
     steering = float(np.clip(steering, -cfg.max_steering, cfg.max_steering))
     accel = cfg.speed_gain * (speed_target(ref, t + cfg.speed_preview) - speed)
+    if previous_accel is not None and cfg.max_jerk > 0:
+        step = cfg.max_jerk * dt
+        accel = float(np.clip(accel, previous_accel - step, previous_accel + step))
     accel = float(np.clip(accel, -cfg.max_decel, cfg.max_accel))
     return steering, accel
