@@ -357,12 +357,13 @@ def _scene_anchors(meta: SceneMeta, df: pd.DataFrame, cfg: BuildConfig, where: s
     return dense, geom, _select_anchors(meta, dense, cfg)
 
 
-def scene_batches(meta: SceneMeta, df: pd.DataFrame, scene_index: int, cfg: BuildConfig,
-                  where: str) -> Iterator[dict[str, np.ndarray]]:
+def scene_batches(meta: SceneMeta, df: pd.DataFrame | None, scene_index: int, cfg: BuildConfig,
+                  where: str, prepared: tuple | None = None) -> Iterator[dict[str, np.ndarray]]:
     """The samples of one scene in batches of ``cfg.batch_size``, each a dict with every key of
-    ``drivebet.samples.ARRAYS`` (nothing when the scene has no anchor)."""
+    ``drivebet.samples.ARRAYS`` (nothing when the scene has no anchor). ``prepared`` is the
+    scene's ``_scene_anchors`` result when the caller already has it (then ``df`` is unused)."""
     o = cfg.observation
-    dense, geom, (frame, ego, e_pos, ego_valid) = _scene_anchors(meta, df, cfg, where)
+    dense, geom, (frame, ego, e_pos, ego_valid) = prepared or _scene_anchors(meta, df, cfg, where)
     F, T = dense.n_frames, o.future_steps
     wf = frame[:, None] + o.future_stride * np.arange(1, T + 1)
     ego_ok = (wf < F) & ego_valid[np.minimum(wf, F - 1), e_pos[:, None]]       # (B, T)
@@ -444,7 +445,7 @@ def sample_features(cfg: BuildConfig) -> dict[str, list[dict[str, str]]]:
     }
 
 
-KEEP_TABLE_ROWS = 4_000_000  # agent rows kept in memory between the two build passes (≈ 0.5 GB)
+KEEP_PREPARED_BYTES = 512 * 2**20  # dense scene state kept in memory between the two build passes
 
 
 def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
@@ -467,18 +468,18 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
     assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed)
     split_of = {sid: split for split, ids in assignment.items() for sid in ids}
     tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
-    # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays
-    # (tables are kept from pass 1 up to a row budget, so small and medium builds read each file once)
+    # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays;
+    # each scene's dense arrays, road geometry and anchors are kept for pass 2 up to a memory
+    # budget, so small and medium builds read and prepare every scene once
     counts = Counter()
-    kept: dict[str, Any] = {}
-    rows = 0
+    kept: dict[str, tuple] = {}
+    kept_bytes = 0
     for meta, folder, where in tqdm(tables, desc="anchors", unit="scene", disable=not progress):
-        agents = read_scene_agents(folder, meta.scene_id)
-        _, _, (frame, *_) = _scene_anchors(meta, agents, cfg, where)
-        counts[split_of[meta.scene_id]] += len(frame)
-        rows += len(agents)
-        if rows <= KEEP_TABLE_ROWS:
-            kept[meta.scene_id] = agents
+        prepared = _scene_anchors(meta, read_scene_agents(folder, meta.scene_id), cfg, where)
+        counts[split_of[meta.scene_id]] += len(prepared[2][0])
+        kept_bytes += prepared[0].state.nbytes
+        if kept_bytes <= KEEP_PREPARED_BYTES:
+            kept[meta.scene_id] = prepared
     if counts["train"] == 0:
         raise DataError(f"{', '.join(str(d) for d in log_dirs)}: no training samples (no ego candidate has "
                         f"{cfg.min_future_s} s of future; field 'ego_candidates' or the recordings are too short)")
@@ -488,10 +489,9 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
         filled = Counter()
         for i, (meta, folder, where) in enumerate(tqdm(tables, desc="build", unit="scene", disable=not progress)):
             split = split_of[meta.scene_id]
-            agents = kept.pop(meta.scene_id, None)
-            if agents is None:
-                agents = read_scene_agents(folder, meta.scene_id)
-            for b in scene_batches(meta, agents, i, cfg, where):
+            prepared = kept.pop(meta.scene_id, None)
+            agents = None if prepared else read_scene_agents(folder, meta.scene_id)
+            for b in scene_batches(meta, agents, i, cfg, where, prepared):
                 n = len(b["command"])
                 for k in ARRAYS:
                     splits[split][k][filled[split]:filled[split] + n] = b[k]
