@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import make_temp_dir
@@ -523,13 +524,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs", nargs="+", required=True, metavar="DIR", help="scene-log folders to read")
     parser.add_argument("--out", required=True, metavar="SAMPLES", help="samples folder to write")
     parser.add_argument("--seed", type=int, default=None, help="split/anchor-cap seed (overrides the config's seed)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key, e.g. --set observation.occlusion=true (repeatable)")
+    add_set_argument(parser, "observation.occlusion=true")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    overrides = list(args.set) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     cfg = load_config(args.config, BuildConfig, overrides)
     manifest = build_samples(args.logs, args.out, cfg, progress=not args.no_progress)
     for split in SPLITS:

@@ -39,6 +39,7 @@ from drivebet.checkpoint import (
     write_header,
     write_weights,
 )
+from drivebet.cliargs import add_set_argument
 from drivebet.config import apply_overrides, default_config_path, from_dict, load_config, to_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json, write_text
@@ -60,8 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder to create (or to continue with --resume)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its latest checkpoint")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override one config key, e.g. --set train.steps=200 (repeatable)")
+    add_set_argument(parser, "train.steps=200")
 
 
 def run(args: argparse.Namespace) -> int:

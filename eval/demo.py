@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError, DrivebetError
 from drivebet.io import write_json, write_text
@@ -84,8 +85,7 @@ class DemoConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="demo folder; rerun with the same folder to reuse finished stages")
     parser.add_argument("--config", default=None, help="demo config YAML (default: configs/demo.yaml)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a demo config key, e.g. --set closed_loop.episodes=10 (repeatable)")
+    add_set_argument(parser, "closed_loop.episodes=10")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import ConfigError, DataError, DrivebetError
 from drivebet.io import atomic_path, write_json, write_text
@@ -467,13 +468,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, help="evaluate only the first N samples of the split")
     parser.add_argument("--config", default=str(default_config_path("eval.yaml")),
                         help="evaluation config YAML (default: configs/eval.yaml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key, e.g. --set batch_size=256")
+    add_set_argument(parser, "batch_size=256")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    overrides = list(args.set) + ([f"num_samples={args.samples}"] if args.samples is not None else [])
+    overrides = list(args.overrides) + ([f"num_samples={args.samples}"] if args.samples is not None else [])
     cfg = load_config(args.config, EvalConfig, overrides)
     specs = parse_planner_specs(args.planner, args.run, args.compare)
     manifest = read_manifest(args.data)

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
 from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
-from drivebet.cliargs import positive_int, seed_arg
+from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import atomic_path
@@ -152,12 +152,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/highway", help="output scene-log folder (default out/highway)")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="worker processes; output is identical for any value (default 1)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key, e.g. --set env_config.vehicles_count=20 (repeatable)")
+    add_set_argument(parser, "env_config.vehicles_count=20")
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, HighwayRecordConfig, args.set)
+    cfg = load_config(args.config, HighwayRecordConfig, args.overrides)
     metas = record_highway(cfg, args.episodes, args.seed, args.out, args.workers)
     frames = sum(m.n_frames for m in metas)
     left = sum(m.extra["expert_lane_changes"]["left"] for m in metas)

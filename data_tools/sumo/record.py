@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from data_tools.sumo.config import SumoConfig
 from data_tools.sumo.recorder import SceneSpec, run_scene_process, scene_id, scene_seed
+from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError, DataError
 from drivebet.scenelog import SceneMeta, write_scenes_index
@@ -34,8 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="run seed; scene i uses a seed derived from (seed, i)")
     parser.add_argument("--out", type=Path, required=True, help="output scene-log folder")
     parser.add_argument("--workers", type=int, default=1, help="scenes simulated in parallel (one process each)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set network.lanes=[3,3] (repeatable)")
+    add_set_argument(parser, "network.lanes=[3,3]")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 
 from data_tools.highway.env import SUPPORTED_ENVS
-from drivebet.cliargs import positive_int, seed_arg
+from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config
 from eval.closed_loop.cli import driver_specs
 from eval.closed_loop.config import ClosedLoopConfig
@@ -33,12 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_arg, default=0, help="run seed (default 0)")
     parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
                         help="closed-loop config YAML (default configs/closed_loop.yaml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    add_set_argument(parser, "tracker.max_jerk=0")
 
 
 def run(args: argparse.Namespace) -> int:
     """Time the variants and print one line of figures per variant."""
-    cfg = load_config(args.config, ClosedLoopConfig, args.set)
+    cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
     specs = driver_specs([args.driver], args.run, args.data, args.select)
     result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=1, reference=False)
     print(f"closed loop {args.env}, {args.episodes} episodes per variant, simulation 10 Hz, "

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config
 from drivebet.planner import Planner
 from drivebet.samples import OBS_KEYS, load_samples, write_samples
@@ -121,8 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=30, help="steps timed per training stage")
     parser.add_argument("--samples", type=int, default=6, help="S for the sampled-plan latency")
     parser.add_argument("--repeats", type=int, default=200, help="timed plan calls at batch 1")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override one config key, e.g. --set encoder.objects=tokens (repeatable)")
+    add_set_argument(parser, "encoder.objects=tokens")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config
 from drivebet.road import RoadGeometry
 from drivebet.scenelog import Lane, Road
@@ -167,7 +168,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic batch")
     parser.add_argument("--config", default=str(default_config_path("eval.yaml")),
                         help="evaluation config YAML (batch size, grid, horizons); default configs/eval.yaml")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    add_set_argument(parser, "batch_size=256")
     parser.add_argument("--data", help="samples folder: also time a full open-loop evaluation of --split")
     parser.add_argument("--split", default="test", help="split for the end-to-end timing (default test)")
     parser.add_argument("--limit", type=int, help="end-to-end: only the first N samples")
@@ -178,7 +179,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, EvalConfig, list(args.set) + [f"num_samples={args.samples}"])
+    cfg = load_config(args.config, EvalConfig, list(args.overrides) + [f"num_samples={args.samples}"])
     print(f"metric throughput: {args.n} synthetic samples, {args.agents} agents, "
           f"{round(max(cfg.horizons_s) / cfg.waypoint_dt)} waypoints, K = {args.samples}, batches of {cfg.batch_size}")
     print(f"  {'metric':<52} {'seconds':>8} {'samples/s':>11}")

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from data_tools.highway.env import SUPPORTED_ENVS
-from drivebet.cliargs import positive_int, seed_arg
+from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path
@@ -44,8 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/closed_loop", help="report folder (default out/closed_loop)")
     parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
                         help="closed-loop config YAML (default configs/closed_loop.yaml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key, e.g. --set env.common.vehicles_count=10 (repeatable)")
+    add_set_argument(parser, "env.common.vehicles_count=10")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="'spawn' worker processes; figures are identical for any value (default 1)")
     parser.add_argument("--video", action="store_true",
@@ -95,7 +94,7 @@ def driver_specs(drivers: list[str], runs: list[str], data: str | None, select: 
 
 def run(args: argparse.Namespace) -> int:
     """Drive every requested driver, then write the report folder atomically; 0 on success."""
-    cfg = load_config(args.config, ClosedLoopConfig, args.set)
+    cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
     specs = driver_specs(args.driver, args.run, args.data, args.select)
     result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=args.workers)
     result["config"] = to_dict(cfg)
