@@ -18,20 +18,12 @@ from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
 from drivebet.io import atomic_path  # noqa: E402
 from drivebet.observation import EGO_STATE_FEATURES, OBJECT_FEATURES, to_ego_frame  # noqa: E402
+from drivebet.road import box_corners  # noqa: E402
 from drivebet.scenelog import Road  # noqa: E402
 
 CAR_COLOUR, TRUCK_COLOUR, EGO_COLOUR = "#4c72b0", "#8172b2", "#dd8452"
 _EGO = {n: i for i, (n, _) in enumerate(EGO_STATE_FEATURES)}
 _OBJ = {n: i for i, (n, _) in enumerate(OBJECT_FEATURES)}
-
-
-def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray,
-                width: np.ndarray) -> np.ndarray:
-    """Corners (..., 4, 2) of boxes given by centre, yaw (rad) and size, counter-clockwise."""
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    lx = np.array([0.5, -0.5, -0.5, 0.5]) * np.asarray(length)[..., None]
-    ly = np.array([0.5, 0.5, -0.5, -0.5]) * np.asarray(width)[..., None]
-    return np.stack([np.asarray(x)[..., None] + c * lx - s * ly, np.asarray(y)[..., None] + s * lx + c * ly], axis=-1)
 
 
 def draw_lanes(ax: plt.Axes, road: Road, pose: np.ndarray | None = None) -> None:

@@ -39,6 +39,15 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray,
+                width: np.ndarray) -> np.ndarray:
+    """Corners (..., 4, 2) of boxes given by centre, yaw (rad) and size, counter-clockwise."""
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    lx = np.array([0.5, -0.5, -0.5, 0.5]) * np.asarray(length)[..., None]
+    ly = np.array([0.5, 0.5, -0.5, -0.5]) * np.asarray(width)[..., None]
+    return np.stack([np.asarray(x)[..., None] + c * lx - s * ly, np.asarray(y)[..., None] + s * lx + c * ly], axis=-1)
+
+
 @dataclass
 class _Segments:
     """Padded segment arrays of a subset of lanes: (Lk, P) per lane ``lanes[k]`` of the road."""

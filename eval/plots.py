@@ -12,7 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
-from data_tools.plot import box_corners, draw_lanes  # noqa: E402
+from data_tools.plot import draw_lanes  # noqa: E402
+from drivebet.road import box_corners  # noqa: E402
 from eval.metrics.l2 import average_up_to  # noqa: E402
 
 

@@ -8,10 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+from drivebet.road import wrap_angle
 
 
 def ego_to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:

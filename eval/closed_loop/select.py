@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivebet.road import RoadGeometry
+from drivebet.road import RoadGeometry, box_corners
 from eval.closed_loop.config import SelectConfig
 from eval.closed_loop.frames import ego_to_world, world_to_ego
 from eval.closed_loop.lane_plan import distances_at
@@ -137,16 +137,6 @@ def rollout_lane_aware(agents: np.ndarray, times: np.ndarray, geometry: RoadGeom
     return boxes
 
 
-def box_corners(poses: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """(..., 3) box centre poses (x, y, yaw) of boxes of ``size`` (length, width) m -> (..., 4, 2) corners."""
-    c, s = np.cos(poses[..., 2:3]), np.sin(poses[..., 2:3])                      # (..., 1)
-    half_l = 0.5 * size[0] * np.array([1.0, 1.0, -1.0, -1.0])
-    half_w = 0.5 * size[1] * np.array([1.0, -1.0, -1.0, 1.0])
-    x = poses[..., 0:1] + c * half_l - s * half_w
-    y = poses[..., 1:2] + s * half_l + c * half_w
-    return np.stack([x, y], axis=-1)
-
-
 def short_gaps(world: np.ndarray, speed: np.ndarray, ego_size: np.ndarray, agent_boxes: np.ndarray,
                headway_s: float) -> np.ndarray:
     """(K, Td) bool: at each check time the plan keeps less than ``headway_s`` s of time gap ahead.
@@ -215,7 +205,7 @@ def score_proposals(plans: np.ndarray, ego_pose: np.ndarray, ego_size: np.ndarra
         short = short_gaps(world, speed, size, agent_boxes, headway_s).mean(axis=1)
     else:
         short = np.zeros(k)
-    corners_on = geometry.on_road(box_corners(world, size).reshape(-1, 2)).reshape(k, t * substeps, 4)
+    corners_on = geometry.on_road(box_corners(world[..., 0], world[..., 1], world[..., 2], size[0], size[1]).reshape(-1, 2)).reshape(k, t * substeps, 4)
     off = ~corners_on.all(axis=2)
     first_hit = np.where(hits.any(axis=1), np.argmax(hits, axis=1), t * substeps)
     heading = geometry.project(ego_pose[None, :2], ego_pose[None, 2:3])["heading"][0]
