@@ -73,11 +73,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder to create (or to continue with --resume)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", default=None, metavar="RUN",
+                        help="warm start from a trained run of the same model (e.g. a DAgger round): its weights "
+                             "and normalisation stats, no stage 1; the same as --set train.init=RUN")
     add_set_argument(parser, "train.steps=200")
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = resolve_config(args.config, args.out, args.resume, args.overrides)
+    overrides = list(args.overrides) + ([f"train.init={args.init}"] if args.init else [])
+    cfg = resolve_config(args.config, args.out, args.resume, overrides)
     summary = train(cfg, args.data, args.out, resume=args.resume)
     best = summary["best"]
     if best:
@@ -124,6 +128,8 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
 
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg, dims)
+    if cfg.train.init:
+        stats = _warm_start(model, cfg, header, Path(cfg.train.init), data)
     state: dict[str, Any] | None = None
     if resume:
         state = _resume(model, cfg, header, stats, out, data)
@@ -191,6 +197,26 @@ def _resume(model: nn.Module, cfg: RunConfig, header: dict[str, Any], stats: dic
     return load_training_state(ckpt)
 
 
+def _warm_start(model: nn.Module, cfg: RunConfig, header: dict[str, Any], init: Path,
+                data: Path) -> dict[str, Any]:
+    """Load run ``init``'s weights into ``model`` and return its normalisation stats, which the new
+    run keeps (the weights only mean something in the units they were trained in). The init run
+    must be the same model (every config section but ``train``) on the same feature layout."""
+    if not has_header(init):
+        raise DataError(f"{init}: train.init is not a run folder (no config.json / stats.json)")
+    loaded, saved, saved_cfg, saved_stats = load_model(init)
+    compare_layout(header["dims"], saved["dims"], str(data), f"run {init}")
+    compare_layout(header["features"], saved["features"], str(data), f"run {init}")
+    want = {k: v for k, v in _flatten(to_dict(saved_cfg)).items() if not k.startswith("train.")}
+    have = {k: v for k, v in _flatten(to_dict(cfg)).items() if not k.startswith("train.")}
+    for key in sorted(set(want) | set(have)):
+        if want.get(key) != have.get(key):
+            raise ConfigError(f"train.init: {key} is {have.get(key)!r} but run {init} has {want.get(key)!r} "
+                              f"(a warm start needs the same model)")
+    model.load_state_dict(loaded.state_dict())
+    return saved_stats
+
+
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     flat: dict[str, Any] = {}
     for k, v in d.items():
@@ -237,7 +263,7 @@ class _Trainer:
         self.slow_warned = False
         self.precision = resolve_precision(self.tc.precision)
         self.model, self.header, self.stats, self.normalizer, self.out = model, header, stats, normalizer, out
-        self.stage1_steps = stage1_steps(cfg)
+        self.stage1_steps = 0 if cfg.train.init else stage1_steps(cfg)   # a warm start keeps its codebooks
         self.total = self.stage1_steps + self.tc.steps
         self.horizons = waypoint_horizons(manifest, horizon)
         self.best: dict[str, Any] = {}
@@ -262,7 +288,7 @@ class _Trainer:
         # wall-clock seconds of training so far (carried across resumes): best.json's "wall_s"; kept out
         # of log.jsonl so that a resumed run's log matches an uninterrupted one byte for byte
         self.wall_offset = 0.0 if state is None else state.get("wall_s", 0.0)
-        if state is None:
+        if state is None and not self.tc.init:
             fit_data(self.model, train["target"], train["target_mask"], self.normalizer.mean["target"],
                      self.normalizer.std["target"], self.tc.seed)                # BeT bins, ARBeT merges
         stage_seconds: dict[int, float] = {}

@@ -40,6 +40,8 @@ class TrainConfig:
     val_every: int = 0               # steps between validations; 0 = once per epoch
     val_limit: int = 4096            # validate on at most this many val samples (first ones)
     progress: bool = True            # tqdm bar
+    init: str | None = None          # warm start from this run folder: its weights, its normalisation stats and
+                                     # its one-shot fits (RVQ codebooks, bins, merges); stage 1 is skipped
 
     def __post_init__(self) -> None:
         require(self.threads == "auto" or self.threads >= 1, "threads", f"must be >= 1 or auto, got {self.threads}")

@@ -1,0 +1,58 @@
+"""Warm start (`drivebet train --init RUN`, used by DAgger rounds): the new run starts from RUN's
+weights, keeps RUN's normalisation stats, skips stage 1, and refuses a different model."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from drivebet.config import default_config_path, load_config
+from drivebet.errors import ConfigError
+from drivebet.train import train
+from drivebet.train_config import RunConfig
+from eval.bench.model import synthetic_samples
+
+BASE = ["train.rvq_steps=20", "train.steps=20", "train.batch_size=32", "train.progress=false"]
+
+
+def _cfg(*extra):
+    return load_config(default_config_path("tiny/vqbet.yaml"), RunConfig, BASE + list(extra))
+
+
+def test_warm_start_keeps_weights_stats_and_codebooks(tmp_path):
+    first = synthetic_samples(tmp_path / "a", 300, 64, seed=1)
+    other = synthetic_samples(tmp_path / "b", 300, 64, seed=2)       # other samples: other stats
+    train(_cfg(), first, tmp_path / "run0")
+    # lr so small that one step cannot move a weight by more than ~1e-12: the result is run0 itself
+    train(_cfg(f"train.init={tmp_path / 'run0'}", "train.steps=1", "train.lr=1.0e-12", "train.weight_decay=0"),
+          other, tmp_path / "run1")
+
+    assert json.loads((tmp_path / "run1" / "stats.json").read_text()) == \
+        json.loads((tmp_path / "run0" / "stats.json").read_text())
+    assert json.loads((tmp_path / "run1" / "stats.json").read_text()) != \
+        json.loads((other / "manifest.json").read_text())["stats"]
+    records = [json.loads(line) for line in (tmp_path / "run1" / "log.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {2}                         # no stage 1: the codebooks are run0's
+    assert [r["step"] for r in records if "split" not in r] == [1]
+    w0, w1 = load_file(tmp_path / "run0" / "model.safetensors"), load_file(tmp_path / "run1" / "model.safetensors")
+    assert w0.keys() == w1.keys()
+    for key in w0:
+        if key.startswith("rvq."):
+            assert torch.equal(w0[key], w1[key]), key                   # frozen in stage 2: bit-identical
+        else:
+            assert torch.allclose(w0[key], w1[key], atol=1e-9, rtol=0), key
+    # the same steps from scratch do move the weights: the test above can tell a warm start from none
+    train(_cfg("train.steps=1", "train.rvq_steps=1"), other, tmp_path / "scratch")
+    w2 = load_file(tmp_path / "scratch" / "model.safetensors")
+    assert any(not torch.allclose(w0[k], w2[k], atol=1e-3) for k in w0)
+
+
+def test_warm_start_refuses_another_model(tmp_path):
+    data = synthetic_samples(tmp_path / "a", 300, 64, seed=1)
+    train(_cfg(), data, tmp_path / "run0")
+    with pytest.raises(ConfigError, match=r"train.init: gpt.n_layer"):
+        train(_cfg(f"train.init={tmp_path / 'run0'}", "gpt.n_layer=3"), data, tmp_path / "run1")
+    assert not (tmp_path / "run1").exists()
+    with pytest.raises(Exception, match="not a run folder"):
+        train(_cfg(f"train.init={tmp_path / 'nothing'}"), data, tmp_path / "run2")
