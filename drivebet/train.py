@@ -140,7 +140,23 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
 
     normalizer = Normalizer(stats)
     trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads)
-    return trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state)
+    pool = sample_pool(manifest, load_samples(data, "train", keys=["scene_index"])["scene_index"], cfg.train.repeat,
+                       str(data))
+    return trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state, pool)
+
+
+def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str) -> np.ndarray:
+    """The train-sample indices one epoch draws from: every sample once, those of a scene whose
+    source is in ``repeat`` that many times (oversampling a small source such as DAgger labels)."""
+    sources = np.array([s.get("source", "") for s in manifest["scenes"]] or [""])
+    unknown = sorted(set(repeat) - set(sources.tolist()))
+    if unknown:
+        raise ConfigError(f"train.repeat: source {unknown[0]!r} has no scenes in {where} "
+                          f"(sources: {', '.join(sorted(set(sources.tolist())))})")
+    counts = np.ones(len(scene_index), np.int64)
+    for source, times in repeat.items():
+        counts[sources[scene_index] == source] = times
+    return np.repeat(np.arange(len(scene_index)), counts)
 
 
 def _load_split(data: Path, split: str, limit: int | None) -> dict[str, np.ndarray]:
@@ -269,8 +285,10 @@ class _Trainer:
         self.best: dict[str, Any] = {}
 
     def fit(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
-            state: dict[str, Any] | None) -> dict[str, Any]:
-        n = train["target"].shape[0]
+            state: dict[str, Any] | None, pool: np.ndarray | None = None) -> dict[str, Any]:
+        """``pool``: the sample indices an epoch draws from (see ``sample_pool``; default each once)."""
+        pool = np.arange(train["target"].shape[0]) if pool is None else pool
+        n = len(pool)
         bs = min(self.tc.batch_size, n)
         val_interval = self.tc.val_every or max(1, n // bs)
         start = 0
@@ -302,7 +320,7 @@ class _Trainer:
                     self.watch.reset()             # a new stage has its own step time
                 self._set_mode(stage, training=True)
                 t_step = time.perf_counter()
-                idx = torch.from_numpy(batch_indices(self.tc.seed, stage, local, n, bs))
+                idx = torch.from_numpy(pool[batch_indices(self.tc.seed, stage, local, n, bs)])
                 if stage == 1:
                     loss, logs = self.model.rvq_loss(train["target"][idx], train["target_mask"][idx])
                 else:

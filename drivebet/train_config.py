@@ -40,6 +40,8 @@ class TrainConfig:
     val_every: int = 0               # steps between validations; 0 = once per epoch
     val_limit: int = 4096            # validate on at most this many val samples (first ones)
     progress: bool = True            # tqdm bar
+    repeat: dict[str, int] = field(default_factory=dict)  # scene source -> times each of its train samples is
+                                     # drawn per epoch, e.g. {dagger: 20} (sources: highway-env, sumo, dagger, highd)
     init: str | None = None          # warm start from this run folder: its weights, its normalisation stats and
                                      # its one-shot fits (RVQ codebooks, bins, merges); stage 1 is skipped
 
@@ -58,6 +60,8 @@ class TrainConfig:
         require(self.checkpoint_every >= 1, "checkpoint_every", f"must be >= 1, got {self.checkpoint_every}")
         require(self.val_every >= 0, "val_every", f"must be >= 0, got {self.val_every}")
         require(self.val_limit >= 1, "val_limit", f"must be >= 1, got {self.val_limit}")
+        bad = {k: v for k, v in self.repeat.items() if isinstance(v, bool) or not isinstance(v, int) or v < 1}
+        require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")
 
 
 @dataclass

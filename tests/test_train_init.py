@@ -3,13 +3,14 @@ weights, keeps RUN's normalisation stats, skips stage 1, and refuses a different
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
-from drivebet.train import train
+from drivebet.train import sample_pool, train
 from drivebet.train_config import RunConfig
 from eval.bench.model import synthetic_samples
 
@@ -56,3 +57,15 @@ def test_warm_start_refuses_another_model(tmp_path):
     assert not (tmp_path / "run1").exists()
     with pytest.raises(Exception, match="not a run folder"):
         train(_cfg(f"train.init={tmp_path / 'nothing'}"), data, tmp_path / "run2")
+
+
+def test_sample_pool_repeats_the_named_sources():
+    manifest = {"scenes": [{"source": "highway-env"}, {"source": "dagger"}, {"source": "sumo"}]}
+    scene_index = np.array([0, 0, 1, 2, 1], np.int32)
+    assert sample_pool(manifest, scene_index, {}, "S").tolist() == [0, 1, 2, 3, 4]
+    assert sample_pool(manifest, scene_index, {"dagger": 3}, "S").tolist() == [0, 1, 2, 2, 2, 3, 4, 4, 4]
+    assert sample_pool(manifest, scene_index, {"dagger": 2, "sumo": 2}, "S").tolist() == [0, 1, 2, 2, 3, 3, 4, 4]
+    with pytest.raises(ConfigError, match=r"train.repeat: source 'highd' has no scenes in S"):
+        sample_pool(manifest, scene_index, {"highd": 2}, "S")
+    with pytest.raises(ConfigError, match="repeat"):
+        _cfg("train.repeat={dagger: 0}")
