@@ -16,6 +16,13 @@ vqbet:
 mlp:
   config: mlp.yaml
   overrides: []
+side_by_side: true          # the MLP trains in a second process while VQ-BeT trains (one thread each)
+dagger:                     # one DAgger round: the trained VQ-BeT drives, the expert labels what it would do
+  episodes: 20              # highway-fast-v0 episodes driven (0: no DAgger round)
+  seed: 2000                # traffic neither the recordings nor the closed-loop evaluation use
+  label_every_s: 1.0
+  repeat: 20                # each DAgger sample drawn 20x per epoch (train.repeat): ~600 labels among 170k samples
+  overrides: [train.steps=1500, train.lr=0.0002]   # warm start (train.init) from the first VQ-BeT
 open_loop:
   config: eval.yaml
   samples: 6                # K sampled plans per test sample

@@ -1,8 +1,10 @@
 """``drivebet demo``: the whole pipeline in one command, resumable stage by stage.
 
-record highway-env + SUMO -> build samples -> train VQ-BeT and the MLP baseline ->
-open-loop report (VQ-BeT, MLP, CV) -> behaviour probes (VQ-BeT, MLP, CV) -> closed-loop episodes in highway-env (expert, CV,
-MLP, VQ-BeT, VQ-BeT + sample-and-select) -> DIR/report.md.
+record highway-env + SUMO -> build samples -> train VQ-BeT and the MLP baseline (side by side,
+one thread each) -> one DAgger round (the VQ-BeT drives, the expert labels the states it visits,
+samples rebuilt with those labels, VQ-BeT warm-started on them) -> open-loop report (VQ-BeT, its
+DAgger round, MLP, CV) -> behaviour probes (VQ-BeT, MLP, CV) -> closed-loop episodes in highway-env
+(expert, CV, MLP, VQ-BeT, VQ-BeT + sample-and-select; then the DAgger round's VQ-BeT) -> DIR/report.md.
 
 Every stage is the CLI subcommand a user would run (called in-process, printed as it
 runs), writing to its own folder under DIR. A stage whose output is complete is skipped
@@ -15,6 +17,8 @@ import argparse
 import json
 import math
 import shutil
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +31,8 @@ from drivebet.io import write_json, write_text
 
 STAGES_FILE = "stages.json"
 STAGE_ORDER = ("record highway-env", "record SUMO", "build samples", "train vqbet", "train mlp",
-               "open-loop evaluation", "behaviour probes", "closed-loop driving")
+               "DAgger round 1: drive", "DAgger round 1: build", "DAgger round 1: train", "open-loop evaluation",
+               "behaviour probes", "closed-loop driving", "closed-loop driving (DAgger round 1)")
 
 
 @dataclass
@@ -41,6 +46,15 @@ class SourceStage:
 class TrainStage:
     config: str = "vqbet.yaml"
     overrides: list[str] = field(default_factory=list)
+
+
+@dataclass
+class DaggerStage:
+    episodes: int = 20       # episodes the trained VQ-BeT drives; 0 leaves the DAgger round out
+    seed: int = 2000         # neither the recording's nor the closed-loop evaluation's traffic
+    label_every_s: float = 1.0
+    repeat: int = 20         # each DAgger sample is drawn this many times per epoch (train.repeat)
+    overrides: list[str] = field(default_factory=lambda: ["train.steps=1500", "train.lr=0.0002"])
 
 
 @dataclass
@@ -74,6 +88,8 @@ class DemoConfig:
     samples: str = "samples.yaml"
     vqbet: TrainStage = field(default_factory=TrainStage)
     mlp: TrainStage = field(default_factory=lambda: TrainStage("mlp.yaml"))
+    side_by_side: bool = True  # train the MLP in a second process while VQ-BeT trains (both one thread)
+    dagger: DaggerStage = field(default_factory=DaggerStage)
     open_loop: OpenLoopStage = field(default_factory=OpenLoopStage)
     probes: ProbesStage = field(default_factory=ProbesStage)
     closed_loop: ClosedLoopStage = field(default_factory=ClosedLoopStage)
@@ -86,6 +102,9 @@ class DemoConfig:
         require(self.open_loop.samples >= 1, "open_loop.samples", "must be >= 1")
         require(self.closed_loop.episodes >= 1, "closed_loop.episodes", "must be >= 1")
         require(self.closed_loop.select >= 0, "closed_loop.select", "must be >= 0")
+        require(self.dagger.episodes >= 0, "dagger.episodes", "must be >= 0")
+        require(self.dagger.repeat >= 1, "dagger.repeat", "must be >= 1")
+        require(self.dagger.label_every_s > 0, "dagger.label_every_s", "must be > 0")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -120,11 +139,21 @@ def _cli(argv: list[str]) -> None:
 
 
 class _Stages:
-    """Runs named stages once: a stage whose ``done`` marker exists is skipped; wall times are kept."""
+    """Runs named stages once: a stage whose ``done`` marker exists is skipped; wall times are kept.
+
+    ``times`` holds the wall seconds each stage added to the demo; a stage run in the background
+    (``start`` ... ``finish``) adds only the time the demo waited for it at ``finish``, and its own
+    wall time goes to ``own`` — so the sum of ``times`` is the demo's wall time."""
 
     def __init__(self, out: Path):
+        self.out = out
         self.path = out / STAGES_FILE
-        self.times: dict[str, float] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        saved = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self.times: dict[str, float] = saved.get("added_s", saved)
+        self.own: dict[str, float] = saved.get("own_s", {})
+
+    def _save(self) -> None:
+        write_json(self.path, {"added_s": self.times, "own_s": self.own})
 
     def run(self, name: str, done: Path, argv: list[str], always: bool = False) -> None:
         if done.exists() and not always:
@@ -134,7 +163,34 @@ class _Stages:
         t0 = time.perf_counter()
         _cli(argv)
         self.times[name] = self.times.get(name, 0.0) * always + time.perf_counter() - t0
-        write_json(self.path, self.times)
+        self.own.pop(name, None)
+        self._save()
+
+    def start(self, name: str, done: Path, argv: list[str]) -> tuple[str, Path, float, subprocess.Popen, Path] | None:
+        """Start ``drivebet ARGV`` as a second process (output to DIR/stage_logs/); None if done already."""
+        if done.exists():
+            print(f"[demo] {name}: done already ({done}), skipped", flush=True)
+            return None
+        log = self.out / "stage_logs" / (name.replace(" ", "_").replace(":", "") + ".log")
+        log.parent.mkdir(parents=True, exist_ok=True)
+        print(f"[demo] {name} in the background (output: {log}) ...\n$ drivebet {' '.join(argv)}", flush=True)
+        with log.open("w") as f:
+            proc = subprocess.Popen([sys.executable, "-m", "drivebet.cli", *argv], stdout=f, stderr=subprocess.STDOUT)
+        return name, done, time.perf_counter(), proc, log
+
+    def finish(self, job: tuple[str, Path, float, subprocess.Popen, Path] | None) -> None:
+        """Wait for a background stage; a failure raises with its log's path."""
+        if job is None:
+            return
+        name, _, t0, proc, log = job
+        t_wait = time.perf_counter()
+        rc = proc.wait()
+        if rc != 0:
+            tail = "".join(log.read_text().splitlines(keepends=True)[-5:])
+            raise DrivebetError(f"demo stage `{name}` failed with exit code {rc} (output: {log}):\n{tail}")
+        self.times[name] = time.perf_counter() - t_wait
+        self.own[name] = time.perf_counter() - t0
+        self._save()
 
 
 def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
@@ -155,28 +211,42 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     samples = out / "samples"
     st.run("build samples", samples / "manifest.json",
            ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), "--out", str(samples)])
-    runs = {}
-    for name, stage in (("vqbet", cfg.vqbet), ("mlp", cfg.mlp)):
-        run_dir = out / "runs" / name
-        runs[name] = run_dir
-        finished = run_dir / "train_done.json"
-        argv = ["train", "--data", str(samples), "--out", str(run_dir)]
-        if (run_dir / "checkpoint").exists():
-            argv.append("--resume")  # the run's own config; continue from the last checkpoint
-        else:
-            if run_dir.exists() and not finished.exists():
-                shutil.rmtree(run_dir)  # interrupted before its first checkpoint: nothing to keep
-            argv += ["--config", _resolve(stage.config, base)]
-            for o in stage.overrides:
-                argv += ["--set", o]
-        st.run(f"train {name}", finished, argv)
-        if not finished.exists():
-            write_json(finished, {"run": str(run_dir)})
+    runs = {"vqbet": out / "runs" / "vqbet", "mlp": out / "runs" / "mlp"}
+    mlp_argv = _train_argv(runs["mlp"], samples, _resolve(cfg.mlp.config, base), cfg.mlp.overrides)
+    mlp_job = st.start("train mlp", runs["mlp"] / "train_done.json", mlp_argv) if cfg.side_by_side else None
+    _train(st, "train vqbet", runs["vqbet"], _train_argv(runs["vqbet"], samples, _resolve(cfg.vqbet.config, base),
+                                                         cfg.vqbet.overrides))
+    if cfg.side_by_side:
+        st.finish(mlp_job)
+        _mark_trained(runs["mlp"])
+    else:
+        _train(st, "train mlp", runs["mlp"], mlp_argv)
+    d = cfg.dagger
+    dagger_job = None
+    if d.episodes:
+        dagger_logs = out / "logs" / "dagger1"
+        st.run("DAgger round 1: drive", dagger_logs / "scenes.json",
+               ["data", "dagger", "--run", str(runs["vqbet"]), "--env", cfg.closed_loop.env, "--episodes",
+                str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s), "--out",
+                str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--no-progress"])
+        samples_d1 = out / "samples_dagger1"
+        st.run("DAgger round 1: build", samples_d1 / "manifest.json",
+               ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs),
+                str(dagger_logs), "--out", str(samples_d1)])
+        runs["vqbet_dagger1"] = out / "runs" / "vqbet_dagger1"
+        d1_argv = _train_argv(runs["vqbet_dagger1"], samples_d1, _resolve(cfg.vqbet.config, base),
+                              [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}",
+                               f"train.repeat={{dagger: {d.repeat}}}", *d.overrides])
+        dagger_job = st.start("DAgger round 1: train", runs["vqbet_dagger1"] / "train_done.json", d1_argv)
     ol = out / "open_loop"
     ol_argv = ["eval", "open-loop", "--data", str(samples), "--split", "test", "--out", str(ol),
                "--config", _resolve(cfg.open_loop.config, base), "--samples", str(cfg.open_loop.samples),
                "--compare", f"vqbet=vqbet:{runs['vqbet']}", "--compare", f"mlp=mlp:{runs['mlp']}",
                "--compare", "cv=cv"]
+    if d.episodes:  # the round's figures are on the same test split (built without DAgger scenes)
+        st.finish(dagger_job)
+        _mark_trained(runs["vqbet_dagger1"])
+        ol_argv += ["--compare", f"vqbet_dagger1=vqbet:{runs['vqbet_dagger1']}"]
     st.run("open-loop evaluation", ol / "metrics.json", ol_argv)
     pr = out / "probes"
     st.run("behaviour probes", pr / "metrics.json",
@@ -195,10 +265,39 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     for o in c.overrides:
         cl_argv += ["--set", o]
     st.run("closed-loop driving", cl / "metrics.json", cl_argv)
+    if d.episodes:
+        cl_d1 = out / "closed_loop_dagger1"
+        d1_argv = ["eval", "closed-loop", "--driver", "vqbet", "--run", str(runs["vqbet_dagger1"]), "--data",
+                   str(samples), *cl_argv[cl_argv.index("--env"):]]
+        d1_argv[d1_argv.index("--out") + 1] = str(cl_d1)
+        st.run("closed-loop driving (DAgger round 1)", cl_d1 / "metrics.json", d1_argv)
     summary = summary_table(out)
-    write_text(out / "report.md", _report(out, cfg, st.times, summary))
+    write_text(out / "report.md", _report(out, cfg, st, summary))
     print(f"[demo] wrote {out / 'report.md'}", flush=True)
     return summary
+
+
+def _train_argv(run_dir: Path, samples: Path, config: str, overrides: list[str]) -> list[str]:
+    """`drivebet train` arguments for ``run_dir``: resume its checkpoint, or start it afresh."""
+    argv = ["train", "--data", str(samples), "--out", str(run_dir)]
+    if (run_dir / "checkpoint").exists():
+        return argv + ["--resume"]  # the run's own config; continue from the last checkpoint
+    if run_dir.exists() and not (run_dir / "train_done.json").exists():
+        shutil.rmtree(run_dir)  # interrupted before its first checkpoint: nothing to keep
+    argv += ["--config", config]
+    for o in overrides:
+        argv += ["--set", o]
+    return argv
+
+
+def _mark_trained(run_dir: Path) -> None:
+    if not (run_dir / "train_done.json").exists():
+        write_json(run_dir / "train_done.json", {"run": str(run_dir)})
+
+
+def _train(st: _Stages, name: str, run_dir: Path, argv: list[str]) -> None:
+    st.run(name, run_dir / "train_done.json", argv)
+    _mark_trained(run_dir)
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -241,7 +340,11 @@ def summary_table(out: Path) -> str:
               "score: nuPlan-style, progress relative to the expert):", "",
               "| driver | episodes | collision rate [95% Wilson] | mean speed m/s | progress m | score | comfort | "
               "lane changes | fallbacks |", "|---|---|---|---|---|---|---|---|---|"]
-    for label, d in cl["drivers"].items():
+    rows = list(cl["drivers"].items())
+    if (out / "closed_loop_dagger1" / "metrics.json").is_file():
+        rows += [(f"{label} (DAgger round 1)", d)
+                 for label, d in _read(out / "closed_loop_dagger1" / "metrics.json")["drivers"].items()]
+    for label, d in rows:
         a = d["aggregate"]
         lo, hi = a["collision_rate_ci95"]
         lines.append(f"| {label} | {a['episodes']} | {100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | "
@@ -250,11 +353,14 @@ def summary_table(out: Path) -> str:
     return "\n".join(lines)
 
 
-def _report(out: Path, cfg: DemoConfig, times: dict[str, float], summary: str) -> str:
-    gifs = sorted(p.relative_to(out).as_posix() for p in (out / "closed_loop").rglob("*.gif"))
-    plots = sorted(p.relative_to(out).as_posix() for p in out.glob("*_loop/**/*.png"))
+def _report(out: Path, cfg: DemoConfig, st: _Stages, summary: str) -> str:
+    gifs = sorted(p.relative_to(out).as_posix() for p in out.glob("closed_loop*/**/*.gif"))
+    plots = sorted(p.relative_to(out).as_posix() for p in out.glob("*_loop*/**/*.png"))
+    times = st.times
     total = sum(times.values())
-    stage_rows = "\n".join(f"| {k} | {times[k]:.0f} |" for k in STAGE_ORDER if k in times)
+    stage_rows = "\n".join(f"| {k} | {times[k]:.0f} |" + (f" in the background: {st.own[k]:.0f} s of its own |"
+                                                            if k in st.own else " |")
+                           for k in STAGE_ORDER if k in times)
     parts = [
         "# drivebet demo report", "",
         f"Recording/build/training seed {cfg.seed}; closed-loop episodes seeded from {cfg.closed_loop.seed} "
@@ -267,9 +373,13 @@ def _report(out: Path, cfg: DemoConfig, times: dict[str, float], summary: str) -
         "- [behaviour probes](probes/report.md) (scripted lane-keeping, leader, cut-in and lane-change cases; "
         "one BEV plot per family) — [metrics.json](probes/metrics.json)",
         "- [closed-loop report](closed_loop/report.md) — [metrics.json](closed_loop/metrics.json)",
-        "- training logs: [VQ-BeT](runs/vqbet/log.jsonl), [MLP](runs/mlp/log.jsonl)", "",
+        "- training logs: [VQ-BeT](runs/vqbet/log.jsonl), [MLP](runs/mlp/log.jsonl)"
+        + (", [VQ-BeT DAgger round 1](runs/vqbet_dagger1/log.jsonl); DAgger round 1 closed loop: "
+           "[report](closed_loop_dagger1/report.md)" if (out / "runs" / "vqbet_dagger1").is_dir() else ""), "",
         "## Plots", "", *[f"![{p}]({p})" for p in plots], "",
         "## Episodes", "", *([f"![{g}]({g})" for g in gifs] or ["(no video: closed_loop.video is off)"]), "",
-        "## Stage wall times", "", "| stage | seconds |", "|---|---|", stage_rows, f"| **total** | {total:.0f} |", "",
+        "## Stage wall times", "", "Seconds each stage added to the demo's wall time (a stage run in a second process "
+        "adds only the time the demo waited for it).", "",
+        "| stage | seconds | |", "|---|---|---|", stage_rows, f"| **total** | {total:.0f} | |", "",
     ]
     return "\n".join(parts)

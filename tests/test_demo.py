@@ -29,12 +29,25 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
                 "runs/vqbet/model.safetensors", "runs/mlp/model.safetensors", "open_loop/metrics.json",
                 "open_loop/report.md", "open_loop/plots/l2_vs_horizon.png", "probes/metrics.json", "probes/report.md",
                 "probes/plots/stopped_car.png", "closed_loop/metrics.json",
-                "closed_loop/report.md", "report.md"]:
+                "closed_loop/report.md", "report.md", "logs/dagger1/scenes.json", "samples_dagger1/manifest.json",
+                "runs/vqbet_dagger1/model.safetensors", "closed_loop_dagger1/metrics.json",
+                "stage_logs/train_mlp.log", "stage_logs/DAgger_round_1_train.log"]:
         assert (out / rel).is_file(), rel
     assert list((out / "closed_loop").rglob("*.gif")), "no episode GIF"
 
+    # the DAgger round: dagger scenes in the rebuilt samples, a warm start (no stage 1, the first run's stats)
+    d1 = json.loads((out / "samples_dagger1" / "manifest.json").read_text())
+    assert any(sc["source"] == "dagger" for sc in d1["scenes"])
+    log = [json.loads(line) for line in (out / "runs" / "vqbet_dagger1" / "log.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in log} == {2} and max(r["step"] for r in log) == 20
+    assert (out / "runs" / "vqbet_dagger1" / "stats.json").read_text() == \
+        (out / "runs" / "vqbet" / "stats.json").read_text()
+    assert "(DAgger round 1)" in printed
+    stages = json.loads((out / "stages.json").read_text())
+    assert set(stages["own_s"]) == {"train mlp", "DAgger round 1: train"}   # the two background stages
+
     ol = json.loads((out / "open_loop" / "metrics.json").read_text())
-    assert set(ol["planners"]) == {"vqbet", "mlp", "cv"}
+    assert set(ol["planners"]) == {"vqbet", "mlp", "cv", "vqbet_dagger1"}
     for name, m in ol["planners"].items():
         l2 = [m["l2_m"]["at_t"][f"{h}s"] for h in range(1, 7)]
         assert all(math.isfinite(x) and x >= 0 for x in l2), (name, l2)
@@ -54,7 +67,7 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
     stamps = {p: p.stat().st_mtime_ns for p in [out / "samples" / "manifest.json", out / "runs" / "vqbet" / "model.safetensors"]}
     assert main(["demo", "--config", str(default_config_path("tiny/demo.yaml")), "--out", str(out)]) == 0
     rerun = capsys.readouterr().out
-    assert rerun.count("skipped") >= 7, rerun
+    assert rerun.count("skipped") >= 12, rerun
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
 
 

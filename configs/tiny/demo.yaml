@@ -13,6 +13,12 @@ vqbet:
   config: vqbet.yaml
 mlp:
   config: mlp.yaml
+side_by_side: true
+dagger:
+  episodes: 1
+  seed: 2000
+  repeat: 5
+  overrides: [train.steps=20]
 open_loop:
   config: eval.yaml
   samples: 4
