@@ -358,9 +358,13 @@ def summarise(cases: ProbeCases, plans: np.ndarray, verdict: dict[str, np.ndarra
                  "greedy_lane_change": bool(verdict["lane_change"][b, 0]),
                  "greedy_end_xy_m": [_r(plans[b, 0, -1, 0]), _r(plans[b, 0, -1, 1])],
                  "greedy_end_offset_m": _r(verdict["end_offset"][b, 0])} for b, prm in enumerate(cases.params)]
+    speeds = np.array([prm["speed_mps"] for prm in cases.params])
+    by_speed = {f"{v:g}": {"cases": int((speeds == v).sum()), "greedy_pass_rate": _r(p[speeds == v, 0].mean()),
+                           "sampled_pass_rate": _r(p[speeds == v, 1:].mean())} for v in np.unique(speeds)}
     return {"cases": len(cases.params), "samples": int(p.shape[1] - 1), "greedy_pass_rate": _r(p[:, 0].mean()),
             "sampled_pass_rate": _r(p[:, 1:].mean()), "greedy_lane_change_rate": _r(verdict["lane_change"][:, 0].mean()),
-            "sampled_lane_change_rate": _r(verdict["lane_change"][:, 1:].mean()), "per_case": per_case}
+            "sampled_lane_change_rate": _r(verdict["lane_change"][:, 1:].mean()), "by_speed": by_speed,
+            "per_case": per_case}
 
 
 # ---------------------------------------------------------------- planners, running, report
@@ -451,6 +455,19 @@ def pass_rate_table(metrics: dict[str, Any]) -> list[str]:
     return lines
 
 
+def speed_table(metrics: dict[str, Any]) -> list[str]:
+    """Markdown rows: planner x ego speed, greedy pass rate over every family's cases at that speed
+    (a planner that only fails at speeds its training data lacks shows it here)."""
+    fams = metrics["families"].values()
+    speeds = sorted({c["speed_mps"] for f in fams for n in f["planners"].values() for c in n["per_case"]})
+    lines = ["| planner | " + " | ".join(f"{v:g} m/s" for v in speeds) + " |", "|---|" + "---|" * len(speeds)]
+    for n in metrics["planners"]:
+        cases = [c for f in fams for c in f["planners"][n]["per_case"]]
+        cells = [_pct(np.mean([c["greedy_pass"] for c in cases if c["speed_mps"] == v])) for v in speeds]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
     """report.md: the planner x family table (greedy / sampled pass rates), the criteria, the plots."""
     fams = list(metrics["families"])
@@ -470,6 +487,7 @@ def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
     for n in names:
         lines.append(f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n]["greedy_lane_change_rate"])
                                               for f in fams) + " |")
+    lines += ["", "Greedy pass rate by ego speed (all families pooled):", "", *speed_table(metrics)]
     lines += ["", "## Plots", "", *[f"![{p}](plots/{p})" for p in plots], ""]
     return "\n".join(lines)
 

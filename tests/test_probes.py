@@ -216,3 +216,14 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
     assert "config.json" in capsys.readouterr().err and not (tmp_path / "c").exists()
     assert main(["eval", "probes", "--compare", "x=nope:r", "--out", str(tmp_path / "c")]) == 2
     assert "--compare" in capsys.readouterr().err
+
+
+def test_speed_table_pools_every_family_case_at_each_speed():
+    case = lambda v, ok: {"speed_mps": v, "greedy_pass": ok}  # noqa: E731
+    metrics = {"planners": {"p": {}, "q": {}}, "families": {
+        "a": {"planners": {"p": {"per_case": [case(20.0, True), case(30.0, False)]},
+                           "q": {"per_case": [case(20.0, True), case(30.0, True)]}}},
+        "b": {"planners": {"p": {"per_case": [case(20.0, False), case(20.0, True), case(30.0, False)]},
+                           "q": {"per_case": [case(20.0, False), case(20.0, False), case(30.0, True)]}}}}}
+    assert probes.speed_table(metrics) == ["| planner | 20 m/s | 30 m/s |", "|---|---|---|",
+                                           "| p | 67% | 0% |", "| q | 33% | 100% |"]
