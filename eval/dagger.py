@@ -14,7 +14,8 @@ observation's history), then the expert's ``future_s`` (frames H+1 .., the targe
 its ``perturbed`` frames (driving that is not the expert's), so ``data build`` keeps exactly
 the anchor at frame H: the planner's state as observation, the expert's recovery as target.
 A branch whose expert crashes is kept with ``crashed`` / ``crash_frame`` (no sample, as in
-recordings). Same ``--seed``, same bytes.
+recordings). Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
+``--workers`` local processes or ``--backend ray``), written in episode order by this process.
 
     drivebet data dagger --run runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
     drivebet data build --logs data/highway data/dagger1 --out data/samples_dagger1
@@ -29,20 +30,20 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
 from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds
+from drivebet import parallel
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path
-from drivebet.scenelog import SceneMeta, agents_frame, write_scene_agents, write_scenes_index
+from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
 from eval.closed_loop.cli import runs_by_kind
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.evaluate import DriverSpec, make_driver
+from eval.closed_loop.evaluate import DriverSpec, cached_driver, observation_config
 from eval.closed_loop.harness import run_episode
 
 SOURCE = "dagger"
@@ -153,26 +154,38 @@ def dagger_episode(driver, env_id: str, run_seed: int, episode: int, cfg: Closed
     return labeller.scenes
 
 
+def _dagger_task(spec: DriverSpec, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig,
+                 label_every_s: float) -> list[tuple[SceneMeta, pd.DataFrame]]:
+    """Task: ``dagger_episode`` with this process's driver of ``spec`` (built once per process)."""
+    return dagger_episode(cached_driver(spec, cfg), env_id, run_seed, episode, cfg, label_every_s)
+
+
 def run_dagger(run: str, env_id: str, episodes: int, seed: int, out: str | Path, cfg: ClosedLoopConfig,
-               label_every_s: float = 1.0, data: str | None = None, progress: bool = True) -> list[SceneMeta]:
+               label_every_s: float = 1.0, data: str | None = None, progress: bool = True,
+               backend: parallel.Backend | None = None) -> list[SceneMeta]:
     """Label ``episodes`` closed-loop episodes of the planner in ``run``; write the scene log ``out``
-    atomically and return its scene metas."""
+    atomically and return its scene metas.
+
+    One task per episode on ``backend`` (default: in this process); this process writes each
+    episode's scenes as they come back, in episode order (same bytes for any backend). Episodes
+    that fail twice are left out, then ``drivebet.parallel.TasksFailed`` names them."""
     (kind, path), = runs_by_kind([run]).items()
-    driver = make_driver(DriverSpec(kind, path, data), cfg)
+    spec = DriverSpec(kind, path, data)
+    observation_config(spec.run, spec.data)  # a run without its observation config fails before any episode
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
-    metas: list[SceneMeta] = []
+    tasks = [parallel.Task(f"{env_id}-{seed}-{ep:04d}", _dagger_task, (spec, env_id, seed, ep, cfg, label_every_s))
+             for ep in range(episodes)]
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
-        for episode in tqdm(range(episodes), desc="dagger", unit="episode", disable=not progress):
-            for meta, df in dagger_episode(driver, env_id, seed, episode, cfg, label_every_s):
-                write_scene_agents(tmp, meta.scene_id, df)
-                metas.append(meta)
+        metas, failures = parallel.write_scene_outcomes(
+            parallel.run_tasks(tasks, backend or parallel.Backend(), "dagger", "episode", progress), tmp, "episode")
         if not metas:
             raise DataError(f"{out}: no state to label (episodes shorter than the observation's history plus "
                             f"--label-every-s, or the planner crashed first)")
         write_scenes_index(tmp, metas)
+    parallel.raise_failures("episode(s)", failures)
     return metas
 
 
@@ -191,6 +204,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default configs/closed_loop.yaml)")
     parser.add_argument("--label-every-s", type=float, default=1.0,
                         help="s of driving between labelled states (default 1.0)")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="episodes driven in parallel (processes, or local Ray CPUs); output is identical for "
+                             "any value (default 1)")
+    parallel.add_backend_arguments(parser, "episode")
     add_set_argument(parser, "duration_s=20")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -198,7 +215,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
     metas = run_dagger(args.run, args.env, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, backend=parallel.backend_from_args(args))
     crashes = sum(m.crashed for m in metas)
     print(f"wrote {len(metas)} labelled states from {args.episodes} episodes ({crashes} expert branches crashed) "
           f"to {args.out}")

@@ -1,8 +1,9 @@
 """``drivebet data import-highd``: highD recordings (NN_*.csv) -> a scene-log folder.
 
 Each recording is read and validated (``data_tools.highd.format``), resampled to 10 Hz in the
-world frame and cut into scenes (``data_tools.highd.convert``). Recordings are independent,
-so ``--workers`` processes give the same bytes. The whole folder is written under a
+world frame and cut into scenes (``data_tools.highd.convert``). Recordings are independent
+tasks (``drivebet.parallel``: local processes or Ray), so any ``--workers`` / ``--backend``
+gives the same bytes. The whole folder is written under a
 temporary name and renamed when every recording converted: a bad file (one-line error naming
 file, line and column) leaves nothing at ``--out``.
 """
@@ -10,18 +11,18 @@ file, line and column) leaves nothing at ``--out``.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 from pathlib import Path
 
-from tqdm import tqdm
+import pandas as pd
 
 from data_tools.highd.convert import HighDImportConfig, recording_scenes
 from data_tools.highd.format import find_recordings, read_recording, recording_paths
+from drivebet import parallel
 from drivebet.cliargs import add_set_argument, positive_int
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path
-from drivebet.scenelog import SceneMeta, write_scene_agents, write_scenes_index
+from drivebet.scenelog import SceneMeta, write_scenes_index
 
 
 def data_folder(root: str | Path) -> Path:
@@ -47,19 +48,18 @@ def parse_recordings(text: str | None) -> list[int] | None:
     return values
 
 
-def _import_into(job: tuple[Path, int, HighDImportConfig, str]) -> list[SceneMeta]:
-    """Worker: convert one recording and write its scenes' agent tables into ``folder``."""
-    root, number, cfg, folder = job
-    metas = []
-    for meta, df in recording_scenes(read_recording(root, number), cfg):
-        write_scene_agents(folder, meta.scene_id, df)
-        metas.append(meta)
-    return metas
+def _recording_scenes(root: Path, number: int, cfg: HighDImportConfig) -> list[tuple[SceneMeta, pd.DataFrame]]:
+    """Task: read and convert one recording; its scenes' metas and agent tables, for the driver to write."""
+    return list(recording_scenes(read_recording(root, number), cfg))
 
 
 def import_highd(root: str | Path, out: str | Path, recordings: list[int] | None = None,
-                 cfg: HighDImportConfig | None = None, workers: int = 1, progress: bool = True) -> list[SceneMeta]:
-    """Import recordings (default: all in ``root``) into scene-log folder ``out`` (replaced atomically)."""
+                 cfg: HighDImportConfig | None = None, workers: int = 1, progress: bool = True,
+                 backend: parallel.Backend | None = None) -> list[SceneMeta]:
+    """Import recordings (default: all in ``root``) into scene-log folder ``out`` (replaced atomically).
+
+    One task per recording on ``backend`` (default: ``workers`` local processes); this process
+    writes the scenes as they come back, in recording order (same bytes for any backend)."""
     cfg = cfg or HighDImportConfig()
     root, out = data_folder(root), Path(out)
     numbers = find_recordings(root) if recordings is None else recordings
@@ -72,21 +72,14 @@ def import_highd(root: str | Path, out: str | Path, recordings: list[int] | None
                                 f"NN_tracks.csv)")
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
-    metas: list[SceneMeta] = []
+    tasks = [parallel.Task(f"{n:02d}", _recording_scenes, (root, n, cfg)) for n in numbers]
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
-        jobs = [(root, n, cfg, str(tmp)) for n in numbers]
-        with tqdm(total=len(jobs), desc="import-highd", unit="recording", disable=not progress) as bar:
-            if workers <= 1 or len(jobs) == 1:
-                for job in jobs:
-                    metas.extend(_import_into(job))
-                    bar.update()
-            else:
-                with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-                    for part in pool.imap(_import_into, jobs):
-                        metas.extend(part)
-                        bar.update()
+        metas, failures = parallel.write_scene_outcomes(
+            parallel.run_tasks(tasks, backend or parallel.Backend("local", workers), "import-highd", "recording",
+                               progress), tmp, "recording")
         write_scenes_index(tmp, metas)
+    parallel.raise_failures("recording(s)", failures)
     return metas
 
 
@@ -98,6 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recording numbers to import, e.g. 1,2,3 (default: every recording in --root)")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="recordings converted in parallel; output is identical for any value (default 1)")
+    parallel.add_backend_arguments(parser, "recording")
     parser.add_argument("--config", default=str(default_config_path("highd.yaml")),
                         help="import config YAML (default: configs/highd.yaml)")
     add_set_argument(parser, "scene_s=120")
@@ -106,8 +100,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, HighDImportConfig, args.overrides)
-    metas = import_highd(args.root, args.out, parse_recordings(args.recordings), cfg, args.workers,
-                         progress=not args.no_progress)
+    metas = import_highd(args.root, args.out, parse_recordings(args.recordings), cfg,
+                         progress=not args.no_progress, backend=parallel.backend_from_args(args))
     recordings = sorted({m.generator["recording"] for m in metas})
     states = sum(m.extra["states"] for m in metas)
     egos = sum(len(m.ego_candidates) for m in metas)

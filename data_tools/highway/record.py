@@ -12,14 +12,14 @@ acceleration of the expert (or of every vehicle) and ``SceneMeta.perturbed`` rec
 frames each burst produced (``data_tools.highway.noise``); the bursts have their own seed
 (``noise_seed``), so turning them off gives the same traffic as before.
 
-Episodes are independent, so the bytes written do not depend on ``--workers``. The whole
-folder is written under a temporary name and renamed when complete.
+Episodes are independent tasks (``drivebet.parallel``: local processes or Ray with ``--backend
+ray``), so the bytes written do not depend on ``--workers`` or the backend. The whole folder is
+written under a temporary name and renamed when complete.
 """
 
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -27,17 +27,17 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
 from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.noise import BurstInjector, NoiseConfig
+from drivebet import parallel
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import atomic_path
-from drivebet.scenelog import SceneMeta, agents_frame, write_scene_agents, write_scenes_index
+from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
 
 SOURCE = "highway-env"
 
@@ -125,40 +125,26 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     return meta, agents_frame(columns, scene_id)
 
 
-def _record_into(job: tuple[HighwayRecordConfig, int, int, str]) -> SceneMeta:
-    """Worker: record one episode and write its agent table into the (temporary) output folder."""
-    cfg, run_seed, episode, folder = job
-    meta, df = record_episode(cfg, run_seed, episode)
-    write_scene_agents(folder, meta.scene_id, df)
-    return meta
-
-
 def record_highway(cfg: HighwayRecordConfig, episodes: int, seed: int, out: str | Path, workers: int = 1,
-                   progress: bool = True) -> list[SceneMeta]:
+                   progress: bool = True, backend: parallel.Backend | None = None) -> list[SceneMeta]:
     """Record ``episodes`` episodes into scene-log folder ``out`` (replaced atomically); return their metas.
 
-    ``workers > 1`` runs episodes in that many 'spawn' processes; the files are the same.
+    One task per episode on ``backend`` (default: ``workers`` local 'spawn' processes); this
+    process writes each episode's table as it comes back, in episode order, so the files are
+    the same for any backend and worker count. Episodes that fail twice are left out, then
+    ``drivebet.parallel.TasksFailed`` names them (the folder holds the others).
     """
+    backend = backend or parallel.Backend("local", workers)
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
+    tasks = [parallel.Task(scene_id_of(cfg.env_id, seed, ep), record_episode, (cfg, seed, ep)) for ep in range(episodes)]
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
-        jobs = [(cfg, seed, ep, str(tmp)) for ep in range(episodes)]
-        bar = tqdm(total=episodes, desc="record-highway", unit="episode", disable=not progress)
-        if workers <= 1:
-            metas = []
-            for job in jobs:
-                metas.append(_record_into(job))
-                bar.update()
-        else:
-            with mp.get_context("spawn").Pool(min(workers, episodes)) as pool:
-                metas = []
-                for meta in pool.imap(_record_into, jobs):
-                    metas.append(meta)
-                    bar.update()
-        bar.close()
+        metas, failures = parallel.write_scene_outcomes(
+            parallel.run_tasks(tasks, backend, "record-highway", "episode", progress), tmp, "episode")
         write_scenes_index(tmp, metas)
+    parallel.raise_failures("episode(s)", failures)
     return metas
 
 
@@ -169,13 +155,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_arg, default=0, help="run seed; episode seeds derive from it (default 0)")
     parser.add_argument("--out", default="out/highway", help="output scene-log folder (default out/highway)")
     parser.add_argument("--workers", type=positive_int, default=1,
-                        help="worker processes; output is identical for any value (default 1)")
+                        help="worker processes (or local Ray CPUs); output is identical for any value (default 1)")
+    parallel.add_backend_arguments(parser, "episode")
     add_set_argument(parser, "env_config.vehicles_count=20")
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, HighwayRecordConfig, args.overrides)
-    metas = record_highway(cfg, args.episodes, args.seed, args.out, args.workers)
+    metas = record_highway(cfg, args.episodes, args.seed, args.out, backend=parallel.backend_from_args(args))
     frames = sum(m.n_frames for m in metas)
     left = sum(m.extra["expert_lane_changes"]["left"] for m in metas)
     right = sum(m.extra["expert_lane_changes"]["right"] for m in metas)

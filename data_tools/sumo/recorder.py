@@ -8,8 +8,8 @@ continuous (``--lanechange.duration``), so a lane change moves the box sideways 
 seconds instead of jumping a lane width in one step. Vehicles that teleport or collide
 while recorded are dropped whole: their tracks are not physical.
 
-libsumo holds one simulation per process, so ``run_scene_process`` is meant to be the
-target of a fresh (spawned) process per scene; a SUMO crash then ends only that scene.
+libsumo holds one simulation per process, so ``record_scene_task`` is meant to run in a
+fresh process per scene (``data_tools.sumo.record``); a SUMO crash then ends only that scene.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from data_tools.sumo.network import build_network, sample_network
 from data_tools.sumo.sumo_home import import_libsumo, sumo_binary
 from data_tools.sumo.traffic import routes_xml, sample_traffic
 from drivebet.config import to_dict
-from drivebet.scenelog import AGENT_TYPES, Road, SceneMeta, agents_frame, write_scene_agents
+from drivebet.scenelog import AGENT_TYPES, Road, SceneMeta, agents_frame
 
 
 @dataclass(frozen=True)
@@ -225,17 +225,9 @@ def record_scene(spec: SceneSpec, workdir: str | Path) -> SceneRecording:
     return SceneRecording(meta=meta, agents=agents, timing=timing)
 
 
-def run_scene_process(spec: SceneSpec, out_dir: str, conn: Any) -> None:
-    """Process target: record ``spec``, write its agent table under ``out_dir``, send the result.
-
-    Sends ``("ok", meta_json, timing)`` or ``("error", message, {})`` through ``conn``.
-    """
-    try:
-        with tempfile.TemporaryDirectory(prefix=f"{spec.scene_id}-") as tmp:
-            rec = record_scene(spec, tmp)
-        write_scene_agents(out_dir, spec.scene_id, rec.agents)
-        conn.send(("ok", rec.meta.to_json(), rec.timing))
-    except Exception as e:  # noqa: BLE001 - any failure of one scene is reported to the parent, not raised
-        conn.send(("error", f"{type(e).__name__}: {e}", {}))
-    finally:
-        conn.close()
+def record_scene_task(spec: SceneSpec) -> tuple[SceneMeta, pd.DataFrame]:
+    """Task body (``drivebet.parallel``, in a fresh process): record ``spec`` with SUMO's files in a
+    temporary folder; returns its metadata and agent table for the driver to write."""
+    with tempfile.TemporaryDirectory(prefix=f"{spec.scene_id}-") as tmp:
+        rec = record_scene(spec, tmp)
+    return rec.meta, rec.agents

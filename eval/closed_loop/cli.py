@@ -19,6 +19,7 @@ from drivebet.config import default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path
 from drivebet.model.registry import MODEL_KINDS
+from drivebet.parallel import add_backend_arguments, backend_from_args
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import DRIVERS
 from eval.closed_loop.evaluate import DriverSpec, evaluate, make_driver
@@ -47,7 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="closed-loop config YAML (default configs/closed_loop.yaml)")
     add_set_argument(parser, "env.common.vehicles_count=10")
     parser.add_argument("--workers", type=positive_int, default=1,
-                        help="'spawn' worker processes; figures are identical for any value (default 1)")
+                        help="'spawn' worker processes (or local Ray CPUs); figures are identical for any value "
+                             "(default 1)")
+    add_backend_arguments(parser, "episode")
     parser.add_argument("--video", action="store_true",
                         help="also write a GIF of episode video.episode per driver with the plan drawn on it")
     parser.add_argument("--select", type=positive_int, default=None, metavar="K",
@@ -93,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     """Drive every requested driver, then write the report folder atomically; 0 on success."""
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
     specs = driver_specs(args.driver, args.run, args.data, args.select)
-    result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=args.workers)
+    result = evaluate(specs, args.env, args.episodes, args.seed, cfg, backend=backend_from_args(args))
     result["config"] = to_dict(cfg)
     result["config_path"] = args.config
     out = Path(args.out)

@@ -1,4 +1,4 @@
-"""Run every (driver, episode) of a closed-loop evaluation, in-process or in 'spawn' workers.
+"""Run every (driver, episode) of a closed-loop evaluation: in-process, in 'spawn' workers or on Ray.
 
 Drivers are described by ``DriverSpec`` (kind, run folder, ``--select`` K) and built in
 the process that drives them, so a worker loads a planner once and reuses it. Every
@@ -10,16 +10,14 @@ them (``timing``).
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from drivebet.config import from_dict, to_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.observation import ObservationConfig, observation_features
+from drivebet.parallel import Backend, Task, raise_failures, run_tasks
 from drivebet.samples import read_manifest
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import DRIVERS, ConstantVelocityDriver, ExpertDriver, PlannerDriver
@@ -114,19 +112,28 @@ def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
 _DRIVERS: dict[tuple[DriverSpec, str], Any] = {}
 
 
-def run_job(job: tuple[DriverSpec, str, int, int, ClosedLoopConfig]) -> tuple[DriverSpec, dict[str, Any]]:
-    """Drive one episode and return its metrics (the unit of work of a worker)."""
-    spec, env_id, seed, episode, cfg = job
+def cached_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
+    """The driver of ``spec`` under ``cfg``, built once per process (``make_driver``)."""
     key = (spec, json.dumps(to_dict(cfg), sort_keys=True, default=str))
     if key not in _DRIVERS:
         _DRIVERS[key] = make_driver(spec, cfg)
-    log = run_episode(_DRIVERS[key], env_id, seed, episode, cfg)
-    return spec, episode_metrics(log, cfg.metrics)
+    return _DRIVERS[key]
+
+
+def run_job(spec: DriverSpec, env_id: str, seed: int, episode: int, cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Drive one episode and return its metrics (one task of ``evaluate``)."""
+    return episode_metrics(run_episode(cached_driver(spec, cfg), env_id, seed, episode, cfg), cfg.metrics)
 
 
 def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg: ClosedLoopConfig,
-             workers: int = 1, progress: bool = True, reference: bool = True) -> dict[str, Any]:
+             workers: int = 1, progress: bool = True, reference: bool = True,
+             backend: Backend | None = None) -> dict[str, Any]:
     """Drive ``episodes`` seeded episodes per driver; return per-driver episodes, aggregates and timing.
+
+    One task per (driver, episode) on ``backend`` (default: ``workers`` local processes). An
+    episode that fails twice fails the evaluation (``drivebet.parallel.TasksFailed`` names every
+    such episode, after the others ran): a report over fewer episodes would not compare drivers
+    on the same seeds.
 
     With ``reference`` the expert is always driven, because the score's progress ratio is
     measured against the expert on the same seeds; without it (benchmarks) no score is given
@@ -138,20 +145,16 @@ def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg
         raise ConfigError(f"--driver: two drivers would share a label in {labels}")
     expert = next((s for s in specs if s.kind == "expert"), DriverSpec("expert"))
     drive = specs if expert in specs or not reference else [expert, *specs]
-    jobs = [(spec, env_id, seed, ep, cfg) for spec in drive for ep in range(episodes)]
+    tasks = [Task(f"{spec.label}/{ep}", run_job, (spec, env_id, seed, ep, cfg)) for spec in drive for ep in range(episodes)]
     results: dict[DriverSpec, dict[int, dict[str, Any]]] = {s: {} for s in drive}
-    bar = tqdm(total=len(jobs), desc=f"closed-loop {env_id}", unit="episode", disable=not progress)
-    if workers <= 1:
-        for job in jobs:
-            spec, m = run_job(job)
-            results[spec][m["episode"]] = m
-            bar.update()
-    else:
-        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-            for spec, m in pool.imap_unordered(run_job, jobs):
-                results[spec][m["episode"]] = m
-                bar.update()
-    bar.close()
+    failures = []
+    for done, task in zip(run_tasks(tasks, backend or Backend("local", workers), f"closed-loop {env_id}", "episode",
+                                    progress), tasks, strict=True):
+        if done.failed:
+            failures.append(done)
+        else:
+            results[task.args[0]][task.args[3]] = done.value
+    raise_failures("episode(s)", failures)
     expert_progress = {ep: m["progress_m"] for ep, m in results[expert].items()} if expert in results else None
     drivers: dict[str, Any] = {}
     for spec in drive:
