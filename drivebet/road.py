@@ -36,7 +36,7 @@ import shapely
 from drivebet.errors import DataError
 from drivebet.scenelog import Road
 
-_CHUNK = 2048  # points per block: bounds the (M, L, P) temporaries to a few tens of MB
+_PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
 _KEY_SPAN = 1e7  # m: longer than any lane, so (lane, arc) search keys of different lanes never mix
 _NEAR_CELL, _NEAR_REACH = 8.0, 4.0  # m: the fine grid of ``abreast`` (lanes within half a width count)
 
@@ -55,102 +55,114 @@ def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarra
     return np.stack([np.asarray(x)[..., None] + c * lx - s * ly, np.asarray(y)[..., None] + s * lx + c * ly], axis=-1)
 
 
-@dataclass
-class _Segments:
-    """Padded segment arrays of a subset of lanes: (Lk, P) per lane ``lanes[k]`` of the road."""
-
-    lanes: np.ndarray      # (Lk,) lane positions in road.lanes
-    a: np.ndarray          # (Lk, P, 2) segment start points
-    u: np.ndarray          # (Lk, P, 2) unit directions
-    length: np.ndarray     # (Lk, P)
-    s0: np.ndarray         # (Lk, P) arc length of the lane at the segment start
-    heading: np.ndarray    # (Lk, P)
-    valid: np.ndarray      # (Lk, P) bool
-
-    def arrays(self, index: np.ndarray | None) -> tuple[np.ndarray, ...]:
-        """(a, u, length, s0, heading, valid) with a leading axis: 1 (shared, ``index`` None) or
-        one entry per point (stacked cells, ``index`` = each point's cell)."""
-        if index is None:
-            return self.a[None], self.u[None], self.length[None], self.s0[None], self.heading[None], self.valid[None]
-        return (self.a[index], self.u[index], self.length[index], self.s0[index], self.heading[index],
-                self.valid[index])
+def run_argmin(v: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Index into ``v`` (G,) of the first minimum of each run ``v[starts[k]:starts[k + 1]]`` (the last
+    run ends at G); ``starts`` (R,) ascending, runs non-empty. What ``np.argmin`` gives row by row."""
+    if not len(starts):
+        return np.zeros(0, np.int64)
+    low = np.repeat(np.minimum.reduceat(v, starts), np.diff(np.append(starts, len(v))))
+    hit = np.flatnonzero(v == low)
+    return hit[np.searchsorted(hit, starts)]
 
 
-def _stack(cells: list[_Segments], n_lanes: int) -> _Segments:
-    """Stack per-cell segment sets into (C, Lm, Pm) arrays; padded lanes point at lane ``n_lanes``."""
-    C, Lm, Pm = len(cells), max(len(c.lanes) for c in cells), max(c.valid.shape[1] for c in cells)
-    out = _Segments(np.full((C, Lm), n_lanes, np.int64), np.zeros((C, Lm, Pm, 2)), np.zeros((C, Lm, Pm, 2)),
-                    np.zeros((C, Lm, Pm)), np.zeros((C, Lm, Pm)), np.zeros((C, Lm, Pm)), np.zeros((C, Lm, Pm), bool))
-    for k, c in enumerate(cells):
-        n, p = c.valid.shape
-        out.lanes[k, :n] = c.lanes
-        out.a[k, :n, :p], out.u[k, :n, :p], out.length[k, :n, :p] = c.a, c.u, c.length
-        out.s0[k, :n, :p], out.heading[k, :n, :p], out.valid[k, :n, :p] = c.s0, c.heading, c.valid
-    return out
-
-
-def _pack(rows: dict[int, list[int]], a: list[np.ndarray], u: list[np.ndarray], length: list[np.ndarray],
-          s0: list[np.ndarray]) -> _Segments:
-    """Pack the segments ``rows[lane] = [segment indices]`` of per-lane arrays into a ``_Segments``."""
-    lanes = np.array(sorted(rows), dtype=np.int64)
-    P = max(len(rows[i]) for i in lanes)
-    out = _Segments(lanes, np.zeros((len(lanes), P, 2)), np.zeros((len(lanes), P, 2)), np.zeros((len(lanes), P)),
-                    np.zeros((len(lanes), P)), np.zeros((len(lanes), P)), np.zeros((len(lanes), P), bool))
-    for k, i in enumerate(lanes):
-        j = np.array(rows[i], dtype=np.int64)
-        n = len(j)
-        out.a[k, :n], out.u[k, :n], out.length[k, :n], out.s0[k, :n] = a[i][j], u[i][j], length[i][j], s0[i][j]
-        out.valid[k, :n] = True
-    out.heading = np.arctan2(out.u[..., 1], out.u[..., 0])
-    return out
+def run_starts(key: np.ndarray) -> np.ndarray:
+    """(R,) first index of each run of equal consecutive values of ``key`` (G,)."""
+    if not len(key):
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
 
 
 @dataclass
-class _Grid:
-    """Lane segments bucketed on a square grid: ``index`` (nx, ny) cell number (-1 where no lane
-    passes) from ``origin`` (2,) in cells of ``size`` m; ``cells`` the stacked segments passing
-    within the build's reach of each cell."""
+class _Buckets:
+    """Segment ids (the road's flat segment table) bucketed on a square grid, or one bucket of every
+    segment (``index`` None). Bucket c holds ``seg[ptr[c]:ptr[c + 1]]``, ascending: by lane, then
+    along it. ``index`` (nx, ny) bucket of each cell (-1: no segment passes), cells of ``size`` m
+    from cell ``origin`` (2,)."""
 
-    origin: np.ndarray
-    index: np.ndarray
-    cells: _Segments
-    size: float
+    ptr: np.ndarray
+    seg: np.ndarray
+    origin: np.ndarray | None = None
+    index: np.ndarray | None = None
+    size: float = 0.0
 
     @classmethod
-    def build(cls, a: list[np.ndarray], u: list[np.ndarray], length: list[np.ndarray], s0: list[np.ndarray],
-              size: float, reach: float) -> _Grid:
-        rows: dict[tuple[int, int], dict[int, list[int]]] = {}
-        for i in range(len(a)):
-            end = a[i] + u[i] * length[i][:, None]
-            lo = np.floor((np.minimum(a[i], end) - reach) / size).astype(int)
-            hi = np.floor((np.maximum(a[i], end) + reach) / size).astype(int)
-            for j in range(len(length[i])):
-                for cx in range(lo[j, 0], hi[j, 0] + 1):
-                    for cy in range(lo[j, 1], hi[j, 1] + 1):
-                        rows.setdefault((cx, cy), {}).setdefault(i, []).append(j)
-        keys = np.array(sorted(rows), dtype=np.int64)
-        origin = keys.min(axis=0)
-        index = np.full(keys.max(axis=0) - origin + 1, -1, dtype=np.int64)
-        index[tuple((keys - origin).T)] = np.arange(len(keys))
-        return cls(origin, index, _stack([_pack(rows[tuple(k)], a, u, length, s0) for k in keys.tolist()], len(a)), size)
+    def every(cls, n_seg: int) -> _Buckets:
+        return cls(np.array([0, n_seg], np.int64), np.arange(n_seg, dtype=np.int64))
 
-    def cell_of(self, xy: np.ndarray) -> np.ndarray:
-        """(M,) cell number of each world point (M, 2), -1 outside every cell."""
+    @classmethod
+    def grid(cls, lo: np.ndarray, hi: np.ndarray, size: float, reach: float) -> _Buckets:
+        """Every segment in each cell its bounding box (S, 2) ``lo`` .. ``hi`` comes within ``reach`` m of."""
+        c0 = np.floor((lo - reach) / size).astype(np.int64)
+        c1 = np.floor((hi + reach) / size).astype(np.int64)
+        ny = c1[:, 1] - c0[:, 1] + 1
+        n = (c1[:, 0] - c0[:, 0] + 1) * ny
+        seg = np.repeat(np.arange(len(lo)), n)
+        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        cx, cy = c0[seg, 0] + k // ny[seg], c0[seg, 1] + k % ny[seg]
+        origin = np.array([cx.min(), cy.min()])
+        shape = (int(cx.max() - origin[0]) + 1, int(cy.max() - origin[1]) + 1)
+        key = (cx - origin[0]) * shape[1] + (cy - origin[1])
+        order = np.lexsort((seg, key))
+        key, seg = key[order], seg[order]
+        first = run_starts(key)
+        index = np.full(shape[0] * shape[1], -1, np.int64)
+        index[key[first]] = np.arange(len(first))
+        return cls(np.append(first, len(key)), seg, origin, index.reshape(shape), float(size))
+
+    def of(self, xy: np.ndarray) -> np.ndarray:
+        """(M,) bucket of each world point (M, 2), -1 outside every cell."""
+        if self.index is None:
+            return np.zeros(len(xy), np.int64)
         cxy = np.floor(xy / self.size).astype(np.int64) - self.origin
         inside = ((cxy >= 0) & (cxy < self.index.shape)).all(axis=1)
-        cell = np.full(len(xy), -1)
-        cell[inside] = self.index[cxy[inside, 0], cxy[inside, 1]]
-        return cell
+        out = np.full(len(xy), -1, np.int64)
+        out[inside] = self.index[cxy[inside, 0], cxy[inside, 1]]
+        return out
+
+    def count(self, bucket: np.ndarray) -> np.ndarray:
+        """(M,) segments in each bucket (0 for -1)."""
+        return np.where(bucket >= 0, self.ptr[bucket + 1] - self.ptr[bucket], 0)
+
+    def pairs(self, bucket: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(point, segment) pairs (P,) of points in ``bucket`` (M,) holding ``n`` (M,) segments,
+        ascending by point, then segment."""
+        point = np.repeat(np.arange(len(bucket)), n)
+        pos = np.arange(len(point)) + np.repeat(self.ptr[np.maximum(bucket, 0)] - (np.cumsum(n) - n), n)
+        return point, self.seg[pos]
+
+
+@dataclass
+class _Near:
+    """The nearest segment of candidate lanes of points: one entry per (point, lane), the entries of a
+    point together and by ascending lane. point, lane (G,) int64; dist (m), lateral (m, left of the
+    lane positive), s (m along the lane, unclamped: tells lane ends apart), heading (rad) (G,)."""
+
+    point: np.ndarray
+    lane: np.ndarray
+    dist: np.ndarray
+    lateral: np.ndarray
+    s: np.ndarray
+    heading: np.ndarray
+
+    @classmethod
+    def concat(cls, parts: list[_Near]) -> _Near:
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                     ("point", "lane", "dist", "lateral", "s", "heading")))
+
+    def take(self, idx: np.ndarray) -> _Near:
+        return _Near(self.point[idx], self.lane[idx], self.dist[idx], self.lateral[idx], self.s[idx],
+                     self.heading[idx])
 
 
 class RoadGeometry:
     """Precomputed lane segment arrays of one ``Road`` for vectorised projection and off-road tests.
 
-    Roads with many segments (curved SUMO lanes) are also bucketed on a grid of ``cell`` m
-    (None: never):
-    a point is only tested against the segments passing within ``reach`` m of its cell, so
-    the cost per point stays flat as the road grows. Lanes farther than ``reach`` from a
-    point do not take part in its lane assignment or carriageway (``reach`` >> road width).
+    Every lane's segments sit in one flat table (lane by lane, along each lane). A point is tested
+    against the segments of its bucket: every segment on small roads; on roads with many segments
+    (curved SUMO lanes) the segments passing within ``reach`` m of its grid cell of ``cell`` m
+    (None: never bucket), so the cost per point stays flat as the road grows. Lanes farther than
+    ``reach`` from a point do not take part in its lane assignment or carriageway (``reach`` >> road
+    width). The work runs on flat (point, segment) pairs: no padding, no loop over points.
     """
 
     _FULL_LIMIT = 64  # segments below which bucketing does not pay
@@ -179,19 +191,28 @@ class RoadGeometry:
             length.append(seg_len[keep])
             s0.append(np.concatenate([[0.0], np.cumsum(seg_len[keep])[:-1]]))
         self.lane_len = np.array([x.sum() for x in length])
-        self._all = _pack({i: list(range(len(x))) for i, x in enumerate(length)}, a, u, length, s0)
-        self._grid: _Grid | None = None
-        self._near_grid: _Grid | None = None     # short reach, for ``abreast`` (points near a lane)
-        if cell is not None and sum(len(x) for x in length) > self._FULL_LIMIT:
-            self._grid = _Grid.build(a, u, length, s0, cell, reach)
-            self._near_grid = _Grid.build(a, u, length, s0, _NEAR_CELL, _NEAR_REACH)
+        # the flat segment table (S,): start point, unit direction, length, lane arc at its start, lane
+        start, unit = np.concatenate(a), np.concatenate(u)
+        self._ax, self._ay, self._ux, self._uy = start[:, 0], start[:, 1], unit[:, 0], unit[:, 1]
+        self._len, self._s0 = np.concatenate(length), np.concatenate(s0)
+        self._heading = np.arctan2(self._uy, self._ux)
+        nseg = np.array([len(x) for x in length])
+        self._lane = np.repeat(np.arange(len(lanes)), nseg)
+        self._first = np.cumsum(nseg) - nseg        # first segment of each lane
+        self._nseg = nseg
+        self._seg_key = self._lane * _KEY_SPAN + self._s0   # ascending: ``along``'s search keys
+        # a pair farther than half its lane's width from a point cannot make the point lie inside that lane
+        self._half2 = (0.5 * self.widths[self._lane]) ** 2 * (1.0 + 1e-9)
+        self._every = _Buckets.every(len(self._len))
+        self._grid: _Buckets | None = None
+        self._near_grid: _Buckets | None = None     # short reach, for ``abreast`` (points near a lane)
+        if cell is not None and len(self._len) > self._FULL_LIMIT:
+            end = start + unit * self._len[:, None]
+            lo, hi = np.minimum(start, end), np.maximum(start, end)
+            self._grid = _Buckets.grid(lo, hi, cell, reach)
+            self._near_grid = _Buckets.grid(lo, hi, _NEAR_CELL, _NEAR_REACH)
         self._area = None
         self.successor, self.predecessor = _links(a, u, length, self.align_cos, float(link_tol))
-        # sorted search keys (lane position * _KEY_SPAN + segment start arc) for ``along``; padding sorts last
-        seg = self._all
-        self._nseg = seg.valid.sum(axis=1)
-        self._seg_key = (np.arange(len(lanes))[:, None] * _KEY_SPAN
-                         + np.where(seg.valid, seg.s0, 0.5 * _KEY_SPAN)).ravel()
 
     @property
     def drivable_area(self) -> shapely.Geometry:
@@ -208,6 +229,101 @@ class RoadGeometry:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         return shapely.contains_xy(self.drivable_area, xy[:, 0], xy[:, 1])
 
+    def _nearest(self, xy: np.ndarray, buckets: _Buckets, within: np.ndarray | None = None) -> _Near:
+        """The nearest segment of every lane in each point's bucket (points (M, 2) world m).
+
+        ``within`` (S,): only pairs with squared distance <= within[segment] count, so lanes with
+        no segment that close are left out (the nearest segment of a lane that is kept is unchanged).
+        """
+        bucket = buckets.of(xy)
+        n = buckets.count(bucket)
+        ends = np.cumsum(n)
+        cuts = np.searchsorted(ends, np.arange(_PAIRS, int(ends[-1]) if len(ends) else 0, _PAIRS), side="right")
+        parts = []
+        for lo, hi in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(xy)]]), strict=True):
+            if hi > lo:
+                point, seg = buckets.pairs(bucket[lo:hi], n[lo:hi])
+                parts.append(self._nearest_pairs(xy[lo:hi], point, seg, within, lo))
+        if not parts:
+            e = np.zeros(0)
+            return _Near(np.zeros(0, np.int64), np.zeros(0, np.int64), e, e, e, e)
+        return _Near.concat(parts)
+
+    def _nearest_pairs(self, xy: np.ndarray, point: np.ndarray, seg: np.ndarray, within: np.ndarray | None,
+                       offset: int) -> _Near:
+        """``_nearest`` on (point, segment) pairs (P,) ascending by point then segment; point ids + offset."""
+        rx = xy[point, 0] - self._ax[seg]
+        ry = xy[point, 1] - self._ay[seg]
+        ux, uy = self._ux[seg], self._uy[seg]
+        t = rx * ux + ry * uy                                               # along-segment coordinate
+        tc = np.clip(t, 0.0, self._len[seg])
+        px, py = rx - tc * ux, ry - tc * uy
+        d2 = px * px + py * py
+        if within is not None:
+            keep = np.flatnonzero(d2 <= within[seg])
+            point, seg, rx, ry, ux, uy, t, d2 = (v[keep] for v in (point, seg, rx, ry, ux, uy, t, d2))
+        lane = self._lane[seg]
+        b = run_argmin(d2, run_starts(point * len(self.lane_ids) + lane))  # nearest pair of each (point, lane)
+        g = seg[b]
+        return _Near(point[b] + offset, lane[b], np.sqrt(d2[b]), ux[b] * ry[b] - uy[b] * rx[b], self._s0[g] + t[b],
+                     self._heading[g])
+
+    def _nearest_lanes(self, xy: np.ndarray) -> _Near:
+        """``_nearest`` for lane assignment: the point's bucket, or every segment for a point with no
+        lane within ``reach`` in its bucket (far off the road)."""
+        if self._grid is None:
+            return self._nearest(xy, self._every)
+        near = self._nearest(xy, self._grid)
+        close = np.zeros(len(xy), bool)
+        close[near.point[near.dist <= self.reach]] = True
+        lost = np.flatnonzero(~close)
+        if not len(lost):
+            return near
+        far = self._nearest(xy[lost], self._every)
+        far.point = lost[far.point]
+        return _Near.concat([near.take(np.flatnonzero(close[near.point])), far])
+
+    def _assign(self, near: _Near, yaw: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The lane of each point (see the module docstring): per run of ``near`` (one per point, any
+        point order) the index of its assigned entry (R,), and per entry (G,): overlapping, and
+        overlapping and aligned (a carriageway candidate)."""
+        starts = run_starts(near.point)
+        sizes = np.diff(np.append(starts, len(near.point)))
+        # lanes beyond reach take no part, unless no lane is within reach (then the nearest counts)
+        within = near.dist <= self.reach
+        if len(starts):
+            within |= np.repeat(~np.logical_or.reduceat(within, starts), sizes)
+        overlap = within & (near.s >= -1e-6) & (near.s <= self.lane_len[near.lane] + 1e-6)
+        if yaw is None:
+            pick = run_argmin(near.dist + 1e6 * ~overlap + 1e8 * ~within, starts)
+            ref = np.repeat(near.heading[pick], sizes)
+        else:
+            ref = yaw[near.point]
+        aligned = np.cos(near.heading - ref) > self.align_cos
+        # nearest lane, preferring (overlapping and aligned) > aligned > any
+        score = near.dist + 1e6 * ~overlap + 1e7 * ~aligned + 1e8 * ~within
+        return run_argmin(score, starts), overlap, overlap & aligned
+
+    def lane_of(self, xy: np.ndarray, yaw: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The lane each world point (M, 2) is assigned to, without its carriageway: ``project``'s
+        ``lane``, ``lane_id``, ``lateral``, ``s``, ``heading``, ``width`` and ``overlaps`` (M,)."""
+        return self._assigned(xy, yaw)[0]
+
+    def _assigned(self, xy: np.ndarray, yaw: np.ndarray | None) -> tuple[dict[str, np.ndarray], _Near, np.ndarray]:
+        """``lane_of``'s arrays, the nearest entries of the points and which are carriageway candidates."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        M = len(xy)
+        near = self._nearest_lanes(xy)
+        pick, overlap, cand = self._assign(near, None if yaw is None else np.asarray(yaw, dtype=np.float64).reshape(-1))
+        point = near.point[pick]
+        out = {"lane": np.zeros(M, np.int64), "lateral": np.zeros(M), "s": np.zeros(M), "heading": np.zeros(M),
+               "overlaps": np.zeros(M, bool)}
+        out["lane"][point], out["lateral"][point] = near.lane[pick], near.lateral[pick]
+        out["s"][point], out["heading"][point] = near.s[pick], near.heading[pick]
+        out["overlaps"][near.point[overlap]] = True
+        out.update(lane_id=self.lane_ids[out["lane"]], width=self.widths[out["lane"]])
+        return out, near, cand
+
     def project(self, xy: np.ndarray, yaw: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Project world points onto the lanes (see module docstring for the definitions).
 
@@ -219,83 +335,23 @@ class RoadGeometry:
         ``dist_left_edge`` / ``dist_right_edge`` (m from the point to the carriageway's left /
         right edge, negative once beyond it), ``overlaps`` (bool, some lane overlaps the point).
         """
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        yaw_arr = None if yaw is None else np.asarray(yaw, dtype=np.float64).reshape(-1)
-        parts = [self._project_chunk(xy[i:i + _CHUNK], None if yaw_arr is None else yaw_arr[i:i + _CHUNK])
-                 for i in range(0, max(len(xy), 1), _CHUNK)]
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        out, near, cand = self._assigned(xy, yaw)
+        return {**out, **self._carriageway(near, cand, out["lane"])}
 
-    def _per_lane(self, xy: np.ndarray, near: bool = False) -> tuple[np.ndarray, ...]:
-        """Nearest segment of every lane for every point -> (M, L) dist, lateral, s, heading.
-
-        With the grid, lanes outside a point's cell get dist = inf and s = -inf (never
-        overlapping); a point with no lane within ``reach`` is tested against every lane.
-        ``near``: only lanes within ``_NEAR_REACH`` m count (the fine grid, no fallback).
-        """
-        grid = self._near_grid if near else self._grid
-        if grid is None:
-            return self._nearest_segments(xy, *self._all.arrays(None))
-        M, L = len(xy), len(self.lane_ids)
-        dist, lateral = np.full((M, L + 1), np.inf), np.zeros((M, L + 1))   # column L absorbs padded lanes
-        s, heading = np.full((M, L + 1), -np.inf), np.zeros((M, L + 1))
-        cell = grid.cell_of(xy)
-        hit = np.flatnonzero(cell >= 0)
-        if len(hit):
-            c = cell[hit]
-            ix = (hit[:, None], grid.cells.lanes[c])
-            dist[ix], lateral[ix], s[ix], heading[ix] = self._nearest_segments(xy[hit], *grid.cells.arrays(c))
-        dist, lateral, s, heading = dist[:, :L], lateral[:, :L], s[:, :L], heading[:, :L]
-        lost = np.flatnonzero(~(dist <= self.reach).any(axis=1))  # far off the road: fall back to every lane
-        if len(lost) and not near:
-            dist[lost], lateral[lost], s[lost], heading[lost] = self._nearest_segments(xy[lost], *self._all.arrays(None))
-        return dist, lateral, s, heading
-
-    @staticmethod
-    def _nearest_segments(xy: np.ndarray, a: np.ndarray, u: np.ndarray, length: np.ndarray, s0: np.ndarray,
-                          heading: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(m, Lk) dist, lateral, s (unclamped: tells lane ends apart), heading of each lane's nearest segment.
-
-        Segment arrays broadcast against (m, Lk, P): a leading axis of 1 (shared) or m (per point).
-        """
-        rx = xy[:, 0, None, None] - a[..., 0]                               # (m, Lk, P)
-        ry = xy[:, 1, None, None] - a[..., 1]
-        ux, uy = u[..., 0], u[..., 1]
-        t = rx * ux + ry * uy                                               # along-segment coordinate
-        tc = np.clip(t, 0.0, length)
-        px, py = rx - tc * ux, ry - tc * uy
-        d2 = np.where(valid, px * px + py * py, np.inf)
-        best = np.argmin(d2, axis=2)[..., None]                             # (m, Lk, 1)
-
-        def take(x: np.ndarray) -> np.ndarray:
-            return np.take_along_axis(np.broadcast_to(x, d2.shape), best, axis=2)[..., 0]
-
-        return np.sqrt(take(d2)), take(ux * ry - uy * rx), take(s0 + t), take(heading)
-
-    def _project_chunk(self, xy: np.ndarray, yaw: np.ndarray | None) -> dict[str, np.ndarray]:
-        M = len(xy)
+    def _carriageway(self, near: _Near, cand: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+        """Lane index, lane count and edge distances (M,) of points assigned to lanes ``a`` (M,): the
+        carriageway grouping on the sorted lateral offsets of the candidate (overlapping aligned) lanes."""
+        M, L = len(a), len(self.lane_ids)
         rows = np.arange(M)
-        dist, lateral, s, heading = self._per_lane(xy)                      # (M, L)
-        # lanes beyond reach take no part, unless no lane is within reach (then the nearest counts)
-        near = dist <= self.reach
-        near |= ~near.any(axis=1, keepdims=True)
-        overlap = near & (s >= -1e-6) & (s <= self.lane_len[None] + 1e-6)
-        if yaw is None:
-            ref = heading[rows, np.argmin(dist + 1e6 * ~overlap + 1e8 * ~near, axis=1)]
-        else:
-            ref = yaw
-        aligned = np.cos(heading - ref[:, None]) > self.align_cos
-        # nearest lane, preferring (overlapping and aligned) > aligned > any
-        score = dist + 1e6 * ~overlap + 1e7 * ~aligned + 1e8 * ~near
-        a = np.argmin(score, axis=1)                                        # (M,) assigned lane
-        lat_a = lateral[rows, a]
-
-        # carriageway grouping on the sorted lateral offsets of overlapping aligned lanes
-        cand = overlap & aligned
-        cand[rows, a] = True
-        order = np.argsort(np.where(cand, lateral, np.inf), axis=1, kind="stable")
+        lateral = np.zeros((M, L))
+        lateral[near.point, near.lane] = near.lateral
+        valid = np.zeros((M, L), bool)
+        valid[near.point, near.lane] = cand
+        valid[rows, a] = True
+        order = np.argsort(np.where(valid, lateral, np.inf), axis=1, kind="stable")
         v = np.take_along_axis(lateral, order, axis=1)                      # ascending: leftmost lane first
         w = self.widths[order]
-        valid = np.take_along_axis(cand, order, axis=1)                     # candidates come first
+        valid = np.take_along_axis(valid, order, axis=1)                    # candidates come first
         pos_a = np.argmax(order == a[:, None], axis=1)
         spacing = np.diff(v, axis=1) / (0.5 * (w[:, 1:] + w[:, :-1]))       # centre gap in lane widths
         spacing = np.where(valid[:, 1:], spacing, np.inf)
@@ -306,20 +362,11 @@ class RoadGeometry:
         c_a = cluster[rows, pos_a]
         c_max = np.where(in_group, cluster, -1).max(axis=1)
         c_min = np.where(in_group, cluster, np.iinfo(np.int64).max).min(axis=1)
-        left_edge = np.where(in_group, 0.5 * w - v, -np.inf).max(axis=1)
-        right_edge = np.where(in_group, 0.5 * w + v, -np.inf).max(axis=1)
         return {
-            "lane": a,
-            "lane_id": self.lane_ids[a],
             "lane_index": (c_max - c_a).astype(np.int64),
             "n_lanes": (c_max - c_min + 1).astype(np.int64),
-            "lateral": lat_a,
-            "s": s[rows, a],
-            "heading": heading[rows, a],
-            "width": self.widths[a],
-            "dist_left_edge": left_edge,
-            "dist_right_edge": right_edge,
-            "overlaps": overlap.any(axis=1),
+            "dist_left_edge": np.where(in_group, 0.5 * w - v, -np.inf).max(axis=1),
+            "dist_right_edge": np.where(in_group, 0.5 * w + v, -np.inf).max(axis=1),
         }
 
     def along(self, lane: np.ndarray, s: np.ndarray) -> dict[str, np.ndarray]:
@@ -342,13 +389,13 @@ class RoadGeometry:
             prev = self.predecessor[lane[back]]
             s[back] += self.lane_len[prev]
             lane[back] = prev
-        P = self._all.valid.shape[1]
-        j = np.searchsorted(self._seg_key, lane * _KEY_SPAN + s, side="right") - 1 - lane * P
-        j = np.clip(j, 0, self._nseg[lane] - 1)
-        seg = self._all
-        xy = seg.a[lane, j] + seg.u[lane, j] * (s - seg.s0[lane, j])[:, None]
+        first = self._first[lane]
+        j = first + np.clip(np.searchsorted(self._seg_key, lane * _KEY_SPAN + s, side="right") - 1 - first,
+                            0, self._nseg[lane] - 1)
+        d = s - self._s0[j]
+        xy = np.stack([self._ax[j] + self._ux[j] * d, self._ay[j] + self._uy[j] * d], axis=-1)
         valid = (s >= -1e-6) & (s <= self.lane_len[lane] + 1e-6)
-        return {"xy": xy, "heading": seg.heading[lane, j], "width": self.widths[lane], "lane": lane, "s": s,
+        return {"xy": xy, "heading": self._heading[j], "width": self.widths[lane], "lane": lane, "s": s,
                 "valid": valid}
 
     def abreast(self, xy: np.ndarray, heading: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -359,22 +406,20 @@ class RoadGeometry:
         normal counts when it falls inside a lane (within half its width of the centre line; the
         nearest such) that overlaps it and runs the same way (cos > ``align_cos``). Returns the centre
         point (M, 2) of that lane abreast of ``xy`` (the offset point moved onto its centre
-        line) and valid (M,) bool.
+        line; the offset point itself where none) and valid (M,) bool.
         """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         heading = np.asarray(heading, dtype=np.float64).reshape(-1)
         q = xy + np.asarray(offset, dtype=np.float64).reshape(-1, 1) * np.stack([-np.sin(heading), np.cos(heading)], -1)
-        centre, valid = np.zeros_like(q), np.zeros(len(q), dtype=bool)
-        for i in range(0, len(q), _CHUNK):
-            sl = slice(i, i + _CHUNK)
-            dist, lateral, s, lane_heading = self._per_lane(q[sl], near=True)  # (m, L)
-            inside = ((dist < 0.5 * self.widths) & (s >= -1e-6) & (s <= self.lane_len + 1e-6)
-                      & (np.cos(lane_heading - heading[sl, None]) > self.align_cos))
-            j = np.argmin(np.where(inside, np.abs(lateral), np.inf), axis=1)
-            rows = np.arange(len(j))
-            lat, h = lateral[rows, j], lane_heading[rows, j]
-            valid[sl] = inside[rows, j]
-            centre[sl] = q[sl] - lat[:, None] * np.stack([-np.sin(h), np.cos(h)], -1)
+        near = self._nearest(q, self._near_grid or self._every, within=self._half2)
+        inside = np.flatnonzero((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
+                                & (near.s <= self.lane_len[near.lane] + 1e-6)
+                                & (np.cos(near.heading - heading[near.point]) > self.align_cos))
+        near = near.take(inside[run_argmin(np.abs(near.lateral[inside]), run_starts(near.point[inside]))])
+        centre, valid = q.copy(), np.zeros(len(q), dtype=bool)
+        centre[near.point] = q[near.point] - near.lateral[:, None] * np.stack([-np.sin(near.heading),
+                                                                                np.cos(near.heading)], -1)
+        valid[near.point] = True
         return centre, valid
 
 
@@ -408,7 +453,7 @@ def lane_changes(geom: RoadGeometry, xy: np.ndarray, yaw: np.ndarray, valid: np.
     F, N = valid.shape
     lateral, width, heading = np.zeros((F, N)), np.ones((F, N)), np.zeros((F, N))
     if valid.any():
-        p = geom.project(xy[valid], yaw[valid])
+        p = geom.lane_of(xy[valid], yaw[valid])
         lateral[valid], width[valid], heading[valid] = p["lateral"], p["width"], p["heading"]
     d = np.diff(xy, axis=0)
     motion = np.cos(heading[:-1]) * d[..., 1] - np.sin(heading[:-1]) * d[..., 0]   # left of the old lane direction
