@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
-from drivebet.cliargs import add_set_argument
+from drivebet import parallel
+from drivebet.cliargs import add_set_argument, positive_int
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import make_temp_dir
@@ -537,12 +537,29 @@ KEEP_PREPARED_BYTES = 512 * 2**20  # dense scene state kept in memory between th
 OPTIONAL_STD_FLOOR = 0.1  # m, m/s: lane points / gaps that barely vary in training must not blow up
 
 
+def _count_anchors(meta: SceneMeta, folder: Path, where: str, cfg: BuildConfig, keep: bool
+                   ) -> tuple[int, int, tuple | None]:
+    """Pass-1 task: validate one scene and count its anchors; (anchors, bytes of its dense state, its
+    ``_scene_anchors`` result when ``keep``, i.e. when pass 2 runs in this process)."""
+    prepared = _scene_anchors(meta, read_scene_agents(folder, meta.scene_id, meta.n_frames), cfg, where)
+    return len(prepared[2][0]), prepared[0].state.nbytes, prepared if keep else None
+
+
+def _scene_result(meta: SceneMeta, folder: Path, where: str, scene_index: int, cfg: BuildConfig,
+                  prepared: tuple | None) -> tuple[np.ndarray, np.ndarray, list[dict[str, np.ndarray]]]:
+    """Pass-2 task: one scene's GT table and sample batches (``scene_batches``, GT rows from 0)."""
+    agents = None if prepared else read_scene_agents(folder, meta.scene_id, meta.n_frames)
+    boxes, valid, batches = scene_batches(meta, agents, scene_index, cfg, where, prepared)
+    return boxes, valid, list(batches)
+
+
 def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
-                  progress: bool = True) -> dict[str, Any]:
+                  progress: bool = True, backend: parallel.Backend | None = None) -> dict[str, Any]:
     """Build a samples folder at ``out`` from scene-log folders; returns the manifest written.
 
-    Raises DataError (naming the file and field) on bad input; nothing is left at ``out``
-    unless the whole build succeeds.
+    The scenes are tasks on ``backend`` (default: this process; ``drivebet.parallel``), the
+    same bytes for any backend. Raises DataError (naming the file and field) on bad input;
+    nothing is left at ``out`` unless the whole build succeeds.
     """
     scenes: list[tuple[SceneMeta, Path]] = []
     seen: dict[str, Path] = {}
@@ -557,48 +574,62 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
     assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed)
     split_of = {sid: split for split, ids in assignment.items() for sid in ids}
     tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
-    # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays;
-    # each scene's dense arrays, road geometry and anchors are kept for pass 2 up to a memory
-    # budget, so small and medium builds read and prepare every scene once
-    counts = Counter()
-    kept: dict[str, tuple] = {}
-    kept_bytes = 0
-    for meta, folder, where in tqdm(tables, desc="anchors", unit="scene", disable=not progress):
-        prepared = _scene_anchors(meta, read_scene_agents(folder, meta.scene_id, meta.n_frames), cfg, where)
-        counts[split_of[meta.scene_id]] += len(prepared[2][0])
-        kept_bytes += prepared[0].state.nbytes
-        if kept_bytes <= KEEP_PREPARED_BYTES:
-            kept[meta.scene_id] = prepared
-    if (counts["train"] == 0 and cfg.splits.train > 0) or sum(counts.values()) == 0:
-        what = "training samples" if cfg.splits.train > 0 else "samples"
-        raise DataError(f"{', '.join(str(d) for d in log_dirs)}: no {what} (no ego candidate has "
-                        f"{cfg.min_future_s} s of future; field 'ego_candidates' or the recordings are too short)")
-    scratch = make_temp_dir(Path(out).resolve().parent, prefix=f".{Path(out).name}.scratch-")
-    try:
-        splits = {s: allocate_split(scratch, s, counts[s], _row_shapes(cfg)) for s in SPLITS}
-        filled, rows = Counter(), Counter()
-        gt_parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {s: [] for s in SPLITS}
-        for i, (meta, folder, where) in enumerate(tqdm(tables, desc="build", unit="scene", disable=not progress)):
-            split = split_of[meta.scene_id]
-            prepared = kept.pop(meta.scene_id, None)
-            agents = None if prepared else read_scene_agents(folder, meta.scene_id, meta.n_frames)
-            boxes, valid, batches = scene_batches(meta, agents, i, cfg, where, prepared, row0=rows[split])
-            gt_parts[split].append((boxes, valid))
-            rows[split] += len(valid)
-            for b in batches:
-                n = len(b["command"])
-                for k, a in splits[split].items():  # STORED and the optional arrays built
-                    a[filled[split]:filled[split] + n] = b[k]
-                filled[split] += n
-        for split, parts in gt_parts.items():
-            splits[split]["gt_table"] = np.concatenate([b for b, _ in parts]) if parts else np.zeros((0, 5), np.float32)
-            splits[split]["gt_table_valid"] = np.concatenate([v for _, v in parts]) if parts else np.zeros(0, bool)
-        manifest = _manifest(cfg, scenes, assignment, splits)
-        commit_samples(scratch, out, splits, manifest)  # the scratch folder becomes ``out``
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-    manifest["splits"] = {s: dict(v, n=counts[s]) for s, v in manifest["splits"].items()}
-    return manifest
+    # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays; in
+    # this process each scene's dense arrays, road geometry and anchors are kept for pass 2 up to
+    # a memory budget, so small and medium builds read and prepare every scene once. Both passes
+    # are one task per scene (drivebet.parallel); results come back in scene order, so the bytes
+    # do not depend on the backend or the worker count.
+    backend = backend or parallel.Backend()
+    keep = backend.kind == "local" and backend.workers == 1
+    with parallel.Pool(backend) as pool:  # started once for both passes
+        counts = Counter()
+        kept: dict[str, tuple] = {}
+        kept_bytes = 0
+        tasks = [parallel.Task(meta.scene_id, _count_anchors, (meta, folder, where, cfg, keep))
+                 for meta, folder, where in tables]
+        failures = []
+        for done in pool.run(tasks, "anchors", "scene", progress):
+            if done.failed:
+                failures.append(done)
+                continue
+            n, state_bytes, prepared = done.value
+            counts[split_of[done.name]] += n
+            kept_bytes += state_bytes
+            if prepared is not None and kept_bytes <= KEEP_PREPARED_BYTES:
+                kept[done.name] = prepared
+        parallel.raise_failures("scene(s)", failures)  # a build without them would not be the one asked for
+        if (counts["train"] == 0 and cfg.splits.train > 0) or sum(counts.values()) == 0:
+            what = "training samples" if cfg.splits.train > 0 else "samples"
+            raise DataError(f"{', '.join(str(d) for d in log_dirs)}: no {what} (no ego candidate has "
+                            f"{cfg.min_future_s} s of future; field 'ego_candidates' or the recordings are too short)")
+        scratch = make_temp_dir(Path(out).resolve().parent, prefix=f".{Path(out).name}.scratch-")
+        try:
+            splits = {s: allocate_split(scratch, s, counts[s], _row_shapes(cfg)) for s in SPLITS}
+            filled, rows = Counter(), Counter()
+            gt_parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {s: [] for s in SPLITS}
+            tasks = [parallel.Task(meta.scene_id, _scene_result, (meta, folder, where, i, cfg, kept.pop(meta.scene_id, None)))
+                     for i, (meta, folder, where) in enumerate(tables)]
+            for done in pool.run(tasks, "build", "scene", progress):
+                parallel.raise_failures("scene(s)", [done] if done.failed else [])
+                split = split_of[done.name]
+                boxes, valid, batches = done.value
+                gt_parts[split].append((boxes, valid))
+                for b in batches:
+                    n = len(b["command"])
+                    b["gt_base"] = b["gt_base"] + rows[split]  # its GT table starts there (not +=: read-only on Ray)
+                    for k, a in splits[split].items():  # STORED and the optional arrays built
+                        a[filled[split]:filled[split] + n] = b[k]
+                    filled[split] += n
+                rows[split] += len(valid)
+            for split, parts in gt_parts.items():
+                splits[split]["gt_table"] = np.concatenate([b for b, _ in parts]) if parts else np.zeros((0, 5), np.float32)
+                splits[split]["gt_table_valid"] = np.concatenate([v for _, v in parts]) if parts else np.zeros(0, bool)
+            manifest = _manifest(cfg, scenes, assignment, splits)
+            commit_samples(scratch, out, splits, manifest)  # the scratch folder becomes ``out``
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        manifest["splits"] = {s: dict(v, n=counts[s]) for s, v in manifest["splits"].items()}
+        return manifest
 
 
 def _manifest(cfg: BuildConfig, scenes: list[tuple[SceneMeta, Path]], assignment: dict[str, list[str]],
@@ -624,6 +655,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", choices=SPLITS, default=None,
                         help="put every scene into this split (e.g. test: a data set only evaluated on; without a "
                              "train split the manifest has no normalisation stats and cannot be trained on)")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="scenes built in parallel (processes, or local Ray CPUs); output is identical for any "
+                             "value (default 1)")
+    parallel.add_backend_arguments(parser, "scene")
     add_set_argument(parser, "observation.occlusion=true")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -633,7 +668,8 @@ def run(args: argparse.Namespace) -> int:
     if args.split:
         overrides += [f"splits.{s}={1.0 if s == args.split else 0.0}" for s in SPLITS]
     cfg = load_config(args.config, BuildConfig, overrides)
-    manifest = build_samples(args.logs, args.out, cfg, progress=not args.no_progress)
+    manifest = build_samples(args.logs, args.out, cfg, progress=not args.no_progress,
+                             backend=parallel.backend_from_args(args))
     for split in SPLITS:
         info = manifest["splits"][split]
         cmds = ", ".join(f"{k} {v}" for k, v in info["commands"].items())

@@ -21,6 +21,7 @@ is raised in the driver at once, as it would be in-process.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import logging
 import multiprocessing as mp
@@ -138,45 +139,79 @@ def write_scene_outcomes(outcomes: Iterable[Outcome], folder: str | Path, what: 
 
 def run_tasks(tasks: Sequence[Task], backend: Backend, desc: str, unit: str, progress: bool = True,
               fresh_process: bool = False, timeout_s: float = 0.0) -> Iterator[Outcome]:
-    """Run ``tasks`` on ``backend``; yield one ``Outcome`` per task, in task order.
+    """``Pool(backend, fresh_process, timeout_s).run(tasks, desc, unit, progress)`` with a pool of its own."""
+    with Pool(backend, fresh_process, timeout_s) as pool:
+        yield from pool.run(tasks, desc, unit, progress)
 
-    A progress bar counts results as they arrive; a failure is also printed as one line on
-    stderr (``<unit> <name> failed: <reason>``). ``fresh_process``: every task in a new
-    process (never in this one). ``timeout_s`` > 0: a task running longer is killed and fails.
+
+class Pool:
+    """Workers of ``backend`` kept for several ``run`` calls (a two-pass job starts them once).
+
+    ``fresh_process``: every task in a new process (never in this one). ``timeout_s`` > 0: a
+    task running longer is killed and fails. Use as a context manager (``close`` ends the workers).
     """
-    n = len(tasks)
-    if n == 0:
-        return
-    executor = _executor(backend, fresh_process, timeout_s, n)
-    queue = deque(range(n))
-    attempts = [0] * n
-    done: dict[int, Outcome] = {}
-    lookahead = LOOKAHEAD_PER_WORKER * executor.slots
-    nxt = 0
-    bar = tqdm(total=n, desc=desc, unit=unit, disable=not progress)
-    try:
-        while nxt < n:
-            while queue and executor.free() and queue[0] < nxt + lookahead:
-                i = queue.popleft()
-                attempts[i] += 1
-                executor.submit(i, tasks[i])
-            for i, kind, payload in executor.wait():
-                if kind == "raise":
-                    raise payload
-                if kind == "retry" and attempts[i] < ATTEMPTS:
-                    queue.appendleft(i)
-                    continue
-                done[i] = Outcome(i, tasks[i].name, payload if kind == "ok" else None,
-                                  None if kind == "ok" else payload)
-                if kind != "ok":
-                    tqdm.write(f"{unit} {tasks[i].name} failed: {payload}", file=sys.stderr)
-                bar.update()
-            while nxt in done:
-                yield done.pop(nxt)
-                nxt += 1
-    finally:
-        bar.close()
-        executor.close()
+
+    def __init__(self, backend: Backend, fresh_process: bool = False, timeout_s: float = 0.0):
+        self.backend, self.fresh_process, self.timeout_s = backend, fresh_process, timeout_s
+        self.executor: _InProcess | _Processes | _RayExecutor | None = None
+
+    def __enter__(self) -> Pool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.close()
+            self.executor = None
+
+    def run(self, tasks: Sequence[Task], desc: str, unit: str, progress: bool = True) -> Iterator[Outcome]:
+        """Run ``tasks``; yield one ``Outcome`` per task, in task order.
+
+        A progress bar counts results as they arrive; a failure is also printed as one line on
+        stderr (``<unit> <name> failed: <reason>``).
+        """
+        n = len(tasks)
+        if n == 0:
+            return
+        if self.executor is None:
+            self.executor = _executor(self.backend, self.fresh_process, self.timeout_s)
+        executor = self.executor
+        queue = deque(range(n))
+        attempts = [0] * n
+        done: dict[int, Outcome] = {}
+        lookahead = LOOKAHEAD_PER_WORKER * executor.slots
+        nxt = 0
+        bar = tqdm(total=n, desc=desc, unit=unit, disable=not progress)
+        try:
+            while nxt < n:
+                while queue and executor.free() and queue[0] < nxt + lookahead:
+                    i = queue.popleft()
+                    attempts[i] += 1
+                    executor.submit(i, tasks[i])
+                for i, kind, payload in executor.wait():
+                    if kind == "raise":
+                        raise payload
+                    if kind == "retry" and attempts[i] < ATTEMPTS:
+                        queue.appendleft(i)
+                        continue
+                    if kind == "requeue":  # sent to a worker that died running another task: not charged
+                        attempts[i] -= 1
+                        queue.appendleft(i)
+                        continue
+                    done[i] = Outcome(i, tasks[i].name, payload if kind == "ok" else None,
+                                      None if kind == "ok" else payload)
+                    if kind != "ok":
+                        tqdm.write(f"{unit} {tasks[i].name} failed: {payload}", file=sys.stderr)
+                    bar.update()
+                while nxt in done:
+                    yield done.pop(nxt)
+                    nxt += 1
+        finally:
+            bar.close()
+            if nxt < n:  # stopped early (an error): tasks may still be in flight, so these workers go
+                self.close()
 
 
 def _call(fn: Callable[..., Any], args: tuple) -> tuple[str, Any]:
@@ -189,12 +224,12 @@ def _call(fn: Callable[..., Any], args: tuple) -> tuple[str, Any]:
         return "retry", f"{type(e).__name__}: {e}"
 
 
-def _executor(backend: Backend, fresh_process: bool, timeout_s: float, n: int):
+def _executor(backend: Backend, fresh_process: bool, timeout_s: float) -> _InProcess | _Processes | _RayExecutor:
     if backend.kind == "ray":
         return _RayExecutor(backend, fresh_process, timeout_s)
     if backend.workers == 1 and not fresh_process:
         return _InProcess()
-    return _Processes(min(backend.workers, n), fresh_process, timeout_s)
+    return _Processes(backend.workers, fresh_process, timeout_s)
 
 
 class _InProcess:
@@ -219,96 +254,114 @@ class _InProcess:
         pass
 
 
-def _worker_loop(conn: Connection, max_calls: int) -> None:
-    """Body of a local worker process: run the tasks sent on ``conn`` (``max_calls`` of them, 0 = any number)."""
-    calls = 0
-    while max_calls == 0 or calls < max_calls:
+def _worker_loop(conn: Connection) -> None:
+    """Body of a local worker process: run the tasks sent on ``conn`` in order until a None or EOF."""
+    while True:
         try:
-            index, fn, args = conn.recv()
+            msg = conn.recv()
         except EOFError:  # the driver went away
             return
+        if msg is None:
+            return
+        index, fn, args = msg
+        conn.send((index, "started", None))  # the task's time limit counts from here, not from the spawn
         result = _call(fn, args)
         try:
             conn.send((index, *result))
         except Exception as e:  # noqa: BLE001 - e.g. a value that does not pickle
             conn.send((index, "retry", f"result could not be sent back: {type(e).__name__}: {e}"))
-        calls += 1
-    conn.close()
 
 
 @dataclass
 class _Worker:
-    """A local worker process, its end of the pipe, and the task it runs (index, start time)."""
+    """A local worker process, its end of the pipe, the tasks sent to it (run in that order; the
+    first is running) and when the first started (inf until the worker says so)."""
 
     proc: Any
     conn: Connection
-    index: int | None = None
-    started: float = field(default_factory=time.monotonic)
+    tasks: deque = field(default_factory=deque)
+    started: float = float("inf")
 
 
 class _Processes:
-    """Up to ``slots`` 'spawn' worker processes; a dead or timed-out worker is replaced."""
+    """Up to ``slots`` 'spawn' worker processes, each sent up to ``depth`` tasks ahead (so it never
+    waits for the driver between two); a dead or timed-out worker is replaced."""
 
     def __init__(self, slots: int, fresh_process: bool, timeout_s: float):
         self.slots, self.timeout_s = slots, timeout_s
-        self.max_calls = 1 if fresh_process else 0
+        self.fresh = fresh_process
+        self.depth = 1 if fresh_process else 2
         self.ctx = mp.get_context("spawn")
         self.workers: list[_Worker] = []
 
     def free(self) -> bool:
-        return any(w.index is None for w in self.workers) or len(self.workers) < self.slots
+        return len(self.workers) < self.slots or any(len(w.tasks) < self.depth for w in self.workers)
 
     def submit(self, index: int, task: Task) -> None:
-        worker = next((w for w in self.workers if w.index is None), None)
-        if worker is None:
+        if len(self.workers) < self.slots and all(w.tasks for w in self.workers):
             conn, child = self.ctx.Pipe()
-            proc = self.ctx.Process(target=_worker_loop, args=(child, self.max_calls), daemon=True)
+            proc = self.ctx.Process(target=_worker_loop, args=(child,), daemon=True)
             proc.start()
             child.close()  # the worker holds the only other end, so its death ends the pipe (EOFError)
-            worker = _Worker(proc, conn)
-            self.workers.append(worker)
-        worker.conn.send((index, task.fn, task.args))
-        worker.index, worker.started = index, time.monotonic()
+            self.workers.append(_Worker(proc, conn))
+        worker = min(self.workers, key=lambda w: len(w.tasks))
+        with contextlib.suppress(OSError):  # it just died: ``wait`` sees its pipe end and requeues this task
+            worker.conn.send((index, task.fn, task.args))
+        worker.tasks.append(index)
 
     def wait(self) -> list[tuple[int, str, Any]]:
-        busy = [w for w in self.workers if w.index is not None]
+        busy = [w for w in self.workers if w.tasks]
         timeout = None
-        if self.timeout_s > 0:
+        if self.timeout_s > 0 and any(w.started < float("inf") for w in busy):
             timeout = max(0.0, min(w.started for w in busy) + self.timeout_s - time.monotonic())
         ready = set(wait([w.conn for w in busy], timeout))
         out = []
         for w in busy:
             if w.conn in ready:
                 try:
-                    index, kind, payload = w.conn.recv()
-                except EOFError:  # the process died before sending
+                    result = w.conn.recv()
+                except (EOFError, OSError):  # the process died running its first task
                     w.proc.join()
-                    out.append((w.index, "retry", f"process died (exit code {w.proc.exitcode})"))
-                    self._drop(w)
+                    out.append((w.tasks.popleft(), "retry", f"process died (exit code {w.proc.exitcode})"))
+                    self._drop(w, out)
                     continue
-                out.append((index, kind, payload))
-                w.index = None
-                if self.max_calls:
-                    self._drop(w)
+                if result[1] == "started":
+                    w.started = time.monotonic()
+                    continue
+                w.tasks.popleft()
+                w.started = float("inf")  # until the next task says it started
+                out.append(result)
+                if self.fresh:
+                    self._drop(w, out)
             elif self.timeout_s > 0 and time.monotonic() - w.started >= self.timeout_s:
-                out.append((w.index, "failed", f"timed out after {self.timeout_s:g} s (killed)"))
-                self._drop(w)
+                out.append((w.tasks.popleft(), "failed", f"timed out after {self.timeout_s:g} s (killed)"))
+                self._drop(w, out)
         return out
 
-    def _drop(self, w: _Worker) -> None:
+    def _drop(self, w: _Worker, out: list[tuple[int, str, Any]]) -> None:
+        """End worker ``w``; the tasks still sent to it go back to the queue (``requeue``)."""
         if w.proc.is_alive():
+            if self.fresh and not w.tasks:
+                with contextlib.suppress(OSError):
+                    w.conn.send(None)
+                w.proc.join(timeout=5)
             w.proc.kill()
         w.proc.join()
         w.conn.close()
+        out.extend((i, "requeue", None) for i in w.tasks)
         self.workers.remove(w)
 
     def close(self) -> None:
-        for w in list(self.workers):
-            w.conn.close()  # an idle worker ends on EOF
-            w.proc.join(timeout=5 if w.index is None else 0)
+        for w in self.workers:
+            if not w.tasks:
+                with contextlib.suppress(OSError):
+                    w.conn.send(None)  # an idle worker ends by itself
+        for w in self.workers:
+            w.proc.join(timeout=0 if w.tasks else 5)
             if w.proc.is_alive():
                 w.proc.kill()
                 w.proc.join()
+            w.conn.close()
         self.workers.clear()
 
 

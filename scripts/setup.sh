@@ -27,5 +27,5 @@ fi
 if ! python -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null; then
   pip_quiet install -q torch==2.13.0
 fi
-pip_quiet install -q -e ".[test]"
+pip_quiet install -q -e ".[test,ray]"  # ray: the optional --backend ray, which the tests exercise
 python -c "import torch, highway_env, sumo, libsumo, drivebet; print('drivebet installed; torch', torch.__version__)"
