@@ -25,6 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from drivebet.config import from_dict, to_dict
+from drivebet.device import to_cpu
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path, write_json
 from drivebet.model.registry import build_model
@@ -57,7 +58,7 @@ def write_header(folder: Path, header: dict[str, Any], stats: dict[str, Any]) ->
 
 def write_weights(folder: Path, model: nn.Module) -> None:
     """Write ``model.safetensors`` atomically."""
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}    # loads anywhere
     with atomic_path(folder / WEIGHTS_FILE) as tmp:
         save_file(state, str(tmp))
 
@@ -70,7 +71,7 @@ def write_checkpoint(folder: Path, header: dict[str, Any], stats: dict[str, Any]
         write_header(tmp, header, stats)
         write_weights(tmp, model)
         with atomic_path(tmp / STATE_FILE) as f:
-            torch.save(state, f)
+            torch.save(to_cpu(state), f)                                     # CPU tensors: loads anywhere
 
 
 def has_header(folder: str | Path) -> bool:
@@ -142,7 +143,7 @@ def load_training_state(folder: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise DataError(f"{path}: missing (no checkpoint to resume from)")
     try:
-        return torch.load(path, weights_only=True)
+        return torch.load(path, weights_only=True, map_location="cpu")
     except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as e:
         raise DataError(f"{path}: unreadable (truncated or corrupt): {_first_line(e)}") from None
 

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from drivebet.checkpoint import load_model
+from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
 from drivebet.normalize import Normalizer, feature_dims
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
@@ -32,18 +33,24 @@ class Plan:
 class Planner:
     """A trained model with its normalisation; ``name`` is ``"vqbet"`` or ``"mlp"``."""
 
-    def __init__(self, model: nn.Module, cfg: RunConfig, dims: dict[str, int], stats: dict[str, Any]):
-        self.model = model.eval()
+    def __init__(self, model: nn.Module, cfg: RunConfig, dims: dict[str, int], stats: dict[str, Any],
+                 device: str | torch.device = "cpu"):
+        self.device = device if isinstance(device, torch.device) else resolve_device(device, "device")
+        self.model = model.eval().to(self.device)
         self.cfg = cfg
         self.dims = dims
         self.normalizer = Normalizer(stats)
         self.name: str = cfg.model
 
     @classmethod
-    def load(cls, run_dir: str | Path) -> Planner:
-        """Read ``run_dir/config.json``, ``model.safetensors`` and ``stats.json`` (any model kind)."""
+    def load(cls, run_dir: str | Path, device: str | torch.device = "cpu") -> Planner:
+        """Read ``run_dir/config.json``, ``model.safetensors`` and ``stats.json`` (any model kind).
+
+        ``device``: ``cpu`` (the default: fastest at batch 1), ``cuda``, ``auto`` (CUDA when torch
+        sees a GPU) or a torch.device. Inputs are normalised on the CPU and moved there; plans come
+        back as numpy arrays either way."""
         model, header, cfg, stats = load_model(run_dir)
-        return cls(model, cfg, header["dims"], stats)
+        return cls(model, cfg, header["dims"], stats, device)
 
     def observation_tensors(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """Check shapes against the model's feature layout; numpy -> normalised torch tensors."""
@@ -64,7 +71,7 @@ class Planner:
                 raise DataError(f"observation: array '{key}' has {obs[key].shape[0]} rows, 'ego_state' has {b}")
         raw = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
         raw = {k: v.float() if v.is_floating_point() else v for k, v in raw.items()}
-        return self.normalizer.observation(raw)
+        return {k: v.to(self.device) for k, v in self.normalizer.observation(raw).items()}
 
     def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1, greedy: bool = False,
              temperature: float = 1.0, top_k: int | None = None, seed: int | None = None,
@@ -84,18 +91,18 @@ class Planner:
             raise ConfigError(f"temperature: must be > 0, got {temperature}")
         if top_k is not None and top_k < 1:
             raise ConfigError(f"top_k: must be >= 1 or None, got {top_k}")
-        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        generator = torch.Generator(self.device).manual_seed(seed) if seed is not None else None
         with torch.inference_mode():
             x = self.observation_tensors(obs)
             extra = {}
             if primary_bias is not None:
                 if self.name != "vqbet":
                     raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
-                extra["primary_bias"] = torch.as_tensor(primary_bias, dtype=torch.float32)
+                extra["primary_bias"] = torch.as_tensor(primary_bias, dtype=torch.float32, device=self.device)
             chunk, codes, probs = self.model.plan(x, num_samples, greedy, temperature, top_k, generator, **extra)
-            traj = self.normalizer.untarget(chunk)                             # (B, S, T, 3)
+            traj = self.normalizer.untarget(chunk.cpu())                       # (B, S, T, 3)
         return Plan(
             trajectories=traj.numpy().astype(np.float32),
-            codes=None if codes is None else codes.numpy().astype(np.int64),
-            probs=None if probs is None else probs.numpy().astype(np.float32),
+            codes=None if codes is None else codes.cpu().numpy().astype(np.int64),
+            probs=None if probs is None else probs.cpu().numpy().astype(np.float32),
         )

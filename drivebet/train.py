@@ -19,6 +19,7 @@ uninterrupted one bit for bit.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -30,6 +31,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from drivebet import distributed
 from drivebet.checkpoint import (
     build_model,
     has_header,
@@ -41,9 +43,10 @@ from drivebet.checkpoint import (
     write_header,
     write_weights,
 )
-from drivebet.cliargs import add_set_argument
+from drivebet.cliargs import add_set_argument, positive_int
 from drivebet.config import apply_overrides, default_config_path, from_dict, load_config, to_dict
-from drivebet.cpu import SlowdownWatch, resolve_precision, resolve_threads
+from drivebet.cpu import SlowdownWatch
+from drivebet.device import autocast, resolve_device, resolve_precision
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json, write_text
 from drivebet.model.config import CHANNELS
@@ -63,7 +66,7 @@ from drivebet.train_config import RunConfig
 CHECKPOINT_DIR = "checkpoint"
 LOG_FILE = "log.jsonl"
 # keys a resumed run may change: bookkeeping, and train.steps to extend a finished run
-RESUMABLE_KEYS = ("train.progress", "train.threads", "train.checkpoint_every", "train.steps")
+RESUMABLE_KEYS = ("train.progress", "train.threads", "train.checkpoint_every", "train.steps", "train.device")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,21 +79,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", default=None, metavar="RUN",
                         help="warm start from a trained run of the same model (e.g. a DAgger round): its weights "
                              "and normalisation stats, no stage 1; the same as --set train.init=RUN")
+    parser.add_argument("--ddp", type=positive_int, default=None, metavar="N",
+                        help="data-parallel training in N processes on this machine (gloo on the CPU, NCCL on "
+                             "CUDA; each takes 1/N of every batch of train.batch_size; rank 0 writes the run "
+                             "folder). Several machines: torchrun --nnodes M --nproc-per-node N -m drivebet train ...")
     add_set_argument(parser, "train.steps=200")
 
 
 def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides) + ([f"train.init={args.init}"] if args.init else [])
     cfg = resolve_config(args.config, args.out, args.resume, overrides)
-    summary = train(cfg, args.data, args.out, resume=args.resume)
+    if args.ddp:
+        return distributed.launch(args.ddp, train_and_report, cfg, args.data, args.out, args.resume)
+    train_and_report(cfg, args.data, args.out, args.resume)
+    return 0
+
+
+def train_and_report(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool) -> None:
+    """``train`` and, on rank 0, print the best validation figures and the speed."""
+    summary = train(cfg, data, out, resume=resume)
+    if summary["rank"] != 0:
+        return
     best = summary["best"]
     if best:
         figures = "  ".join(f"{k[3:]}={best[k]:.3f}" for k in best if k.startswith("l2_") and k != "l2_avg")
         print(f"best val L2 (m, greedy, at t): {figures}  avg={best['l2_avg']:.3f} at step {best['step']}")
+    procs = f"{summary['world']} processes x " if summary["world"] > 1 else ""
     print(f"{summary['steps']} steps in {summary['seconds']:.1f} s "
-          f"({summary['samples_per_s']:.0f} samples/s, {summary['threads']} threads, {summary['precision']}); "
-          f"run folder {args.out}")
-    return 0
+          f"({summary['samples_per_s']:.0f} samples/s, {procs}{summary['threads']} threads, {summary['precision']}, "
+          f"{summary['device']}); run folder {out}")
 
 
 def resolve_config(path: str | None, out: str | Path, resume: bool, overrides: list[str]) -> RunConfig:
@@ -112,9 +129,16 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     """Train ``cfg`` on the samples folder ``data`` into run folder ``out``; see the module docstring.
 
     Returns {"best": validation figures of the best model, "steps" run now, "seconds" (wall),
-    "stage_seconds" ({stage: seconds spent in its optimisation steps}), "samples_per_s"}.
+    "stage_seconds" ({stage: seconds spent in its optimisation steps}), "samples_per_s" (all
+    processes together), "threads", "precision", "device", "rank", "world"}.
+
+    Launched data-parallel (torchrun, or ``launch`` for ``--ddp``), every process calls this; see
+    ``_Trainer`` for how the work is split.
     """
-    threads = resolve_threads(cfg.train.threads)
+    _, world, local_rank, local_world = distributed.env_ranks()
+    device = resolve_device(cfg.train.device, index=local_rank)
+    precision = resolve_precision(cfg.train.precision, device)
+    threads = distributed.rank_threads(cfg.train.threads, local_world)
     torch.set_num_threads(threads)
     data, out = Path(data), Path(out)
     manifest = read_manifest(data)
@@ -135,14 +159,23 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
         state = _resume(model, cfg, header, stats, out, data)
     elif out.exists() and any(out.iterdir()):
         raise DataError(f"{out}: run folder exists and is not empty (pass --resume to continue it)")
-    out.mkdir(parents=True, exist_ok=True)
-    write_header(out, header, stats)
-
-    normalizer = Normalizer(stats)
-    trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads)
     pool = sample_pool(manifest, load_samples(data, "train", keys=["scene_index"])["scene_index"], cfg.train.repeat,
                        str(data))
-    return trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state, pool)
+    if min(cfg.train.batch_size, len(pool)) < world:
+        raise ConfigError(f"train.batch_size: {min(cfg.train.batch_size, len(pool))} samples per step cannot be "
+                          f"split over {world} processes")
+
+    group = distributed.join(device)
+    group.barrier()                        # every process has checked the run folder before rank 0 writes to it
+    if group.main:
+        out.mkdir(parents=True, exist_ok=True)
+        write_header(out, header, stats)
+    normalizer = Normalizer(stats)
+    trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads,
+                       device, precision, group)
+    summary = trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state, pool)
+    distributed.leave(group)               # not after a failure: the process exits, its peers see it go
+    return summary
 
 
 def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str) -> np.ndarray:
@@ -269,15 +302,35 @@ def waypoint_horizons(manifest: dict[str, Any], horizon: int) -> dict[str, int]:
 
 
 class _Trainer:
-    """One run's loop state: model, optimiser of the current stage, log, best validation figure."""
+    """One run's loop state: model, optimiser of the current stage, log, best validation figure.
+
+    Data-parallel (``group.world`` > 1): every process holds the whole data set on its device and
+    draws the same global batch (``batch_indices``). Stage 1 runs on the whole batch in every
+    process: its EMA codebook updates and dead-code re-initialisations need every vector of the
+    batch, and the RVQ-VAE is small; rank 0's weights and buffers are broadcast when it ends, so
+    stage 2 starts identical everywhere even where floating point differs between machines.
+    Stage 2 gives each rank its contiguous shard (``Group.shard``); gradients and logged terms are
+    summed over ranks weighted by shard size (the global batch's mean loss for per-sample means;
+    masked means such as the offset loss weight each shard's valid steps by shard, not by count).
+    Rank 0 alone validates and writes ``log.jsonl``, checkpoints and the best weights. torch's
+    RNG (dropout, dead codes): rank 0 carries the run's stream; rank r > 0 is re-seeded from
+    (seed, r) when stage 2 starts; checkpoints save every rank's state, so resuming with the same
+    number of processes continues each stream (with another number, ranks without a saved state
+    are re-seeded from (seed, rank, step)).
+    """
 
     def __init__(self, cfg: RunConfig, model: nn.Module, header: dict[str, Any], stats: dict[str, Any],
-                 normalizer: Normalizer, out: Path, manifest: dict[str, Any], horizon: int, threads: int):
+                 normalizer: Normalizer, out: Path, manifest: dict[str, Any], horizon: int, threads: int,
+                 device: torch.device | None = None, precision: str = "fp32", group: distributed.Group | None = None):
         self.cfg, self.tc = cfg, cfg.train
         self.threads = threads
         self.watch = SlowdownWatch()
         self.slow_warned = False
-        self.precision = resolve_precision(self.tc.precision)
+        self.device = device or torch.device("cpu")
+        self.precision = precision
+        self.group = group or distributed.Group()
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision == "fp16")   # stage 2 under fp16
+        self.no_scaler = torch.amp.GradScaler(self.device.type, enabled=False)
         self.model, self.header, self.stats, self.normalizer, self.out = model, header, stats, normalizer, out
         self.stage1_steps = 0 if cfg.train.init else stage1_steps(cfg)   # a warm start keeps its codebooks
         self.total = self.stage1_steps + self.tc.steps
@@ -293,59 +346,84 @@ class _Trainer:
         val_interval = self.tc.val_every or max(1, n // bs)
         start = 0
         opt = sched = None
+        t0 = time.perf_counter()
+        if state is None and not self.tc.init:
+            fit_data(self.model, train["target"], train["target_mask"], self.normalizer.mean["target"],
+                     self.normalizer.std["target"], self.tc.seed)                # BeT bins, ARBeT merges
+        self.model.to(self.device)
+        self.group.broadcast_module(self.model)    # one starting point for every process
+        train = {k: v.to(self.device) for k, v in train.items()}                # moved once, kept there
+        val = {k: v.to(self.device) for k, v in val.items()}
         if state is not None:
             start, self.best = state["step"], state["best"]
-            torch.set_rng_state(state["rng"])
+            self._restore_rng(state, start)
             if start < self.total:
                 opt, sched = self._optimiser(self._stage(start))
                 if state["stage"] == self._stage(start) and state["optimizer"] is not None:
                     opt.load_state_dict(state["optimizer"])
                     sched.load_state_dict(state["scheduler"])
-        self._truncate_log(start)
-        t0 = time.perf_counter()
+                    if state.get("scaler"):
+                        self.scaler.load_state_dict(state["scaler"])
+        if self.group.main:
+            self._truncate_log(start)
         # wall-clock seconds of training so far (carried across resumes): best.json's "wall_s"; kept out
         # of log.jsonl so that a resumed run's log matches an uninterrupted one byte for byte
         self.wall_offset = 0.0 if state is None else state.get("wall_s", 0.0)
-        if state is None and not self.tc.init:
-            fit_data(self.model, train["target"], train["target_mask"], self.normalizer.mean["target"],
-                     self.normalizer.std["target"], self.tc.seed)                # BeT bins, ARBeT merges
         stage_seconds: dict[int, float] = {}
-        bar = tqdm(total=self.total, initial=start, desc=f"train {self.cfg.model}", disable=not self.tc.progress)
-        with (self.out / LOG_FILE).open("a") as log:
+        bar = tqdm(total=self.total, initial=start, desc=f"train {self.cfg.model}",
+                   disable=not self.tc.progress or not self.group.main)
+        main = self.group.main
+        with (self.out / LOG_FILE).open("a") if main else contextlib.nullcontext() as log:
             for step in range(start, self.total):
                 stage = self._stage(step)
                 local = step - (self.stage1_steps if stage == 2 else 0)
                 if local == 0 or opt is None:
                     opt, sched = self._optimiser(stage)
                     self.watch.reset()             # a new stage has its own step time
+                if stage == 2 and local == 0 and self.group.rank > 0:
+                    torch.manual_seed(_rank_seed(self.tc.seed, self.group.rank))   # its own dropout stream
                 self._set_mode(stage, training=True)
                 t_step = time.perf_counter()
-                idx = torch.from_numpy(pool[batch_indices(self.tc.seed, stage, local, n, bs)])
+                idx = pool[batch_indices(self.tc.seed, stage, local, n, bs)]
+                if stage == 2:                     # stage 1 runs on the whole batch everywhere (class docstring)
+                    idx = self.group.shard(idx)
+                weight = len(idx) / bs             # this process's share of the batch
+                idx = torch.from_numpy(idx).to(self.device)
+                scaler = self.scaler if stage == 2 else self.no_scaler
                 if stage == 1:
                     loss, logs = self.model.rvq_loss(train["target"][idx], train["target_mask"][idx])
                 else:
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                    with autocast(self.device, self.precision):
                         loss, logs = self.model.policy_loss({k: train[k][idx] for k in OBS_KEYS if k in train},
                                                             train["target"][idx], train["target_mask"][idx])
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                scaler.scale(loss).backward()
                 params = [p for g in opt.param_groups for p in g["params"]]
+                terms = torch.stack([loss.detach().float()] + [v.detach().float() for v in logs.values()])
+                if stage == 2:                     # the global batch's gradient and logged terms
+                    terms = self.group.all_reduce_grads(params, terms, weight)
+                scaler.unscale_(opt)
                 clip = self.tc.grad_clip if self.tc.grad_clip > 0 else float("inf")
                 grad_norm = torch.nn.utils.clip_grad_norm_(params, clip, foreach=True)
-                opt.step()
+                scaler.step(opt)
+                scaler.update()
                 lr = opt.param_groups[0]["lr"]
                 sched.step()
+                loss_value, *log_values = terms.tolist()
                 step_seconds = time.perf_counter() - t_step
                 stage_seconds[stage] = stage_seconds.get(stage, 0.0) + step_seconds
                 self._watch_speed(step_seconds, bar)
-                record = {"step": step + 1, "stage": stage, "loss": float(loss.detach()), "lr": lr,
-                          "grad_norm": float(grad_norm), **{k: float(v.detach()) for k, v in logs.items()}}
-                _write_record(log, record)
+                record = {"step": step + 1, "stage": stage, "loss": loss_value, "lr": lr,
+                          "grad_norm": float(grad_norm), **dict(zip(logs, log_values, strict=True))}
+                stage_steps = self.stage1_steps if stage == 1 else self.tc.steps
+                if stage == 1 and local + 1 == stage_steps:
+                    self.group.broadcast_module(self.model)    # stage 2 starts from rank 0's RVQ-VAE everywhere
+                if main:
+                    _write_record(log, record)
                 bar.update(1)
                 bar.set_postfix({k: f"{v:.3g}" for k, v in record.items()
                                  if k in ("loss", "recon_loss", "code0_loss", "offset_loss", "usage0", "usage1")})
-                stage_steps = self.stage1_steps if stage == 1 else self.tc.steps
-                if (local + 1) % val_interval == 0 or local + 1 == stage_steps:
+                if main and ((local + 1) % val_interval == 0 or local + 1 == stage_steps):
                     _write_record(log, self._validate(stage, step + 1, val, self._wall(t0)))
                 if (step + 1) % self.tc.checkpoint_every == 0 or step + 1 in (self.stage1_steps, self.total):
                     stage_done = local + 1 == stage_steps
@@ -356,7 +434,8 @@ class _Trainer:
         done = self.total - start
         return {"best": self.best, "steps": done, "seconds": seconds, "stage_seconds": stage_seconds,
                 "samples_per_s": done * bs / seconds if seconds > 0 else 0.0, "threads": self.threads,
-                "precision": self.precision}
+                "precision": self.precision, "device": str(self.device), "rank": self.group.rank,
+                "world": self.group.world}
 
     def _watch_speed(self, seconds: float, bar: tqdm) -> None:
         """React to a sudden slowdown (other processes now share the cores): with ``threads: auto``
@@ -432,10 +511,29 @@ class _Trainer:
 
     def _checkpoint(self, step: int, stage: int, opt: torch.optim.Optimizer | None,
                     sched: torch.optim.lr_scheduler.LambdaLR | None, wall_s: float) -> None:
-        state = {"step": step, "stage": stage, "best": self.best, "rng": torch.get_rng_state(), "wall_s": wall_s,
-                 "optimizer": None if opt is None else opt.state_dict(),
-                 "scheduler": None if sched is None else sched.state_dict()}
+        cuda = self.device.type == "cuda"
+        rngs = self.group.gather({"cpu": torch.get_rng_state(),
+                                  "cuda": torch.cuda.get_rng_state(self.device) if cuda else None})
+        if not self.group.main:
+            return
+        state = {"step": step, "stage": stage, "best": self.best, "rng": rngs[0]["cpu"], "rng_ranks": rngs,
+                 "wall_s": wall_s, "optimizer": None if opt is None else opt.state_dict(),
+                 "scheduler": None if sched is None else sched.state_dict(),
+                 "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None}
         write_checkpoint(self.out / CHECKPOINT_DIR, self.header, self.stats, self.model, state)
+
+    def _restore_rng(self, state: dict[str, Any], step: int) -> None:
+        """This process's RNG state from a checkpoint (see the class docstring)."""
+        saved = state.get("rng_ranks") or [{"cpu": state["rng"], "cuda": None}]
+        if len(saved) != self.group.world and self.group.rank > 0:
+            print(f"train: rank {self.group.rank}: the checkpoint holds the RNG state of {len(saved)} processes, "
+                  f"not {self.group.world}; this one's stream restarts from (seed, rank, step)")
+            torch.manual_seed(_rank_seed(self.tc.seed, self.group.rank, step))
+            return
+        mine = saved[self.group.rank] if len(saved) == self.group.world else saved[0]
+        torch.set_rng_state(mine["cpu"])
+        if mine["cuda"] is not None and self.device.type == "cuda":
+            torch.cuda.set_rng_state(mine["cuda"], self.device)
 
     def _truncate_log(self, step: int) -> None:
         """Drop log records after ``step`` (a killed run may have logged past its last checkpoint)."""
@@ -449,6 +547,11 @@ class _Trainer:
 def _masked_l2(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(B, T, 3) plans and targets in metres -> (B, T) x-y distance, 0 where mask is False."""
     return torch.linalg.vector_norm(pred[..., :2] - target[..., :2], dim=-1) * mask
+
+
+def _rank_seed(seed: int, rank: int, step: int = 0) -> int:
+    """The torch seed of data-parallel process ``rank`` (> 0) from the run's seed."""
+    return int(np.random.SeedSequence([seed, rank, step]).generate_state(1)[0])
 
 
 def _write_record(log, record: dict[str, Any]) -> None:

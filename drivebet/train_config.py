@@ -25,7 +25,9 @@ class TrainConfig:
 
     seed: int = 0
     threads: int | Literal["auto"] = "auto"   # intra-op threads; auto: see drivebet.cpu.auto_threads
-    precision: Literal["auto", "fp32", "bf16"] = "auto"  # stage 2 matmuls; auto: bf16 where the CPU has bf16 hardware
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"  # stage 2 autocast; auto: bf16 where the CPU has
+                                     # bf16 hardware (else fp32); on CUDA bf16 where supported, else fp16 + grad scaler
+    device: Literal["auto", "cpu", "cuda"] = "auto"      # auto: cuda when torch sees a GPU, else cpu
     batch_size: int = 256
     rvq_steps: int = 2000            # stage 1; ignored by the MLP baseline
     rvq_lr: float = 1e-3

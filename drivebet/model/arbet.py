@@ -59,7 +59,7 @@ class ARBeT(nn.Module):
     def tokenizer(self) -> StepTokenizer:
         """The tokenizer of the current ``merges`` buffer (rebuilt when it changes, e.g. on load)."""
         if self._tok is None or not torch.equal(self._tok[0], self.merges):
-            self._tok = (self.merges.clone(), StepTokenizer(self.cfg.cell, self.merges.numpy()))
+            self._tok = (self.merges.clone(), StepTokenizer(self.cfg.cell, self.merges.cpu().numpy()))
         return self._tok[1]
 
     @torch.no_grad()
@@ -68,11 +68,11 @@ class ARBeT(nn.Module):
         """Learn the BPE merges on the whole train split (normalised target (N, T, 3), mask (N, T))."""
         self.target_mean.copy_(target_mean)
         self.target_std.copy_(target_std)
-        tok = StepTokenizer.fit(self._metres(target)[..., :2], mask.numpy(), self.cfg.cell, self.cfg.merges)
-        self.merges.copy_(torch.from_numpy(tok.merges_table(self.cfg.merges)))
+        tok = StepTokenizer.fit(self._metres(target)[..., :2], mask.cpu().numpy(), self.cfg.cell, self.cfg.merges)
+        self.merges.copy_(torch.from_numpy(tok.merges_table(self.cfg.merges)).to(self.merges.device))
 
     def _metres(self, target: torch.Tensor) -> np.ndarray:
-        return (target * self.target_std + self.target_mean).numpy()
+        return (target * self.target_std + self.target_mean).cpu().numpy()
 
     def logits(self, obs: dict[str, torch.Tensor], inputs: torch.Tensor) -> torch.Tensor:
         """inputs (B, L) token ids starting with BOS -> next-token logits (B, L, V)."""
@@ -83,8 +83,8 @@ class ARBeT(nn.Module):
     def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,
                     mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Cross-entropy of each next token of the target's string (padding ignored)."""
-        ids, _ = self.tokenizer.encode(self._metres(target)[..., :2], mask.numpy(), self.cfg.max_tokens)
-        tokens = torch.from_numpy(ids)
+        ids, _ = self.tokenizer.encode(self._metres(target)[..., :2], mask.cpu().numpy(), self.cfg.max_tokens)
+        tokens = torch.from_numpy(ids).to(target.device)
         width = int((tokens != PAD).sum(1).max())                              # trim the batch's padding
         tokens = tokens[:, :width]
         inputs = torch.cat([torch.full_like(tokens[:, :1], BOS), tokens[:, :-1]], dim=1)
@@ -98,13 +98,14 @@ class ARBeT(nn.Module):
         obs_s = {k: v.repeat_interleave(num_samples, 0) for k, v in obs.items()}
         n = obs_s["ego_state"].shape[0]
         tok = self.tokenizer
-        banned = torch.zeros(self.vocab, dtype=torch.bool)
+        dev = self.pos.device
+        banned = torch.zeros(self.vocab, dtype=torch.bool, device=dev)
         banned[[PAD, BOS, EOS]] = True
         banned[BASE_VOCAB + len(tok.merges):] = True                           # merge slots never learned
-        is_mark = torch.from_numpy(tok.mark)
-        seq = torch.full((n, 1), BOS, dtype=torch.long)
-        marks = torch.zeros(n, dtype=torch.long)
-        prob = torch.ones(n)
+        is_mark = torch.from_numpy(tok.mark).to(dev)
+        seq = torch.full((n, 1), BOS, dtype=torch.long, device=dev)
+        marks = torch.zeros(n, dtype=torch.long, device=dev)
+        prob = torch.ones(n, device=dev)
         cond = self.obs(obs_s)                                                 # (N, D)
         caches: list[list[torch.Tensor]] = [[] for _ in self.net.blocks]       # keys / values of the prefix
         for i in range(self.cfg.max_tokens):
@@ -118,9 +119,9 @@ class ARBeT(nn.Module):
             seq = torch.cat([seq, pick[:, None]], dim=1)
             if bool((marks >= self.horizon).all()):
                 break
-        xy, _ = tok.decode(seq[:, 1:].numpy(), self.horizon)                   # (N, T, 2) m
+        xy, _ = tok.decode(seq[:, 1:].cpu().numpy(), self.horizon)                   # (N, T, 2) m
         plan = np.concatenate([xy, headings(xy)[..., None]], axis=-1)
-        chunk = (torch.from_numpy(plan).float() - self.target_mean) / self.target_std
+        chunk = (torch.from_numpy(plan).float().to(dev) - self.target_mean) / self.target_std
         b = n // num_samples
         return chunk.view(b, num_samples, self.horizon, CHANNELS), None, prob.view(b, num_samples)
 

@@ -110,7 +110,7 @@ class BeT(nn.Module):
     def _chunks(self, h: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
         """h (N, D), bins (N,) -> centre + offset of those bins, (N, T, 3)."""
         off = self.offset_head(h).view(h.shape[0], self.k, -1)                 # (N, K, T*3)
-        chunk = self.centres[bins] + off[torch.arange(h.shape[0]), bins]
+        chunk = self.centres[bins] + off[torch.arange(h.shape[0], device=h.device), bins]
         return chunk.view(-1, self.horizon, CHANNELS)
 
     def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 def time_features(t: torch.Tensor, n: int) -> torch.Tensor:
     """t (B,) in [0, 1] -> (B, n) sinusoids [sin(1000 t f_i), cos(1000 t f_i)], f_i geometric from 1 to 1e-4."""
-    freqs = torch.exp(-math.log(1e4) * torch.arange(n // 2, dtype=torch.float32) / (n // 2))   # (n/2,)
+    freqs = torch.exp(-math.log(1e4) * torch.arange(n // 2, dtype=torch.float32, device=t.device) / (n // 2))   # (n/2,)
     angle = 1000.0 * t[:, None] * freqs[None]
     return torch.cat([angle.sin(), angle.cos()], dim=-1)
 
@@ -67,7 +67,7 @@ class DiTFlow(nn.Module):
         b = target.shape[0]
         x1 = target * mask[..., None]                                          # invalid waypoints: 0, not scored
         x0 = torch.randn_like(x1)
-        t = torch.rand(b)
+        t = torch.rand(b, device=target.device)
         xt = (1.0 - t[:, None, None]) * x0 + t[:, None, None] * x1
         loss = masked_mean((self.velocity(xt, t, self.obs(obs)) - (x1 - x0)).pow(2), mask)
         return loss, {"flow_loss": loss}
@@ -80,11 +80,11 @@ class DiTFlow(nn.Module):
         cond = cond.repeat_interleave(num_samples, dim=0)                      # (B*S, D)
         shape = (b * num_samples, self.horizon, CHANNELS)
         if greedy:
-            x = torch.zeros(shape)
+            x = torch.zeros(shape, device=cond.device)
         else:
-            x = torch.randn(shape, generator=generator) * temperature
+            x = torch.randn(shape, generator=generator, device=cond.device) * temperature
         dt = 1.0 / self.steps
         for i in range(self.steps):
-            t = torch.full((shape[0],), i * dt)
+            t = torch.full((shape[0],), i * dt, device=cond.device)
             x = x + dt * self.velocity(x, t, cond)
         return x.view(b, num_samples, self.horizon, CHANNELS), None, None

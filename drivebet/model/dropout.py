@@ -33,7 +33,7 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """Inverted dropout (as ``F.dropout``) with the cheaper ``keep_mask`` sampler."""
     if not training or p == 0.0:
         return x
-    return x * keep_mask(x.shape, p) * (1.0 / (1.0 - p))
+    return x * keep_mask(x.shape, p).to(x.device) * (1.0 / (1.0 - p))
 
 
 class Dropout(nn.Module):

@@ -111,16 +111,16 @@ class ObservationEncoder(nn.Module):
         ego = self.ego(obs["ego_state"], obs["ego_history"], obs["ego_history_mask"], extra)[:, None]  # (B, 1, D)
         b = ego.shape[0]
         tokens = [ego]
-        present = [torch.ones(b, 1, dtype=torch.bool)]
+        present = [torch.ones(b, 1, dtype=torch.bool, device=ego.device)]
         if self.command is not None:
             tokens.append(self.command(obs["command"])[:, None])                          # (B, 1, D)
-            present.append(torch.ones(b, 1, dtype=torch.bool))
+            present.append(torch.ones(b, 1, dtype=torch.bool, device=ego.device))
         if self.lanes is not None:
             tokens.append(self.lanes(obs["lanes_ahead"], obs["lanes_ahead_mask"]))            # (B, 1, D)
-            present.append(torch.ones(b, 1, dtype=torch.bool))
+            present.append(torch.ones(b, 1, dtype=torch.bool, device=ego.device))
         tokens.append(self.objects(obs["objects"], obs["objects_mask"]))
         if self.cfg.objects == "pooled":
-            present.append(torch.ones(b, 1, dtype=torch.bool))
+            present.append(torch.ones(b, 1, dtype=torch.bool, device=ego.device))
         else:
             present.append(obs["objects_mask"])
         return torch.cat(tokens, dim=1) + self.pos, torch.cat(present, dim=1)

@@ -86,7 +86,7 @@ class MiniGPT(nn.Module):
         Every query must see at least one present key: keep token 0 present.
         """
         b, n, _ = x.shape
-        attend = torch.ones(n, n, dtype=torch.bool).tril()[None, None]         # (1, 1, L, L) causal
+        attend = torch.ones(n, n, dtype=torch.bool, device=x.device).tril()[None, None]         # (1, 1, L, L) causal
         if present is not None:
             attend = attend & present[:, None, None, :]                        # (B, 1, L, L)
         x = self.drop(x)

@@ -51,7 +51,7 @@ class CodeHeads(nn.Module):
              mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Teacher-forced losses given the target's codes (N, Nq) and their decoded chunk (N, T, C)."""
         logs: dict[str, torch.Tensor] = {}
-        total = torch.zeros(())
+        total = torch.zeros((), device=h.device)
         for i in range(self.nq):
             focal = focal_loss(self.code_logits(h, i, codes), codes[:, i], self.cfg.focal_gamma)
             weight = self.cfg.primary_weight if i == 0 else self.cfg.secondary_weight
@@ -74,8 +74,8 @@ class CodeHeads(nn.Module):
         reported probability): a closed-loop caller's hysteresis towards its previous code.
         """
         hs = h.repeat_interleave(num_samples, dim=0)                           # (B*S, D)
-        codes = torch.zeros(hs.shape[0], self.nq, dtype=torch.long)
-        prob = torch.ones(hs.shape[0])
+        codes = torch.zeros(hs.shape[0], self.nq, dtype=torch.long, device=hs.device)
+        prob = torch.ones(hs.shape[0], device=hs.device)
         for i in range(self.nq):
             logits = self.code_logits(hs, i, codes)                            # (B*S, K)
             choice = logits

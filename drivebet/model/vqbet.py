@@ -44,7 +44,7 @@ class VQBeT(nn.Module):
         tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
         b = tokens.shape[0]
         x = torch.cat([tokens, self.query.expand(b, -1, -1)], dim=1)            # (B, L+1, D)
-        present = torch.cat([present, torch.ones(b, 1, dtype=torch.bool)], dim=1)
+        present = torch.cat([present, torch.ones(b, 1, dtype=torch.bool, device=x.device)], dim=1)
         return self.gpt(x, present, last_only=True)[:, 0]
 
     def rvq_loss(self, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -62,7 +62,7 @@ class VQBeT(nn.Module):
         """Stage 2: focal losses on the target's codes + L1 of decoded chunk + offset vs target."""
         # the target's codes in full precision even under bf16 autocast: a near-tie between codes
         # must resolve as it does in stage 1
-        with torch.no_grad(), torch.autocast("cpu", enabled=False):
+        with torch.no_grad(), torch.autocast(target.device.type, enabled=False):
             codes = self.rvq.codes(target, mask)                               # (B, Nq)
             decoded = self.rvq.decode_codes(codes)                             # (B, T, 3)
         return self.heads.loss(self.query_features(obs), codes, decoded, target, mask)
