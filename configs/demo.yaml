@@ -21,6 +21,7 @@ dagger:                     # one DAgger round: the trained VQ-BeT drives, the e
   episodes: 20              # highway-fast-v0 episodes driven (0: no DAgger round)
   seed: 2000                # traffic neither the recordings nor the closed-loop evaluation use
   label_every_s: 1.0
+  workers: 2
   repeat: 20                # each DAgger sample drawn 20x per epoch (train.repeat): ~600 labels among 170k samples
   overrides: [train.steps=1500, train.lr=0.0002]   # warm start (train.init) from the first VQ-BeT
 open_loop:

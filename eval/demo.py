@@ -2,8 +2,9 @@
 
 record highway-env + SUMO -> build samples -> train VQ-BeT and the MLP baseline (side by side,
 one thread each) -> one DAgger round (the VQ-BeT drives, the expert labels the states it visits,
-samples rebuilt with those labels, VQ-BeT warm-started on them) -> open-loop report (VQ-BeT, its
-DAgger round, MLP, CV) -> behaviour probes (VQ-BeT, MLP, CV) -> closed-loop episodes in highway-env
+samples rebuilt with those labels, VQ-BeT warm-started on them in a second process while the
+behaviour probes (VQ-BeT, MLP, CV) run) -> open-loop report (VQ-BeT, its DAgger round, MLP, CV) ->
+closed-loop episodes in highway-env
 (expert, CV, MLP, VQ-BeT, VQ-BeT + sample-and-select; then the DAgger round's VQ-BeT) -> DIR/report.md.
 
 Every stage is the CLI subcommand a user would run (called in-process, printed as it
@@ -19,6 +20,7 @@ import math
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,8 +33,8 @@ from drivebet.io import write_json, write_text
 
 STAGES_FILE = "stages.json"
 STAGE_ORDER = ("record highway-env", "record SUMO", "build samples", "train vqbet", "train mlp",
-               "DAgger round 1: drive", "DAgger round 1: build", "DAgger round 1: train", "open-loop evaluation",
-               "behaviour probes", "closed-loop driving", "closed-loop driving (DAgger round 1)")
+               "DAgger round 1: drive", "DAgger round 1: build", "DAgger round 1: train", "behaviour probes",
+               "open-loop evaluation", "closed-loop driving", "closed-loop driving (DAgger round 1)")
 
 
 @dataclass
@@ -54,6 +56,7 @@ class DaggerStage:
     seed: int = 2000         # neither the recording's nor the closed-loop evaluation's traffic
     label_every_s: float = 1.0
     repeat: int = 20         # each DAgger sample is drawn this many times per epoch (train.repeat)
+    workers: int = 2         # episodes driven in parallel
     overrides: list[str] = field(default_factory=lambda: ["train.steps=1500", "train.lr=0.0002"])
 
 
@@ -138,6 +141,9 @@ def _cli(argv: list[str]) -> None:
         raise DrivebetError(f"demo stage `drivebet {' '.join(argv[:2])}` failed with exit code {rc}")
 
 
+_Job = tuple[str, Path, float, subprocess.Popen, Path, list[float]]  # name, done, start, process, log, [exit time]
+
+
 class _Stages:
     """Runs named stages once: a stage whose ``done`` marker exists is skipped; wall times are kept.
 
@@ -166,7 +172,7 @@ class _Stages:
         self.own.pop(name, None)
         self._save()
 
-    def start(self, name: str, done: Path, argv: list[str]) -> tuple[str, Path, float, subprocess.Popen, Path] | None:
+    def start(self, name: str, done: Path, argv: list[str]) -> _Job | None:
         """Start ``drivebet ARGV`` as a second process (output to DIR/stage_logs/); None if done already."""
         if done.exists():
             print(f"[demo] {name}: done already ({done}), skipped", flush=True)
@@ -174,22 +180,27 @@ class _Stages:
         log = self.out / "stage_logs" / (name.replace(" ", "_").replace(":", "") + ".log")
         log.parent.mkdir(parents=True, exist_ok=True)
         print(f"[demo] {name} in the background (output: {log}) ...\n$ drivebet {' '.join(argv)}", flush=True)
+        t0 = time.perf_counter()
         with log.open("w") as f:
             proc = subprocess.Popen([sys.executable, "-m", "drivebet.cli", *argv], stdout=f, stderr=subprocess.STDOUT)
-        return name, done, time.perf_counter(), proc, log
+        ended: list[float] = []   # when the process exited: its own wall time, whenever the demo gets to wait
+        threading.Thread(target=lambda: (proc.wait(), ended.append(time.perf_counter())), daemon=True).start()
+        return name, done, t0, proc, log, ended
 
-    def finish(self, job: tuple[str, Path, float, subprocess.Popen, Path] | None) -> None:
+    def finish(self, job: _Job | None) -> None:
         """Wait for a background stage; a failure raises with its log's path."""
         if job is None:
             return
-        name, _, t0, proc, log = job
+        name, _, t0, proc, log, ended = job
         t_wait = time.perf_counter()
         rc = proc.wait()
+        while not ended:        # the watcher thread records the exit time right after wait() returns
+            time.sleep(0.01)
         if rc != 0:
             tail = "".join(log.read_text().splitlines(keepends=True)[-5:])
             raise DrivebetError(f"demo stage `{name}` failed with exit code {rc} (output: {log}):\n{tail}")
-        self.times[name] = time.perf_counter() - t_wait
-        self.own[name] = time.perf_counter() - t0
+        self.times[name] = max(0.0, ended[0] - t_wait)
+        self.own[name] = ended[0] - t0
         self._save()
 
 
@@ -228,7 +239,8 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
         st.run("DAgger round 1: drive", dagger_logs / "scenes.json",
                ["data", "dagger", "--run", str(runs["vqbet"]), "--env", cfg.closed_loop.env, "--episodes",
                 str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s), "--out",
-                str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--no-progress"])
+                str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--workers", str(d.workers),
+                "--no-progress"])
         samples_d1 = out / "samples_dagger1"
         st.run("DAgger round 1: build", samples_d1 / "manifest.json",
                ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs),
@@ -238,6 +250,10 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
                               [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}",
                                f"train.repeat={{dagger: {d.repeat}}}", *d.overrides])
         dagger_job = st.start("DAgger round 1: train", runs["vqbet_dagger1"] / "train_done.json", d1_argv)
+    pr = out / "probes"      # runs while the DAgger round trains in its own process
+    st.run("behaviour probes", pr / "metrics.json",
+           ["eval", "probes", "--run", str(runs["vqbet"]), "--run", str(runs["mlp"]), "--out", str(pr),
+            "--config", _resolve(cfg.probes.config, base), "--no-progress"])
     ol = out / "open_loop"
     ol_argv = ["eval", "open-loop", "--data", str(samples), "--split", "test", "--out", str(ol),
                "--config", _resolve(cfg.open_loop.config, base), "--samples", str(cfg.open_loop.samples),
@@ -248,10 +264,6 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
         _mark_trained(runs["vqbet_dagger1"])
         ol_argv += ["--compare", f"vqbet_dagger1=vqbet:{runs['vqbet_dagger1']}"]
     st.run("open-loop evaluation", ol / "metrics.json", ol_argv)
-    pr = out / "probes"
-    st.run("behaviour probes", pr / "metrics.json",
-           ["eval", "probes", "--run", str(runs["vqbet"]), "--run", str(runs["mlp"]), "--out", str(pr),
-            "--config", _resolve(cfg.probes.config, base), "--no-progress"])
     cl = out / "closed_loop"
     c = cfg.closed_loop
     cl_argv = ["eval", "closed-loop", "--driver", "expert", "cv", "mlp", "vqbet",

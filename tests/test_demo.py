@@ -45,6 +45,7 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
     assert "(DAgger round 1)" in printed
     stages = json.loads((out / "stages.json").read_text())
     assert set(stages["own_s"]) == {"train mlp", "DAgger round 1: train"}   # the two background stages
+    assert all(0 < t < sum(stages["added_s"].values()) for t in stages["own_s"].values())
 
     ol = json.loads((out / "open_loop" / "metrics.json").read_text())
     assert set(ol["planners"]) == {"vqbet", "mlp", "cv", "vqbet_dagger1"}

@@ -18,6 +18,7 @@ dagger:
   episodes: 1
   seed: 2000
   repeat: 5
+  workers: 1
   overrides: [train.steps=20]
 open_loop:
   config: eval.yaml
