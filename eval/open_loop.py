@@ -479,6 +479,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=str(default_config_path("eval.yaml")),
                         help="evaluation config YAML (default: configs/eval.yaml)")
     add_set_argument(parser, "batch_size=256")
+    parser.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                        help="where the learned planners run (auto: cuda when torch sees a GPU; default: cpu)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -491,7 +493,7 @@ def run(args: argparse.Namespace) -> int:
     if target.ndim != 3:
         raise DataError(f"{args.data}/{args.split}: array 'target' has shape {list(target.shape)}, expected (B, T, 3)")
     t = target.shape[1]
-    planners = {name: load_planner(kind, run_dir, manifest["features"], t, cfg.waypoint_dt)
+    planners = {name: load_planner(kind, run_dir, manifest["features"], t, cfg.waypoint_dt, args.device)
                 for name, kind, run_dir in specs}
     desc = {name: {"kind": kind, "run": run_dir} for name, kind, run_dir in specs}
     result = evaluate_open_loop(planners, args.data, args.split, cfg, limit=args.limit,

@@ -52,9 +52,10 @@ class ConstantVelocityPlanner:
 
 def load_planner(kind: str, run: str | Path | None = None,
                  features: dict[str, list[dict[str, str]]] | None = None,
-                 num_waypoints: int = 12, dt: float = 0.5) -> Any:
+                 num_waypoints: int = 12, dt: float = 0.5, device: str = "cpu") -> Any:
     """A planner by kind: "cv" (needs ``features`` to find the speed column; no run) or a trained
-    "vqbet" / "mlp" run folder loaded through ``Planner.load`` (the run must hold that kind)."""
+    "vqbet" / "mlp" run folder loaded through ``Planner.load`` on ``device`` (cpu, cuda or auto;
+    the run must hold that kind)."""
     if kind not in PLANNER_KINDS:
         raise ConfigError(f"planner kind {kind!r} is not one of {list(PLANNER_KINDS)}")
     if kind == "cv":
@@ -63,7 +64,7 @@ def load_planner(kind: str, run: str | Path | None = None,
         return ConstantVelocityPlanner.from_features(features, num_waypoints, dt)
     if run is None:
         raise ConfigError(f"planner {kind!r} needs a run folder (--run RUN)")
-    planner = Planner.load(run)
+    planner = Planner.load(run, device=device)
     if planner.name != kind:
         raise ConfigError(f"run {run} holds a {planner.name!r} model, not {kind!r}")
     return planner

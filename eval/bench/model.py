@@ -2,7 +2,8 @@
 
 Trains the given config briefly (on --data, or on synthetic highway-like samples when none
 is given), projects the full config's training time from the measured rate, then times
-``Planner.plan`` at batch 1 (greedy, and S sampled plans) and at batch 256.
+``Planner.plan`` at batch 1 (greedy, and S sampled plans) and at batch 256, on ``--device``
+(a GPU machine: ``--device cuda``; the first line names the card).
 """
 
 from __future__ import annotations
@@ -126,6 +127,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=30, help="steps timed per training stage")
     parser.add_argument("--samples", type=int, default=6, help="S for the sampled-plan latency")
     parser.add_argument("--repeats", type=int, default=200, help="timed plan calls at batch 1")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
+                        help="where to train and plan (default: the config's train.device, auto = cuda when torch "
+                             "sees a GPU)")
     parser.add_argument("--contention", action="store_true",
                         help="instead: stage-2 ms/step quiet (1 thread, the config's threads) and with a busy "
                              "process on one core (the config's threads, 2 threads pinned)")
@@ -133,7 +137,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, RunConfig, args.overrides)
+    overrides = list(args.overrides) + ([f"train.device={args.device}"] if args.device else [])
+    cfg = load_config(args.config, RunConfig, overrides)
     if args.contention:
         lines = contention_benchmark(cfg, args.data, args.train_steps)
     else:
@@ -210,12 +215,14 @@ def benchmark(cfg: RunConfig, data: str | None, train_steps: int, num_samples: i
             data = str(synthetic_samples(Path(tmp) / "samples", 20000, 512))
         summary = train(timing_config(cfg, train_steps, train_steps), data, Path(tmp) / "run")
         torch.set_num_threads(summary["threads"])
-        planner = Planner.load(Path(tmp) / "run")
+        planner = Planner.load(Path(tmp) / "run", device=summary["device"])
         obs = load_samples(data, "val", limit=256, keys=OBS_KEYS)
     bs = cfg.train.batch_size
+    device = planner.device
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{usable_cores()} CPU cores"
     lines = [f"model {cfg.model}, {sum(p.numel() for p in planner.model.parameters()):,} parameters, "
              f"batch {bs}, {summary['threads']} threads (train.threads: {cfg.train.threads}), "
-             f"stage-2 precision {summary['precision']}"]
+             f"stage-2 precision {summary['precision']}, device {device} ({where})"]
     projected = 0.0
     for stage, seconds in summary["stage_seconds"].items():
         rate = train_steps * bs / seconds
@@ -236,9 +243,11 @@ def benchmark(cfg: RunConfig, data: str | None, train_steps: int, num_samples: i
                      f"p90 {np.percentile(times, 90) * 1e3:.2f} ms (target <= 5 ms)")
     b = obs["ego_state"].shape[0]
     planner.plan(obs, greedy=True)
-    t0 = time.perf_counter()
-    reps = 10
-    for _ in range(reps):
+    times = []
+    for _ in range(10):
+        t0 = time.perf_counter()
         planner.plan(obs, greedy=True)
-    lines.append(f"plan throughput batch {b} (greedy): {reps * b / (time.perf_counter() - t0):,.0f} samples/s")
+        times.append(time.perf_counter() - t0)
+    lines.append(f"plan latency batch {b} (greedy): median {np.median(times) * 1e3:.2f} ms; throughput "
+                 f"{len(times) * b / sum(times):,.0f} samples/s")
     return lines
