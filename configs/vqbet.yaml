@@ -31,7 +31,9 @@ heads:
 train:
   seed: 0
   threads: auto            # idle cores at start, one kept free on <= 4-core machines; drops to 1 on contention
-  precision: auto          # bf16 autocast in stage 2 where the CPU has bf16 matrix hardware (AMX, AVX-512 BF16)
+  precision: auto          # bf16 autocast in stage 2 where the CPU has bf16 matrix hardware (AMX, AVX-512 BF16);
+                           # on CUDA bf16 where the GPU has it, else fp16 with a gradient scaler
+  device: auto             # cuda when torch sees a GPU, else cpu (data-parallel: one GPU per process)
   batch_size: 256
   rvq_steps: 2000
   rvq_lr: 0.001
