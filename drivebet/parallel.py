@@ -25,6 +25,7 @@ import contextlib
 import importlib.util
 import logging
 import multiprocessing as mp
+import socket
 import sys
 import time
 from collections import deque
@@ -373,6 +374,19 @@ def _import_ray():
     return ray
 
 
+def _check_address(address: str, timeout_s: float = 5.0) -> None:
+    """ConfigError unless something listens at ``address`` (HOST:PORT; ``auto`` and ``ray://`` are left to
+    Ray): ``ray.init`` would otherwise retry an address where no cluster runs for minutes."""
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise ConfigError(f"--address {address}: no Ray cluster answers there ({e.strerror or e}); start one "
+                          f"with 'ray start --head' and pass the address it prints") from None
+
+
 class _RayExecutor:
     """Ray tasks, as many in flight as the cluster has CPUs; worker deaths are retried by Ray."""
 
@@ -380,6 +394,8 @@ class _RayExecutor:
         ray = self.ray = _import_ray()
         self.started_ray = not ray.is_initialized()
         if self.started_ray:
+            if backend.address:
+                _check_address(backend.address)
             kwargs: dict[str, Any] = {"address": backend.address} if backend.address else {"num_cpus": backend.workers}
             try:
                 ray.init(include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False, **kwargs)

@@ -1,5 +1,6 @@
 """``drivebet.parallel`` on the local backend: task order, retries, a killed worker, bad options."""
 
+import socket
 from pathlib import Path
 
 import pytest
@@ -87,3 +88,16 @@ def test_backend_options_are_checked(tmp_path, monkeypatch, capsys):
     assert not out.exists() and not (tmp_path / "s").exists() and not (tmp_path / "r").exists()
     with pytest.raises(ConfigError, match="unknown backend 'dask'"):
         Backend("dask")
+
+
+def test_an_address_where_no_ray_cluster_runs_is_refused_at_once(tmp_path, capsys):
+    pytest.importorskip("ray")
+    with socket.socket() as s:  # a free loopback port: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "logs"
+    rc = main(["data", "record-highway", "--config", TINY_HW, "--episodes", "1", "--out", str(out),
+               "--backend", "ray", "--address", f"127.0.0.1:{port}"])
+    assert rc == 2
+    assert f"--address 127.0.0.1:{port}: no Ray cluster answers there" in capsys.readouterr().err
+    assert not out.exists()
