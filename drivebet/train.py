@@ -14,6 +14,10 @@ The run folder RUN gets
 Batches are a pure function of (seed, stage, step), dropout and dead-code re-initialisation
 draw from torch's global RNG, which every checkpoint saves: a resumed run reproduces an
 uninterrupted one bit for bit.
+
+``train.device`` picks the CPU or a GPU (``drivebet.device``); the splits are moved there once.
+Data-parallel runs (``torchrun ... -m drivebet train`` or ``drivebet train --ddp N``) split each
+global batch over the processes; see ``_Trainer`` for what runs where.
 """
 
 from __future__ import annotations
