@@ -354,8 +354,9 @@ def summary_table(out: Path) -> str:
               "lane changes | fallbacks |", "|---|---|---|---|---|---|---|---|---|"]
     rows = list(cl["drivers"].items())
     if (out / "closed_loop_dagger1" / "metrics.json").is_file():
-        rows += [(f"{label} (DAgger round 1)", d)
-                 for label, d in _read(out / "closed_loop_dagger1" / "metrics.json")["drivers"].items()]
+        rows += [(f"{label} (DAgger round 1)", d)            # its expert row repeats the one above: left out
+                 for label, d in _read(out / "closed_loop_dagger1" / "metrics.json")["drivers"].items()
+                 if label not in cl["drivers"] or label.startswith("vqbet")]
     for label, d in rows:
         a = d["aggregate"]
         lo, hi = a["collision_rate_ci95"]
