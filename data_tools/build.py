@@ -209,13 +209,24 @@ def _scene_rng(seed: int, scene_id: str) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
-def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int) -> dict[str, list[str]]:
+TRAIN_ONLY_SOURCES = ("dagger",)   # labels at a planner's own states: training data, never val/test
+
+
+def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int,
+                 train_only: list[str] | None = None) -> dict[str, list[str]]:
     """Assign scenes to splits, deterministic in (seed, scene ids).
 
     Scenes are ranked by a hash of (seed, scene id); the first ``round(n * val)`` go to val,
     the next ``round(n * test)`` to test, the rest to train. With n >= 3 every split whose
     fraction is > 0 gets at least one scene (train keeps at least one unless its fraction is 0).
+    ``train_only`` scenes (DAgger branches) go to train and take no part in the ranking, so adding
+    them leaves every other scene's split as it was: a DAgger round's test split is the round
+    before's.
     """
+    extra = sorted(set(train_only or ()))
+    if extra:
+        rest = split_scenes([s for s in scene_ids if s not in set(extra)], splits, seed)
+        return {**rest, "train": sorted(rest["train"] + extra)}
     n = len(scene_ids)
     ranked = sorted(scene_ids, key=lambda s: hashlib.sha256(f"{seed}/{s}".encode()).hexdigest())
     n_val, n_test = round(n * splits.val), round(n * splits.test)
@@ -571,7 +582,8 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
                                 f"{seen[meta.scene_id]}/scenes.json (scene ids must be unique across --logs)")
             seen[meta.scene_id] = folder
             scenes.append((meta, folder))
-    assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed)
+    assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed,
+                              [m.scene_id for m, _ in scenes if m.source in TRAIN_ONLY_SOURCES])
     split_of = {sid: split for split, ids in assignment.items() for sid in ids}
     tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
     # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays; in

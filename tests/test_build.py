@@ -256,3 +256,14 @@ def _first_batch_inputs(build, meta, df, cfg):
     dense, _, (frame, ego, _, _) = build._scene_anchors(meta, df, cfg, "far/agents/far-000.parquet")
     pose = dense.state[frame, ego, 0:3]
     return dense, dense.alive_columns(), frame, ego, pose
+
+
+def test_dagger_scenes_go_to_train_and_leave_every_other_split_unchanged():
+    ids = [f"s{i:02d}" for i in range(40)]
+    dagger = [f"dagger-{i:03d}" for i in range(25)]
+    base = split_scenes(ids, SplitConfig(), seed=3)
+    mixed = split_scenes(ids + dagger, SplitConfig(), seed=3, train_only=dagger)
+    assert mixed["val"] == base["val"] and mixed["test"] == base["test"]
+    assert mixed["train"] == sorted(base["train"] + dagger)
+    # without train_only the same scenes would reshuffle the base scenes' splits (what this guards against)
+    assert split_scenes(ids + dagger, SplitConfig(), seed=3)["test"] != base["test"]
