@@ -191,10 +191,15 @@ def _lane_features(cfg: ObservationConfig) -> dict[str, list[dict[str, str]]]:
 
 def to_ego_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World points (B, ..., 2) -> the ego frame of ``pose`` (B, 3) world x, y, yaw."""
-    p = pose.reshape(pose.shape[0], *([1] * (xy.ndim - 2)), 3)
-    dx, dy = xy[..., 0] - p[..., 0], xy[..., 1] - p[..., 1]
+    return np.stack(_ego_frame_xy(xy[..., 0], xy[..., 1], pose), axis=-1)
+
+
+def _ego_frame_xy(x: np.ndarray, y: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``to_ego_frame`` of world points given as components x, y (B, ...): ego-frame x, y (B, ...)."""
+    p = pose.reshape(pose.shape[0], *([1] * (x.ndim - 1)), 3)
+    dx, dy = x - p[..., 0], y - p[..., 1]
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    return c * dx + s * dy, -s * dx + c * dy
 
 
 def to_world_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -374,51 +379,56 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     interpolated).
     Returns (B, 6, 2) gap, closing in ``NEIGHBOUR_SLOTS`` order (0 where empty) and present (B, 6).
     """
-    c = to_ego_frame(chain["xy"], pose)                                        # (B, J, 2)
     B, K = present.shape
-    S = c.shape[1] - 1                                                         # segments
-    d = np.diff(c, axis=1)
-    seg_len = np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)                 # (B, S)
-    ux, uy = d[..., 0] / seg_len, d[..., 1] / seg_len
-    x, y = objects[..., 0], objects[..., 1]                                    # (B, K)
+    cx, cy = _ego_frame_xy(chain["xy"][..., 0], chain["xy"][..., 1], pose)     # (B, J) chain points
+    S = cx.shape[1] - 1                                                         # segments
+    dx, dy = np.diff(cx, axis=1), np.diff(cy, axis=1)
+    seg_len = np.maximum(np.hypot(dx, dy), 1e-9)                               # (B, S)
+    ux, uy = dx / seg_len, dy / seg_len
+    idx = np.flatnonzero(present)                                               # the present objects, (P,)
+    b, k = idx // K, idx % K
+    o = objects.reshape(B * K, -1)[idx]                                         # (P, Fo)
+    x, y = o[:, 0], o[:, 1]
     # candidates: the two segments at each object's nearest chain point
-    dx, dy = x[:, :, None] - c[:, None, :, 0], y[:, :, None] - c[:, None, :, 1]
-    near_pt = np.argmin(dx * dx + dy * dy, axis=2)                             # (B, K)
-    bk = np.arange(B)[:, None]
-    best = np.empty((B, K), np.int64)
-    t = np.empty((B, K))
-    d2 = np.full((B, K), np.inf)
+    ex, ey = x[:, None] - cx[b], y[:, None] - cy[b]
+    near_pt = np.argmin(ex * ex + ey * ey, axis=1)                              # (P,)
+    best = np.empty(len(idx), np.int64)
+    t = np.empty(len(idx))
+    d2 = np.full(len(idx), np.inf)
     for seg in (np.maximum(near_pt - 1, 0), np.minimum(near_pt, S - 1)):      # the segment ending / starting there
-        rx, ry = x - c[bk, seg, 0], y - c[bk, seg, 1]
-        sx, sy = ux[bk, seg], uy[bk, seg]
-        tc = np.clip(rx * sx + ry * sy, np.where(seg == 0, -np.inf, 0.0), np.where(seg == S - 1, np.inf, seg_len[bk, seg]))
+        rx, ry = x - cx[b, seg], y - cy[b, seg]
+        sx, sy = ux[b, seg], uy[b, seg]
+        tc = np.clip(rx * sx + ry * sy, np.where(seg == 0, -np.inf, 0.0), np.where(seg == S - 1, np.inf, seg_len[b, seg]))
         e = (rx - tc * sx) ** 2 + (ry - tc * sy) ** 2
         closer = e < d2
         best, t, d2 = np.where(closer, seg, best), np.where(closer, tc, t), np.where(closer, e, d2)
-    rx, ry = x - c[bk, best, 0], y - c[bk, best, 1]
+    rx, ry = x - cx[b, best], y - cy[b, best]
     s = offsets[best] + t
-    lat = ux[bk, best] * ry - uy[bk, best] * rx
-    w = chain["width"][bk, best]
+    lat = ux[b, best] * ry - uy[b, best] * rx
+    w = chain["width"][b, best]
     # the lane direction at the object: the chain points' lane headings, interpolated (ego frame)
     h = wrap_angle(chain["heading"] - pose[:, 2:3])                            # (B, J)
-    h0 = h[bk, best]
-    hd = h0 + np.clip(t / seg_len[bk, best], 0.0, 1.0) * wrap_angle(h[bk, best + 1] - h0)
-    lane_dir = np.stack([np.cos(hd), np.sin(hd)], -1)                          # (B, K, 2)
+    h0 = h[b, best]
+    hd = h0 + np.clip(t / seg_len[b, best], 0.0, 1.0) * wrap_angle(h[b, best + 1] - h0)
+    lx, ly = np.cos(hd), np.sin(hd)
     row = np.where(np.abs(lat) <= 0.5 * w, 0, np.where(lat > 0, 1, 2))
-    near = np.abs(lat) <= 1.5 * w
-    aligned = objects[..., 4] * lane_dir[..., 0] + objects[..., 5] * lane_dir[..., 1] > align_cos
+    aligned = o[:, 4] * lx + o[:, 5] * ly > align_cos
     ahead = s > 0.0
-    slot = np.where(present & near & aligned, 2 * row + ~ahead, -1)            # (B, K) into NEIGHBOUR_SLOTS
-    half = 0.5 * (ego_length[:, None] + objects[..., 6])
-    obj_along = ((objects[..., 2:4] + np.stack([speed, np.zeros_like(speed)], -1)[:, None]) * lane_dir).sum(-1)
+    slot = np.where((np.abs(lat) <= 1.5 * w) & aligned, 2 * row + ~ahead, -1)   # (P,) into NEIGHBOUR_SLOTS
+    # the nearest (smallest |s|, then first slot k) object of each (sample, slot)
+    n_slots = len(NEIGHBOUR_SLOTS)
+    key = np.full((B * n_slots, K), np.inf)
+    f = slot >= 0
+    key[b[f] * n_slots + slot[f], k[f]] = np.abs(s[f])
+    pick = np.argmin(key, axis=1)                                              # (B * 6,)
+    found = np.isfinite(key[np.arange(B * n_slots), pick]).reshape(B, n_slots)
     j0 = int(np.searchsorted(offsets, 0.0))                                    # the chain point at the ego
-    ego_along = speed * np.cos(h[:, j0])
-    gap = np.where(ahead, s, -s) - half
-    closing = np.where(ahead, 1.0, -1.0) * (ego_along[:, None] - obj_along)
-    key = np.where(slot[..., None] == np.arange(len(NEIGHBOUR_SLOTS)), np.abs(s)[..., None], np.inf)  # (B, K, 6)
-    pick = np.argmin(key, axis=1)                                              # (B, 6)
-    found = np.isfinite(key[bk, pick, np.arange(len(NEIGHBOUR_SLOTS))])
-    feats = np.stack([gap[bk, pick], closing[bk, pick]], -1)
+    obj_along = (o[:, 2] + speed[b]) * lx + (o[:, 3] + 0.0) * ly               # relative velocity + ego's, along the lane
+    gap, closing = np.zeros((B, K)), np.zeros((B, K))
+    gap[b, k] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])
+    closing[b, k] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)
+    rows = np.repeat(np.arange(B), n_slots)
+    feats = np.stack([gap[rows, pick], closing[rows, pick]], -1).reshape(B, n_slots, 2)
     return np.where(found[..., None], feats, 0.0), found
 
 

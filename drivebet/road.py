@@ -38,7 +38,7 @@ from drivebet.scenelog import Road
 
 _PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
 _KEY_SPAN = 1e7  # m: longer than any lane, so (lane, arc) search keys of different lanes never mix
-_NEAR_CELL, _NEAR_REACH = 8.0, 4.0  # m: the fine grid of ``abreast`` (lanes within half a width count)
+_NEAR_CELL = 2.0  # m: the fine grid of ``abreast`` (only lanes within half their width of a point count)
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -58,8 +58,8 @@ def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarra
 def run_argmin(v: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """Index into ``v`` (G,) of the first minimum of each run ``v[starts[k]:starts[k + 1]]`` (the last
     run ends at G); ``starts`` (R,) ascending, runs non-empty. What ``np.argmin`` gives row by row."""
-    if not len(starts):
-        return np.zeros(0, np.int64)
+    if len(starts) == len(v):  # runs of one
+        return starts
     low = np.repeat(np.minimum.reduceat(v, starts), np.diff(np.append(starts, len(v))))
     hit = np.flatnonzero(v == low)
     return hit[np.searchsorted(hit, starts)]
@@ -113,11 +113,11 @@ class _Buckets:
         """(M,) bucket of each world point (M, 2), -1 outside every cell."""
         if self.index is None:
             return np.zeros(len(xy), np.int64)
-        cxy = np.floor(xy / self.size).astype(np.int64) - self.origin
-        inside = ((cxy >= 0) & (cxy < self.index.shape)).all(axis=1)
-        out = np.full(len(xy), -1, np.int64)
-        out[inside] = self.index[cxy[inside, 0], cxy[inside, 1]]
-        return out
+        nx, ny = self.index.shape
+        cx = np.floor(xy[:, 0] / self.size).astype(np.int64) - self.origin[0]
+        cy = np.floor(xy[:, 1] / self.size).astype(np.int64) - self.origin[1]
+        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        return np.where(inside, self.index.ravel()[np.where(inside, cx * ny + cy, 0)], -1)
 
     def count(self, bucket: np.ndarray) -> np.ndarray:
         """(M,) segments in each bucket (0 for -1)."""
@@ -204,13 +204,12 @@ class RoadGeometry:
         # a pair farther than half its lane's width from a point cannot make the point lie inside that lane
         self._half2 = (0.5 * self.widths[self._lane]) ** 2 * (1.0 + 1e-9)
         self._every = _Buckets.every(len(self._len))
+        end = start + unit * self._len[:, None]
+        self._box = np.minimum(start, end), np.maximum(start, end)   # (S, 2) each: segment bounding boxes
         self._grid: _Buckets | None = None
-        self._near_grid: _Buckets | None = None     # short reach, for ``abreast`` (points near a lane)
         if cell is not None and len(self._len) > self._FULL_LIMIT:
-            end = start + unit * self._len[:, None]
-            lo, hi = np.minimum(start, end), np.maximum(start, end)
-            self._grid = _Buckets.grid(lo, hi, cell, reach)
-            self._near_grid = _Buckets.grid(lo, hi, _NEAR_CELL, _NEAR_REACH)
+            self._grid = _Buckets.grid(*self._box, cell, reach)
+        self._near: _Buckets | None = None     # built on first use by ``abreast``
         self._area = None
         self.successor, self.predecessor = _links(a, u, length, self.align_cos, float(link_tol))
 
@@ -261,11 +260,11 @@ class RoadGeometry:
         d2 = px * px + py * py
         if within is not None:
             keep = np.flatnonzero(d2 <= within[seg])
-            point, seg, rx, ry, ux, uy, t, d2 = (v[keep] for v in (point, seg, rx, ry, ux, uy, t, d2))
+            point, seg, d2 = point[keep], seg[keep], d2[keep]
         lane = self._lane[seg]
         b = run_argmin(d2, run_starts(point * len(self.lane_ids) + lane))  # nearest pair of each (point, lane)
-        g = seg[b]
-        return _Near(point[b] + offset, lane[b], np.sqrt(d2[b]), ux[b] * ry[b] - uy[b] * rx[b], self._s0[g] + t[b],
+        g, k = seg[b], (b if within is None else keep[b])                # k: into the pairs before ``within``
+        return _Near(point[b] + offset, lane[b], np.sqrt(d2[b]), ux[k] * ry[k] - uy[k] * rx[k], self._s0[g] + t[k],
                      self._heading[g])
 
     def _nearest_lanes(self, xy: np.ndarray) -> _Near:
@@ -411,7 +410,9 @@ class RoadGeometry:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         heading = np.asarray(heading, dtype=np.float64).reshape(-1)
         q = xy + np.asarray(offset, dtype=np.float64).reshape(-1, 1) * np.stack([-np.sin(heading), np.cos(heading)], -1)
-        near = self._nearest(q, self._near_grid or self._every, within=self._half2)
+        if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
+            self._near = _Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01)
+        near = self._nearest(q, self._near, within=self._half2)
         inside = np.flatnonzero((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
                                 & (near.s <= self.lane_len[near.lane] + 1e-6)
                                 & (np.cos(near.heading - heading[near.point]) > self.align_cos))

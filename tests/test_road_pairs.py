@@ -34,7 +34,7 @@ def test_run_starts_and_run_argmin_match_a_loop():
     starts = run_starts(key)
     ref = [s + int(np.argmin(v[s:e])) for s, e in zip(starts, [*starts[1:], len(v)], strict=True)]
     assert run_argmin(v, starts).tolist() == ref
-    assert run_argmin(v, run_starts(key[:0])).tolist() == []
+    assert run_argmin(v[:0], run_starts(key[:0])).tolist() == []
 
 
 def test_buckets_hold_the_cells_each_segment_box_reaches():
