@@ -25,8 +25,9 @@ from eval.bench.model import synthetic_samples
 # 20 stage-1 + 30 stage-2 steps; fp32 so that only the order of float sums differs between the runs
 BASE = ["train.rvq_steps=20", "train.steps=30", "train.batch_size=32", "train.val_every=15",
         "train.checkpoint_every=20", "train.precision=fp32", "train.threads=1"]
-# after 30 stage-2 steps (lr 3e-3) 1 and 2 processes differ by ~3e-5 relative (rounding alone)
-REL_TOL = 1e-3
+# 1 and 2 processes differ by rounding alone: at most 2e-7 relative over the 30 stage-2 steps (measured);
+# the masked-mean weighting of partly valid targets (not used here) would give ~1e-4
+REL_TOL = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +81,7 @@ def test_two_processes_train_what_one_trains_with_the_same_global_batch(data, tm
     w1, w2 = load_file(tmp_path / "one" / "model.safetensors"), load_file(tmp_path / "two" / "model.safetensors")
     assert torch.equal(w1["rvq.quantizer.codebooks"], w2["rvq.quantizer.codebooks"])
     worst = max(float((w1[k] - w2[k]).abs().max()) for k in w1 if w1[k].is_floating_point())
-    assert worst < 1e-3
+    assert worst < 1e-3                                                  # measured 6e-5
 
 
 def test_a_killed_two_process_run_resumes_to_the_uninterrupted_one(data, tmp_path):
