@@ -105,7 +105,7 @@ def add_backend_arguments(parser: argparse.ArgumentParser, unit: str) -> None:
                         help=f"where the {unit}s run: local processes (default) or Ray tasks, one per {unit}; "
                              f"the output is identical ({RAY_INSTALL_HINT} for ray)")
     parser.add_argument("--address", default=None, metavar="ADDR",
-                        help="with --backend ray: the Ray cluster to join (e.g. 10.0.0.1:6379 as printed by "
+                        help="with --backend ray: the Ray cluster to join (HOST:PORT as printed by "
                              "'ray start --head', or 'auto'); default: start a local Ray instance with --workers CPUs")
 
 
