@@ -133,8 +133,8 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     """Train ``cfg`` on the samples folder ``data`` into run folder ``out``; see the module docstring.
 
     Returns {"best": validation figures of the best model, "steps" run now, "seconds" (wall),
-    "stage_seconds" ({stage: seconds spent in its optimisation steps}), "samples_per_s" (all
-    processes together), "threads", "precision", "device", "rank", "world"}.
+    "stage_seconds" ({stage: seconds spent in its optimisation steps}), "stage_cpu_seconds" (the
+    same in this process's CPU time), "samples_per_s" (all processes together), "threads", "precision", "device", "rank", "world"}.
 
     Launched data-parallel (torchrun, or ``launch`` for ``--ddp``), every process calls this; see
     ``_Trainer`` for how the work is split.
@@ -374,6 +374,7 @@ class _Trainer:
         # of log.jsonl so that a resumed run's log matches an uninterrupted one byte for byte
         self.wall_offset = 0.0 if state is None else state.get("wall_s", 0.0)
         stage_seconds: dict[int, float] = {}
+        stage_cpu: dict[int, float] = {}            # CPU seconds of this process (all its threads) in them
         bar = tqdm(total=self.total, initial=start, desc=f"train {self.cfg.model}",
                    disable=not self.tc.progress or not self.group.main)
         main = self.group.main
@@ -387,7 +388,7 @@ class _Trainer:
                 if stage == 2 and local == 0 and self.group.rank > 0:
                     torch.manual_seed(_rank_seed(self.tc.seed, self.group.rank))   # its own dropout stream
                 self._set_mode(stage, training=True)
-                t_step = time.perf_counter()
+                t_step, c_step = time.perf_counter(), time.process_time()
                 idx = pool[batch_indices(self.tc.seed, stage, local, n, bs)]
                 if stage == 2:                     # stage 1 runs on the whole batch everywhere (class docstring)
                     idx = self.group.shard(idx)
@@ -416,6 +417,7 @@ class _Trainer:
                 loss_value, *log_values = terms.tolist()
                 step_seconds = time.perf_counter() - t_step
                 stage_seconds[stage] = stage_seconds.get(stage, 0.0) + step_seconds
+                stage_cpu[stage] = stage_cpu.get(stage, 0.0) + time.process_time() - c_step
                 self._watch_speed(step_seconds, bar)
                 record = {"step": step + 1, "stage": stage, "loss": loss_value, "lr": lr,
                           "grad_norm": float(grad_norm), **dict(zip(logs, log_values, strict=True))}
@@ -437,6 +439,7 @@ class _Trainer:
         seconds = time.perf_counter() - t0
         done = self.total - start
         return {"best": self.best, "steps": done, "seconds": seconds, "stage_seconds": stage_seconds,
+                "stage_cpu_seconds": stage_cpu,
                 "samples_per_s": done * bs / seconds if seconds > 0 else 0.0, "threads": self.threads,
                 "precision": self.precision, "device": str(self.device), "rank": self.group.rank,
                 "world": self.group.world}

@@ -2,8 +2,9 @@
 
 Each figure is its own process tree (``--one`` / ``--ddp N`` re-run this script), 1 thread per
 process, same global batch; the runs alternate (1, N, 1, N, ...) so that a load change on the
-machine shows as a spread rather than as a bias. Prints one line per run: stage-2 ms/step,
-samples/s, and the CPU seconds of the whole process tree.
+machine shows as a spread rather than as a bias. Prints one line per run: stage-2 ms/step (wall
+and rank 0's CPU time: a busy machine stretches the first, hardly the second), samples/s, and
+the CPU seconds of the whole process tree (imports and data loading included).
 
     python scripts/ddp_speed.py --data /work/demo_out/samples --steps 40 --rounds 2
 """
@@ -27,8 +28,9 @@ from drivebet.train_config import RunConfig
 def _job(cfg: RunConfig, data: str, out: str) -> None:
     summary = train(cfg, data, out)
     if summary["rank"] == 0:
-        seconds = summary["stage_seconds"][2]
+        seconds, cpu = summary["stage_seconds"][2], summary["stage_cpu_seconds"][2]
         print(f"stage2 {seconds / cfg.train.steps * 1e3:.1f} ms/step "
+              f"({cpu / cfg.train.steps * 1e3:.1f} ms CPU per process), "
               f"{cfg.train.steps * cfg.train.batch_size / seconds:.0f} samples/s", flush=True)
 
 
