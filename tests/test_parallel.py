@@ -1,6 +1,8 @@
 """``drivebet.parallel`` on the local backend: task order, retries, a killed worker, bad options."""
 
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -101,3 +103,12 @@ def test_an_address_where_no_ray_cluster_runs_is_refused_at_once(tmp_path, capsy
     assert rc == 2
     assert f"--address 127.0.0.1:{port}: no Ray cluster answers there" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_local_backend_never_imports_ray(tmp_path):
+    code = ("import sys; from drivebet.cli import main; "
+            f"rc = main(['data', 'record-highway', '--config', {TINY_HW!r}, '--episodes', '2', '--workers', '2', "
+            f"'--set', 'duration_s=0.5', '--out', {str(tmp_path / 'logs')!r}]); "
+            "sys.exit(rc or ('ray' in sys.modules and 3))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+    assert len(read_scenes_index(tmp_path / "logs")) == 2
