@@ -46,3 +46,32 @@ def test_pooled_object_encoder_ignores_absent_objects():
     assert a.shape == (2, 1, 8)
     assert torch.equal(a, b)
     assert torch.equal(a[1], torch.zeros(1, 8))
+
+
+def test_pooled_object_encoder_equals_masked_amax_in_value_and_gradient():
+    """The pooled path (-inf added to absent slots, max with indices) against the textbook masked amax:
+    same output, same gradients for the MLP weights and the inputs (continuous inputs: no ties),
+    absent objects and empty scenes get zero gradient."""
+    torch.manual_seed(0)
+    enc = ObjectSetEncoder(5, 8, EncoderConfig(hidden=16, objects="pooled"))
+    objs = torch.randn(6, 7, 5)
+    mask = torch.rand(6, 7) < 0.5
+    mask[0] = True
+    mask[1] = False
+
+    def reference(x):
+        tok = enc.net(x) * mask[..., None]
+        filled = tok.masked_fill(~mask[..., None], float("-inf")).amax(dim=1, keepdim=True)
+        return torch.where(mask.any(dim=1)[:, None, None], filled, torch.zeros_like(filled))
+
+    grad = torch.randn(6, 1, 8)
+    results = []
+    for fn in (reference, lambda x: enc(x, mask)):
+        enc.zero_grad()
+        x = objs.clone().requires_grad_()
+        y = fn(x)
+        y.backward(grad)
+        results.append([y.detach(), x.grad] + [p.grad for p in enc.parameters()])
+    for want, got in zip(*results, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    assert results[1][1][~mask].abs().max() == 0 and results[1][1][mask].abs().max() > 0

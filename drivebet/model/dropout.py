@@ -21,12 +21,13 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> torch.Tensor:
     """Bool tensor of ``shape``, each entry True with probability 1 - p (p rounded to 2^-15).
 
     Draws one int32 from torch's global generator per two entries (``random_`` on int32 is
-    uniform over [0, 2^31), so bits 0-29 give two independent 15-bit uniforms).
+    uniform over [0, 2^31)): bits 0-14 and bits 16-30 are two independent 15-bit uniforms u,
+    and u_high >= t is r >= t * 2^16, so the high half needs no shift or mask.
     """
     n = math.prod(shape)
+    t = round(p * (1 << _KEEP_BITS))
     r = torch.empty((n + 1) // 2, dtype=torch.int32).random_()                 # (ceil(n/2),)
-    u = torch.cat([r & _FIELD, (r >> _KEEP_BITS) & _FIELD])[:n]                # (n,) uniform on [0, 2^15)
-    return (u >= round(p * (1 << _KEEP_BITS))).view(shape)
+    return torch.cat([(r & _FIELD) >= t, r >= t << (_KEEP_BITS + 1)])[:n].view(shape)
 
 
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:

@@ -80,11 +80,15 @@ class ObjectSetEncoder(nn.Module):
 
     def forward(self, objects: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """objects (B, K, Fo), mask (B, K) -> (B, K, D) tokens, or (B, 1, D) when pooled."""
-        tok = self.net(objects) * mask[..., None]                                     # (B, K, D)
+        tok = self.net(objects)                                                       # (B, K, D)
         if not self.pooled:
-            return tok
-        # masked max: an absent slot must never win, and a scene with no objects pools to zeros
-        filled = tok.masked_fill(~mask[..., None], float("-inf")).amax(dim=1, keepdim=True)  # (B, 1, D)
+            return tok * mask[..., None]
+        # masked max: an absent slot must never win (-inf added; the add passes gradients through
+        # unchanged), and a scene with no objects pools to zeros. max with indices: its backward
+        # scatters into the winning slot (a tie goes to one slot, not shared as amax's would)
+        absent = torch.zeros(mask.shape + (1,), dtype=tok.dtype, device=tok.device).masked_fill_(
+            ~mask[..., None], float("-inf"))                                          # (B, K, 1)
+        filled = (tok + absent).max(dim=1, keepdim=True).values                       # (B, 1, D)
         return torch.where(mask.any(dim=1)[:, None, None], filled, torch.zeros_like(filled))
 
 
