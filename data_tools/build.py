@@ -191,17 +191,30 @@ def dense_scene(df: pd.DataFrame, n_frames: int, where: str) -> DenseScene:
         row = int(np.argmin(frame))
         raise DataError(f"{where}: column 'frame' row {row} is {frame[row]}, must be >= 0")
     F = max(n_frames, int(frame.max(initial=-1)) + 1)
-    agent_ids, col = np.unique(df["agent_id"].to_numpy(np.int64), return_inverse=True)
+    agent_ids, col = _unique_ids(df["agent_id"].to_numpy(np.int64))
     N = len(agent_ids)
-    state = np.zeros((F, N, len(STATE_COLUMNS)))
-    state[frame, col] = df[list(STATE_COLUMNS)].to_numpy(np.float64)
-    agent_type = np.zeros((F, N), dtype=np.int8)
-    agent_type[frame, col] = df["agent_type"].to_numpy(np.int8)
-    lane_id = np.full((F, N), -1, dtype=np.int32)
-    lane_id[frame, col] = df["lane_id"].to_numpy(np.int32)
-    valid = np.zeros((F, N), dtype=bool)
-    valid[frame, col] = True
-    return DenseScene(agent_ids, state, agent_type, lane_id, valid)
+    cell = frame * N + col                                                    # row -> flat (frame, column)
+    state = np.zeros((F * N, len(STATE_COLUMNS)))
+    state[cell] = df[list(STATE_COLUMNS)].to_numpy(np.float64)
+    agent_type = np.zeros(F * N, dtype=np.int8)
+    agent_type[cell] = df["agent_type"].to_numpy(np.int8)
+    lane_id = np.full(F * N, -1, dtype=np.int32)
+    lane_id[cell] = df["lane_id"].to_numpy(np.int32)
+    valid = np.zeros(F * N, dtype=bool)
+    valid[cell] = True
+    return DenseScene(agent_ids, state.reshape(F, N, len(STATE_COLUMNS)), agent_type.reshape(F, N), lane_id.reshape(F, N),
+                      valid.reshape(F, N))
+
+
+def _unique_ids(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(ids, return_inverse=True)`` of agent ids (n,) int64 >= 0: by a presence table
+    when the ids are dense enough (no sort), else by sorting."""
+    top = int(ids.max(initial=-1)) + 1
+    if top > 4 * len(ids) + 1024:
+        return np.unique(ids, return_inverse=True)
+    present = np.zeros(top, bool)
+    present[ids] = True
+    return np.flatnonzero(present), (np.cumsum(present) - 1)[ids]
 
 
 def _scene_rng(seed: int, scene_id: str) -> np.random.Generator:

@@ -259,7 +259,7 @@ def read_scene_agents(folder: str | Path, scene_id: str, n_frames: int | None = 
     if not path.is_file():
         raise DataError(f"{path}: missing agent table for scene {scene_id}")
     try:
-        df = pq.read_table(path).to_pandas()
+        df = pq.ParquetFile(path).read().to_pandas()
     except (pa.ArrowException, OSError, ValueError) as e:
         raise DataError(f"{path}: unreadable Parquet (truncated or corrupt): {str(e).splitlines()[0]}") from None
     return validate_agents(df, str(path), n_frames)
@@ -278,10 +278,12 @@ def validate_agents(df: pd.DataFrame, where: str, n_frames: int | None = None) -
             continue
         if pd.api.types.is_bool_dtype(col.dtype) or not pd.api.types.is_numeric_dtype(col.dtype):
             raise DataError(f"{where}: column '{name}' has dtype {col.dtype}, expected {dtype}")
-        vals = col.to_numpy(np.float64)
         lo, hi = VALUE_RANGES[name]
         if name == "frame" and n_frames is not None:
             hi = n_frames - 1
+        if _plainly_in_range(col, lo, hi, dtype.startswith("int")):
+            continue
+        vals = col.to_numpy(np.float64)
         problems = [(~np.isfinite(vals), "NaN or inf"), (~((vals >= lo) & (vals <= hi)), f"outside [{lo}, {hi}]")]
         if dtype.startswith("int"):
             problems.append((vals != np.round(vals), "not an integer"))
@@ -291,12 +293,32 @@ def validate_agents(df: pd.DataFrame, where: str, n_frames: int | None = None) -
                 v = float(vals[row])
                 shown = int(v) if dtype.startswith("int") and np.isfinite(v) and v == round(v) else v
                 raise DataError(f"{where}: column '{name}' row {row} is {shown!r} ({unit}): {problem}")
-    dup = df.duplicated(["frame", "agent_id"]).to_numpy()
+    dup = np.zeros(0, bool) if _sorted_unique_keys(df) else df.duplicated(["frame", "agent_id"]).to_numpy()
     if dup.any():
         row = int(np.flatnonzero(dup)[0])
         raise DataError(f"{where}: row {row} repeats (frame, agent_id) = "
                         f"({df['frame'].iloc[row]}, {df['agent_id'].iloc[row]})")
     return df.astype({k: v for k, (v, _) in AGENT_COLUMNS.items() if k != "scene_id"})
+
+
+def _plainly_in_range(col: pd.Series, lo: float, hi: float, integral: bool) -> bool:
+    """True when a plain numpy integer or float column lies in [lo, hi] (so it is finite) and, for an
+    integer column, holds integers: the cheap check that passes every sound column (min and max, no
+    copies); False sends the column through the row-by-row checks that name the first bad row."""
+    if not isinstance(col.dtype, np.dtype) or col.dtype.kind not in "iuf" or (integral and col.dtype.kind == "f"):
+        return False
+    vals = col.to_numpy()
+    if not len(vals):
+        return True
+    as_py = float if col.dtype.kind == "f" else int    # exact comparisons with the bounds, whatever the width
+    return as_py(vals.min()) >= lo and as_py(vals.max()) <= hi
+
+
+def _sorted_unique_keys(df: pd.DataFrame) -> bool:
+    """True when the rows' (frame, agent_id) keys strictly increase (so none repeats), as the recorders
+    write them; frame and agent_id are checked integers in [0, 2**31)."""
+    key = df["frame"].to_numpy(np.int64) * 2**31 + df["agent_id"].to_numpy(np.int64)
+    return bool((key[1:] > key[:-1]).all())
 
 
 def read_scene_log(folder: str | Path) -> tuple[list[SceneMeta], dict[str, pd.DataFrame]]:

@@ -1,0 +1,50 @@
+"""Fast paths of the scene-log reader and the sample builder against their straightforward forms."""
+
+import numpy as np
+import pytest
+from synthetic import known_scene
+
+from data_tools.build import _unique_ids
+from drivebet.errors import DataError
+from drivebet.scenelog import validate_agents
+
+
+def test_unique_ids_equal_numpy_unique_for_dense_and_sparse_ids():
+    rng = np.random.default_rng(0)
+    for ids in (rng.integers(0, 300, 5000), rng.integers(0, 2**31 - 1, 400), np.zeros(0, np.int64),
+                np.array([7, 7, 3, 12, 3])):
+        ref_ids, ref_inv = np.unique(ids, return_inverse=True)
+        got_ids, got_inv = _unique_ids(ids.astype(np.int64))
+        assert got_ids.tolist() == ref_ids.tolist() and got_inv.tolist() == ref_inv.tolist()
+
+
+def _frame() -> tuple:
+    meta, df = known_scene("parts-000")
+    return meta, df.reset_index(drop=True)
+
+
+@pytest.mark.parametrize(("column", "value", "problem"), [
+    ("x", np.nan, "NaN or inf"), ("yaw", 2e3, "outside"), ("width", 0.0, "outside"),
+    ("agent_type", 5, "outside"), ("lane_id", -3, "outside"), ("frame", 10**6, "outside"),
+])
+def test_a_bad_value_is_named_at_its_row(column, value, problem):
+    meta, df = _frame()
+    row = len(df) // 3
+    bad = df.copy()
+    bad[column] = bad[column].astype(np.float64 if isinstance(value, float) else np.int64)
+    bad.loc[row, column] = value
+    with pytest.raises(DataError, match=rf"where: column '{column}' row {row} is .*{problem}"):
+        validate_agents(bad, "where", meta.n_frames)
+
+
+def test_a_repeated_key_is_named_in_sorted_and_shuffled_tables():
+    meta, df = _frame()
+    assert validate_agents(df, "where", meta.n_frames) is not None
+    bad = df.copy()
+    bad.loc[9, ["frame", "agent_id"]] = bad.loc[8, ["frame", "agent_id"]].to_numpy()
+    with pytest.raises(DataError, match=r"where: row 9 repeats \(frame, agent_id\)"):
+        validate_agents(bad, "where", meta.n_frames)
+    shuffled = bad.sample(frac=1.0, random_state=2).reset_index(drop=True)
+    second = int(np.flatnonzero(shuffled.duplicated(["frame", "agent_id"]).to_numpy())[0])
+    with pytest.raises(DataError, match=rf"where: row {second} repeats"):
+        validate_agents(shuffled, "where", meta.n_frames)
