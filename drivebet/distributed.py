@@ -130,8 +130,10 @@ def join(device: torch.device) -> Group:
     return Group(rank, world, local_rank, local_world, owned)
 
 
-def leave(group: Group) -> None:
-    if group.owned and dist.is_initialized():
+def leave(group: Group, failed: bool = False) -> None:
+    """Dissolve the group this module formed (its peers then see this process go at once). After a
+    failure only a gloo group: an NCCL one may still run kernels, and the process exit frees it."""
+    if group.owned and dist.is_initialized() and not (failed and dist.get_backend() == "nccl"):
         dist.destroy_process_group()
 
 
@@ -193,8 +195,9 @@ def launch(n: int, target: Callable[..., Any], *args: Any) -> int:
         reports.append(failures.get())                      # (monotonic time, rank, exit status, message)
     if interrupted:
         return 130
-    if reports:
-        _, _, status, message = min(reports)
+    if reports:       # the first failure, a config/data error or an interrupt before a crash (status 1): a
+        # process whose peer died crashes on the closed connection, maybe before the peer reports its cause
+        _, _, status, message = min(reports, key=lambda r: (r[2] == 1, r[0]))
         if message is not None:
             print(f"drivebet: error: {message}", file=sys.stderr)
         return status

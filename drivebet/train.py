@@ -177,8 +177,12 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     normalizer = Normalizer(stats)
     trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads,
                        device, precision, group)
-    summary = trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state, pool)
-    distributed.leave(group)               # not after a failure: the process exits, its peers see it go
+    try:
+        summary = trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state, pool)
+    except BaseException:
+        distributed.leave(group, failed=True)
+        raise
+    distributed.leave(group)
     return summary
 
 
