@@ -502,22 +502,41 @@ def _empty_arrays(cfg: BuildConfig) -> dict[str, np.ndarray]:
 def _position_stats(x: np.ndarray, mask: np.ndarray, floor: float) -> dict[str, list]:
     """Mean and std (floored at ``floor``) per position over the samples where ``mask``:
     x (B, *pos, F), mask (B, *pos) -> lists of shape (*pos, F)."""
-    m = np.asarray(mask)[..., None]
-    v = np.asarray(x, dtype=np.float64)
-    count = np.maximum(m.sum(axis=0), 1)
-    mean = (v * m).sum(axis=0) / count
-    std = np.sqrt((((v - mean) ** 2) * m).sum(axis=0) / count)
+    def blocks(mean: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        for i in range(0, max(len(x), 1), STATS_ROWS):
+            v, m = np.asarray(x[i:i + STATS_ROWS], dtype=np.float64), np.asarray(mask[i:i + STATS_ROWS])[..., None]
+            yield v * m if mean is None else ((v - mean) ** 2) * m
+
+    count = np.maximum(np.asarray(mask)[..., None].sum(axis=0), 1)
+    mean = _row_sum(blocks()) / count
+    std = np.sqrt(_row_sum(blocks(mean)) / count)
     return {"mean": mean.tolist(), "std": np.maximum(std, floor).tolist()}
 
 
 def _stats(x: np.ndarray, mask: np.ndarray) -> dict[str, list]:
     """Per-feature mean and std (floored at 1e-3) over the rows where ``mask``; x (..., F) or (B, T, 3)."""
-    v = x[mask].astype(np.float64)
-    if len(v) == 0:
+    def blocks(mean: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        for i in range(0, max(len(x), 1), STATS_ROWS):
+            v = x[i:i + STATS_ROWS][mask[i:i + STATS_ROWS]].astype(np.float64)
+            yield v if mean is None else (v - mean) ** 2
+
+    n = int(np.count_nonzero(mask))
+    if n == 0:
         mean, std = np.zeros(x.shape[mask.ndim:]), np.ones(x.shape[mask.ndim:])
-    else:
-        mean, std = v.mean(axis=0), np.maximum(v.std(axis=0), 1e-3)
+    else:   # numpy's mean and std: sum / n, then sqrt(sum of squared deviations / n)
+        mean = _row_sum(blocks()) / n
+        std = np.maximum(np.sqrt(_row_sum(blocks(mean)) / n), 1e-3)
     return {"mean": mean.tolist(), "std": std.tolist()}
+
+
+def _row_sum(blocks: Iterator[np.ndarray]) -> np.ndarray:
+    """The axis-0 sum of the blocks' concatenation, one block at a time, with the bits of numpy's sum of
+    the whole (numpy adds the rows of a C-ordered array one after another into each output element,
+    starting from 0, so each block continues from the previous blocks' total)."""
+    total = None
+    for b in blocks:
+        total = b.sum(axis=0) if total is None else np.concatenate([total[None], b]).sum(axis=0)
+    return total
 
 
 def train_stats(train: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -558,6 +577,7 @@ GT_LAYOUT = ("gt_boxes / gt_boxes_mask are stored as a per-split table (gt_table
              "(-1: empty slot), taken to the ego frame by gt_pose (x, y, yaw, cos yaw, sin yaw); "
              "drivebet.samples.load_samples returns them dense")
 KEEP_PREPARED_BYTES = 512 * 2**20  # dense scene state kept in memory between the two build passes
+STATS_ROWS = 4096  # train samples per block of the statistics: float64 temporaries of a few MB
 OPTIONAL_STD_FLOOR = 0.1  # m, m/s: lane points / gaps that barely vary in training must not blow up
 
 

@@ -48,3 +48,24 @@ def test_a_repeated_key_is_named_in_sorted_and_shuffled_tables():
     second = int(np.flatnonzero(shuffled.duplicated(["frame", "agent_id"]).to_numpy())[0])
     with pytest.raises(DataError, match=rf"where: row {second} repeats"):
         validate_agents(shuffled, "where", meta.n_frames)
+
+
+def test_block_statistics_have_the_bits_of_whole_array_numpy():
+    from data_tools import build
+
+    rng = np.random.default_rng(5)
+    n = 3 * build.STATS_ROWS + 17
+    for shape in ((n, 4), (n, 16, 10), (n, 12, 3), (n, 3, 20, 2), (n, 6, 2)):
+        x = (rng.normal(size=shape) * 10.0 ** rng.uniform(-4, 4, size=shape)).astype(np.float32)
+        x[rng.random(shape) < 0.1] = -0.0
+        mask = rng.random(shape[:-1]) < 0.7
+        v = x[mask].astype(np.float64)
+        got = build._stats(x, mask)
+        assert got["mean"] == v.mean(axis=0).tolist()
+        assert got["std"] == np.maximum(v.std(axis=0), 1e-3).tolist()
+        m, w = mask[..., None], x.astype(np.float64)
+        count = np.maximum(m.sum(axis=0), 1)
+        mean = (w * m).sum(axis=0) / count
+        got = build._position_stats(x, mask, 0.1)
+        assert got["mean"] == mean.tolist()
+        assert got["std"] == np.maximum(np.sqrt((((w - mean) ** 2) * m).sum(axis=0) / count), 0.1).tolist()
