@@ -298,7 +298,9 @@ def validate_agents(df: pd.DataFrame, where: str, n_frames: int | None = None) -
         row = int(np.flatnonzero(dup)[0])
         raise DataError(f"{where}: row {row} repeats (frame, agent_id) = "
                         f"({df['frame'].iloc[row]}, {df['agent_id'].iloc[row]})")
-    return df.astype({k: v for k, (v, _) in AGENT_COLUMNS.items() if k != "scene_id"})
+    dtypes = df.dtypes
+    cast = {k: v for k, (v, _) in AGENT_COLUMNS.items() if k != "scene_id" and dtypes[k] != np.dtype(v)}
+    return df.astype(cast) if cast else df.copy(deep=False)
 
 
 def _plainly_in_range(col: pd.Series, lo: float, hi: float, integral: bool) -> bool:
