@@ -17,7 +17,7 @@ import socket
 import sys
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,7 @@ class Group:
     local_rank: int = 0
     local_world: int = 1
     owned: bool = False            # this module formed the process group (and leaves it)
+    buffer: torch.Tensor | None = field(default=None, repr=False)    # all_reduce_grads' flat buffer
 
     @property
     def main(self) -> bool:
@@ -59,18 +60,32 @@ class Group:
         if self.world == 1:
             return terms * weight
         params = list(params)
-        grads = [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).float() for p in params]
-        present = torch.tensor([p.grad is not None for p in params], dtype=torch.float32, device=terms.device)
-        flat = torch.cat(grads + [terms.float()]) * weight
-        flat = torch.cat([flat, present])
+        values = sum(p.numel() for p in params) + terms.numel()
+        flat = self._flat(values + len(params), terms.device, params)   # gradients, terms, presence flags
+        torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).float() for p in params]
+                  + [terms.float()], out=flat[:values])
+        flat[:values].mul_(weight)
+        flat[values:] = torch.tensor([p.grad is not None for p in params], dtype=torch.float32)
         dist.all_reduce(flat)
         pos = 0
-        for p, seen in zip(params, flat[-len(params):].tolist() if params else [], strict=True):
+        for p, seen in zip(params, flat[values:].tolist(), strict=True):
             n = p.numel()
             if seen:
                 p.grad = flat[pos:pos + n].view_as(p).to(p.dtype)
             pos += n
-        return flat[pos:pos + terms.numel()]
+        return flat[pos:values]
+
+    def _flat(self, n: int, device: torch.device, params: list[nn.Parameter]) -> torch.Tensor:
+        """A float32 buffer of ``n``: last step's, unless a gradient still views it (the trainer's
+        ``zero_grad(set_to_none=True)`` drops those views before each backward pass)."""
+        buf = self.buffer
+        if buf is not None:
+            ptr = buf.untyped_storage().data_ptr()
+            if any(p.grad is not None and p.grad.untyped_storage().data_ptr() == ptr for p in params):
+                buf = None
+        if buf is None or buf.numel() != n or buf.device != device:
+            buf = self.buffer = torch.empty(n, dtype=torch.float32, device=device)
+        return buf
 
     def broadcast_module(self, module: nn.Module) -> None:
         """Overwrite every parameter and buffer with rank 0's (bool buffers travel as uint8)."""
