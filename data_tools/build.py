@@ -340,7 +340,7 @@ class SceneGt:
 def _near_agents(dense: DenseScene, alive: np.ndarray, frame: np.ndarray, ego: np.ndarray, pose: np.ndarray,
                  reach: float) -> tuple[np.ndarray, np.ndarray]:
     """Columns (B, M) of the agents other than the ego within ``reach`` m of it at each anchor,
-    in their ``alive`` order (-1 pads), and their ego-frame positions (B, M, 2).
+    in their ``alive`` order (-1 pads), and their ego-frame positions (B, M, 2) (0 where padded).
 
     With ``reach`` >= the perception and GT ranges nothing that is perceived or stored as GT
     is left out, and the kept agents' order is unchanged, so every stable nearest-first choice
@@ -350,10 +350,14 @@ def _near_agents(dense: DenseScene, alive: np.ndarray, frame: np.ndarray, ego: n
     cand = alive[frame]                                                       # (B, Nmax)
     rel = to_ego_frame(dense.state[frame[:, None], np.maximum(cand, 0), 0:2], pose)
     near = (cand >= 0) & (cand != ego[:, None]) & (np.hypot(rel[..., 0], rel[..., 1]) <= reach)
-    width = max(int(near.sum(axis=1).max(initial=0)), 1)
-    order = np.argsort(~near, axis=1, kind="stable")[:, :width]              # kept agents first, in order
-    keep = np.take_along_axis(near, order, axis=1)
-    return np.where(keep, np.take_along_axis(cand, order, axis=1), -1), np.take_along_axis(rel, order[..., None], axis=1)
+    count = near.sum(axis=1)
+    rows, c = np.nonzero(near)                                                # row by row, in alive order
+    slot = np.arange(len(rows)) - np.repeat(np.cumsum(count) - count, count)  # kept agents first, in order
+    cols = np.full((len(frame), max(int(count.max(initial=0)), 1)), -1, cand.dtype)
+    cols[rows, slot] = cand[rows, c]
+    out = np.zeros((*cols.shape, 2))
+    out[rows, slot] = rel[rows, c]
+    return cols, out
 
 
 def _batch_samples(dense: DenseScene, alive: np.ndarray, geom: RoadGeometry, frame: np.ndarray,

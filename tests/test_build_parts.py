@@ -69,3 +69,30 @@ def test_block_statistics_have_the_bits_of_whole_array_numpy():
         got = build._position_stats(x, mask, 0.1)
         assert got["mean"] == mean.tolist()
         assert got["std"] == np.maximum(np.sqrt((((w - mean) ** 2) * m).sum(axis=0) / count), 0.1).tolist()
+
+
+def test_near_agents_keep_the_alive_order_of_a_loop():
+    from data_tools import build
+    from data_tools.synthetic import random_scene
+
+    meta, df = random_scene("near-000", n_agents=60, n_frames=200, seed=4)
+    cfg = build.BuildConfig(max_anchors_per_ego=5)
+    dense, _, (frame, ego, _, _) = build._scene_anchors(meta, df, cfg, "near/agents/near-000.parquet")
+    pose = dense.state[frame, ego, 0:3]
+    alive = dense.alive_columns()
+    cols, rel = build._near_agents(dense, alive, frame, ego, pose, 150.0)
+    assert (cols >= 0).sum(axis=1).max() < (alive[frame] >= 0).sum(axis=1).max()   # some are far
+    for i in range(len(frame)):
+        ref = []
+        for c in alive[frame[i]]:
+            if c < 0 or c == ego[i]:
+                continue
+            dx, dy = dense.state[frame[i], c, 0:2] - pose[i, 0:2]
+            x = np.cos(pose[i, 2]) * dx + np.sin(pose[i, 2]) * dy
+            y = -np.sin(pose[i, 2]) * dx + np.cos(pose[i, 2]) * dy
+            if np.hypot(x, y) <= 150.0:
+                ref.append((c, x, y))
+        n = len(ref)
+        assert cols[i, :n].tolist() == [c for c, _, _ in ref] and (cols[i, n:] == -1).all()
+        np.testing.assert_allclose(rel[i, :n], np.array([[x, y] for _, x, y in ref]).reshape(n, 2), atol=1e-9)
+        assert (rel[i, n:] == 0).all()
