@@ -109,6 +109,19 @@ class _Buckets:
         index[key[first]] = np.arange(len(first))
         return cls(np.append(first, len(key)), seg, origin, index.reshape(shape), float(size))
 
+    def cell_centres(self) -> np.ndarray:
+        """(E, 2) world centre of the cell of each entry of ``seg`` (grid buckets)."""
+        cells = np.zeros(len(self.ptr) - 1, np.int64)
+        cells[self.index[self.index >= 0]] = np.flatnonzero(self.index >= 0)
+        cell = np.repeat(cells, np.diff(self.ptr))
+        cx, cy = np.divmod(cell, self.index.shape[1])
+        return (np.stack([cx, cy], -1) + self.origin + 0.5) * self.size
+
+    def keep(self, entry: np.ndarray) -> _Buckets:
+        """The buckets with only the entries (E,) bool of ``seg`` where ``entry`` (every cell keeps its number)."""
+        counts = np.add.reduceat(entry.astype(np.int64), self.ptr[:-1])    # buckets of a grid are never empty
+        return _Buckets(np.concatenate([[0], np.cumsum(counts)]), self.seg[entry], self.origin, self.index, self.size)
+
     def of(self, xy: np.ndarray) -> np.ndarray:
         """(M,) bucket of each world point (M, 2), -1 outside every cell."""
         if self.index is None:
@@ -160,7 +173,8 @@ class RoadGeometry:
     Every lane's segments sit in one flat table (lane by lane, along each lane). A point is tested
     against the segments of its bucket: every segment on small roads; on roads with many segments
     (curved SUMO lanes) the segments passing within ``reach`` m of its grid cell of ``cell`` m
-    (None: never bucket), so the cost per point stays flat as the road grows. Lanes farther than
+    (None: never bucket) that can be the nearest of their lane to a point of the cell, so the
+    cost per point stays flat as the road grows. Lanes farther than
     ``reach`` from a point do not take part in its lane assignment or carriageway (``reach`` >> road
     width). The work runs on flat (point, segment) pairs: no padding, no loop over points.
     """
@@ -168,7 +182,7 @@ class RoadGeometry:
     _FULL_LIMIT = 64  # segments below which bucketing does not pay
 
     def __init__(self, road: Road, align_cos: float = 0.5, gap_factor: float = 1.5,
-                 cell: float | None = 20.0, reach: float = 30.0, link_tol: float = 0.5):
+                 cell: float | None = 10.0, reach: float = 30.0, link_tol: float = 0.5):
         self.road = road
         self.align_cos = float(align_cos)
         self.gap_factor = float(gap_factor)
@@ -203,12 +217,13 @@ class RoadGeometry:
         self._seg_key = self._lane * _KEY_SPAN + self._s0   # ascending: ``along``'s search keys
         # a pair farther than half its lane's width from a point cannot make the point lie inside that lane
         self._half2 = (0.5 * self.widths[self._lane]) ** 2 * (1.0 + 1e-9)
+        self._reach2 = np.full(len(self._len), self.reach ** 2 * (1.0 + 1e-9))
         self._every = _Buckets.every(len(self._len))
         end = start + unit * self._len[:, None]
         self._box = np.minimum(start, end), np.maximum(start, end)   # (S, 2) each: segment bounding boxes
         self._grid: _Buckets | None = None
         if cell is not None and len(self._len) > self._FULL_LIMIT:
-            self._grid = _Buckets.grid(*self._box, cell, reach)
+            self._grid = self._prune(_Buckets.grid(*self._box, cell, reach))
         self._near: _Buckets | None = None     # built on first use by ``abreast``
         self._area = None
         self.successor, self.predecessor = _links(a, u, length, self.align_cos, float(link_tol))
@@ -227,6 +242,21 @@ class RoadGeometry:
         """(M, 2) world points -> (M,) bool: inside the drivable area (union of lane polygons)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         return shapely.contains_xy(self.drivable_area, xy[:, 0], xy[:, 1])
+
+    def _prune(self, buckets: _Buckets) -> _Buckets:
+        """Leave out of each grid cell the segments that cannot be the nearest of their lane to any point
+        of the cell: with c the cell centre and h its half diagonal, segment g is at least d(c, g) - h
+        and another segment g' of its lane at most d(c, g') + h from every point of the cell."""
+        c = buckets.cell_centres()
+        g = buckets.seg
+        rx, ry = c[:, 0] - self._ax[g], c[:, 1] - self._ay[g]
+        t = np.clip(rx * self._ux[g] + ry * self._uy[g], 0.0, self._len[g])
+        d = np.hypot(rx - t * self._ux[g], ry - t * self._uy[g])               # (E,) centre to segment, m
+        h = buckets.size / np.sqrt(2.0) * (1.0 + 1e-9) + 1e-6                 # half diagonal, with a margin
+        cell = np.repeat(np.arange(len(buckets.ptr) - 1), np.diff(buckets.ptr))
+        runs = run_starts(cell * len(self.lane_ids) + self._lane[g])            # (cell, lane) groups
+        nearest = np.repeat(np.minimum.reduceat(d, runs), np.diff(np.append(runs, len(d)))) if len(d) else d
+        return buckets.keep(d - h <= nearest + h)
 
     def _nearest(self, xy: np.ndarray, buckets: _Buckets, within: np.ndarray | None = None) -> _Near:
         """The nearest segment of every lane in each point's bucket (points (M, 2) world m).
@@ -268,11 +298,12 @@ class RoadGeometry:
                      self._heading[g])
 
     def _nearest_lanes(self, xy: np.ndarray) -> _Near:
-        """``_nearest`` for lane assignment: the point's bucket, or every segment for a point with no
-        lane within ``reach`` in its bucket (far off the road)."""
+        """``_nearest`` for lane assignment: the lanes within ``reach`` of the point in its bucket (the
+        others cannot be assigned, be carriageway candidates or set the direction while one is that
+        close), or every lane for a point with no lane within ``reach`` (far off the road)."""
         if self._grid is None:
             return self._nearest(xy, self._every)
-        near = self._nearest(xy, self._grid)
+        near = self._nearest(xy, self._grid, within=self._reach2)   # lanes beyond reach take no part here
         close = np.zeros(len(xy), bool)
         close[near.point[near.dist <= self.reach]] = True
         lost = np.flatnonzero(~close)
@@ -411,7 +442,7 @@ class RoadGeometry:
         heading = np.asarray(heading, dtype=np.float64).reshape(-1)
         q = xy + np.asarray(offset, dtype=np.float64).reshape(-1, 1) * np.stack([-np.sin(heading), np.cos(heading)], -1)
         if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
-            self._near = _Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01)
+            self._near = self._prune(_Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
         near = self._nearest(q, self._near, within=self._half2)
         inside = np.flatnonzero((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
                                 & (near.s <= self.lane_len[near.lane] + 1e-6)

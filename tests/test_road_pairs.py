@@ -133,3 +133,30 @@ def test_lane_of_is_the_projection_without_the_carriageway():
     for k, v in lane.items():
         assert np.array_equal(v, full[k]), k
     assert len(np.unique(full["lane"][:20])) >= 1 and len(np.unique(full["n_lanes"])) >= 2
+
+
+def test_pruned_cells_keep_the_nearest_segment_of_each_lane_they_hold():
+    road = _curved_road()
+    g = RoadGeometry(road)
+    end = np.stack([g._ax + g._ux * g._len, g._ay + g._uy * g._len], -1)
+    start = np.stack([g._ax, g._ay], -1)
+    full = _Buckets.grid(np.minimum(start, end), np.maximum(start, end), 10.0, 30.0)
+    assert len(g._grid.seg) < 0.8 * len(full.seg)                       # pruning leaves out many segments
+    xy = _points(road, 300, 6.0, seed=6)
+    bucket, cell = g._grid.of(xy), full.of(xy)
+    close = 0
+    for i in range(len(xy)):
+        kept = g._grid.seg[g._grid.ptr[bucket[i]]:g._grid.ptr[bucket[i] + 1]]
+        every = full.seg[full.ptr[cell[i]]:full.ptr[cell[i] + 1]]
+        rx, ry = xy[i, 0] - g._ax, xy[i, 1] - g._ay
+        t = np.clip(rx * g._ux + ry * g._uy, 0.0, g._len)
+        d = np.hypot(rx - t * g._ux, ry - t * g._uy)
+        assert set(np.unique(g._lane[kept])) == set(np.unique(g._lane[every]))
+        for lane in np.unique(g._lane[every]):
+            mine = every[g._lane[every] == lane]
+            assert mine[np.argmin(d[mine])] in kept                        # the lane's nearest in the cell
+            nearest = np.flatnonzero(g._lane == lane)[np.argmin(d[g._lane == lane])]
+            if d[nearest] <= 30.0:                                          # within reach: the nearest of all
+                close += 1
+                assert nearest in kept
+    assert close > 300
