@@ -501,7 +501,7 @@ class _Trainer:
             _, logs = self.model.rvq_loss(val["target"], mask)
             record.update({k: float(v) for k, v in logs.items()})
             chunk = self.model.rvq(val["target"], mask)["recon"]
-            record["recon_ade_m"] = float(_masked_l2(self.normalizer.untarget(chunk), val["target_raw"], mask)
+            record["recon_ade_m"] = float(_masked_l2(self._metres(chunk), val["target_raw"], mask)
                                           .sum() / mask.sum().clamp_min(1))
             return record
         obs = observation_arrays(val)
@@ -509,7 +509,7 @@ class _Trainer:
         record["loss"] = float(loss)
         record.update({k: float(v) for k, v in logs.items()})
         chunk, _, _ = self.model.plan(obs, 1, True, 1.0, None, None)
-        err = _masked_l2(self.normalizer.untarget(chunk[:, 0]), val["target_raw"], mask)   # (B, T)
+        err = _masked_l2(self._metres(chunk[:, 0]), val["target_raw"], mask)   # (B, T)
         per_step = err.sum(0) / mask.sum(0).clamp_min(1)                                  # (T,)
         for name, k in self.horizons.items():
             record[f"l2_{name}"] = float(per_step[k])
@@ -519,6 +519,11 @@ class _Trainer:
             write_weights(self.out, self.model)
             write_json(self.out / "best.json", self.best)
         return record
+
+    def _metres(self, chunk: torch.Tensor) -> torch.Tensor:
+        """Normalised chunks (..., T, 3) on the device -> metres / radians there (the normaliser's
+        statistics stay on the CPU; validation is rare enough for the round trip)."""
+        return self.normalizer.untarget(chunk.cpu()).to(self.device)
 
     def _checkpoint(self, step: int, stage: int, opt: torch.optim.Optimizer | None,
                     sched: torch.optim.lr_scheduler.LambdaLR | None, wall_s: float) -> None:
