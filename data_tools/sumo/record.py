@@ -4,8 +4,10 @@ Each scene is one task (``drivebet.parallel``: local processes, or Ray with ``--
 run in a fresh process of its own (libsumo holds one simulation per process, and a SUMO crash
 then costs only that scene: retried once, then reported and left out, and the command exits
 non-zero after writing the others); a scene still running after ``--scene-timeout`` seconds
-(a hung simulation) is killed, reported and left out. Scene ``i`` of a run with seed ``S`` is ``sumo-S-<i:04d>``; its network, traffic and SUMO seed derive from
-``(S, i)`` alone, so the same seed gives the same bytes whatever ``--workers`` or the backend is.
+(a hung simulation; on Ray counted from submission) is killed, reported and left out. Scene
+``i`` of a run with seed ``S`` is ``sumo-S-<i:04d>``; its network, traffic and SUMO seed derive
+from ``(S, i)`` alone, so the same seed gives the same bytes whatever ``--workers`` or the
+backend is.
 ``scenes.json`` is written last, after every scene's agent table.
 """
 
