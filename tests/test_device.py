@@ -88,14 +88,16 @@ def test_planner_load_takes_a_device_and_auto_is_the_cpu_here(tmp_path, monkeypa
         Planner.load(tmp_path / "run", device="cuda")
 
 
+@pytest.mark.parametrize("objects", ["tokens", "pooled"])
 @pytest.mark.parametrize("kind", sorted(set(MODEL_KINDS) - {"arbet"}))   # ARBeT tokenises numpy arrays
-def test_model_code_creates_its_tensors_on_the_input_device(kind):
+def test_model_code_creates_its_tensors_on_the_input_device(kind, objects):
     """On the meta device (no data, a stand-in for an absent GPU) an op that mixes in a CPU tensor
     fails, as it would on CUDA; VQ-BeT's quantizer statistics need data, so its loss is checked
     from the heads on."""
     arrays = synthetic_split(6, np.random.default_rng(0))
     dims = dict(feature_dims(arrays), horizon=12)
-    cfg = load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig, ["gpt.dropout=0.1"])
+    cfg = load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig,
+                      ["gpt.dropout=0.1", f"encoder.objects={objects}"])
     model = build_model(cfg, dims).to("meta").train()
     obs = {k: torch.from_numpy(np.asarray(arrays[k])).to("meta") for k in OBS_KEYS if k in arrays}
     obs["command"] = obs["command"].long()
