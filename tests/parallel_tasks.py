@@ -30,3 +30,13 @@ def die_once(marker: str, i: int) -> int:
         Path(marker).touch()
         os._exit(9)
     return 10 * i
+
+
+def killed_once_then_record(marker: str, cfg, run_seed: int, episode: int):
+    """``record_episode``, but episode 1's worker dies mid-task on its first attempt (``marker`` absent)."""
+    from data_tools.highway.record import record_episode
+
+    if episode == 1 and not os.path.exists(marker):
+        Path(marker).touch()
+        os._exit(1)
+    return record_episode(cfg, run_seed, episode)

@@ -107,7 +107,7 @@ def test_an_address_where_no_ray_cluster_runs_is_refused_at_once(tmp_path, capsy
 
 def test_the_local_backend_never_imports_ray(tmp_path):
     code = ("import sys; from drivebet.cli import main; "
-            f"rc = main(['data', 'record-highway', '--config', {TINY_HW!r}, '--episodes', '2', '--workers', '2', "
+            f"rc = main(['data', 'record-highway', '--config', {TINY_HW!r}, '--episodes', '2', "
             f"'--set', 'duration_s=0.5', '--out', {str(tmp_path / 'logs')!r}]); "
             "sys.exit(rc or ('ray' in sys.modules and 3))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
-from parallel_tasks import attempt_and_fail
+from parallel_tasks import attempt_and_fail, killed_once_then_record
 
 ray = pytest.importorskip("ray")
 
@@ -61,14 +61,16 @@ def test_record_highway_on_ray_writes_the_local_bytes(logs):
     assert local == remote
 
 
-def test_data_build_on_ray_writes_the_local_bytes(logs, tmp_path):
+def test_data_build_on_ray_and_in_local_workers_writes_the_in_process_bytes(logs, tmp_path):
     args = ["data", "build", "--config", TINY_SAMPLES, "--logs", str(logs / "local"), "--no-progress",
             "--set", "splits={train: 0.5, val: 0.5, test: 0.0}"]
     assert main([*args, "--out", str(tmp_path / "local")]) == 0
     assert main([*args, "--out", str(tmp_path / "ray"), *RAY]) == 0
-    local, remote = _files(tmp_path / "local"), _files(tmp_path / "ray")
+    assert main([*args, "--out", str(tmp_path / "workers"), "--workers", "2"]) == 0
+    local = _files(tmp_path / "local")
     assert "train/gt_base.npy" in local and "val/gt_base.npy" in local and len(local) > 20
-    assert local == remote
+    assert local == _files(tmp_path / "ray")
+    assert local == _files(tmp_path / "workers")
 
 
 def test_closed_loop_on_ray_gives_the_local_figures(tmp_path):
@@ -106,14 +108,6 @@ def test_a_task_that_raises_twice_on_ray_is_reported_and_skipped(tmp_path, capsy
     assert "scene scene-1 failed: ValueError: no road here" in capsys.readouterr().err
     with pytest.raises(parallel.TasksFailed, match=r"1 scene\(s\) failed and was left out: scene-1 \(ValueError"):
         parallel.raise_failures("scene(s)", [o for o in out if o.failed])
-
-
-def killed_once_then_record(marker: str, cfg, run_seed: int, episode: int):
-    """Task: episode 1's worker dies mid-task on its first attempt (``marker`` absent), then it records."""
-    if episode == 1 and not os.path.exists(marker):
-        Path(marker).touch()
-        os._exit(1)
-    return record.record_episode(cfg, run_seed, episode)
 
 
 @pytest.mark.parametrize("backend", [Backend("ray"), Backend("local", 2)], ids=["ray", "local"])
