@@ -38,12 +38,12 @@ def _digest(folder: Path) -> str:
     return h.hexdigest()[:12]
 
 
-def job_args(job: str, out: Path, episodes: int, run: str | None) -> list[str]:
+def job_args(job: str, out: Path, episodes: int, run: str | None, logs: list[str] | None) -> list[str]:
     if job == "record":
         return ["data", "record-highway", "--config", "configs/highway-fast.yaml", "--episodes", str(episodes),
                 "--seed", "0"]
     if job == "build":
-        return ["data", "build", "--logs", str(out / "record-local-1"), "--no-progress"]
+        return ["data", "build", "--logs", *(logs or [str(out / "record-local-1")]), "--no-progress"]
     drivers = ["--driver", "mlp", "--run", run] if run else ["--driver", "expert"]
     return ["eval", "closed-loop", *drivers, "--episodes", str(episodes), "--seed", "0"]
 
@@ -54,6 +54,8 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True, help="scratch folder for the outputs")
     parser.add_argument("--episodes", type=int, default=8, help="episodes recorded / driven (default 8)")
     parser.add_argument("--run", default=None, help="closed loop: an mlp run folder (default: the expert drives)")
+    parser.add_argument("--logs", nargs="+", default=None,
+                        help="build: scene-log folders (default: the record job's local:1 output)")
     parser.add_argument("--runs", nargs="+", default=[f"{b}:{w}" for b, w in RUNS], metavar="BACKEND:WORKERS",
                         help="which runs (default: local:1 local:2 ray:1 ray:2)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -66,7 +68,7 @@ def main() -> int:
         first = None
         for backend, workers in runs:
             out = args.out / f"{job}-{backend}-{workers}"
-            cmd = [sys.executable, "-m", "drivebet.cli", *job_args(job, args.out, args.episodes, args.run),
+            cmd = [sys.executable, "-m", "drivebet.cli", *job_args(job, args.out, args.episodes, args.run, args.logs),
                    "--out", str(out), "--workers", str(workers), "--backend", backend,
                    *(x for o in args.overrides for x in ("--set", o))]
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
