@@ -7,10 +7,12 @@ from pathlib import Path
 
 import pytest
 from parallel_tasks import attempt_and_fail, killed_once_then_record
+from synthetic import known_scene
 
 ray = pytest.importorskip("ray")
 
 import data_tools.highway.record as record  # noqa: E402
+from data_tools.highd.fixture import write_highd_fixture  # noqa: E402
 from drivebet import parallel  # noqa: E402
 from drivebet.cli import main  # noqa: E402
 from drivebet.config import default_config_path, load_config  # noqa: E402
@@ -96,6 +98,18 @@ def test_record_sumo_on_ray_runs_each_scene_in_a_fresh_worker_and_writes_the_loc
     assert main([*args, "--out", str(tmp_path / "ray"), *RAY]) == 0
     local = _files(tmp_path / "local")
     assert len(local) == 3 and local == _files(tmp_path / "ray")
+
+
+def test_import_highd_on_ray_writes_the_local_bytes(tmp_path):
+    for n, seed in ((1, 0), (2, 1)):
+        meta, agents = known_scene(f"k{seed}")
+        write_highd_fixture(meta, agents, tmp_path / "highD", n)
+    args = ["data", "import-highd", "--root", str(tmp_path / "highD"), "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--out", str(tmp_path / "ray"), *RAY]) == 0
+    local = _files(tmp_path / "local")
+    assert sorted(local) == ["agents/highd-01-000.parquet", "agents/highd-02-000.parquet", "scenes.json"]
+    assert local == _files(tmp_path / "ray")
 
 
 def test_a_task_that_raises_twice_on_ray_is_reported_and_skipped(tmp_path, capsys):
