@@ -49,6 +49,7 @@ from drivebet.cliargs import add_set_argument, positive_int
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import make_temp_dir
+from drivebet.memory import keep_freed_memory
 from drivebet.normalize import OPTIONAL_STATS
 from drivebet.observation import (
     EGO_HISTORY_FEATURES,
@@ -410,7 +411,9 @@ def _batch_samples(dense: DenseScene, alive: np.ndarray, geom: RoadGeometry, fra
 
 def _scene_anchors(meta: SceneMeta, df: pd.DataFrame, cfg: BuildConfig, where: str
                    ) -> tuple[DenseScene, RoadGeometry, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """Dense arrays, road geometry and ``_select_anchors`` of one scene, after checking its dt and road."""
+    """Dense arrays, road geometry and ``_select_anchors`` of one scene, after checking its dt and road.
+    Building keeps freed memory in the process for reuse (``drivebet.memory.keep_freed_memory``)."""
+    keep_freed_memory()
     index = Path(where).parent.parent / "scenes.json"
     if abs(meta.dt - cfg.observation.dt) > 1e-9:
         raise DataError(f"{index}: scene {meta.scene_id} field 'dt' is {meta.dt}, "

@@ -96,3 +96,27 @@ def test_near_agents_keep_the_alive_order_of_a_loop():
         assert cols[i, :n].tolist() == [c for c, _, _ in ref] and (cols[i, n:] == -1).all()
         np.testing.assert_allclose(rel[i, :n], np.array([[x, y] for _, x, y in ref]).reshape(n, 2), atol=1e-9)
         assert (rel[i, n:] == 0).all()
+
+
+def test_kept_freed_memory_is_reused_without_page_faults():
+    import subprocess
+    import sys
+
+    code = """
+import resource, numpy as np
+from drivebet.memory import keep_freed_memory
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(40):                      # temporaries of 1 to 4 MB, freed together
+        blocks = [np.ones(2**20 // 8 * (1 + k)) for k in range(4)]
+        del blocks
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+default = faults()
+kept = keep_freed_memory()
+print(kept, default, faults())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    if out[0] != "True":
+        pytest.skip("not glibc: malloc settings unchanged")
+    default, kept = int(out[1]), int(out[2])
+    assert default > 20_000 and kept < 5_000     # 40 x 2560 pages faulted in afresh, then reused
