@@ -77,7 +77,7 @@ from drivebet.samples import (
     commit_samples,
     dense_gt,
 )
-from drivebet.scenelog import SceneMeta, read_scene_agents, read_scenes_index
+from drivebet.scenelog import Road, SceneMeta, read_scene_agents, read_scenes_index
 
 STATE_COLUMNS = ("x", "y", "yaw", "speed", "vx", "vy", "length", "width")
 _AGENT_FIELDS = np.array([0, 1, 2, 4, 5, 6, 7])  # STATE_COLUMNS -> WorldSnapshot.agents (x, y, yaw, vx, vy, length, width)
@@ -409,6 +409,21 @@ def _batch_samples(dense: DenseScene, alive: np.ndarray, geom: RoadGeometry, fra
     return obs
 
 
+_GEOMETRIES: dict[tuple, RoadGeometry] = {}   # the last roads' geometries, by content
+_GEOMETRIES_KEPT = 8
+
+
+def _road_geometry(road: Road) -> RoadGeometry:
+    """The ``RoadGeometry`` of a road, reused for scenes on an identical road (every highway-env
+    episode of one environment has the same road; a geometry holds no per-scene state)."""
+    key = tuple((ln.lane_id, ln.width, ln.name, np.asarray(ln.centerline, np.float64).tobytes()) for ln in road.lanes)
+    if key not in _GEOMETRIES:
+        if len(_GEOMETRIES) >= _GEOMETRIES_KEPT:
+            del _GEOMETRIES[next(iter(_GEOMETRIES))]
+        _GEOMETRIES[key] = RoadGeometry(road)
+    return _GEOMETRIES[key]
+
+
 def _scene_anchors(meta: SceneMeta, df: pd.DataFrame, cfg: BuildConfig, where: str
                    ) -> tuple[DenseScene, RoadGeometry, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Dense arrays, road geometry and ``_select_anchors`` of one scene, after checking its dt and road.
@@ -419,7 +434,7 @@ def _scene_anchors(meta: SceneMeta, df: pd.DataFrame, cfg: BuildConfig, where: s
         raise DataError(f"{index}: scene {meta.scene_id} field 'dt' is {meta.dt}, "
                         f"but the build config's observation.dt is {cfg.observation.dt}")
     try:
-        geom = RoadGeometry(meta.road)
+        geom = _road_geometry(meta.road)
     except DataError as e:
         raise DataError(f"{index}: scene {meta.scene_id}: {e}") from None
     dense = dense_scene(df, meta.n_frames, where)

@@ -169,12 +169,12 @@ def check_gt_index(index: dict[str, np.ndarray], rows: int, waypoints: int, wher
     for key, a, lowest in (("gt_agents", agents, -1), ("gt_step", step, 0)):
         if a.min(initial=lowest) < lowest:
             raise DataError(f"{where}/{key}.npy: array '{key}' holds {a.min()}, below {lowest}")
-    filled = agents >= 0
-    first = base[:, None] + agents
-    last = first + step[:, None] * max(waypoints - 1, 0)
-    bad = filled & ((first < 0) | (last >= rows))
+    # per sample the lowest and highest filled offset (empty slots hold -1, below every filled one)
+    high = np.asarray(agents.max(axis=1), dtype=np.int64)
+    low = np.asarray(np.where(agents >= 0, agents, np.iinfo(agents.dtype).max).min(axis=1), dtype=np.int64)
+    bad = (high >= 0) & ((base + low < 0) | (base + high + step * max(waypoints - 1, 0) >= rows))
     if bad.any():
-        b = int(np.argwhere(bad)[0, 0])
+        b = int(np.flatnonzero(bad)[0])
         raise DataError(f"{where}/gt_base.npy: sample {b} reads rows outside gt_table.npy ({rows} rows) "
                         f"at its offsets in gt_agents.npy, gt_step.npy")
 
@@ -259,8 +259,8 @@ def commit_samples(folder: str | Path, out: str | Path, splits: dict[str, dict[s
 
     ``splits`` holds per split the stored arrays (``STORED`` and ``GT_TABLE`` keys) and
     ``manifest["splits"][split]["gt_waypoints"]`` the waypoint count T. Arrays that are memory
-    maps of ``folder/<split>/<key>.npy`` (``allocate_split``) are flushed where they lie instead of
-    being written again; any other array is saved. Then the arrays are checked, ``manifest.json``
+    maps of ``folder/<split>/<key>.npy`` (``allocate_split``) stay where they lie (written back by the
+    kernel like any other file) instead of being written again; any other array is saved. Then the arrays are checked, ``manifest.json``
     written, and ``folder`` renamed onto ``out`` (replacing it).
     """
     folder, out = Path(folder), Path(out)
@@ -304,9 +304,8 @@ def _write_folder(folder: Path, out: Path, splits: dict[str, dict[str, np.ndarra
         (folder / split).mkdir(exist_ok=True)
         for key in (*STORED, *(k for k in OPTIONAL_ARRAYS if k in arrays), *GT_TABLE):
             a, path = arrays[key], folder / split / f"{key}.npy"
-            if isinstance(a, np.memmap) and a.filename is not None and Path(a.filename) == path.resolve():
-                a.flush()
-            else:
+            in_place = isinstance(a, np.memmap) and a.filename is not None and Path(a.filename) == path.resolve()
+            if not in_place:  # a map filled in place is the file already (not msynced: no file here is fsynced)
                 np.save(path, np.ascontiguousarray(a), allow_pickle=False)
         info.update(n=n, gt_rows=rows)
     write_json(folder / "manifest.json", manifest)

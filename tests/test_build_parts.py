@@ -120,3 +120,39 @@ print(kept, default, faults())
         pytest.skip("not glibc: malloc settings unchanged")
     default, kept = int(out[1]), int(out[2])
     assert default > 20_000 and kept < 5_000     # 40 x 2560 pages faulted in afresh, then reused
+
+
+def test_gt_index_check_names_the_first_sample_a_slot_by_slot_check_finds():
+    from drivebet.samples import check_gt_index
+
+    rng = np.random.default_rng(7)
+    B, A, T, rows = 400, 8, 12, 5000
+    for trial in range(30):
+        agents = np.where(rng.random((B, A)) < 0.6, rng.integers(0, 40, (B, A)), -1).astype(np.int32)
+        base = rng.integers(0, 4500, B).astype(np.int64)
+        step = rng.integers(0, 40, B).astype(np.int64)
+        if trial % 3:                                   # a few samples read below row 0 or past the end
+            hit = rng.integers(0, B, 3)
+            base[hit] = np.where(rng.random(3) < 0.5, -45, rows - 5)
+        filled = agents >= 0
+        first = base[:, None] + agents
+        bad = filled & ((first < 0) | (first + step[:, None] * (T - 1) >= rows))
+        index = {"gt_agents": agents, "gt_base": base, "gt_step": step}
+        assert bad.any() == bool(trial % 3) or not filled[hit].any()
+        if bad.any():
+            with pytest.raises(DataError, match=rf"w/gt_base\.npy: sample {np.argwhere(bad)[0, 0]} reads rows"):
+                check_gt_index(index, rows, T, "w")
+        else:
+            check_gt_index(index, rows, T, "w")
+
+
+def test_scenes_on_an_identical_road_share_one_geometry():
+    from data_tools import build
+    from drivebet.scenelog import Lane, Road
+
+    def road(y: float) -> Road:
+        return Road([Lane(i, np.array([[0.0, y + 4.0 * i], [300.0, y + 4.0 * i]]), 4.0) for i in range(2)])
+
+    a, b, c = build._road_geometry(road(0.0)), build._road_geometry(road(0.0)), build._road_geometry(road(1e-9))
+    assert a is b and c is not a
+    assert c.project(np.array([[10.0, 1e-9]]))["lateral"][0] == 0.0
