@@ -24,7 +24,7 @@ import numpy as np
 
 from drivebet.config import require
 from drivebet.errors import DataError
-from drivebet.road import RoadGeometry, wrap_angle
+from drivebet.road import RoadGeometry, run_starts, wrap_angle
 from drivebet.scenelog import Road
 
 _OCCLUSION_CHUNK = 1024  # samples per block of the (B, C, C) ray-box test
@@ -390,8 +390,7 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     o = objects.reshape(B * K, -1)[idx]                                         # (P, Fo)
     x, y = o[:, 0], o[:, 1]
     # candidates: the two segments at each object's nearest chain point
-    ex, ey = x[:, None] - cx[b], y[:, None] - cy[b]
-    near_pt = np.argmin(ex * ex + ey * ey, axis=1)                              # (P,)
+    near_pt = _nearest_point(x, y, cx, cy, b)                                   # (P,)
     best = np.empty(len(idx), np.int64)
     t = np.empty(len(idx))
     d2 = np.full(len(idx), np.inf)
@@ -430,6 +429,32 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     rows = np.repeat(np.arange(B), n_slots)
     feats = np.stack([gap[rows, pick], closing[rows, pick]], -1).reshape(B, n_slots, 2)
     return np.where(found[..., None], feats, 0.0), found
+
+
+def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Index j (P,) of the first nearest of the points (cx[b], cy[b]) (rows of (B, J)) to each point
+    (x, y) (P,): ``np.argmin((x - cx[b]) ** 2 + (y - cy[b]) ** 2, axis=1)`` (same formula), testing
+    only the points whose x lies within the distance to the nearest-in-x point (a point farther in x
+    alone is farther), found by searching each row sorted by x."""
+    B, J = cx.shape
+    order = np.argsort(cx, axis=1, kind="stable")
+    span = 2.0 * (np.abs(cx).max(initial=0.0) + np.abs(x).max(initial=0.0) + 1.0)  # keeps the rows apart
+    keys = (np.take_along_axis(cx, order, axis=1) + span * np.arange(B)[:, None]).ravel()
+    flat_order = order.ravel()
+    base, first = span * b, b * J
+    guess = flat_order[np.clip(np.searchsorted(keys, x + base), first, first + J - 1)]
+    ex, ey = x - cx[b, guess], y - cy[b, guess]
+    r = np.sqrt(ex * ex + ey * ey) * (1.0 + 1e-9) + 1e-12 * span * B + 1e-9    # covers the keys' rounding
+    lo = np.clip(np.searchsorted(keys, x + base - r, side="left"), first, first + J)
+    hi = np.clip(np.searchsorted(keys, x + base + r, side="right"), first, first + J)
+    n = hi - lo
+    q = np.repeat(np.arange(len(x)), n)                                         # (point, candidate) pairs
+    j = flat_order[np.arange(n.sum()) + np.repeat(lo - (np.cumsum(n) - n), n)]
+    ex, ey = x[q] - cx[b[q], j], y[q] - cy[b[q], j]
+    d2 = ex * ex + ey * ey
+    starts = run_starts(q)
+    nearest = np.repeat(np.minimum.reduceat(d2, starts), np.diff(np.append(starts, len(q)))) if len(q) else d2
+    return np.minimum.reduceat(np.where(d2 == nearest, j, J), starts) if len(q) else np.zeros(0, np.int64)
 
 
 def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: ObservationConfig,
