@@ -353,13 +353,12 @@ def _lanes_ahead(geom: RoadGeometry, chain: dict[str, np.ndarray], offsets: np.n
     sl = slice(k0, k0 + cfg.lanes_ahead_points)
     xy, heading, width, valid = chain["xy"][:, sl], chain["heading"][:, sl], chain["width"][:, sl], chain["valid"][:, sl]
     B, P = valid.shape
-    rows, masks = [xy], [valid]
-    for side in (1.0, -1.0):
-        c, v = geom.abreast(xy.reshape(-1, 2), heading.ravel(), side * width.ravel())
-        rows.append(c.reshape(B, P, 2))
-        masks.append(v.reshape(B, P))
-    mask = np.stack(masks, axis=1)
-    return np.where(mask[..., None], to_ego_frame(np.stack(rows, axis=1), pose), 0.0), mask
+    # one query for both sides: the points one lane width to the left, then to the right
+    c, v = geom.abreast(np.tile(xy.reshape(-1, 2), (2, 1)), np.tile(heading.ravel(), 2),
+                        np.concatenate([width.ravel(), -width.ravel()]))
+    mask = np.concatenate([valid[:, None], v.reshape(2, B, P).transpose(1, 0, 2)], axis=1)       # (B, 3, P)
+    points = np.concatenate([xy[:, None], c.reshape(2, B, P, 2).transpose(1, 0, 2, 3)], axis=1)  # (B, 3, P, 2)
+    return np.where(mask[..., None], to_ego_frame(points, pose), 0.0), mask
 
 
 def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.ndarray, present: np.ndarray,
