@@ -154,7 +154,7 @@ def check_arrays(arrays: dict[str, np.ndarray], where: str, spec: dict[str, tupl
             n = a.shape[0]
         elif a.shape[0] != n:
             raise DataError(f"{f}: array '{key}' has {a.shape[0]} rows, but {n_from} say {n}")
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
+        if a.dtype.kind == "f" and a.size and not np.isfinite([a.min(), a.max()]).all():   # NaN spreads to both
             idx = np.argwhere(~np.isfinite(a))[0]
             raise DataError(f"{f}: array '{key}' has NaN/inf at sample {int(idx[0])} (index {idx.tolist()})")
     return int(n or 0)
