@@ -27,6 +27,7 @@ import contextlib
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -238,19 +239,13 @@ def _resume(model: nn.Module, cfg: RunConfig, header: dict[str, Any], stats: dic
         print(f"{out}: no checkpoint to resume from (the run stopped before its first one); "
               f"training starts from step 0")
         return None
-    saved, saved_cfg, saved_stats = read_header(ckpt)
-    compare_layout(header["dims"], saved["dims"], str(data), f"run {out}")
-    compare_layout(header["features"], saved["features"], str(data), f"run {out}")
+    saved_stats = _load_same_run(model, ckpt, header, cfg, data, f"run {out}",
+                                 lambda key: key in RESUMABLE_KEYS,
+                                 lambda key, have, want: f"{key}: is {have!r} but run {out} was trained with "
+                                                         f"{want!r} (drop --config/--set to resume with the run's own config)")
     if saved_stats != stats:
         raise DataError(f"{data}: manifest 'stats' differ from those run {out} was trained with "
                         f"(resume needs the same samples)")
-    want, have = _flatten(to_dict(saved_cfg)), _flatten(to_dict(cfg))
-    for key in sorted(set(want) | set(have)):
-        if key not in RESUMABLE_KEYS and want.get(key) != have.get(key):
-            raise ConfigError(f"{key}: is {have.get(key)!r} but run {out} was trained with {want.get(key)!r} "
-                              f"(drop --config/--set to resume with the run's own config)")
-    loaded, _, _, _ = load_model(ckpt)
-    model.load_state_dict(loaded.state_dict())
     return load_training_state(ckpt)
 
 
@@ -261,15 +256,22 @@ def _warm_start(model: nn.Module, cfg: RunConfig, header: dict[str, Any], init: 
     must be the same model (every config section but ``train``) on the same feature layout."""
     if not has_header(init):
         raise DataError(f"{init}: train.init is not a run folder (no config.json / stats.json)")
-    loaded, saved, saved_cfg, saved_stats = load_model(init)
-    compare_layout(header["dims"], saved["dims"], str(data), f"run {init}")
-    compare_layout(header["features"], saved["features"], str(data), f"run {init}")
-    want = {k: v for k, v in _flatten(to_dict(saved_cfg)).items() if not k.startswith("train.")}
-    have = {k: v for k, v in _flatten(to_dict(cfg)).items() if not k.startswith("train.")}
+    return _load_same_run(model, init, header, cfg, data, f"run {init}", lambda key: key.startswith("train."),
+                          lambda key, have, want: f"train.init: {key} is {have!r} but run {init} has {want!r} "
+                                                  f"(a warm start needs the same model)")
+
+
+def _load_same_run(model: nn.Module, folder: Path, header: dict[str, Any], cfg: RunConfig, data: Path, what: str,
+                   may_differ: Callable[[str], bool], message: Callable[[str, Any, Any], str]) -> dict[str, Any]:
+    """Load the weights in ``folder`` into ``model`` after checking that its feature layout is the
+    data's and that its config equals ``cfg`` on every key but those ``may_differ``; its stats."""
+    loaded, saved, saved_cfg, saved_stats = load_model(folder)
+    compare_layout(header["dims"], saved["dims"], str(data), what)
+    compare_layout(header["features"], saved["features"], str(data), what)
+    want, have = _flatten(to_dict(saved_cfg)), _flatten(to_dict(cfg))
     for key in sorted(set(want) | set(have)):
-        if want.get(key) != have.get(key):
-            raise ConfigError(f"train.init: {key} is {have.get(key)!r} but run {init} has {want.get(key)!r} "
-                              f"(a warm start needs the same model)")
+        if not may_differ(key) and want.get(key) != have.get(key):
+            raise ConfigError(message(key, have.get(key), want.get(key)))
     model.load_state_dict(loaded.state_dict())
     return saved_stats
 
