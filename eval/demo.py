@@ -141,7 +141,7 @@ def _cli(argv: list[str]) -> None:
         raise DrivebetError(f"demo stage `drivebet {' '.join(argv[:2])}` failed with exit code {rc}")
 
 
-_Job = tuple[str, Path, float, subprocess.Popen, Path, list[float]]  # name, done, start, process, log, [exit time]
+_Job = tuple[str, float, subprocess.Popen, Path, threading.Thread, list[float]]  # name, start, process, log, waiter, [exit]
 
 
 class _Stages:
@@ -184,18 +184,18 @@ class _Stages:
         with log.open("w") as f:
             proc = subprocess.Popen([sys.executable, "-m", "drivebet.cli", *argv], stdout=f, stderr=subprocess.STDOUT)
         ended: list[float] = []   # when the process exited: its own wall time, whenever the demo gets to wait
-        threading.Thread(target=lambda: (proc.wait(), ended.append(time.perf_counter())), daemon=True).start()
-        return name, done, t0, proc, log, ended
+        waiter = threading.Thread(target=lambda: (proc.wait(), ended.append(time.perf_counter())), daemon=True)
+        waiter.start()
+        return name, t0, proc, log, waiter, ended
 
     def finish(self, job: _Job | None) -> None:
         """Wait for a background stage; a failure raises with its log's path."""
         if job is None:
             return
-        name, _, t0, proc, log, ended = job
+        name, t0, proc, log, waiter, ended = job
         t_wait = time.perf_counter()
-        rc = proc.wait()
-        while not ended:        # the watcher thread records the exit time right after wait() returns
-            time.sleep(0.01)
+        waiter.join()
+        rc = proc.returncode
         if rc != 0:
             tail = "".join(log.read_text().splitlines(keepends=True)[-5:])
             raise DrivebetError(f"demo stage `{name}` failed with exit code {rc} (output: {log}):\n{tail}")
