@@ -358,13 +358,9 @@ def summarise(cases: ProbeCases, plans: np.ndarray, verdict: dict[str, np.ndarra
                  "greedy_lane_change": bool(verdict["lane_change"][b, 0]),
                  "greedy_end_xy_m": [_r(plans[b, 0, -1, 0]), _r(plans[b, 0, -1, 1])],
                  "greedy_end_offset_m": _r(verdict["end_offset"][b, 0])} for b, prm in enumerate(cases.params)]
-    speeds = np.array([prm["speed_mps"] for prm in cases.params])
-    by_speed = {f"{v:g}": {"cases": int((speeds == v).sum()), "greedy_pass_rate": _r(p[speeds == v, 0].mean()),
-                           "sampled_pass_rate": _r(p[speeds == v, 1:].mean())} for v in np.unique(speeds)}
     return {"cases": len(cases.params), "samples": int(p.shape[1] - 1), "greedy_pass_rate": _r(p[:, 0].mean()),
             "sampled_pass_rate": _r(p[:, 1:].mean()), "greedy_lane_change_rate": _r(verdict["lane_change"][:, 0].mean()),
-            "sampled_lane_change_rate": _r(verdict["lane_change"][:, 1:].mean()), "by_speed": by_speed,
-            "per_case": per_case}
+            "sampled_lane_change_rate": _r(verdict["lane_change"][:, 1:].mean()), "per_case": per_case}
 
 
 # ---------------------------------------------------------------- planners, running, report
