@@ -23,6 +23,8 @@ dagger:                     # one DAgger round: the trained VQ-BeT drives, the e
   label_every_s: 1.0
   workers: 2
   repeat: 20                # each DAgger sample drawn 20x per epoch (train.repeat): ~600 labels among 170k samples
+  label_overrides: ["expert.discretionary_rate=[0.0, 0.0]"]   # the labelling expert makes no random lane-change
+                            # wishes: a label changes lanes only for a reason the observation shows (MOBIL gain)
   overrides: [train.steps=1500, train.lr=0.0002]   # warm start (train.init) from the first VQ-BeT
 open_loop:
   config: eval.yaml

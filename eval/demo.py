@@ -57,6 +57,9 @@ class DaggerStage:
     label_every_s: float = 1.0
     repeat: int = 20         # each DAgger sample is drawn this many times per epoch (train.repeat)
     workers: int = 2         # episodes driven in parallel
+    # closed-loop config overrides of the labelling expert (``data dagger --set``): no random lane-change wishes,
+    # so a label is what the expert does for a reason the observation shows
+    label_overrides: list[str] = field(default_factory=lambda: ["expert.discretionary_rate=[0.0, 0.0]"])
     overrides: list[str] = field(default_factory=lambda: ["train.steps=1500", "train.lr=0.0002"])
 
 
@@ -240,7 +243,7 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
                ["data", "dagger", "--run", str(runs["vqbet"]), "--env", cfg.closed_loop.env, "--episodes",
                 str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s), "--out",
                 str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--workers", str(d.workers),
-                "--no-progress"])
+                "--no-progress", *_set_args(d.label_overrides)])
         samples_d1 = out / "samples_dagger1"
         st.run("DAgger round 1: build", samples_d1 / "manifest.json",
                ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs),
@@ -274,8 +277,7 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
         cl_argv += ["--select", str(c.select)]
     if c.video:
         cl_argv.append("--video")
-    for o in c.overrides:
-        cl_argv += ["--set", o]
+    cl_argv += _set_args(c.overrides)
     st.run("closed-loop driving", cl / "metrics.json", cl_argv)
     if d.episodes:
         cl_d1 = out / "closed_loop_dagger1"
@@ -296,10 +298,12 @@ def _train_argv(run_dir: Path, samples: Path, config: str, overrides: list[str])
         return argv + ["--resume"]  # the run's own config; continue from the last checkpoint
     if run_dir.exists() and not (run_dir / "train_done.json").exists():
         shutil.rmtree(run_dir)  # interrupted before its first checkpoint: nothing to keep
-    argv += ["--config", config]
-    for o in overrides:
-        argv += ["--set", o]
-    return argv
+    return [*argv, "--config", config, *_set_args(overrides)]
+
+
+def _set_args(overrides: list[str]) -> list[str]:
+    """Config overrides as a command's repeated ``--set KEY=VALUE`` arguments."""
+    return [a for o in overrides for a in ("--set", o)]
 
 
 def _mark_trained(run_dir: Path) -> None:

@@ -62,3 +62,15 @@ def test_dagger_rejects_a_label_interval_off_the_simulation_step(mlp_run, tmp_pa
                "0.25", *DRIVE])
     assert rc == 2 and "--label-every-s" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_dagger_labelling_expert_takes_config_overrides(mlp_run, tmp_path):
+    # the demo labels with no random lane-change wishes (configs/demo.yaml dagger.label_overrides)
+    out = tmp_path / "dagger"
+    assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(out), *DRIVE,
+                 "--set", "expert.discretionary_rate=[0.0, 0.0]"]) == 0
+    metas, _ = read_scene_log(out)
+    assert len(metas) == 2 and all(m.extra["expert"]["discretionary_rate"] == 0.0 for m in metas)
+    assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(tmp_path / "default"), *DRIVE]) == 0
+    default, _ = read_scene_log(tmp_path / "default")
+    assert all(0.05 <= m.extra["expert"]["discretionary_rate"] <= 0.15 for m in default)
