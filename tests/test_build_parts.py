@@ -122,6 +122,26 @@ print(kept, default, faults())
     assert default > 20_000 and kept < 5_000     # 40 x 2560 pages faulted in afresh, then reused
 
 
+def test_kept_freed_memory_stops_numpy_asking_for_huge_pages():
+    import subprocess
+    import sys
+
+    code = """
+import resource, numpy as np
+from drivebet.memory import _numpy_huge_pages, keep_freed_memory
+keep_freed_memory()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = np.zeros(64 * 2**20 // 8)
+a[:] = 1.0                                     # a fresh 64 MB array, touched
+print(_numpy_huge_pages(True), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    if out[0] == "None":
+        pytest.skip("this numpy has no huge-page switch")
+    assert out[0] == "False"                     # the builder's setting: off
+    assert int(out[1]) >= 16_000                 # 16384 pages of 4 kB faulted in, not 32 huge pages
+
+
 def test_gt_index_check_names_the_first_sample_a_slot_by_slot_check_finds():
     from drivebet.samples import check_gt_index
 
