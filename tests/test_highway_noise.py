@@ -92,6 +92,36 @@ def test_a_steering_burst_moves_the_expert_off_the_lane_centre_and_it_steers_bac
     env.close()
 
 
+def test_a_lateral_hold_keeps_the_expert_parallel_to_its_lane_beside_the_centre_then_it_returns():
+    env = make_env("highway-fast-v0", {"lanes_count": 3, "vehicles_count": 0}, seed=0)
+    keeps_lane = ExpertConfig(discretionary_rate=(0.0, 0.0), min_acc_gain=1e9, desired_speed=(25.0, 25.0))
+    ego = install_expert(env, np.random.default_rng(0), keeps_lane)
+    ego.position = env.unwrapped.road.network.get_lane(("0", "1", 1)).position(100.0, 0.0)
+    ego.heading, ego.speed = 0.0, 25.0
+    ego.on_state_update()
+    ego.target_lane_index = ego.lane_index
+    lane = env.unwrapped.road.network.get_lane(ego.lane_index)
+    one_hold = NoiseConfig(rate_per_min=1e9, hold_fraction=1.0, hold_offset_m=(0.4, 0.4), hold_duration_s=(3.0, 3.0),
+                           accel=(0.0, 0.0), min_interval_s=1e6)
+    inj = BurstInjector(one_hold, np.random.default_rng(3), SIM_DT)
+    lateral, heading = [], []
+    for frame in range(1, 91):
+        step_simulation(env, lambda f=frame: inj.perturb([ego], f))
+        lateral.append(lane.local_coordinates(ego.position)[1])
+        heading.append(ego.heading - lane.heading_at(lane.local_coordinates(ego.position)[0]))
+    lateral, heading = np.array(lateral), np.abs(heading)
+    assert inj.intervals[id(ego)] == [[1, 30]]  # frames 1..30: 3 s at 10 Hz
+    side = np.sign(lateral[29])
+    # the lane-keeping loop (time constant ~0.6 s) settles on the held line: the last second of the hold
+    # at 0.4 m +- 2 cm, heading along the lane within 2 mrad, and never past the line
+    assert np.abs(side * lateral[20:30] - 0.4).max() < 0.02 and heading[20:30].max() < 0.002
+    assert (side * lateral[:30]).max() < 0.42
+    assert lateral[70:].max() < 0.02 and heading[70:].max() < 0.005  # back on the centre 4 s after release
+    # the steering law only saw the shifted position: the car itself was never moved
+    assert np.abs(np.diff(lateral)).max() < 0.1
+    env.close()
+
+
 @pytest.fixture(scope="module")
 def noisy_log(tmp_path_factory):
     cfg = load_config(TINY, record.HighwayRecordConfig, NOISY)
@@ -124,6 +154,8 @@ def test_noise_config_errors_name_the_field():
         load_config(TINY, record.HighwayRecordConfig, ["noise.vehicles=trucks"])
     with pytest.raises(ConfigError, match="noise.steer"):
         load_config(TINY, record.HighwayRecordConfig, ["noise.steer=[0.1,0.01]"])
+    with pytest.raises(ConfigError, match="noise.hold_fraction"):
+        load_config(TINY, record.HighwayRecordConfig, ["noise.hold_fraction=1.5"])
 
 
 def _perturbed_known_log(folder: Path, interval: list[int]) -> Path:

@@ -13,6 +13,13 @@ steering offset and an acceleration offset whose magnitudes are uniform in ``ste
 ``accel`` and whose signs are random. With highway-env's lane-keeping controller a held
 steering offset d (rad) at speed v moves the car towards d * v * 0.6 s off the centre (time
 constant 0.6 s) with a heading error of about d at release.
+
+A share ``hold_fraction`` of the bursts are lateral holds instead: for ``hold_duration_s`` the
+vehicle's own controller steers to a line ``hold_offset_m`` beside its lane centre (random side;
+its position is shifted by the offset for the steering law only), so the car settles there
+and drives parallel to the lane, heading along it. At release it has a constant offset and no
+heading error: the state a driver reaches by drifting within the lane, which steering bursts
+never produce (they always release with a heading error).
 """
 
 from __future__ import annotations
@@ -36,13 +43,18 @@ class NoiseConfig:
     accel: tuple[float, float] = (0.5, 1.5)    # m/s^2, |acceleration offset| uniform in [low, high], random sign
     min_interval_s: float = 8.0                # s from a burst's end to that vehicle's next burst
     vehicles: str = "ego"                      # "ego": the expert only; "all": every vehicle on the road
+    hold_fraction: float = 0.0                 # share of bursts that are lateral holds (0: steering bursts only)
+    hold_offset_m: tuple[float, float] = (0.2, 0.6)   # m, |offset| held beside the lane centre, random side
+    hold_duration_s: tuple[float, float] = (2.5, 4.0)  # s, uniform hold length (>= 2 s: a whole history)
 
     def __post_init__(self) -> None:
         require(self.rate_per_min >= 0, "noise.rate_per_min", "must be >= 0 (0 = off)")
-        for name in ("duration_s", "steer", "accel"):
+        for name in ("duration_s", "steer", "accel", "hold_offset_m", "hold_duration_s"):
             lo, hi = getattr(self, name)
             require(0 <= lo <= hi, f"noise.{name}", f"expected 0 <= low <= high, got {[lo, hi]}")
         require(self.duration_s[0] > 0, "noise.duration_s", "bursts must last > 0 s")
+        require(self.hold_duration_s[0] > 0, "noise.hold_duration_s", "holds must last > 0 s")
+        require(0 <= self.hold_fraction <= 1, "noise.hold_fraction", "must lie in [0, 1]")
         require(self.min_interval_s >= 0, "noise.min_interval_s", "must be >= 0")
         require(self.vehicles in NOISE_TARGETS, "noise.vehicles", f"must be one of {list(NOISE_TARGETS)}")
 
@@ -56,6 +68,7 @@ class _Burst:
     frames_left: int
     steer: float
     accel: float
+    hold: float = 0.0  # m beside the lane centre (a lateral hold; steer and accel are 0), 0: a steering burst
 
 
 class BurstInjector:
@@ -72,6 +85,7 @@ class BurstInjector:
         self.rng = rng
         self.p_start = 1.0 - float(np.exp(-cfg.rate_per_min / 60.0 * dt))
         self.frames = (max(1, round(cfg.duration_s[0] / dt)), max(1, round(cfg.duration_s[1] / dt)))
+        self.hold_frames = (max(1, round(cfg.hold_duration_s[0] / dt)), max(1, round(cfg.hold_duration_s[1] / dt)))
         self.gap_frames = round(cfg.min_interval_s / dt)
         self.active: dict[int, _Burst] = {}
         self.intervals: dict[int, list[list[int]]] = {}
@@ -89,18 +103,42 @@ class BurstInjector:
                 self.active.pop(key, None)
                 continue
             if s and self._free(key, frame):
-                sign = self.rng.choice([-1.0, 1.0], size=2)
-                self.active[key] = _Burst(int(self.rng.integers(self.frames[0], self.frames[1] + 1)),
-                                          float(sign[0] * self.rng.uniform(*self.cfg.steer)),
-                                          float(sign[1] * self.rng.uniform(*self.cfg.accel)))
+                self.active[key] = self._draw()
                 self.intervals.setdefault(key, []).append([frame, frame])
             burst = self.active.get(key)
             if burst is None:
                 continue
             limit = v.MAX_STEERING_ANGLE
-            v.action = {"steering": float(np.clip(v.action["steering"] + burst.steer, -limit, limit)),
+            steering = _hold_steering(v, burst.hold) if burst.hold else v.action["steering"] + burst.steer
+            v.action = {"steering": float(np.clip(steering, -limit, limit)),
                         "acceleration": float(v.action["acceleration"] + burst.accel)}
             self.intervals[key][-1][1] = frame
             burst.frames_left -= 1
             if burst.frames_left == 0:
                 del self.active[key]
+
+    def _draw(self) -> _Burst:
+        """One new burst. With ``hold_fraction`` 0 the draws are those of steering bursts only (same bytes)."""
+        if self.cfg.hold_fraction > 0 and self.rng.random() < self.cfg.hold_fraction:
+            sign = self.rng.choice([-1.0, 1.0])
+            return _Burst(int(self.rng.integers(self.hold_frames[0], self.hold_frames[1] + 1)), 0.0, 0.0,
+                          float(sign * self.rng.uniform(*self.cfg.hold_offset_m)))
+        sign = self.rng.choice([-1.0, 1.0], size=2)
+        return _Burst(int(self.rng.integers(self.frames[0], self.frames[1] + 1)),
+                      float(sign[0] * self.rng.uniform(*self.cfg.steer)),
+                      float(sign[1] * self.rng.uniform(*self.cfg.accel)))
+
+
+def _hold_steering(vehicle, offset: float) -> float:
+    """The vehicle's own lane-keeping steering (highway-env ``steering_control``) towards the line ``offset`` m
+    beside its target lane's centre (positive: the lane's +lateral side): its position is shifted by -offset
+    across the lane for the steering law only."""
+    lane = vehicle.road.network.get_lane(vehicle.target_lane_index)
+    lon, _ = lane.local_coordinates(vehicle.position)
+    shift = np.asarray(lane.position(lon, offset)) - np.asarray(lane.position(lon, 0.0))
+    true = vehicle.position
+    vehicle.position = true - shift
+    try:
+        return vehicle.steering_control(vehicle.target_lane_index)
+    finally:
+        vehicle.position = true
