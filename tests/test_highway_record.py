@@ -10,7 +10,7 @@ import data_tools.highway.record as record
 from data_tools.highway.expert import ExpertVehicle
 from drivebet.cli import main
 from drivebet.config import load_config
-from drivebet.errors import DataError
+from drivebet.errors import ConfigError, DataError
 from drivebet.scenelog import AGENT_COLUMNS, read_scene_log
 
 TINY = Path(__file__).resolve().parent.parent / "configs" / "tiny" / "highway.yaml"
@@ -152,3 +152,28 @@ def test_refuses_to_replace_a_folder_that_is_not_a_scene_log(tiny_cfg, tmp_path)
     with pytest.raises(DataError, match="not a scene-log folder"):
         record.record_highway(tiny_cfg, 1, seed=0, out=precious, progress=False)
     assert (precious / "thesis.txt").read_text() == "keep me"
+
+
+def test_traffic_speed_sets_every_other_vehicles_speed_and_keeps_the_default_traffic_otherwise(recorded, tmp_path):
+    _, metas, tables = recorded
+    fast_cfg = load_config(TINY, record.HighwayRecordConfig, ["traffic_speed=[27.0, 29.0]"])
+    out = tmp_path / "fast"
+    record.record_highway(fast_cfg, 1, seed=0, out=out, workers=1, progress=False)
+    (meta,), fast = read_scene_log(out)
+    df = fast[meta.scene_id]
+    first = df[df["frame"] == 0]
+    others = first[first["agent_id"] != meta.recorded_ego]
+    # frame 0 is the reset state: every other vehicle at its drawn speed, the ego at the env's own
+    assert len(others) >= 3 and others["speed"].between(27.0, 29.0).all()
+    base = tables[metas[0].scene_id]
+    base_first = base[base["frame"] == 0]
+    assert not base_first[base_first["agent_id"] != metas[0].recorded_ego]["speed"].between(27.0, 29.0).all()
+    # the same poses at reset (only speeds change), and the ego's start is untouched
+    np.testing.assert_array_equal(first[["x", "y"]].to_numpy(), base_first[["x", "y"]].to_numpy())
+    ego = first["agent_id"] == meta.recorded_ego
+    assert first[ego]["speed"].item() == base_first[base_first["agent_id"] == metas[0].recorded_ego]["speed"].item()
+    assert meta.generator["traffic_seed"] == record.traffic_seed(0, 0)
+    later = df[df["frame"] == df["frame"].max()]
+    assert later[later["agent_id"] != meta.recorded_ego]["speed"].mean() > 25.0  # IDM keeps them fast
+    with pytest.raises(ConfigError, match="traffic_speed"):
+        load_config(TINY, record.HighwayRecordConfig, ["traffic_speed=[29.0, 27.0]"])

@@ -52,10 +52,16 @@ class HighwayRecordConfig:
     min_candidate_s: float = 8.0  # s a vehicle must be present to serve as ego (history + future)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)  # perturbation bursts (recovery data); off by default
+    # m/s: every other vehicle's speed and IDM target speed drawn uniformly from [low, high] at reset (faster
+    # traffic than highway-env's 0.7-0.8 x the 30 m/s limit); None: the env's own
+    traffic_speed: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         check_env_id(self.env_id)
         check_env_config(self.env_id, self.env_config)
+        if self.traffic_speed is not None:
+            lo, hi = self.traffic_speed
+            require(0 < lo <= hi, "traffic_speed", f"expected 0 < low <= high m/s, got {[lo, hi]}")
         require(self.duration_s >= SIM_DT, "duration_s", f"must be >= {SIM_DT} s (one frame)")
         require(self.min_candidate_s >= 0, "min_candidate_s", "must be >= 0")
 
@@ -76,12 +82,26 @@ def noise_seed(run_seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([run_seed, episode]).generate_state(3)[2])
 
 
+def traffic_seed(run_seed: int, episode: int) -> int:
+    """Seed of one episode's traffic speeds (``traffic_speed``; a stream of its own, as ``noise_seed``)."""
+    return int(np.random.SeedSequence([run_seed, episode]).generate_state(4)[3])
+
+
+def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
+    """Give every vehicle of ``vehicles`` a speed and IDM target speed drawn uniformly from ``speeds`` m/s."""
+    for v, speed in zip(vehicles, rng.uniform(*speeds, size=len(vehicles)), strict=True):
+        v.speed = v.target_speed = float(speed)
+
+
 def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tuple[SceneMeta, pd.DataFrame]:
     """Simulate one episode with the expert ego; return its metadata and scene-log agent table."""
     env_seed, expert_seed = episode_seeds(run_seed, episode)
     env = make_env(cfg.env_id, cfg.env_config, env_seed)
     ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
     road = env.unwrapped.road
+    if cfg.traffic_speed is not None:
+        set_traffic_speed([v for v in road.vehicles if v is not ego], cfg.traffic_speed,
+                          np.random.default_rng(traffic_seed(run_seed, episode)))
     lane_id_of = {key: i for i, key in enumerate(lane_keys(road))}
     agent_of: dict[int, int] = {}  # id(vehicle) -> agent id; vehicles live the whole episode, so ids are not reused
     frames: list[dict[str, np.ndarray]] = []
@@ -119,7 +139,8 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
         perturbed={agent_of[key]: iv for key, iv in bursts.intervals.items()},
         generator={"config": to_dict(cfg), "run_seed": run_seed, "episode": episode, "env_seed": env_seed,
                    "expert_seed": expert_seed, **({"noise_seed": noise_seed(run_seed, episode)}
-                                                  if cfg.noise.enabled else {})},
+                                                  if cfg.noise.enabled else {}),
+                   **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {})},
         extra={"expert": ego.params.to_json(), "expert_lane_changes": dict(ego.stats), "end": end},
     )
     return meta, agents_frame(columns, scene_id)
