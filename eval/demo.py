@@ -32,8 +32,8 @@ from drivebet.errors import DataError, DrivebetError
 from drivebet.io import write_json, write_text
 
 STAGES_FILE = "stages.json"
-STAGE_ORDER = ("record highway-env", "record SUMO", "build samples", "train vqbet", "train mlp",
-               "DAgger round 1: drive", "DAgger round 1: build", "DAgger round 1: train", "behaviour probes",
+STAGE_ORDER = ("record highway-env", "record highway-env (fast traffic)", "record SUMO", "build samples", "train vqbet",
+               "train mlp", "DAgger round 1: drive", "DAgger round 1: build", "DAgger round 1: train", "behaviour probes",
                "open-loop evaluation", "closed-loop driving", "closed-loop driving (DAgger round 1)")
 
 
@@ -42,6 +42,15 @@ class SourceStage:
     config: str = ""
     count: int = 4  # highway-env episodes or SUMO scenes
     workers: int = 2
+    overrides: list[str] = field(default_factory=list)  # the recorder's --set KEY=VALUE
+
+
+@dataclass
+class FastTrafficStage(SourceStage):
+    """More highway-env episodes with faster traffic (``traffic_speed``): ego speeds the default traffic never
+    reaches. Their own run seed, so scene ids and traffic differ from the main recording's."""
+
+    seed: int = 4000
 
 
 @dataclass
@@ -90,6 +99,7 @@ class ClosedLoopStage:
 class DemoConfig:
     seed: int = 0
     highway: SourceStage = field(default_factory=lambda: SourceStage("highway.yaml", 24))
+    highway_fast: FastTrafficStage = field(default_factory=lambda: FastTrafficStage("highway.yaml", 0))
     sumo: SourceStage = field(default_factory=lambda: SourceStage("sumo.yaml", 6))
     samples: str = "samples.yaml"
     vqbet: TrainStage = field(default_factory=TrainStage)
@@ -103,6 +113,9 @@ class DemoConfig:
     def __post_init__(self):
         require(self.highway.count >= 1, "highway.count", "need at least one episode")
         require(self.sumo.count >= 0, "sumo.count", "must be >= 0")
+        require(self.highway_fast.count >= 0, "highway_fast.count", "must be >= 0 (0: no fast-traffic episodes)")
+        require(self.highway_fast.seed != self.seed, "highway_fast.seed",
+                "must differ from the demo seed (its episodes would repeat the main recording's scene ids)")
         require(self.highway.count + self.sumo.count >= 3, "highway.count",
                 "need >= 3 scenes in all (highway + sumo) so train, val and test each get one")
         require(self.open_loop.samples >= 1, "open_loop.samples", "must be >= 1")
@@ -216,12 +229,21 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     logs = [out / "logs" / "highway"]
     st.run("record highway-env", logs[0] / "scenes.json",
            ["data", "record-highway", "--config", _resolve(cfg.highway.config, base), "--episodes",
-            str(cfg.highway.count), "--seed", seed, "--workers", str(cfg.highway.workers), "--out", str(logs[0])])
+            str(cfg.highway.count), "--seed", seed, "--workers", str(cfg.highway.workers), "--out", str(logs[0]),
+            *_set_args(cfg.highway.overrides)])
+    fast = cfg.highway_fast
+    if fast.count:
+        logs.append(out / "logs" / "highway_fast")
+        st.run("record highway-env (fast traffic)", logs[-1] / "scenes.json",
+               ["data", "record-highway", "--config", _resolve(fast.config, base), "--episodes", str(fast.count),
+                "--seed", str(fast.seed), "--workers", str(fast.workers), "--out", str(logs[-1]),
+                *_set_args(fast.overrides)])
     if cfg.sumo.count:
         logs.append(out / "logs" / "sumo")
-        st.run("record SUMO", logs[1] / "scenes.json",
+        st.run("record SUMO", logs[-1] / "scenes.json",
                ["data", "record-sumo", "--config", _resolve(cfg.sumo.config, base), "--scenes", str(cfg.sumo.count),
-                "--seed", seed, "--workers", str(cfg.sumo.workers), "--out", str(logs[1])])
+                "--seed", seed, "--workers", str(cfg.sumo.workers), "--out", str(logs[-1]),
+                *_set_args(cfg.sumo.overrides)])
     samples = out / "samples"
     st.run("build samples", samples / "manifest.json",
            ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), "--out", str(samples)])

@@ -25,7 +25,8 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
     printed = capsys.readouterr().out
     assert "| vqbet |" in printed and "| expert |" in printed  # the summary table
 
-    for rel in ["logs/highway/scenes.json", "logs/sumo/scenes.json", "samples/manifest.json",
+    for rel in ["logs/highway/scenes.json", "logs/highway_fast/scenes.json", "logs/sumo/scenes.json",
+                "samples/manifest.json",
                 "runs/vqbet/model.safetensors", "runs/mlp/model.safetensors", "open_loop/metrics.json",
                 "open_loop/report.md", "open_loop/plots/l2_vs_horizon.png", "probes/metrics.json", "probes/report.md",
                 "probes/plots/stopped_car.png", "closed_loop/metrics.json",
@@ -35,6 +36,9 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
         assert (out / rel).is_file(), rel
     assert list((out / "closed_loop").rglob("*.gif")), "no episode GIF"
 
+    # the fast-traffic episode is among the samples' scenes, with its own seed in the scene id
+    built = json.loads((out / "samples" / "manifest.json").read_text())["scenes"]
+    assert "hw-highway-fast-v0-4000-0000" in {sc["scene_id"] for sc in built}
     # the DAgger round: dagger scenes in the rebuilt samples, a warm start (no stage 1, the first run's stats)
     d1 = json.loads((out / "samples_dagger1" / "manifest.json").read_text())
     assert any(sc["source"] == "dagger" for sc in d1["scenes"])

@@ -4,6 +4,11 @@ highway:
   config: highway.yaml      # configs/tiny/highway.yaml
   count: 3
   workers: 1
+highway_fast:               # faster traffic: other vehicles at 26-28 m/s
+  config: highway.yaml
+  count: 1
+  workers: 1
+  overrides: ["traffic_speed=[26.0, 28.0]"]
 sumo:
   config: sumo.yaml
   count: 1
