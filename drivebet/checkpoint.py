@@ -14,7 +14,6 @@ stage and the best validation figure so far, enough to resume to identical resul
 
 from __future__ import annotations
 
-import json
 import pickle
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,7 @@ from torch import nn
 from drivebet.config import from_dict, to_dict
 from drivebet.device import to_cpu
 from drivebet.errors import ConfigError, DataError
-from drivebet.io import atomic_path, write_json
+from drivebet.io import atomic_path, read_json_object, write_json
 from drivebet.model.registry import build_model
 from drivebet.train_config import RunConfig
 
@@ -80,17 +79,6 @@ def has_header(folder: str | Path) -> bool:
     return (folder / CONFIG_FILE).is_file() and (folder / STATS_FILE).is_file()
 
 
-def _read_json_object(path: Path) -> dict[str, Any]:
-    """A JSON object from ``path``; DataError naming the file when it is truncated, corrupt or not an object."""
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
-        raise DataError(f"{path}: unreadable JSON (truncated or corrupt): {e}") from None
-    if not isinstance(data, dict):
-        raise DataError(f"{path}: top level is {type(data).__name__}, expected an object")
-    return data
-
-
 def read_header(folder: str | Path) -> tuple[dict[str, Any], RunConfig, dict[str, Any]]:
     """-> (config.json content, its RunConfig, stats) of a run or checkpoint folder."""
     folder = Path(folder)
@@ -98,7 +86,7 @@ def read_header(folder: str | Path) -> tuple[dict[str, Any], RunConfig, dict[str
     for p in (cpath, spath):
         if not p.is_file():
             raise DataError(f"{p}: missing (not a drivebet run folder, or its training never wrote a model)")
-    header, stats = _read_json_object(cpath), _read_json_object(spath)
+    header, stats = read_json_object(cpath), read_json_object(spath)
     if header.get("format") != FORMAT:
         raise DataError(f"{cpath}: field 'format' is {header.get('format')!r}, expected {FORMAT!r}")
     for key in ("run", "dims", "features"):

@@ -1,4 +1,4 @@
-"""Atomic writes: a job that is interrupted never leaves a file that looks finished."""
+"""Atomic writes: a job that is interrupted never leaves a file that looks finished; checked JSON reads."""
 
 from __future__ import annotations
 
@@ -11,6 +11,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+from drivebet.errors import DataError
 
 
 @contextmanager
@@ -67,6 +69,19 @@ def _remove(p: Path) -> None:
         shutil.rmtree(p)
     elif p.exists() or p.is_symlink():
         p.unlink()
+
+
+def read_json_object(path: str | os.PathLike) -> dict[str, Any]:
+    """A JSON object from ``path``; DataError naming the file when it is missing, truncated, corrupt or not
+    an object."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
+        raise DataError(f"{path}: unreadable JSON (missing, truncated or corrupt): {e}") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: top level is {type(data).__name__}, expected an object")
+    return data
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

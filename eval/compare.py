@@ -13,6 +13,9 @@ It combines the existing evaluations, with the same settings for every planner:
   (default 100 highway-fast-v0 episodes from seed 1000), each planner greedy and, for planners
   that sample, with sample-and-select over ``--select`` plans (default 8); the IDM/MOBIL
   expert drives the same seeds as the score's reference; full report under ``closed_loop/``;
+  ``--closed-loop-from`` takes drivers already driven by an earlier ``eval compare`` or
+  ``eval closed-loop`` on the same env, episodes, seed and closed-loop config (checked) instead
+  of driving them again (the expert is always driven again: it is the reference);
 - latency, throughput, size and training time (``eval.bench.planners``), ratios to VQ-BeT;
 - for ARBeT runs, the tokenizer's round-trip error on the same split.
 
@@ -39,8 +42,8 @@ import torch  # noqa: E402
 
 from drivebet.cliargs import positive_int, seed_arg  # noqa: E402
 from drivebet.config import default_config_path, load_config, to_dict  # noqa: E402
-from drivebet.errors import ConfigError  # noqa: E402
-from drivebet.io import atomic_path, write_json, write_text  # noqa: E402
+from drivebet.errors import ConfigError, DataError  # noqa: E402
+from drivebet.io import atomic_path, read_json_object, write_json, write_text  # noqa: E402
 from drivebet.model.registry import MODEL_KINDS  # noqa: E402
 from drivebet.model.tokenizer import StepTokenizer  # noqa: E402
 from drivebet.samples import OBS_KEYS, load_samples  # noqa: E402
@@ -100,12 +103,61 @@ def closed_loop(entries: list[Entry], runs: dict[str, str], data: str, args: arg
     if unknown:
         raise ConfigError(f"--skip {unknown[0]!r}: no such closed-loop driver (have {[s.label for s in specs]})")
     specs = [s for s in specs if s.label not in args.skip]
-    result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=args.workers,
-                      progress=not args.no_progress)
+    reused = reused_drivers(args.closed_loop_from, specs, args, to_dict(cfg))
+    result = evaluate([s for s in specs if s.label not in reused], args.env, args.episodes, args.seed, cfg,
+                      workers=args.workers, progress=not args.no_progress)
+    result["drivers"].update({label: driver for label, (driver, _) in reused.items()})
+    labels = [s.label for s in specs]
+    result["order"] = [label for label in dict.fromkeys(["expert", *labels]) if label in result["drivers"]]
+    result["reused_from"] = {label: str(path) for label, (_, path) in reused.items()}
     result["config"] = to_dict(cfg)
     result["config_path"] = str(args.closed_loop_config)
     write_report(result, folder)
     return result
+
+
+def _closed_loop_metrics(path: str) -> Path:
+    """A closed-loop metrics.json: the file, a closed-loop report folder, or an ``eval compare`` folder."""
+    p = Path(path)
+    for candidate in (p / "closed_loop" / "metrics.json", p / "metrics.json", p):
+        if candidate.is_file():
+            return candidate
+    raise DataError(f"--closed-loop-from {path}: no closed-loop metrics.json there")
+
+
+def reused_drivers(paths: list[str], specs: list[Any], args: argparse.Namespace,
+                   config: dict[str, Any]) -> dict[str, tuple[dict[str, Any], Path]]:
+    """Drivers of ``specs`` (not the expert) found in earlier closed-loop metrics files -> (driver, file).
+
+    A file must have been driven on the same env, episodes, seed and closed-loop config; a reused
+    driver must match the spec's kind, select K and samples folder, and its run folder (for a
+    ditflow step variant, the variant folder's name). The first file holding a label wins."""
+    found: dict[str, tuple[dict[str, Any], Path]] = {}
+    wanted = {s.label: s for s in specs if s.kind != "expert"}
+    for path in paths:
+        f = _closed_loop_metrics(path)
+        m = read_json_object(f)
+        if m.get("format") != "drivebet-closed-loop":
+            raise DataError(f"{f}: format {m.get('format')!r}, not a closed-loop metrics file")
+        for key, want in (("env_id", args.env), ("episodes", args.episodes), ("seed", args.seed)):
+            if m.get(key) != want:
+                raise ConfigError(f"{f}: {key} is {m.get(key)!r}, this comparison drives {want!r}")
+        if m.get("config") != config:
+            differ = sorted(k for k in set(config) | set(m.get("config") or {})
+                            if (m.get("config") or {}).get(k) != config.get(k))
+            raise ConfigError(f"{f}: closed-loop config differs from {args.closed_loop_config} in {differ}")
+        for label, driver in m["drivers"].items():
+            spec = wanted.get(label)
+            if spec is None or label in found:
+                continue
+            old = driver["spec"]
+            same_run = (Path(old["run"]).name == Path(spec.run).name if "variants" in Path(spec.run).parts
+                        else Path(old["run"]).resolve() == Path(spec.run).resolve())
+            if (old["kind"], old["select_k"], old["data"]) != (spec.kind, spec.select_k, spec.data) or not same_run:
+                raise ConfigError(f"{f}: driver {label!r} was {old}, this comparison's is {spec.kind} "
+                                  f"run {spec.run} select {spec.select_k} data {spec.data}")
+            found[label] = (driver, f)
+    return found
 
 
 def summary_rows(entries: list[Entry], open_loop: dict[str, Any], bench: dict[str, Any],
@@ -228,6 +280,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-closed-loop", action="store_true", help="skip the closed loop")
     parser.add_argument("--skip", nargs="+", default=[], metavar="DRIVER",
                         help="closed-loop drivers to leave out, by label (e.g. ditflow@100+select8: too slow here)")
+    parser.add_argument("--closed-loop-from", nargs="+", default=[], metavar="METRICS",
+                        help="earlier closed-loop metrics (an eval compare or eval closed-loop folder, or its "
+                             "metrics.json) to take drivers from instead of driving them again")
     parser.add_argument("--ditflow-steps", type=positive_int, nargs="+", default=list(DITFLOW_STEPS),
                         help="Euler step counts each ditflow run is compared at (default 10 100)")
     parser.add_argument("--repeats", type=positive_int, default=30, help="timed batch-1 calls per planner")
@@ -259,7 +314,8 @@ def run(args: argparse.Namespace) -> int:
         result = {"format": FORMAT, "settings": {"data": str(args.data), "split": args.split, "samples": args.samples,
                                                  "miss_threshold_m": eval_cfg.miss_threshold, "env": args.env,
                                                  "episodes": args.episodes, "seed": args.seed, "select": args.select,
-                                                 "skipped": list(args.skip)},
+                                                 "skipped": list(args.skip),
+                                                 "closed_loop_reused": {} if closed is None else closed["reused_from"]},
                   "open_loop_samples": ol.metrics["n_samples"], "rows": rows, "bench": bench, "tokenizer": tokenizer,
                   "closed_loop": None if closed is None else {"reference": closed["reference"], "drivers": {
                       label: d["aggregate"] for label, d in closed["drivers"].items()}}}

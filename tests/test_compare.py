@@ -91,3 +91,42 @@ def test_compare_writes_one_report_from_open_loop_closed_loop_and_bench(trained,
     assert tok["ade_m"] >= tok["ade_fitting_m"] and 0 < tok["fits_pct"] <= 100
     report = (out / "report.md").read_text()
     assert all(f"| {n} |" in report for n in names) and "ARBeT tokenizer round trip" in report
+
+    # a second comparison takes the drivers already driven instead of driving them again (the expert is
+    # driven again as the reference): the same aggregates, and the report says where they came from
+    again = tmp_path / "again"
+    common = ["--data", str(samples), "--eval-config", str(default_config_path("tiny/eval.yaml")),
+              "--closed-loop-config", str(cl), "--select", "2", "--repeats", "2", "--batch-repeats", "1",
+              "--no-progress"]
+    pair = ["--run", f"vqbet={runs['vqbet']}", "--run", f"bet={runs['bet']}"]
+    assert main(["eval", "compare", *pair, "--out", str(again), "--episodes", "1", "--closed-loop-from", str(out),
+                 *common]) == 0
+    m2 = json.loads((again / "metrics.json").read_text())
+    reused = ["vqbet", "vqbet+select2", "bet", "bet+select2"]
+    assert sorted(m2["settings"]["closed_loop_reused"]) == sorted(reused)
+    assert all(m2["closed_loop"]["drivers"][k] == drivers[k] for k in [*reused, "expert"])
+    assert json.loads((again / "closed_loop" / "metrics.json").read_text())["order"] == ["expert", *reused]
+
+
+def test_compare_refuses_closed_loop_drivers_from_other_episodes_or_runs(trained, tmp_path, capsys):
+    samples, runs = trained
+    cl = tmp_path / "closed_loop.yaml"
+    cfg = yaml.safe_load(default_config_path("tiny/closed_loop.yaml").read_text())
+    cl.write_text(yaml.safe_dump({**cfg, "duration_s": 2.0}))
+    common = ["--data", str(samples), "--eval-config", str(default_config_path("tiny/eval.yaml")),
+              "--closed-loop-config", str(cl), "--select", "2", "--repeats", "1", "--batch-repeats", "1",
+              "--limit", "8", "--no-progress"]
+    first = tmp_path / "first"
+    assert main(["eval", "compare", "--run", f"bet={runs['bet']}", "--out", str(first), "--episodes", "1",
+                 *common]) == 0
+    capsys.readouterr()
+    metrics = first / "closed_loop" / "metrics.json"
+    assert main(["eval", "compare", "--run", f"bet={runs['bet']}", "--out", str(tmp_path / "x"), "--episodes", "2",
+                 "--closed-loop-from", str(first), *common]) == 2
+    err = capsys.readouterr().err
+    assert str(metrics) in err and "episodes is 1" in err
+    # the same label, another run: refused, naming the driver
+    assert main(["eval", "compare", "--run", f"bet={runs['vqbet']}", "--out", str(tmp_path / "y"), "--episodes", "1",
+                 "--closed-loop-from", str(first), *common]) == 2
+    assert "driver 'bet'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
