@@ -384,6 +384,7 @@ class _Trainer:
         bar = tqdm(total=self.total, initial=start, desc=f"train {self.cfg.model}",
                    disable=not self.tc.progress or not self.group.main)
         main = self.group.main
+        targets = None                             # the frozen stage 1's per-sample policy targets
         with (self.out / LOG_FILE).open("a") if main else contextlib.nullcontext() as log:
             for step in range(start, self.total):
                 stage = self._stage(step)
@@ -394,6 +395,8 @@ class _Trainer:
                 if stage == 2 and local == 0 and self.group.rank > 0:
                     torch.manual_seed(_rank_seed(self.tc.seed, self.group.rank))   # its own dropout stream
                 self._set_mode(stage, training=True)
+                if stage == 2 and targets is None:  # once per run (or resume): the RVQ-VAE is frozen now
+                    targets = policy_targets(self.model, train["target"], train["target_mask"])
                 t_step, c_step = time.perf_counter(), time.process_time()
                 idx = pool[batch_indices(self.tc.seed, stage, local, n, bs)]
                 if stage == 2:                     # stage 1 runs on the whole batch everywhere (class docstring)
@@ -405,8 +408,11 @@ class _Trainer:
                     loss, logs = self.model.rvq_loss(train["target"][idx], train["target_mask"][idx])
                 else:
                     with autocast(self.device, self.precision):
-                        loss, logs = self.model.policy_loss({k: train[k][idx] for k in OBS_KEYS if k in train},
-                                                            train["target"][idx], train["target_mask"][idx])
+                        batch = ({k: train[k][idx] for k in OBS_KEYS if k in train}, train["target"][idx],
+                                 train["target_mask"][idx])
+                        if targets:
+                            batch += ({k: v[idx] for k, v in targets.items()},)
+                        loss, logs = self.model.policy_loss(*batch)
                 opt.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 params = [p for g in opt.param_groups for p in g["params"]]
@@ -560,6 +566,16 @@ class _Trainer:
             return
         keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
         write_text(path, "".join(line + "\n" for line in keep))
+
+
+def policy_targets(model: nn.Module, target: torch.Tensor, mask: torch.Tensor,
+                   rows: int = 4096) -> dict[str, torch.Tensor]:
+    """``model.policy_targets`` of every sample, target (N, T, 3) normalised and mask (N, T), in blocks
+    of ``rows``; {} for a kind without them (see ``drivebet.model.registry``)."""
+    if not hasattr(model, "policy_targets"):
+        return {}
+    parts = [model.policy_targets(target[i:i + rows], mask[i:i + rows]) for i in range(0, target.shape[0], rows)]
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
 def _masked_l2(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

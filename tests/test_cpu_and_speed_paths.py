@@ -1,11 +1,17 @@
-"""Thread policy, precision choice and the speed paths of the GPT (same maths, cheaper ops)."""
+"""Thread policy, precision choice and the speed paths of training (same maths, cheaper ops)."""
 
 import torch
 
+from drivebet.config import default_config_path, load_config
 from drivebet.cpu import SlowdownWatch, auto_threads, resolve_precision, resolve_threads
 from drivebet.model.config import GPTConfig
 from drivebet.model.dropout import dropout, keep_mask
 from drivebet.model.gpt import MiniGPT
+from drivebet.model.registry import build_model
+from drivebet.train import policy_targets
+from drivebet.train_config import RunConfig
+
+DIMS = {"history": 4, "history_features": 4, "ego_features": 10, "objects": 16, "object_features": 10, "horizon": 12}
 
 
 def test_auto_threads_keeps_a_core_free_on_small_machines_and_counts_busy_cores():
@@ -66,3 +72,38 @@ def test_last_only_gives_the_last_token_of_the_full_pass():
     last = gpt(x, present, last_only=True)
     assert last.shape == (5, 1, 16)
     torch.testing.assert_close(last[:, 0], full[:, -1], rtol=1e-5, atol=1e-6)
+
+
+def _tiny(kind: str) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return build_model(load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig), DIMS)
+
+
+def test_policy_targets_once_per_sample_equal_the_per_step_ones_bit_for_bit():
+    model = _tiny("vqbet")
+    model.train()
+    model.rvq.eval()                                                  # as the trainer's stage 2
+    g = torch.Generator().manual_seed(1)
+    n = 50
+    target = torch.randn(n, 12, 3, generator=g)
+    mask = torch.arange(12)[None] < torch.randint(4, 13, (n, 1), generator=g)
+    whole = policy_targets(model, target, mask, rows=7)               # 8 blocks, the last of 1
+    assert whole["codes"].shape == (n, 2) and whole["codes"].dtype == torch.long
+    assert whole["decoded"].shape == (n, 12, 3)
+    assert len(whole["codes"].unique()) > 3                           # real assignments, not one code
+    assert policy_targets(_tiny("mlp"), target, mask) == {}           # kinds without them: nothing
+    obs = {"ego_state": torch.randn(n, 10, generator=g), "ego_history": torch.randn(n, 4, 4, generator=g),
+           "ego_history_mask": torch.ones(n, 4, dtype=torch.bool), "objects": torch.randn(n, 16, 10, generator=g),
+           "objects_mask": torch.rand(n, 16, generator=g) < 0.5, "command": torch.zeros(n, dtype=torch.long)}
+    idx = torch.randperm(n, generator=g)[:16]
+    batch = ({k: v[idx] for k, v in obs.items()}, target[idx], mask[idx])
+    per_step = model.policy_targets(target[idx], mask[idx])
+    for k in whole:
+        assert torch.equal(whole[k][idx], per_step[k]), k
+    losses = []
+    for extra in ((), ({k: v[idx] for k, v in whole.items()},)):
+        torch.manual_seed(3)                                          # the same dropout masks
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            loss, logs = model.policy_loss(*batch, *extra)
+        losses.append(torch.stack([loss, *logs.values()]))
+    assert torch.equal(losses[0], losses[1])

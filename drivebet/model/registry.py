@@ -11,6 +11,11 @@ probs | None)`` on normalised tensors. Two optional pre-stages run before ``poli
   bins, ARBeT's BPE merges. What it fits lives in the module's buffers, so it is saved with
   the weights and ``Planner.load`` needs nothing else.
 
+A kind whose stage-2 loss reads fixed per-sample values of its frozen stage 1 (VQ-BeT: the
+target's RVQ codes and their decoded chunk) provides ``policy_targets(target, mask) -> dict of
+(N, ...) tensors`` and takes them as ``policy_loss(obs, target, mask, targets)``: the trainer then
+computes them once per train sample when stage 2 starts instead of at every step.
+
 This module imports no torch: the config layer validates ``model:`` against ``MODEL_KINDS``.
 """
 

@@ -57,15 +57,25 @@ class VQBeT(nn.Module):
             logs[f"dead{i}"] = out["dead"][i]
         return out["loss"], logs
 
-    def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,
-                    mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Stage 2: focal losses on the target's codes + L1 of decoded chunk + offset vs target."""
-        # the target's codes in full precision even under bf16 autocast: a near-tie between codes
-        # must resolve as it does in stage 1
-        with torch.no_grad(), torch.autocast(target.device.type, enabled=False):
-            codes = self.rvq.codes(target, mask)                               # (B, Nq)
-            decoded = self.rvq.decode_codes(codes)                             # (B, T, 3)
-        return self.heads.loss(self.query_features(obs), codes, decoded, target, mask)
+    @torch.no_grad()
+    def policy_targets(self, target: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+        """What ``policy_loss`` needs of the frozen RVQ-VAE per sample: the codes of target (N, T, 3)
+        normalised, mask (N, T), as ``codes`` (N, Nq), and their decoded chunk ``decoded`` (N, T, 3).
+
+        In full precision even under bf16 autocast: a near-tie between codes must resolve as it
+        does in stage 1. A pure function of each sample and the frozen RVQ-VAE, so the trainer
+        computes it once per train sample when stage 2 starts.
+        """
+        with torch.autocast(target.device.type, enabled=False):
+            codes = self.rvq.codes(target, mask)                               # (N, Nq)
+            return {"codes": codes, "decoded": self.rvq.decode_codes(codes)}  # decoded (N, T, 3)
+
+    def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor, mask: torch.Tensor,
+                    targets: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Stage 2: focal losses on the target's codes + L1 of decoded chunk + offset vs target.
+        ``targets``: this batch's ``policy_targets(target, mask)`` when computed beforehand."""
+        t = self.policy_targets(target, mask) if targets is None else targets
+        return self.heads.loss(self.query_features(obs), t["codes"], t["decoded"], target, mask)
 
     def plan(self, obs: dict[str, torch.Tensor], num_samples: int, greedy: bool, temperature: float,
              top_k: int | None, generator: torch.Generator | None,
