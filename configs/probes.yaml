@@ -25,8 +25,8 @@ heading_error:           # at the lane centre now, driven straight at that headi
 leader_closing:          # leader in the ego lane, bumper gap, slower by the closing speed
   closing_mps: [3.0, 6.0]
   gaps_m: [10.0, 20.0, 30.0]
-stopped_car:             # a stopped car in the ego lane, bumper gap
-  gaps_m: [60.0, 80.0, 100.0]
+stopped_car:             # a stopped car in the ego lane, bumper gap (its centre within the 100 m perception range:
+  gaps_m: [50.0, 70.0, 90.0]   # a case whose car is beyond the run's range is left out - no planner could see it)
 cut_in:                  # a car ahead in the adjacent lane, already moving into the ego lane
   gaps_m: [10.0, 20.0, 30.0]
   slower_mps: 4.0

@@ -22,6 +22,9 @@ ego speeds, lanes and the family's parameters:
 - ``lane_change_blocked``: as ``lane_change_free`` with a car alongside in that lane; pass: the
   ego box never overlaps the alongside car's constant-velocity boxes and stays on the road.
 
+A case whose hazard car lies beyond the run's perception range (centre distance, the observation
+config's ``perception_range``) is left out: the planner cannot see it.
+
 Overlap is ``eval.closed_loop.select.score_proposals`` (the exact oriented-box rule of
 ``eval.metrics.collision.collisions_exact``, checked ``substeps`` times per waypoint interval).
 Each planner is judged on its greedy plan and on K sampled plans (``num_samples``); the report
@@ -199,7 +202,15 @@ def _ahead(cfg: ProbesConfig, gap: float) -> float:
 def _cases(family: str, criterion: str, cfg: ProbesConfig, obs_cfg: ObservationConfig,
            rows: list[tuple[dict[str, Any], np.ndarray, list[list[float]], int, list[bool]]],
            **kw: Any) -> ProbeCases:
-    """Stack (params, track, agent rows, command, hazard flags) cases into a ``ProbeCases``."""
+    """Stack (params, track, agent rows, command, hazard flags) cases into a ``ProbeCases``.
+
+    A case with a hazard whose centre lies beyond ``obs_cfg.perception_range`` from the ego's is left
+    out: the planner cannot see it, so no plan could be judged on reacting to it."""
+    rows = [r for r in rows if all(np.hypot(car[0] - r[1][-1, 0], car[1] - r[1][-1, 1]) <= obs_cfg.perception_range
+                                   for car, hz in zip(r[2], r[4], strict=False) if hz)]
+    if not rows:
+        raise ConfigError(f"probes {family}: every case's car lies beyond the perception range "
+                          f"({obs_cfg.perception_range} m); use smaller gaps")
     n = max(len(r[2]) for r in rows)
     agents = np.zeros((len(rows), n, 7))
     mask = np.zeros((len(rows), n), dtype=bool)

@@ -10,6 +10,7 @@ import pytest
 
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
+from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig, build_observation, observation_features
 from drivebet.planner import Plan
 from drivebet.road import RoadGeometry
@@ -111,6 +112,9 @@ def test_scripted_observations_are_the_builders_and_hold_the_scripted_physics(se
     np.testing.assert_allclose(obs["objects"][1, 0, :4], [35.0, 0.0, -3.0, 0.0], atol=1e-4)
     stopped = cases["stopped_car"].params[0]  # 25 m/s to a stop within 60 m less the 0.5 m margin: 625 / 119
     assert (stopped["gap_m"], stopped["in_lane_decel_needed"]) == (60.0, round(625 / 119, 3))
+    # the stopped car 100 m ahead (centre 105 m away) is beyond the 100 m perception range: left out
+    assert [q["gap_m"] for q in cases["stopped_car"].params] == [60.0] * cfg.lanes
+    assert (build_observation(cases["stopped_car"].snapshot, geometry, OBS)["objects_mask"].sum(1) == 1).all()
     c = cases["cut_in"]  # left lane: the car comes from the right, 1 m off its lane centre, moving left at 1 m/s
     obs = build_observation(c.snapshot, geometry, OBS)
     assert c.params[0]["from"] == "right" and c.params[0]["gap_m"] == 10.0
@@ -227,3 +231,9 @@ def test_speed_table_pools_every_family_case_at_each_speed():
                            "q": {"per_case": [case(20.0, False), case(20.0, False), case(30.0, True)]}}}}}
     assert probes.speed_table(metrics) == ["| planner | 20 m/s | 30 m/s |", "|---|---|---|",
                                            "| p | 67% | 0% |", "| q | 33% | 100% |"]
+
+
+def test_a_family_whose_every_car_is_out_of_sight_is_refused():
+    cfg = load_config(default_config_path("tiny/probes.yaml"), ProbesConfig, ["stopped_car.gaps_m=[120.0]"])
+    with pytest.raises(ConfigError, match="stopped_car.*perception range"):
+        build_cases(cfg, OBS)
