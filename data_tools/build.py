@@ -73,7 +73,7 @@ from drivebet.samples import (
     OPTIONAL_ARRAYS,
     SPLITS,
     STORED,
-    allocate_split,
+    SplitWriter,
     commit_samples,
     dense_gt,
 )
@@ -670,9 +670,11 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
             raise DataError(f"{', '.join(str(d) for d in log_dirs)}: no {what} (no ego candidate has "
                             f"{cfg.min_future_s} s of future; field 'ego_candidates' or the recordings are too short)")
         scratch = make_temp_dir(Path(out).resolve().parent, prefix=f".{Path(out).name}.scratch-")
+        writers: dict[str, SplitWriter] = {}
         try:
-            splits = {s: allocate_split(scratch, s, counts[s], _row_shapes(cfg)) for s in SPLITS}
-            filled, rows = Counter(), Counter()
+            for s in SPLITS:
+                writers[s] = SplitWriter(scratch, s, counts[s], _row_shapes(cfg))
+            rows = Counter()
             gt_parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {s: [] for s in SPLITS}
             tasks = [parallel.Task(meta.scene_id, _scene_result, (meta, folder, where, i, cfg, kept.pop(meta.scene_id, None)))
                      for i, (meta, folder, where) in enumerate(tables)]
@@ -682,18 +684,18 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
                 boxes, valid, batches = done.value
                 gt_parts[split].append((boxes, valid))
                 for b in batches:
-                    n = len(b["command"])
                     b["gt_base"] = b["gt_base"] + rows[split]  # its GT table starts there (not +=: read-only on Ray)
-                    for k, a in splits[split].items():  # STORED and the optional arrays built
-                        a[filled[split]:filled[split] + n] = b[k]
-                    filled[split] += n
+                    writers[split].append(b)  # STORED and the optional arrays built
                 rows[split] += len(valid)
+            splits = {s: w.close() for s, w in writers.items()}
             for split, parts in gt_parts.items():
                 splits[split]["gt_table"] = np.concatenate([b for b, _ in parts]) if parts else np.zeros((0, 5), np.float32)
                 splits[split]["gt_table_valid"] = np.concatenate([v for _, v in parts]) if parts else np.zeros(0, bool)
             manifest = _manifest(cfg, scenes, assignment, splits)
             commit_samples(scratch, out, splits, manifest)  # the scratch folder becomes ``out``
         finally:
+            for w in writers.values():
+                w.discard()
             shutil.rmtree(scratch, ignore_errors=True)
         manifest["splits"] = {s: dict(v, n=counts[s]) for s, v in manifest["splits"].items()}
         return manifest

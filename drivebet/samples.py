@@ -259,7 +259,7 @@ def commit_samples(folder: str | Path, out: str | Path, splits: dict[str, dict[s
 
     ``splits`` holds per split the stored arrays (``STORED`` and ``GT_TABLE`` keys) and
     ``manifest["splits"][split]["gt_waypoints"]`` the waypoint count T. Arrays that are memory
-    maps of ``folder/<split>/<key>.npy`` (``allocate_split``) stay where they lie (written back by the
+    maps of ``folder/<split>/<key>.npy`` (``SplitWriter``) stay where they lie (written back by the
     kernel like any other file) instead of being written again; any other array is saved. Then the arrays are checked, ``manifest.json``
     written, and ``folder`` renamed onto ``out`` (replacing it).
     """
@@ -274,16 +274,56 @@ def commit_samples(folder: str | Path, out: str | Path, splits: dict[str, dict[s
     return out
 
 
-def allocate_split(folder: str | Path, split: str, n: int, row_shapes: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
-    """Memory-mapped, zero-filled ``.npy`` arrays (every ``STORED`` key, and the ``OPTIONAL_ARRAYS``
-    that ``row_shapes`` names) for ``n`` samples of one split inside ``folder``, to
-    be filled in place and committed with ``commit_samples``; ``row_shapes`` per array key."""
-    (Path(folder) / split).mkdir(parents=True, exist_ok=True)
-    spec = {k: v for k, v in {**STORED, **OPTIONAL_ARRAYS}.items() if k in row_shapes}
-    if n == 0:  # an empty file cannot be memory-mapped; commit_samples saves these
-        return {k: np.zeros((0, *row_shapes[k]), dtype=dtype) for k, (dtype, _) in spec.items()}
-    return {k: np.lib.format.open_memmap(Path(folder) / split / f"{k}.npy", mode="w+", dtype=dtype,
-                                         shape=(n, *row_shapes[k])) for k, (dtype, _) in spec.items()}
+class SplitWriter:
+    """The stored arrays of one split, written row block by row block, in order, as ``.npy`` files in
+    ``folder/<split>/`` (every ``STORED`` key, and the ``OPTIONAL_ARRAYS`` that ``row_shapes`` names;
+    ``row_shapes`` per key), for ``n`` samples in all. ``close`` returns them as read-only memory maps of
+    those files, which ``commit_samples`` leaves in place. Sequential writes instead of filling a
+    writable memory map: no page fault per 4 kB of new file (~0.2 s of system time per 100k samples)."""
+
+    def __init__(self, folder: str | Path, split: str, n: int, row_shapes: dict[str, tuple[int, ...]]):
+        self.where = Path(folder) / split
+        self.where.mkdir(parents=True, exist_ok=True)
+        self.n, self.filled = n, 0
+        self.spec = {k: (np.dtype(dtype), (n, *row_shapes[k])) for k, (dtype, _) in {**STORED, **OPTIONAL_ARRAYS}.items()
+                     if k in row_shapes}
+        self.files = {}
+        for k, (dtype, shape) in self.spec.items():
+            f = open(self.where / f"{k}.npy", "wb")  # closed by close / discard
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(dtype),
+                                                     "fortran_order": False, "shape": shape})
+            self.files[k] = f
+
+    def append(self, batch: dict[str, np.ndarray]) -> None:
+        """Write the next rows: ``batch`` holds every key, each with the same number of rows (cast and
+        broadcast to the row shape as an assignment into the array would)."""
+        m = len(batch["command"])
+        if self.filled + m > self.n:
+            raise DataError(f"{self.where}: {self.filled + m} samples written, {self.n} allocated")
+        for k, f in self.files.items():
+            dtype, shape = self.spec[k]
+            v = batch[k]
+            if not (isinstance(v, np.ndarray) and v.dtype == dtype and v.shape == (m, *shape[1:])
+                    and v.flags.c_contiguous):
+                block = np.empty((m, *shape[1:]), dtype)
+                block[...] = v
+                v = block
+            f.write(v.data)
+        self.filled += m
+
+    def discard(self) -> None:
+        """Close the files (a build that failed; its scratch folder is removed)."""
+        for f in self.files.values():
+            f.close()
+
+    def close(self) -> dict[str, np.ndarray]:
+        """Finish the files; the split's arrays (read-only memory maps; empty arrays for n = 0)."""
+        self.discard()
+        if self.filled != self.n:
+            raise DataError(f"{self.where}: {self.filled} samples written, {self.n} allocated")
+        if self.n == 0:  # an empty file cannot be memory-mapped; commit_samples saves these
+            return {k: np.zeros(shape, dtype) for k, (dtype, shape) in self.spec.items()}
+        return {k: np.load(self.where / f"{k}.npy", mmap_mode="r") for k in self.spec}
 
 
 def _write_folder(folder: Path, out: Path, splits: dict[str, dict[str, np.ndarray]], manifest: dict[str, Any]) -> None:

@@ -176,3 +176,35 @@ def test_scenes_on_an_identical_road_share_one_geometry():
     a, b, c = build._road_geometry(road(0.0)), build._road_geometry(road(0.0)), build._road_geometry(road(1e-9))
     assert a is b and c is not a
     assert c.project(np.array([[10.0, 1e-9]]))["lateral"][0] == 0.0
+
+
+def test_split_writer_files_hold_what_assignment_into_arrays_gives(tmp_path):
+    from drivebet.samples import SplitWriter
+
+    shapes = {"ego_history": (4, 4), "command": (), "gt_agents": (3,), "gt_step": (), "lanes_ahead": (3, 2, 2)}
+    n, rng = 11, np.random.default_rng(5)
+    w = SplitWriter(tmp_path, "train", n, shapes)
+    ref = {k: np.zeros((n, *shape), dtype=w.spec[k][0]) for k, shape in shapes.items()}
+    done = 0
+    for m in (4, 0, 7):
+        batch = {"ego_history": rng.normal(size=(m, 4, 4)),                  # float64 -> float32
+                 "command": rng.integers(0, 3, m),                             # int64 -> stored dtype
+                 "gt_agents": rng.integers(-1, 40, (m, 3)).astype(np.int32)[:, ::-1],  # not contiguous
+                 "gt_step": np.full(m, 7, np.int64),
+                 "lanes_ahead": rng.normal(size=(m, 1, 2, 2)).astype(np.float32)}  # broadcast over rows
+        w.append(batch)
+        for k in shapes:
+            ref[k][done:done + m] = batch[k]
+        done += m
+    arrays = w.close()
+    for k in shapes:
+        assert isinstance(arrays[k], np.memmap) and arrays[k].dtype == ref[k].dtype
+        assert np.array_equal(arrays[k], ref[k]) and np.array_equal(np.load(tmp_path / "train" / f"{k}.npy"), ref[k])
+    with pytest.raises(DataError, match="12 samples written, 11 allocated"):
+        SplitWriter(tmp_path, "val", 11, shapes).append({k: np.zeros((12, *s)) for k, s in shapes.items()})
+    short = SplitWriter(tmp_path, "test", 3, shapes)
+    short.append({k: np.zeros((2, *s)) for k, s in shapes.items()})
+    with pytest.raises(DataError, match="2 samples written, 3 allocated"):
+        short.close()
+    empty = SplitWriter(tmp_path, "none", 0, shapes).close()
+    assert {k: (v.shape, v.dtype) for k, v in empty.items()} == {k: (r[:0].shape, r.dtype) for k, r in ref.items()}
