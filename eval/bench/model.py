@@ -228,7 +228,9 @@ def benchmark(cfg: RunConfig, data: str | None, train_steps: int, num_samples: i
         rate = train_steps * bs / seconds
         full = full_stage1 if stage == 1 else full_stage2
         projected += full * bs / rate
-        lines.append(f"training stage {stage}: {rate:,.0f} samples/s ({seconds / train_steps * 1e3:.1f} ms/step)")
+        cpu = summary["stage_cpu_seconds"][stage] / train_steps * 1e3
+        lines.append(f"training stage {stage}: {rate:,.0f} samples/s ({seconds / train_steps * 1e3:.1f} ms/step; "
+                     f"CPU {cpu:.1f} ms/step, all threads: the figure other jobs on the cores change least)")
     lines.append(f"projected training time of the config ({full_stage1} + {full_stage2} steps): "
                  f"{projected / 60:.1f} min (excluding validation)")
     one = {k: v[:1] for k, v in obs.items()}
