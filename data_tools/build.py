@@ -525,9 +525,17 @@ def _position_stats(x: np.ndarray, mask: np.ndarray, floor: float) -> dict[str, 
     """Mean and std (floored at ``floor``) per position over the samples where ``mask``:
     x (B, *pos, F), mask (B, *pos) -> lists of shape (*pos, F)."""
     def blocks(mean: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        buf = np.empty((min(len(x), STATS_ROWS) + 1, *x.shape[1:]))
         for i in range(0, max(len(x), 1), STATS_ROWS):
-            v, m = np.asarray(x[i:i + STATS_ROWS], dtype=np.float64), np.asarray(mask[i:i + STATS_ROWS])[..., None]
-            yield v * m if mean is None else ((v - mean) ** 2) * m
+            v, m = x[i:i + STATS_ROWS], np.asarray(mask[i:i + STATS_ROWS])[..., None]
+            out = buf[:len(v) + 1]
+            if mean is None:            # v * m, in float64
+                np.multiply(v, m, out=out[1:])
+            else:                       # ((v - mean) ** 2) * m
+                np.subtract(v, mean, out=out[1:])
+                np.square(out[1:], out=out[1:])
+                np.multiply(out[1:], m, out=out[1:])
+            yield out
 
     count = np.maximum(np.asarray(mask)[..., None].sum(axis=0), 1)
     mean = _row_sum(blocks()) / count
@@ -538,9 +546,17 @@ def _position_stats(x: np.ndarray, mask: np.ndarray, floor: float) -> dict[str, 
 def _stats(x: np.ndarray, mask: np.ndarray) -> dict[str, list]:
     """Per-feature mean and std (floored at 1e-3) over the rows where ``mask``; x (..., F) or (B, T, 3)."""
     def blocks(mean: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        per_row = int(np.prod(mask.shape[1:], dtype=np.int64))
+        buf = np.empty((min(len(x), STATS_ROWS) * per_row + 1, *x.shape[mask.ndim:]))
         for i in range(0, max(len(x), 1), STATS_ROWS):
-            v = x[i:i + STATS_ROWS][mask[i:i + STATS_ROWS]].astype(np.float64)
-            yield v if mean is None else (v - mean) ** 2
+            v = x[i:i + STATS_ROWS][mask[i:i + STATS_ROWS]]
+            out = buf[:len(v) + 1]
+            if mean is None:            # v in float64
+                out[1:] = v
+            else:                       # (v - mean) ** 2
+                np.subtract(v, mean, out=out[1:])
+                np.square(out[1:], out=out[1:])
+            yield out
 
     n = int(np.count_nonzero(mask))
     if n == 0:
@@ -554,10 +570,16 @@ def _stats(x: np.ndarray, mask: np.ndarray) -> dict[str, list]:
 def _row_sum(blocks: Iterator[np.ndarray]) -> np.ndarray:
     """The axis-0 sum of the blocks' concatenation, one block at a time, with the bits of numpy's sum of
     the whole (numpy adds the rows of a C-ordered array one after another into each output element,
-    starting from 0, so each block continues from the previous blocks' total)."""
+    starting from 0, so each block continues from the previous blocks' total). Each block comes with a
+    free first row (rows 1.. hold the block): the running total goes there, and the block plus it is
+    summed, without a copy of the block."""
     total = None
     for b in blocks:
-        total = b.sum(axis=0) if total is None else np.concatenate([total[None], b]).sum(axis=0)
+        if total is None:
+            total = b[1:].sum(axis=0)
+        else:
+            b[0] = total
+            total = b.sum(axis=0)
     return total
 
 
