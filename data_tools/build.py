@@ -32,6 +32,7 @@ folder beside the output, so the build's memory does not grow with the dataset.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import math
 import shutil
@@ -154,6 +155,19 @@ class DenseScene:
     @property
     def n_frames(self) -> int:
         return self.valid.shape[0]
+
+    def rows(self, frame: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """``state[frame, col]`` (..., 8) for index arrays of one shape, by a take of whole rows of the
+        flat (F * N, 8) state (several times faster than numpy's multi-array indexing)."""
+        return np.take(self.state.reshape(-1, self.state.shape[2]), frame * self.state.shape[1] + col, axis=0)
+
+    @functools.cached_property
+    def _xy(self) -> np.ndarray:
+        return np.ascontiguousarray(self.state[..., 0:2]).reshape(-1, 2)
+
+    def xy(self, frame: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """``state[frame, col, 0:2]`` (..., 2), from a contiguous copy of the positions made on first use."""
+        return np.take(self._xy, frame * self.state.shape[1] + col, axis=0)
 
     def columns_of(self, ids: list[int] | np.ndarray) -> np.ndarray:
         """Column indices of the agent ids that appear in the scene (absent ones are skipped)."""
@@ -349,7 +363,7 @@ def _near_agents(dense: DenseScene, alive: np.ndarray, frame: np.ndarray, ego: n
     hundreds of vehicles, a few dozen near the ego).
     """
     cand = alive[frame]                                                       # (B, Nmax)
-    rel = to_ego_frame(dense.state[frame[:, None], np.maximum(cand, 0), 0:2], pose)
+    rel = to_ego_frame(dense.xy(frame[:, None], np.maximum(cand, 0)), pose)
     near = (cand >= 0) & (cand != ego[:, None]) & (np.hypot(rel[..., 0], rel[..., 1]) <= reach)
     count = near.sum(axis=1)
     rows, c = np.nonzero(near)                                                # row by row, in alive order
@@ -379,7 +393,7 @@ def _batch_samples(dense: DenseScene, alive: np.ndarray, geom: RoadGeometry, fra
     cc = np.maximum(cols, 0)
     amask = cols >= 0
     snap = WorldSnapshot(
-        ego_track=S[hfc, ego[:, None], 0:4],
+        ego_track=dense.rows(hfc, ego[:, None])[..., 0:4],
         ego_track_mask=(hf >= 0) & V[hfc, ego[:, None]],
         ego_size=S[frame, ego, 6:8],
         agents=S[frame[:, None, None], cc[..., None], _AGENT_FIELDS],
@@ -389,7 +403,7 @@ def _batch_samples(dense: DenseScene, alive: np.ndarray, geom: RoadGeometry, fra
     obs = build_observation(snap, geom, cfg.observation)
 
     wf = frame[:, None] + o.future_stride * np.arange(1, T + 1)               # (B, T)
-    wp = S[np.minimum(wf, dense.n_frames - 1), ego[:, None]]
+    wp = dense.rows(np.minimum(wf, dense.n_frames - 1), ego[:, None])
     target = np.concatenate([to_ego_frame(wp[..., 0:2], pose), wrap_angle(wp[..., 2] - pose[:, None, 2])[..., None]],
                             axis=-1)
     target = np.where(ego_ok[..., None], target, 0.0)

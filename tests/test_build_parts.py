@@ -208,3 +208,16 @@ def test_split_writer_files_hold_what_assignment_into_arrays_gives(tmp_path):
         short.close()
     empty = SplitWriter(tmp_path, "none", 0, shapes).close()
     assert {k: (v.shape, v.dtype) for k, v in empty.items()} == {k: (r[:0].shape, r.dtype) for k, r in ref.items()}
+
+
+def test_dense_scene_rows_and_positions_are_numpy_indexing():
+    from data_tools.build import DenseScene
+
+    rng = np.random.default_rng(9)
+    F, N = 40, 13
+    state = rng.normal(size=(F, N, 8))
+    dense = DenseScene(np.arange(N), state, np.zeros((F, N), np.int8), np.zeros((F, N), np.int32), np.ones((F, N), bool))
+    frame, col = rng.integers(0, F, (50, 1)), rng.integers(0, N, (50, 7))
+    assert np.array_equal(dense.rows(frame, col), state[frame, col])
+    assert np.array_equal(dense.xy(frame, col), state[frame, col, 0:2])
+    assert dense.xy(frame[:, 0], col[:, 0]).shape == (50, 2)
