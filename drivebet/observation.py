@@ -390,24 +390,29 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     x, y = o[:, 0], o[:, 1]
     # candidates: the two segments at each object's nearest chain point
     near_pt = _nearest_point(x, y, cx, cy, b)                                   # (P,)
+    # (B, J) point and (B, S) segment arrays are read flat, at rows b (one take instead of 2-D indexing)
+    cxf, cyf, uxf, uyf, lenf = cx.ravel(), cy.ravel(), ux.ravel(), uy.ravel(), seg_len.ravel()
+    bj, bs = b * (S + 1), b * S
     best = np.empty(len(idx), np.int64)
     t = np.empty(len(idx))
     d2 = np.full(len(idx), np.inf)
     for seg in (np.maximum(near_pt - 1, 0), np.minimum(near_pt, S - 1)):      # the segment ending / starting there
-        rx, ry = x - cx[b, seg], y - cy[b, seg]
-        sx, sy = ux[b, seg], uy[b, seg]
-        tc = np.clip(rx * sx + ry * sy, np.where(seg == 0, -np.inf, 0.0), np.where(seg == S - 1, np.inf, seg_len[b, seg]))
+        rx, ry = x - cxf[bj + seg], y - cyf[bj + seg]
+        sx, sy = uxf[bs + seg], uyf[bs + seg]
+        tc = np.clip(rx * sx + ry * sy, np.where(seg == 0, -np.inf, 0.0), np.where(seg == S - 1, np.inf, lenf[bs + seg]))
         e = (rx - tc * sx) ** 2 + (ry - tc * sy) ** 2
         closer = e < d2
         best, t, d2 = np.where(closer, seg, best), np.where(closer, tc, t), np.where(closer, e, d2)
-    rx, ry = x - cx[b, best], y - cy[b, best]
+    pj, ps = bj + best, bs + best
+    rx, ry = x - cxf[pj], y - cyf[pj]
     s = offsets[best] + t
-    lat = ux[b, best] * ry - uy[b, best] * rx
-    w = chain["width"][b, best]
+    lat = uxf[ps] * ry - uyf[ps] * rx
+    w = chain["width"].ravel()[pj]
     # the lane direction at the object: the chain points' lane headings, interpolated (ego frame)
     h = wrap_angle(chain["heading"] - pose[:, 2:3])                            # (B, J)
-    h0 = h[b, best]
-    hd = h0 + np.clip(t / seg_len[b, best], 0.0, 1.0) * wrap_angle(h[b, best + 1] - h0)
+    hf = h.ravel()
+    h0 = hf[pj]
+    hd = h0 + np.clip(t / lenf[ps], 0.0, 1.0) * wrap_angle(hf[pj + 1] - h0)
     lx, ly = np.cos(hd), np.sin(hd)
     row = np.where(np.abs(lat) <= 0.5 * w, 0, np.where(lat > 0, 1, 2))
     aligned = o[:, 4] * lx + o[:, 5] * ly > align_cos
@@ -423,8 +428,8 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     j0 = int(np.searchsorted(offsets, 0.0))                                    # the chain point at the ego
     obj_along = (o[:, 2] + speed[b]) * lx + (o[:, 3] + 0.0) * ly               # relative velocity + ego's, along the lane
     gap, closing = np.zeros((B, K)), np.zeros((B, K))
-    gap[b, k] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])
-    closing[b, k] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)
+    gap.ravel()[idx] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])
+    closing.ravel()[idx] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)
     rows = np.repeat(np.arange(B), n_slots)
     feats = np.stack([gap[rows, pick], closing[rows, pick]], -1).reshape(B, n_slots, 2)
     return np.where(found[..., None], feats, 0.0), found
@@ -442,14 +447,16 @@ def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray,
     flat_order = order.ravel()
     base, first = span * b, b * J
     guess = flat_order[np.clip(np.searchsorted(keys, x + base), first, first + J - 1)]
-    ex, ey = x - cx[b, guess], y - cy[b, guess]
+    cxf, cyf = cx.ravel(), cy.ravel()
+    ex, ey = x - cxf[first + guess], y - cyf[first + guess]
     r = np.sqrt(ex * ex + ey * ey) * (1.0 + 1e-9) + 1e-12 * span * B + 1e-9    # covers the keys' rounding
     lo = np.clip(np.searchsorted(keys, x + base - r, side="left"), first, first + J)
     hi = np.clip(np.searchsorted(keys, x + base + r, side="right"), first, first + J)
     n = hi - lo
     q = np.repeat(np.arange(len(x)), n)                                         # (point, candidate) pairs
     j = flat_order[np.arange(n.sum()) + np.repeat(lo - (np.cumsum(n) - n), n)]
-    ex, ey = x[q] - cx[b[q], j], y[q] - cy[b[q], j]
+    fq = first[q] + j
+    ex, ey = x[q] - cxf[fq], y[q] - cyf[fq]
     d2 = ex * ex + ey * ey
     starts = run_starts(q)
     nearest = np.repeat(np.minimum.reduceat(d2, starts), np.diff(np.append(starts, len(q)))) if len(q) else d2
