@@ -21,3 +21,16 @@ def test_nearest_chain_point_is_the_first_argmin_of_the_squared_distances():
     ref = np.argmin((x[:, None] - cx[b]) ** 2 + (y[:, None] - cy[b]) ** 2, axis=1)
     assert _nearest_point(x, y, cx, cy, b).tolist() == ref.tolist()
     assert _nearest_point(x[:0], y[:0], cx, cy, b[:0]).tolist() == []
+
+
+def test_gather_is_take_along_axis_on_axis_1():
+    from drivebet.observation import _gather
+
+    rng = np.random.default_rng(2)
+    B, N = 37, 11
+    idx = np.argsort(rng.random((B, N)), axis=1)[:, :6]
+    for a in (rng.random((B, N)) < 0.5, rng.normal(size=(B, N, 2)), rng.normal(size=(B, N, 7))[:, :, ::2]):
+        ref = np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
+        got = _gather(a, idx)
+        assert got.dtype == ref.dtype and np.array_equal(got, ref)
+    assert _gather(rng.normal(size=(B, 0, 3)), np.zeros((B, 0), np.int64)).shape == (B, 0, 3)
