@@ -281,8 +281,8 @@ class RoadGeometry:
     def _nearest_pairs(self, xy: np.ndarray, point: np.ndarray, seg: np.ndarray, within: np.ndarray | None,
                        offset: int) -> _Near:
         """``_nearest`` on (point, segment) pairs (P,) ascending by point then segment; point ids + offset."""
-        rx = xy[point, 0] - self._ax[seg]
-        ry = xy[point, 1] - self._ay[seg]
+        rx = xy[:, 0][point] - self._ax[seg]                                # a column, then its take: ~3x faster
+        ry = xy[:, 1][point] - self._ay[seg]                                # than indexing (point, 0)
         ux, uy = self._ux[seg], self._uy[seg]
         t = rx * ux + ry * uy                                               # along-segment coordinate
         tc = np.clip(t, 0.0, self._len[seg])
