@@ -366,12 +366,13 @@ def _near_agents(dense: DenseScene, alive: np.ndarray, frame: np.ndarray, ego: n
     rel = to_ego_frame(dense.xy(frame[:, None], np.maximum(cand, 0)), pose)
     near = (cand >= 0) & (cand != ego[:, None]) & (np.hypot(rel[..., 0], rel[..., 1]) <= reach)
     count = near.sum(axis=1)
-    rows, c = np.nonzero(near)                                                # row by row, in alive order
-    slot = np.arange(len(rows)) - np.repeat(np.cumsum(count) - count, count)  # kept agents first, in order
+    hit = np.flatnonzero(near)                                                # row by row, in alive order
+    slot = np.arange(len(hit)) - np.repeat(np.cumsum(count) - count, count)  # kept agents first, in order
     cols = np.full((len(frame), max(int(count.max(initial=0)), 1)), -1, cand.dtype)
-    cols[rows, slot] = cand[rows, c]
+    at = hit // cand.shape[1] * cols.shape[1] + slot                          # flat (row, slot) positions
+    cols.ravel()[at] = cand.ravel()[hit]
     out = np.zeros((*cols.shape, 2))
-    out[rows, slot] = rel[rows, c]
+    out.reshape(-1, 2)[at] = rel.reshape(-1, 2)[hit]
     return cols, out
 
 
