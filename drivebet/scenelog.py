@@ -259,7 +259,8 @@ def read_scene_agents(folder: str | Path, scene_id: str, n_frames: int | None = 
     if not path.is_file():
         raise DataError(f"{path}: missing agent table for scene {scene_id}")
     try:
-        df = pq.ParquetFile(path).read().to_pandas()
+        # one thread (the reader runs inside single-threaded builds and workers; Arrow's pool only adds CPU)
+        df = pq.ParquetFile(path, memory_map=True).read(use_threads=False).to_pandas(use_threads=False)
     except (pa.ArrowException, OSError, ValueError) as e:
         raise DataError(f"{path}: unreadable Parquet (truncated or corrupt): {str(e).splitlines()[0]}") from None
     return validate_agents(df, str(path), n_frames)
