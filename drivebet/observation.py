@@ -325,14 +325,15 @@ def _objects(snap: WorldSnapshot, pose: np.ndarray, ego_speed: np.ndarray,
             _gather(x, keep) for x in (present, rel, dist, ag, ryaw, is_truck))
     ego_v = ego_speed[:, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], axis=-1)
     rel_v = rotate_to_ego(ag[..., 3:5] - ego_v[:, None, :], pose[:, 2])
-    feats = np.concatenate([rel, rel_v, np.cos(ryaw)[..., None], np.sin(ryaw)[..., None], ag[..., 5:7],
-                            is_truck[..., None], dist[..., None]], axis=-1)
-    feats = np.where(present[..., None], feats, 0.0)
-    n = feats.shape[1]
-    if n < K:  # fewer agents than slots: pad empty slots
-        feats = np.concatenate([feats, np.zeros((B, K - n, feats.shape[2]))], axis=1)
-        present = np.concatenate([present, np.zeros((B, K - n), dtype=bool)], axis=1)
-    return feats, present
+    n = present.shape[1]
+    feats = np.zeros((B, K, len(OBJECT_FEATURES)))         # filled slot by slot; fewer agents than slots: zeros
+    f = feats[:, :n]
+    f[..., 0:2], f[..., 2:4], f[..., 4], f[..., 5] = rel, rel_v, np.cos(ryaw), np.sin(ryaw)
+    f[..., 6:8], f[..., 8], f[..., 9] = ag[..., 5:7], is_truck, dist
+    f[~present] = 0.0
+    out = np.zeros((B, K), dtype=bool)
+    out[:, :n] = present
+    return feats, out
 
 
 def _ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], cfg: ObservationConfig
