@@ -351,8 +351,8 @@ def _ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], cfg: Observ
 
 def _lanes_ahead(geom: RoadGeometry, chain: dict[str, np.ndarray], offsets: np.ndarray, pose: np.ndarray,
                  cfg: ObservationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Lane centre points ahead (B, 3, P, 2) ego frame (rows ``LANE_ROWS``; zeros where not valid)
-    and valid (B, 3, P): the ego lane at the chain points, its neighbours abreast of them."""
+    """Lane centre points ahead (B, 3, P, 2) float32 ego frame (rows ``LANE_ROWS``; zeros where not
+    valid) and valid (B, 3, P): the ego lane at the chain points, its neighbours abreast of them."""
     k0 = int(np.searchsorted(offsets, 0.0)) + 1
     sl = slice(k0, k0 + cfg.lanes_ahead_points)
     xy, heading, width, valid = chain["xy"][:, sl], chain["heading"][:, sl], chain["width"][:, sl], chain["valid"][:, sl]
@@ -361,8 +361,12 @@ def _lanes_ahead(geom: RoadGeometry, chain: dict[str, np.ndarray], offsets: np.n
     c, v = geom.abreast(np.tile(xy.reshape(-1, 2), (2, 1)), np.tile(heading.ravel(), 2),
                         np.concatenate([width.ravel(), -width.ravel()]))
     mask = np.concatenate([valid[:, None], v.reshape(2, B, P).transpose(1, 0, 2)], axis=1)       # (B, 3, P)
-    points = np.concatenate([xy[:, None], c.reshape(2, B, P, 2).transpose(1, 0, 2, 3)], axis=1)  # (B, 3, P, 2)
-    return np.where(mask[..., None], to_ego_frame(points, pose), 0.0), mask
+    side = c.reshape(2, B, P, 2).transpose(1, 0, 2, 3)                                           # (B, 2, P, 2)
+    out = np.empty((B, 3, P, 2), np.float32)    # ego frame in float64, stored rounded to float32
+    out[:, 0, :, 0], out[:, 0, :, 1] = _ego_frame_xy(xy[..., 0], xy[..., 1], pose)
+    out[:, 1:, :, 0], out[:, 1:, :, 1] = _ego_frame_xy(side[..., 0], side[..., 1], pose)
+    out[~mask] = 0.0
+    return out, mask
 
 
 def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.ndarray, present: np.ndarray,
@@ -521,7 +525,7 @@ def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: Obser
         chain, offsets = _ego_lane_chain(geom, lane, cfg)
     if cfg.lanes_ahead:
         points, mask = _lanes_ahead(geom, chain, offsets, pose, cfg)
-        out.update(lanes_ahead=points.astype(np.float32), lanes_ahead_mask=mask)
+        out.update(lanes_ahead=points, lanes_ahead_mask=mask)
     if cfg.neighbours:
         feats, mask = _neighbours(chain, offsets, objects, objects_mask, pose, snap.ego_size[:, 0], speed,
                                   geom.align_cos)
