@@ -5,6 +5,12 @@ highway:
   config: highway-fast.yaml # highway-fast-v0 traffic (3 lanes, 20 vehicles, 30 s), as driven closed-loop
   count: 240                # episodes (noise bursts drop ~23 % of anchors; 80 gave too few car-following states)
   workers: 2
+highway_fast:               # faster traffic: other vehicles and the expert at 25-30 m/s, the ego speeds the probes
+  config: highway-fast.yaml #   ask about and highway-fast-v0's own traffic never reaches (its own run seed)
+  count: 60
+  workers: 2
+  seed: 4000
+  overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]"]
 sumo:
   config: sumo.yaml
   count: 6                  # scenes
