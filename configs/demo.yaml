@@ -6,8 +6,10 @@ highway:
   count: 240                # episodes (noise bursts drop ~23 % of anchors; 80 gave too few car-following states)
   workers: 2
 highway_fast:               # faster traffic: other vehicles and the expert at 25-30 m/s, the ego speeds the probes
-  config: highway-fast.yaml #   ask about and highway-fast-v0's own traffic never reaches (its own run seed)
-  count: 60
+  config: highway-fast.yaml #   ask about and highway-fast-v0's own traffic never reaches (its own run seed).
+  count: 0                  # off: 60 episodes (with highway-fast.yaml hold_fraction 0.3) lifted the probes (lateral
+                            # 8 -> 61 %, heading 56 -> 78 %) but greedy VQ-BeT then drifted off the road in 6 of 100
+                            # closed-loop episodes (2 collisions); see README "Demo results"
   workers: 2
   seed: 4000
   overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]"]

@@ -24,6 +24,7 @@ noise:                 # DART-style perturbation bursts (recovery data); targets
   accel: [0.5, 1.5]             # m/s^2, |acceleration offset| held over a burst (random sign)
   min_interval_s: 8.0           # s from a burst's end to that vehicle's next one
   vehicles: all                 # every vehicle (all are ego candidates); "ego" perturbs only the expert
-  hold_fraction: 0.3            # share of bursts that are lateral holds: 2.5-4 s parallel to the lane, 0.2-0.6 m off
+  hold_fraction: 0.0            # share of bursts that are lateral holds: 2.5-4 s parallel to the lane, 0.2-0.6 m off
+                                # (0.3 with 60 fast-traffic episodes: better probes, worse greedy driving; README)
   hold_offset_m: [0.2, 0.6]     # m beside the lane centre, random side
   hold_duration_s: [2.5, 4.0]   # s
