@@ -64,7 +64,9 @@ def test_bursts_start_at_the_configured_rate_and_offset_the_controls_by_the_draw
     assert 0.4 < (signs > 0).mean() < 0.6
 
 
-def test_a_steering_burst_moves_the_expert_off_the_lane_centre_and_it_steers_back():
+def _drive_lone_expert(noise: NoiseConfig, frames: int) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
+    """A lane-keeping expert alone at 25 m/s on a lane centre, driven ``frames`` steps with ``noise``:
+    (its perturbed frame intervals, signed lateral offset (m) and heading error (rad) after each step)."""
     env = make_env("highway-fast-v0", {"lanes_count": 3, "vehicles_count": 0}, seed=0)
     keeps_lane = ExpertConfig(discretionary_rate=(0.0, 0.0), min_acc_gain=1e9, desired_speed=(25.0, 25.0))
     ego = install_expert(env, np.random.default_rng(0), keeps_lane)
@@ -73,53 +75,44 @@ def test_a_steering_burst_moves_the_expert_off_the_lane_centre_and_it_steers_bac
     ego.on_state_update()
     ego.target_lane_index = ego.lane_index
     lane = env.unwrapped.road.network.get_lane(ego.lane_index)
-    one_burst = NoiseConfig(rate_per_min=1e9, duration_s=(1.0, 1.0), steer=(0.05, 0.05), accel=(0.0, 0.0),
-                            min_interval_s=1e6)
-    inj = BurstInjector(one_burst, np.random.default_rng(3), SIM_DT)
+    inj = BurstInjector(noise, np.random.default_rng(3), SIM_DT)
     lateral, heading = [], []
-    for frame in range(1, 81):
+    for frame in range(1, frames + 1):
         step_simulation(env, lambda f=frame: inj.perturb([ego], f))
         lateral.append(lane.local_coordinates(ego.position)[1])
         heading.append(ego.heading - lane.heading_at(lane.local_coordinates(ego.position)[0]))
+    env.close()
+    return inj.intervals[id(ego)], np.array(lateral), np.array(heading)
+
+
+def test_a_steering_burst_moves_the_expert_off_the_lane_centre_and_it_steers_back():
+    one_burst = NoiseConfig(rate_per_min=1e9, duration_s=(1.0, 1.0), steer=(0.05, 0.05), accel=(0.0, 0.0),
+                            min_interval_s=1e6)
+    intervals, lateral, heading = _drive_lone_expert(one_burst, 80)
     lateral, heading = np.abs(lateral), np.abs(heading)
-    assert inj.intervals[id(ego)] == [[1, 10]]  # frames 1..10: 1 s at 10 Hz
+    assert intervals == [[1, 10]]  # frames 1..10: 1 s at 10 Hz
     # A held offset d = 0.05 rad at 25 m/s pulls towards d * v * 0.6 s = 0.75 m (time constant 0.6 s):
     # after 1 s about 0.75 * (1 - exp(-1 / 0.6)) = 0.6 m, less the heading loop's lag.
     assert 0.3 < lateral[9] < 0.75
     assert 0.02 < heading[:20].max() < 0.08
     assert lateral.argmax() < 15  # the expert turns back within half a second of the burst's end
     assert lateral[50:].max() < 0.05 and heading[50:].max() < 0.005  # back on the centre 4 s later
-    env.close()
 
 
 def test_a_lateral_hold_keeps_the_expert_parallel_to_its_lane_beside_the_centre_then_it_returns():
-    env = make_env("highway-fast-v0", {"lanes_count": 3, "vehicles_count": 0}, seed=0)
-    keeps_lane = ExpertConfig(discretionary_rate=(0.0, 0.0), min_acc_gain=1e9, desired_speed=(25.0, 25.0))
-    ego = install_expert(env, np.random.default_rng(0), keeps_lane)
-    ego.position = env.unwrapped.road.network.get_lane(("0", "1", 1)).position(100.0, 0.0)
-    ego.heading, ego.speed = 0.0, 25.0
-    ego.on_state_update()
-    ego.target_lane_index = ego.lane_index
-    lane = env.unwrapped.road.network.get_lane(ego.lane_index)
     one_hold = NoiseConfig(rate_per_min=1e9, hold_fraction=1.0, hold_offset_m=(0.4, 0.4), hold_duration_s=(3.0, 3.0),
                            accel=(0.0, 0.0), min_interval_s=1e6)
-    inj = BurstInjector(one_hold, np.random.default_rng(3), SIM_DT)
-    lateral, heading = [], []
-    for frame in range(1, 91):
-        step_simulation(env, lambda f=frame: inj.perturb([ego], f))
-        lateral.append(lane.local_coordinates(ego.position)[1])
-        heading.append(ego.heading - lane.heading_at(lane.local_coordinates(ego.position)[0]))
-    lateral, heading = np.array(lateral), np.abs(heading)
-    assert inj.intervals[id(ego)] == [[1, 30]]  # frames 1..30: 3 s at 10 Hz
+    intervals, lateral, heading = _drive_lone_expert(one_hold, 90)
+    heading = np.abs(heading)
+    assert intervals == [[1, 30]]  # frames 1..30: 3 s at 10 Hz
     side = np.sign(lateral[29])
     # the lane-keeping loop (time constant ~0.6 s) settles on the held line: the last second of the hold
     # at 0.4 m +- 2 cm, heading along the lane within 2 mrad, and never past the line
     assert np.abs(side * lateral[20:30] - 0.4).max() < 0.02 and heading[20:30].max() < 0.002
     assert (side * lateral[:30]).max() < 0.42
-    assert lateral[70:].max() < 0.02 and heading[70:].max() < 0.005  # back on the centre 4 s after release
+    assert np.abs(lateral[70:]).max() < 0.02 and heading[70:].max() < 0.005  # back on the centre 4 s after release
     # the steering law only saw the shifted position: the car itself was never moved
     assert np.abs(np.diff(lateral)).max() < 0.1
-    env.close()
 
 
 @pytest.fixture(scope="module")
