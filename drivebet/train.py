@@ -408,11 +408,9 @@ class _Trainer:
                     loss, logs = self.model.rvq_loss(train["target"][idx], train["target_mask"][idx])
                 else:
                     with autocast(self.device, self.precision):
-                        batch = ({k: train[k][idx] for k in OBS_KEYS if k in train}, train["target"][idx],
-                                 train["target_mask"][idx])
-                        if targets:
-                            batch += ({k: v[idx] for k, v in targets.items()},)
-                        loss, logs = self.model.policy_loss(*batch)
+                        extra = {"targets": {k: v[idx] for k, v in targets.items()}} if targets else {}
+                        loss, logs = self.model.policy_loss({k: train[k][idx] for k in OBS_KEYS if k in train},
+                                                            train["target"][idx], train["target_mask"][idx], **extra)
                 opt.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 params = [p for g in opt.param_groups for p in g["params"]]

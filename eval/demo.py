@@ -29,7 +29,7 @@ from typing import Any
 from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError, DrivebetError
-from drivebet.io import write_json, write_text
+from drivebet.io import read_json_object, write_json, write_text
 
 STAGES_FILE = "stages.json"
 STAGE_ORDER = ("record highway-env", "record highway-env (fast traffic)", "record SUMO", "build samples", "train vqbet",
@@ -227,23 +227,14 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     st = _Stages(out)
     seed = str(cfg.seed)
     logs = [out / "logs" / "highway"]
-    st.run("record highway-env", logs[0] / "scenes.json",
-           ["data", "record-highway", "--config", _resolve(cfg.highway.config, base), "--episodes",
-            str(cfg.highway.count), "--seed", seed, "--workers", str(cfg.highway.workers), "--out", str(logs[0]),
-            *_set_args(cfg.highway.overrides)])
-    fast = cfg.highway_fast
-    if fast.count:
+    st.run("record highway-env", logs[0] / "scenes.json", _record_argv("record-highway", cfg.highway, seed, logs[0], base))
+    if cfg.highway_fast.count:
         logs.append(out / "logs" / "highway_fast")
         st.run("record highway-env (fast traffic)", logs[-1] / "scenes.json",
-               ["data", "record-highway", "--config", _resolve(fast.config, base), "--episodes", str(fast.count),
-                "--seed", str(fast.seed), "--workers", str(fast.workers), "--out", str(logs[-1]),
-                *_set_args(fast.overrides)])
+               _record_argv("record-highway", cfg.highway_fast, str(cfg.highway_fast.seed), logs[-1], base))
     if cfg.sumo.count:
         logs.append(out / "logs" / "sumo")
-        st.run("record SUMO", logs[-1] / "scenes.json",
-               ["data", "record-sumo", "--config", _resolve(cfg.sumo.config, base), "--scenes", str(cfg.sumo.count),
-                "--seed", seed, "--workers", str(cfg.sumo.workers), "--out", str(logs[-1]),
-                *_set_args(cfg.sumo.overrides)])
+        st.run("record SUMO", logs[-1] / "scenes.json", _record_argv("record-sumo", cfg.sumo, seed, logs[-1], base))
     samples = out / "samples"
     st.run("build samples", samples / "manifest.json",
            ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), "--out", str(samples)])
@@ -323,6 +314,13 @@ def _train_argv(run_dir: Path, samples: Path, config: str, overrides: list[str])
     return [*argv, "--config", config, *_set_args(overrides)]
 
 
+def _record_argv(command: str, stage: SourceStage, seed: str, out: Path, base: Path) -> list[str]:
+    """`drivebet data record-highway / record-sumo` arguments of one recording stage."""
+    count = "--episodes" if command == "record-highway" else "--scenes"
+    return ["data", command, "--config", _resolve(stage.config, base), count, str(stage.count), "--seed", seed,
+            "--workers", str(stage.workers), "--out", str(out), *_set_args(stage.overrides)]
+
+
 def _set_args(overrides: list[str]) -> list[str]:
     """Config overrides as a command's repeated ``--set KEY=VALUE`` arguments."""
     return [a for o in overrides for a in ("--set", o)]
@@ -341,7 +339,7 @@ def _train(st: _Stages, name: str, run_dir: Path, argv: list[str]) -> None:
 def _read(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise DataError(f"{path}: missing (the stage that writes it did not finish)")
-    return json.loads(path.read_text())
+    return read_json_object(path)
 
 
 def _fmt(x: Any, digits: int = 2) -> str:

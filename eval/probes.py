@@ -207,7 +207,7 @@ def _cases(family: str, criterion: str, cfg: ProbesConfig, obs_cfg: ObservationC
     A case with a hazard whose centre lies beyond ``obs_cfg.perception_range`` from the ego's is left
     out: the planner cannot see it, so no plan could be judged on reacting to it."""
     rows = [r for r in rows if all(np.hypot(car[0] - r[1][-1, 0], car[1] - r[1][-1, 1]) <= obs_cfg.perception_range
-                                   for car, hz in zip(r[2], r[4], strict=False) if hz)]
+                                   for car, hz in zip(r[2], r[4], strict=True) if hz)]
     if not rows:
         raise ConfigError(f"probes {family}: every case's car lies beyond the perception range "
                           f"({obs_cfg.perception_range} m); use smaller gaps")

@@ -84,8 +84,7 @@ class BurstInjector:
         self.cfg = cfg
         self.rng = rng
         self.p_start = 1.0 - float(np.exp(-cfg.rate_per_min / 60.0 * dt))
-        self.frames = (max(1, round(cfg.duration_s[0] / dt)), max(1, round(cfg.duration_s[1] / dt)))
-        self.hold_frames = (max(1, round(cfg.hold_duration_s[0] / dt)), max(1, round(cfg.hold_duration_s[1] / dt)))
+        self.frames, self.hold_frames = _frame_span(cfg.duration_s, dt), _frame_span(cfg.hold_duration_s, dt)
         self.gap_frames = round(cfg.min_interval_s / dt)
         self.active: dict[int, _Burst] = {}
         self.intervals: dict[int, list[list[int]]] = {}
@@ -127,6 +126,11 @@ class BurstInjector:
         return _Burst(int(self.rng.integers(self.frames[0], self.frames[1] + 1)),
                       float(sign[0] * self.rng.uniform(*self.cfg.steer)),
                       float(sign[1] * self.rng.uniform(*self.cfg.accel)))
+
+
+def _frame_span(seconds: tuple[float, float], dt: float) -> tuple[int, int]:
+    """A (low, high) duration in s as whole simulation steps, at least one each."""
+    return max(1, round(seconds[0] / dt)), max(1, round(seconds[1] / dt))
 
 
 def _hold_steering(vehicle, offset: float) -> float:
