@@ -36,3 +36,8 @@ lane_change:             # a slow leader in the ego lane; the adjacent lane free
   gap_m: 30.0
   slower_mps: 6.0
   alongside_m: [-6.0, 0.0, 6.0]   # blocked: the alongside car's centre ahead of the ego's, m
+expert:                  # the IDM/MOBIL expert reference row (eval/probe_expert.py; --no-expert leaves it out)
+  lane_policy: command   # command: 0 keep = no lane change, 1/2 = change to that side once MOBIL's safety holds;
+                         # mobil: the command ignored, MOBIL decides (incentive, keep-right bias, safety)
+  time_headway_s: 1.5    # IDM T, the middle of the recorder's [1.0, 2.0] s (desired speed = the ego's speed now)
+  politeness: 0.25       # MOBIL p, the middle of the recorder's [0.0, 0.5]

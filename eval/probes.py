@@ -29,7 +29,10 @@ Overlap is ``eval.closed_loop.select.score_proposals`` (the exact oriented-box r
 ``eval.metrics.collision.collisions_exact``, checked ``substeps`` times per waypoint interval).
 Each planner is judged on its greedy plan and on K sampled plans (``num_samples``); the report
 gives the greedy pass rate and the fraction of sampled plans passing, per family. The
-constant-velocity planner always runs as the reference of what not reacting scores.
+constant-velocity planner always runs as the reference of what not reacting scores, and the
+IDM/MOBIL expert the learned planners imitate (``eval.probe_expert``: each case re-enacted in
+highway-env, the expert following the command) as the reference of what the teacher passes
+(``--no-expert`` leaves it out).
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ from drivebet.road import RoadGeometry, wrap_angle
 from drivebet.scenelog import Lane, Road
 
 FORMAT = "drivebet-probes"
+LANE_POLICIES = ("command", "mobil")
 FAMILIES = ("lateral_offset", "heading_error", "leader_closing", "stopped_car", "cut_in", "lane_change_free",
             "lane_change_blocked")
 
@@ -94,6 +98,20 @@ class LaneChangeFamily:
 
 
 @dataclass
+class ExpertProbeConfig:
+    """The ``expert:`` section: the reference expert's fixed parameters (``eval.probe_expert``)."""
+
+    lane_policy: str = "command"   # "command": follow the case's command; "mobil": MOBIL decides alone
+    time_headway_s: float = 1.5    # IDM T: the middle of the recorder's [1.0, 2.0] s
+    politeness: float = 0.25       # MOBIL p: the middle of the recorder's [0.0, 0.5]
+
+    def __post_init__(self) -> None:
+        require(self.lane_policy in LANE_POLICIES, "expert.lane_policy", f"must be one of {list(LANE_POLICIES)}")
+        require(self.time_headway_s > 0, "expert.time_headway_s", "must be > 0")
+        require(0 <= self.politeness <= 1, "expert.politeness", "must lie in [0, 1]")
+
+
+@dataclass
 class ProbesConfig:
     """configs/probes.yaml (see the comments there)."""
 
@@ -118,6 +136,7 @@ class ProbesConfig:
     stopped_car: StoppedFamily = field(default_factory=StoppedFamily)
     cut_in: CutInFamily = field(default_factory=CutInFamily)
     lane_change: LaneChangeFamily = field(default_factory=LaneChangeFamily)
+    expert: ExpertProbeConfig = field(default_factory=ExpertProbeConfig)
 
     def __post_init__(self) -> None:
         require(self.num_samples >= 1, "num_samples", "must be >= 1")
@@ -386,12 +405,15 @@ class ProbePlanner:
     obs_cfg: ObservationConfig
 
 
-def load_probe_planners(runs: list[str], compare: list[str], data: str | None, with_cv: bool) -> list[ProbePlanner]:
-    """``--run`` folders (kind from their config.json), ``--compare NAME=KIND:RUN`` ones, then the CV reference."""
+def load_probe_planners(runs: list[str], compare: list[str], data: str | None, with_cv: bool,
+                        expert: ExpertProbeConfig | None = None) -> list[ProbePlanner]:
+    """``--run`` folders (kind from their config.json), ``--compare NAME=KIND:RUN`` ones, then the expert
+    reference (unless ``expert`` is None) and the CV one."""
     from drivebet.planner import Planner
     from eval.closed_loop.evaluate import observation_config
     from eval.open_loop import parse_planner_specs
     from eval.planners import ConstantVelocityPlanner
+    from eval.probe_expert import ExpertReference
 
     specs: list[tuple[str, str, str | None]] = []
     loaded: dict[str, Any] = {}
@@ -402,6 +424,8 @@ def load_probe_planners(runs: list[str], compare: list[str], data: str | None, w
         loaded[name] = planner
     if compare:
         specs += parse_planner_specs(None, None, compare)
+    if expert is not None:
+        specs.append(("expert", "expert", None))
     if with_cv and "cv" not in [s[1] for s in specs]:
         specs.append(("cv", "cv", None))
     names = [s[0] for s in specs]
@@ -410,7 +434,9 @@ def load_probe_planners(runs: list[str], compare: list[str], data: str | None, w
     out = []
     for name, kind, run in specs:
         obs_cfg = observation_config(run, data)[0] if run is not None else ObservationConfig()
-        if kind == "cv":
+        if kind == "expert":
+            planner = ExpertReference(expert)
+        elif kind == "cv":
             planner = ConstantVelocityPlanner.from_features(observation_features(obs_cfg), obs_cfg.future_steps,
                                                             1.0 / obs_cfg.future_hz)
         else:
@@ -426,6 +452,8 @@ def run_probes(planners: list[ProbePlanner], cfg: ProbesConfig,
     """Every planner on every family -> (metrics, drawings: family -> cases, plans and verdicts per planner)."""
     from tqdm import tqdm
 
+    from eval.probe_expert import ExpertReference, expert_plans
+
     road = probe_road(cfg)
     geometry = RoadGeometry(road)
     families: dict[str, Any] = {}
@@ -434,16 +462,23 @@ def run_probes(planners: list[ProbePlanner], cfg: ProbesConfig,
     for p in planners:
         waypoint_dt = 1.0 / p.obs_cfg.future_hz
         for family, cases in build_cases(cfg, p.obs_cfg).items():
-            plans = plan_cases(p.planner, cases, geometry, p.obs_cfg, cfg, family_seed(cfg.seed, family))
+            if isinstance(p.planner, ExpertReference):
+                plans, crashed = expert_plans(cases, geometry, p.obs_cfg, cfg, p.planner.cfg)
+            else:
+                plans = plan_cases(p.planner, cases, geometry, p.obs_cfg, cfg, family_seed(cfg.seed, family))
             verdict = judge(cases, plans, geometry, cfg, waypoint_dt)
             fam = families.setdefault(family, {"criterion": cases.criterion, "planners": {}})
             fam["planners"][p.name] = summarise(cases, plans, verdict)
+            if isinstance(p.planner, ExpertReference):  # crashes inside highway-env's own (unmargined) check
+                fam["planners"][p.name]["highway_env_crashes"] = int(crashed.sum())
             drawings.setdefault(family, {"cases": cases, "road": road, "geometry": geometry, "planners": {}})["planners"][p.name] = (
                 plans, verdict["passed"])
             bar.update()
     bar.close()
     metrics = {"format": FORMAT, "version": 1, "config": to_dict(cfg),
                "planners": {p.name: {"kind": p.kind, "run": p.run} for p in planners}, "families": families}
+    if "expert" in metrics["planners"]:
+        metrics["planners"]["expert"]["params"] = to_dict(next(p.planner.cfg for p in planners if p.name == "expert"))
     return metrics, drawings
 
 
@@ -475,6 +510,21 @@ def speed_table(metrics: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _expert_note(metrics: dict[str, Any]) -> list[str]:
+    """The report's line on the ``expert`` row, if there is one."""
+    e = metrics["planners"].get("expert")
+    if e is None:
+        return []
+    p = e["params"]
+    lanes = ("lane changes only towards the command's side, as soon as MOBIL's safety criterion holds; none "
+             "under command 0 (keep)" if p["lane_policy"] == "command" else "MOBIL choosing lane changes by "
+             "itself, the command ignored")
+    return ["", "`expert`: the IDM/MOBIL expert the planners imitate, each case re-enacted in highway-env with "
+            f"the other cars moving as the criterion predicts them; desired speed = its speed now, IDM headway "
+            f"{p['time_headway_s']} s, politeness {p['politeness']}, no random wishes, {lanes}. Deterministic: "
+            "its sampled plans are its greedy plan. A family it fails asks more than the teacher does."]
+
+
 def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
     """report.md: the planner x family table (greedy / sampled pass rates), the criteria, the plots."""
     fams = list(metrics["families"])
@@ -484,7 +534,7 @@ def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
              f"{metrics['config']['lane_width']} m), built through `build_observation`; ego speeds "
              f"{metrics['config']['speeds']} m/s. Cell: greedy pass rate over the cases / fraction of the "
              f"{metrics['config']['num_samples']} sampled plans per case that pass. `cv` (constant velocity, "
-             "straight ahead) is the reference of what not reacting scores.", "",
+             "straight ahead) is the reference of what not reacting scores.", *_expert_note(metrics), "",
              *pass_rate_table(metrics), "", "| family | cases | pass criterion |", "|---|---|---|"]
     for f in fams:
         first = metrics["families"][f]["planners"][names[0]]
@@ -579,6 +629,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=positive_int, default=None, help="K sampled plans per case (num_samples)")
     parser.add_argument("--seed", type=seed_arg, default=None, help="sampling seed (overrides seed)")
     parser.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity reference")
+    parser.add_argument("--no-expert", action="store_true",
+                        help="leave out the IDM/MOBIL expert reference (each case re-enacted in highway-env)")
     add_set_argument(parser, "speeds=[25.0]")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -588,9 +640,10 @@ def run(args: argparse.Namespace) -> int:
     overrides += [f"num_samples={args.samples}"] if args.samples is not None else []
     overrides += [f"seed={args.seed}"] if args.seed is not None else []
     cfg = load_config(args.config, ProbesConfig, overrides)
-    if not args.run and not args.compare and args.no_cv:
-        raise ConfigError("nothing to probe: give --run RUN or --compare NAME=KIND:RUN (or drop --no-cv)")
-    planners = load_probe_planners(args.run, args.compare, args.data, not args.no_cv)
+    if not args.run and not args.compare and args.no_cv and args.no_expert:
+        raise ConfigError("nothing to probe: give --run RUN or --compare NAME=KIND:RUN (or drop --no-cv / --no-expert)")
+    planners = load_probe_planners(args.run, args.compare, args.data, not args.no_cv,
+                                   None if args.no_expert else cfg.expert)
     import torch
 
     threads = torch.get_num_threads()

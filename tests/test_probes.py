@@ -201,7 +201,11 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0
     assert "| vqbet |" in capsys.readouterr().out
     m = json.loads((tmp_path / "a" / "metrics.json").read_text())
-    assert set(m["planners"]) == {"vqbet", "again", "cv"} and set(m["families"]) == set(probes.FAMILIES)
+    assert set(m["planners"]) == {"vqbet", "again", "expert", "cv"} and set(m["families"]) == set(probes.FAMILIES)
+    assert m["planners"]["expert"]["params"] == {"lane_policy": "command", "time_headway_s": 1.5, "politeness": 0.25}
+    for fam in m["families"].values():  # the teacher passes every tiny case, deterministically, without crashing
+        e = fam["planners"]["expert"]
+        assert e["greedy_pass_rate"] == e["sampled_pass_rate"] == 1.0 and e["highway_env_crashes"] == 0
     for fam in m["families"].values():
         a, b = fam["planners"]["vqbet"], fam["planners"]["again"]
         assert a == b and 0.0 <= a["greedy_pass_rate"] <= 1.0 and a["samples"] == 2
@@ -209,7 +213,8 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
     assert m["families"]["stopped_car"]["planners"]["cv"]["greedy_pass_rate"] == 0.0
     for family in probes.FAMILIES:
         assert (tmp_path / "a" / "plots" / f"{family}.png").is_file()
-    assert "| again |" in (tmp_path / "a" / "report.md").read_text()
+    report = (tmp_path / "a" / "report.md").read_text()
+    assert "| again |" in report and "| expert | 100% / 100% |" in report and "`expert`: the IDM/MOBIL expert" in report
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0
     assert (tmp_path / "a" / "metrics.json").read_bytes() == (tmp_path / "b" / "metrics.json").read_bytes()
     capsys.readouterr()
@@ -220,6 +225,10 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
     assert "config.json" in capsys.readouterr().err and not (tmp_path / "c").exists()
     assert main(["eval", "probes", "--compare", "x=nope:r", "--out", str(tmp_path / "c")]) == 2
     assert "--compare" in capsys.readouterr().err
+    assert main(["eval", "probes", "--no-cv", "--no-expert", "--out", str(tmp_path / "c")]) == 2
+    assert "nothing to probe" in capsys.readouterr().err and not (tmp_path / "c").exists()
+    assert main([*argv, "--no-expert", "--no-cv", "--out", str(tmp_path / "d")]) == 0
+    assert set(json.loads((tmp_path / "d" / "metrics.json").read_text())["planners"]) == {"vqbet", "again"}
 
 
 def test_speed_table_pools_every_family_case_at_each_speed():
