@@ -73,6 +73,19 @@ class _Frames:
         return cols
 
 
+def since_lane_change(history: list[dict[str, np.ndarray]], ego_id: int, free_s: float) -> float:
+    """Seconds since the ego's lane id last changed in ``history`` (frames SIM_DT apart, the branch state
+    last), or ``free_s`` when it kept one lane throughout: what the labelling expert's lane-change timer
+    (``ExpertVehicle.since_change``) would read had it driven those frames itself. Without it a fresh
+    expert may start a change at once, right after the planner finished one, which no recording shows."""
+    lanes = [r["lane_id"][r["agent_id"] == ego_id] for r in history]
+    lanes = [int(x[0]) if len(x) else None for x in lanes]
+    for k in range(len(lanes) - 1, 0, -1):
+        if lanes[k] != lanes[k - 1]:
+            return (len(lanes) - 1 - k) * SIM_DT
+    return free_s
+
+
 def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, expert_cfg: ExpertConfig,
                  rng: np.random.Generator, n_future: int, scene_id: str) -> tuple[SceneMeta, pd.DataFrame]:
     """One labelled scene: ``history`` (the planner's last frames, the branch state last), then the expert
@@ -84,6 +97,7 @@ def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, exp
     # the copy's vehicles keep their agent ids: same list order as the original's at the branch
     ids = {id(c): frames.agent_of[id(v)] for c, v in zip(sim.road.vehicles, base.road.vehicles, strict=True)}
     expert = install_expert(sim, rng, expert_cfg)
+    expert.since_change = timer = since_lane_change(history, ego_id, expert_cfg.min_interval_s)
     ids[id(expert)] = ego_id
     future = _Frames(sim.road, ids)
     rows = list(history)
@@ -105,7 +119,7 @@ def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, exp
     meta = SceneMeta(scene_id=scene_id, source=SOURCE, dt=SIM_DT, n_frames=len(rows), road=road_from_env(sim.road),
                      ego_candidates=[ego_id], recorded_ego=ego_id, crashed=bool(expert.crashed),
                      crash_frame=crash_frame, perturbed={ego_id: [[0, len(history) - 1]]},
-                     extra={"expert": expert.params.to_json(), "end": end})
+                     extra={"expert": expert.params.to_json(), "end": end, "since_change_s": timer})
     return meta, agents_frame(columns, scene_id)
 
 

@@ -11,6 +11,7 @@ from drivebet.scenelog import read_scene_log
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec, make_driver
 from eval.closed_loop.harness import run_episode
+from eval.dagger import since_lane_change
 
 TINY_CL = str(default_config_path("tiny/closed_loop.yaml"))
 DRIVE = ["--config", TINY_CL, "--set", "duration_s=4.0", "--episodes", "1", "--seed", "5", "--no-progress"]
@@ -42,6 +43,10 @@ def test_dagger_labels_the_planners_states_with_the_expert_and_build_takes_one_s
         # frames 0..20 are the planner's own closed-loop driving, untouched by the branch's copy
         np.testing.assert_allclose(track[["x", "y", "yaw", "speed"]].to_numpy()[:21], log.state[step - 20:step + 1],
                                    atol=1e-9)
+        # the expert's lane-change timer starts where the planner's last change left it (or free: 3 s)
+        lanes = track["lane_id"].to_numpy()[:21]
+        changed = np.flatnonzero(lanes[1:] != lanes[:-1])
+        assert m.extra["since_change_s"] == (pytest.approx((20 - changed[-1] - 1) * 0.1) if len(changed) else cfg.expert.min_interval_s)
         if step < len(log.state) - 1:  # from there the expert drives: not the planner's continuation
             rest = log.state[step + 1:, :2]
             assert np.abs(track[["x", "y"]].to_numpy()[21:21 + len(rest)] - rest).max() > 0.05
@@ -55,6 +60,16 @@ def test_dagger_labels_the_planners_states_with_the_expert_and_build_takes_one_s
     assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(again), *DRIVE]) == 0
     files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
     assert all((again / p).read_bytes() == (out / p).read_bytes() for p in files)
+
+
+def test_the_labelling_experts_lane_change_timer_reads_the_planners_last_change():
+    # frames 0.1 s apart, the branch state last; agent 7 is the ego, agent 3 changes lanes too (ignored)
+    def rows(ego_lanes, other_lanes):
+        return [{"agent_id": np.array([3, 7]), "lane_id": np.array([o, e])} for e, o in zip(ego_lanes, other_lanes, strict=True)]
+    assert since_lane_change(rows([1, 1, 1, 2, 2], [0, 0, 0, 0, 0]), 7, 3.0) == pytest.approx(0.1)
+    assert since_lane_change(rows([1, 2, 2, 2, 2], [0, 0, 0, 0, 0]), 7, 3.0) == pytest.approx(0.3)
+    assert since_lane_change(rows([2, 1, 1, 1, 1], [0, 0, 1, 1, 2]), 7, 3.0) == pytest.approx(0.3)
+    assert since_lane_change(rows([1, 1, 1, 1, 1], [0, 1, 2, 1, 0]), 7, 3.0) == 3.0   # kept its lane: free
 
 
 def test_dagger_rejects_a_label_interval_off_the_simulation_step(mlp_run, tmp_path, capsys):
