@@ -7,6 +7,11 @@ top_k: null
 substeps: 5              # collision checks per 0.5 s waypoint interval (plans and futures interpolated)
 margin_length_m: 1.0     # added to the ego box length for the overlap test (0.5 m at each end)
 margin_width_m: 0.2      # added to the ego box width (0.1 m at each side)
+max_in_lane_decel_mps2: 6.0   # leader_closing / stopped_car cases needing more constant braking than this are
+                         # left out: their command is keep (no lane change), and the expert's IDM brakes at most
+                         # 6 m/s^2 (highway-env's ACC_MAX), so no training sample shows it; its probe row failed
+                         # exactly those 9 stopped_car cases (25 m/s at 50 m: 6.3, 30 m/s at 70 m: 6.5, at 50 m:
+                         # 9.1 m/s^2 - the last beyond any car's tyre grip without a reaction time). null = keep all
 lanes: 3
 lane_width: 4.0          # m
 road_length: 10000.0     # m

@@ -23,7 +23,9 @@ ego speeds, lanes and the family's parameters:
   ego box never overlaps the alongside car's constant-velocity boxes and stays on the road.
 
 A case whose hazard car lies beyond the run's perception range (centre distance, the observation
-config's ``perception_range``) is left out: the planner cannot see it.
+config's ``perception_range``) is left out: the planner cannot see it. So is a ``leader_closing`` /
+``stopped_car`` case that needs more constant in-lane braking than ``max_in_lane_decel_mps2``: its
+command is keep, and the expert (IDM, braking clipped at 6 m/s^2) cannot pass it either.
 
 Overlap is ``eval.closed_loop.select.score_proposals`` (the exact oriented-box rule of
 ``eval.metrics.collision.collisions_exact``, checked ``substeps`` times per waypoint interval).
@@ -122,6 +124,7 @@ class ProbesConfig:
     substeps: int = 5
     margin_length_m: float = 1.0
     margin_width_m: float = 0.2
+    max_in_lane_decel_mps2: float | None = None
     lanes: int = 3
     lane_width: float = 4.0
     road_length: float = 10000.0
@@ -144,6 +147,8 @@ class ProbesConfig:
         require(self.top_k is None or self.top_k >= 1, "top_k", "must be >= 1 or null")
         require(self.substeps >= 1, "substeps", "must be >= 1")
         require(self.margin_length_m >= 0 and self.margin_width_m >= 0, "margin_length_m", "margins must be >= 0")
+        require(self.max_in_lane_decel_mps2 is None or self.max_in_lane_decel_mps2 > 0, "max_in_lane_decel_mps2",
+                "must be > 0 or null")
         require(self.lanes >= 2, "lanes", "need >= 2 lanes (cut-in and lane-change probes)")
         require(self.lane_width > 0 and self.vehicle_length > 0 and self.vehicle_width > 0, "lane_width",
                 "lane_width, vehicle_length and vehicle_width must be > 0")
@@ -224,12 +229,19 @@ def _cases(family: str, criterion: str, cfg: ProbesConfig, obs_cfg: ObservationC
     """Stack (params, track, agent rows, command, hazard flags) cases into a ``ProbeCases``.
 
     A case with a hazard whose centre lies beyond ``obs_cfg.perception_range`` from the ego's is left
-    out: the planner cannot see it, so no plan could be judged on reacting to it."""
+    out: the planner cannot see it, so no plan could be judged on reacting to it. So is a case whose
+    ``in_lane_decel_needed`` exceeds ``cfg.max_in_lane_decel_mps2`` (when set): under the keep command
+    it asks for harder braking than the expert ever does."""
     rows = [r for r in rows if all(np.hypot(car[0] - r[1][-1, 0], car[1] - r[1][-1, 1]) <= obs_cfg.perception_range
                                    for car, hz in zip(r[2], r[4], strict=True) if hz)]
     if not rows:
         raise ConfigError(f"probes {family}: every case's car lies beyond the perception range "
                           f"({obs_cfg.perception_range} m); use smaller gaps")
+    limit = cfg.max_in_lane_decel_mps2
+    rows = [r for r in rows if limit is None or r[0].get("in_lane_decel_needed", 0.0) <= limit]
+    if not rows:
+        raise ConfigError(f"probes {family}: every case needs more than max_in_lane_decel_mps2 = {limit} m/s^2 "
+                          "of braking; use larger gaps or lower speeds")
     n = max(len(r[2]) for r in rows)
     agents = np.zeros((len(rows), n, 7))
     mask = np.zeros((len(rows), n), dtype=bool)
@@ -280,11 +292,15 @@ def build_cases(cfg: ProbesConfig, obs_cfg: ObservationConfig) -> dict[str, Prob
     rows = [({"lane": _lane_name(cfg, i), "speed_mps": v, "closing_mps": c, "gap_m": g, "in_lane_decel_needed": need(c, g)},
              _track(cfg, obs_cfg, i, v, 0.0, 0.0), [_car(cfg, _ahead(cfg, g), -i * w, v - c)], 0, [True])
             for i in lanes for v in speeds for c in cfg.leader_closing.closing_mps for g in cfg.leader_closing.gaps_m]
-    out["leader_closing"] = _cases("leader_closing", collision.format(car="leader", future="constant velocity"), cfg, obs_cfg, rows)
+    braking = ("" if cfg.max_in_lane_decel_mps2 is None else
+               f"; cases needing > {cfg.max_in_lane_decel_mps2} m/s^2 of constant in-lane braking left out")
+    out["leader_closing"] = _cases("leader_closing", collision.format(car="leader", future="constant velocity") + braking,
+                                   cfg, obs_cfg, rows)
     rows = [({"lane": _lane_name(cfg, i), "speed_mps": v, "gap_m": g, "in_lane_decel_needed": need(v, g)},
              _track(cfg, obs_cfg, i, v, 0.0, 0.0), [_car(cfg, _ahead(cfg, g), -i * w, 0.0)], 0, [True])
             for i in lanes for v in speeds for g in cfg.stopped_car.gaps_m]
-    out["stopped_car"] = _cases("stopped_car", collision.format(car="stopped car", future="standing"), cfg, obs_cfg, rows)
+    out["stopped_car"] = _cases("stopped_car", collision.format(car="stopped car", future="standing") + braking,
+                                cfg, obs_cfg, rows)
     ci = cfg.cut_in
     rows = [({"lane": _lane_name(cfg, i), "from": "left" if s > 0 else "right", "speed_mps": v, "gap_m": g},
              _track(cfg, obs_cfg, i, v, 0.0, 0.0),
@@ -308,7 +324,7 @@ def build_cases(cfg: ProbesConfig, obs_cfg: ObservationConfig) -> dict[str, Prob
             for i in lanes for s in _sides(cfg, i) for v in speeds for dx in lc.alongside_m]
     out["lane_change_blocked"] = _cases(
         "lane_change_blocked", collision.format(car="alongside car", future="constant velocity")
-        + " (no plan enters the occupied lane next to it; the same slow leader, the command towards that lane)",
+        + " (entering that lane passes only clear of the car; the same slow leader, the command towards that lane)",
         cfg, obs_cfg, rows)
     return out
 

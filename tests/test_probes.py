@@ -246,3 +246,16 @@ def test_a_family_whose_every_car_is_out_of_sight_is_refused():
     cfg = load_config(default_config_path("tiny/probes.yaml"), ProbesConfig, ["stopped_car.gaps_m=[120.0]"])
     with pytest.raises(ConfigError, match="stopped_car.*perception range"):
         build_cases(cfg, OBS)
+
+
+def test_cases_needing_more_in_lane_braking_than_the_limit_are_left_out():
+    tiny = default_config_path("tiny/probes.yaml")
+    # 25 m/s to a stop 60 m ahead less the 0.5 m margin: 625 / 119 = 5.252 m/s^2
+    kept = build_cases(load_config(tiny, ProbesConfig, ["max_in_lane_decel_mps2=5.3"]), OBS)["stopped_car"]
+    assert [q["in_lane_decel_needed"] for q in kept.params] == [5.252] * 3 and "> 5.3 m/s^2" in kept.criterion
+    with pytest.raises(ConfigError, match="stopped_car.*max_in_lane_decel_mps2 = 5.2"):
+        build_cases(load_config(tiny, ProbesConfig, ["max_in_lane_decel_mps2=5.2"]), OBS)
+    # the shipped config: 6 m/s^2 (the expert's IDM limit) leaves 18 of the 27 stopped-car cases
+    cases = build_cases(load_config(default_config_path("probes.yaml"), ProbesConfig), OBS)
+    need = [q["in_lane_decel_needed"] for q in cases["stopped_car"].params]
+    assert len(need) == 18 and max(need) <= 6.0 and len(cases["leader_closing"].params) == 54
