@@ -28,3 +28,9 @@ noise:                 # DART-style perturbation bursts (recovery data); targets
                                 # (0.3 with 60 fast-traffic episodes: better probes, worse greedy driving; README)
   hold_offset_m: [0.2, 0.6]     # m beside the lane centre, random side
   hold_duration_s: [2.5, 4.0]   # s
+cut_in:                # traffic that cuts in close (what the cut_in probes ask about; highway-env's MOBIL never imposes
+                       # more than 2 m/s^2 on the new follower, so no recorded follower ever brakes hard for one)
+  fraction: 0.0                 # share of the other vehicles, drawn per episode; never ego candidates; 0 = off
+  max_braking_imposed: 6.0      # m/s^2 they may make their new follower brake (highway-env's ACC_MAX)
+  min_acc_gain: 0.0             # m/s^2 MOBIL incentive threshold (highway-env 0.2)
+  politeness: 0.0               # MOBIL p

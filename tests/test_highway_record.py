@@ -177,3 +177,48 @@ def test_traffic_speed_sets_every_other_vehicles_speed_and_keeps_the_default_tra
     assert later[later["agent_id"] != meta.recorded_ego]["speed"].mean() > 25.0  # IDM keeps them fast
     with pytest.raises(ConfigError, match="traffic_speed"):
         load_config(TINY, record.HighwayRecordConfig, ["traffic_speed=[29.0, 27.0]"])
+
+
+def test_a_cutting_in_vehicle_takes_a_gap_that_highway_envs_mobil_refuses():
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    def scene():
+        road = Road(network=RoadNetwork.straight_road_network(lanes=2, length=1000.0))
+        lanes = road.network.lanes_list()
+        # a slow leader ahead in lane 0, the lane-1 follower 45 m behind at the same speed (IDM: 47.5 m wanted)
+        me = IDMVehicle(road, lanes[0].position(100.0, 0.0), speed=25.0, target_speed=25.0)
+        slow = IDMVehicle(road, lanes[0].position(125.0, 0.0), speed=15.0, target_speed=15.0)
+        follower = IDMVehicle(road, lanes[1].position(55.0, 0.0), speed=25.0, target_speed=25.0)
+        road.vehicles += [me, slow, follower]
+        return me, follower, road.network.get_lane(("0", "1", 1)), ("0", "1", 1)
+
+    me, follower, lane, target = scene()
+    imposed = me.acceleration(ego_vehicle=follower, front_vehicle=me)
+    assert -6.0 < imposed < -2.0  # the follower would have to brake 2-6 m/s^2
+    assert not me.mobil(target)  # highway-env's default: at most 2 m/s^2 imposed
+    cfg = record.CutInConfig(fraction=1.0)
+    assert record.make_cutting_in([me], cfg, np.random.default_rng(0)) == [me]
+    assert me.mobil(target)
+    assert IDMVehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED == 2.0  # class constant untouched: other vehicles keep it
+    other, _, _, _ = scene()
+    assert not other.mobil(target)
+    drawn = record.make_cutting_in([other, follower], record.CutInConfig(fraction=0.0), np.random.default_rng(0))
+    assert drawn == [] and not other.mobil(target)
+
+
+def test_cut_in_traffic_is_never_an_ego_candidate_and_off_keeps_the_bytes(recorded, tmp_path):
+    out0, metas, tables = recorded
+    cfg = load_config(TINY, record.HighwayRecordConfig, ["cut_in.fraction=1.0"])
+    record.record_highway(cfg, 1, seed=0, out=tmp_path / "cut", workers=1, progress=False)
+    (meta,), cut = read_scene_log(tmp_path / "cut")
+    others = sorted(set(cut[meta.scene_id]["agent_id"].unique()) - {meta.recorded_ego})
+    assert meta.generator["cutting_in"] == [int(a) for a in others]
+    assert meta.ego_candidates == [meta.recorded_ego] and len(metas[0].ego_candidates) > 1
+    assert meta.generator["cut_in_seed"] == record.cut_in_seed(0, 0)
+    off = load_config(TINY, record.HighwayRecordConfig, ["cut_in.fraction=0.0"])
+    record.record_highway(off, 1, seed=0, out=tmp_path / "off", workers=1, progress=False)
+    scene = f"{metas[0].scene_id}.parquet"
+    assert next((tmp_path / "off").rglob(scene)).read_bytes() == next(out0.rglob(scene)).read_bytes()
+    with pytest.raises(ConfigError, match="cut_in.fraction"):
+        load_config(TINY, record.HighwayRecordConfig, ["cut_in.fraction=1.5"])

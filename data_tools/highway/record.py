@@ -43,6 +43,28 @@ SOURCE = "highway-env"
 
 
 @dataclass
+class CutInConfig:
+    """Traffic that cuts in close: a share of the other vehicles change lanes with highway-env's MOBIL
+    allowed to impose hard braking on their new follower (its default allows 2 m/s^2, so the recorded
+    followers, expert or traffic, never brake for a close cut-in). Those vehicles are never ego
+    candidates: their lane changes are not driving to learn from, their followers' reactions are."""
+
+    fraction: float = 0.0               # share of the other vehicles, drawn per episode; 0 = off (same bytes)
+    max_braking_imposed: float = 6.0    # m/s^2 their new follower may be made to brake (highway-env ACC_MAX)
+    min_acc_gain: float = 0.0           # m/s^2 MOBIL incentive threshold (highway-env 0.2)
+    politeness: float = 0.0             # MOBIL p (highway-env 0)
+
+    def __post_init__(self) -> None:
+        require(0.0 <= self.fraction <= 1.0, "cut_in.fraction", "must lie in [0, 1]")
+        require(self.max_braking_imposed > 0, "cut_in.max_braking_imposed", "must be > 0 m/s^2")
+        require(self.politeness >= 0, "cut_in.politeness", "must be >= 0")
+
+    @property
+    def enabled(self) -> bool:
+        return self.fraction > 0.0
+
+
+@dataclass
 class HighwayRecordConfig:
     """What to record: the env, its config overrides, episode length and the expert's ranges."""
 
@@ -55,6 +77,7 @@ class HighwayRecordConfig:
     # m/s: every other vehicle's speed and IDM target speed drawn uniformly from [low, high] at reset (faster
     # traffic than highway-env's 0.7-0.8 x the 30 m/s limit); None: the env's own
     traffic_speed: tuple[float, float] | None = None
+    cut_in: CutInConfig = field(default_factory=CutInConfig)
 
     def __post_init__(self) -> None:
         check_env_id(self.env_id)
@@ -87,6 +110,22 @@ def traffic_seed(run_seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([run_seed, episode]).generate_state(4)[3])
 
 
+def cut_in_seed(run_seed: int, episode: int) -> int:
+    """Seed of the draw of one episode's cutting-in vehicles (``cut_in``; a stream of its own)."""
+    return int(np.random.SeedSequence([run_seed, episode]).generate_state(5)[4])
+
+
+def make_cutting_in(vehicles: list, cfg: CutInConfig, rng: np.random.Generator) -> list:
+    """Draw each of ``vehicles`` with probability ``cfg.fraction`` and give the drawn ones the aggressive
+    MOBIL parameters (instance attributes shadowing IDMVehicle's class constants); returns them."""
+    drawn = [v for v, u in zip(vehicles, rng.random(len(vehicles)), strict=True) if u < cfg.fraction]
+    for v in drawn:
+        v.LANE_CHANGE_MAX_BRAKING_IMPOSED = cfg.max_braking_imposed
+        v.LANE_CHANGE_MIN_ACC_GAIN = cfg.min_acc_gain
+        v.POLITENESS = cfg.politeness
+    return drawn
+
+
 def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
     """Give every vehicle of ``vehicles`` a speed and IDM target speed drawn uniformly from ``speeds`` m/s."""
     for v, speed in zip(vehicles, rng.uniform(*speeds, size=len(vehicles)), strict=True):
@@ -102,6 +141,8 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     if cfg.traffic_speed is not None:
         set_traffic_speed([v for v in road.vehicles if v is not ego], cfg.traffic_speed,
                           np.random.default_rng(traffic_seed(run_seed, episode)))
+    cutting_in = make_cutting_in([v for v in road.vehicles if v is not ego], cfg.cut_in,
+                                 np.random.default_rng(cut_in_seed(run_seed, episode))) if cfg.cut_in.enabled else []
     lane_id_of = {key: i for i, key in enumerate(lane_keys(road))}
     agent_of: dict[int, int] = {}  # id(vehicle) -> agent id; vehicles live the whole episode, so ids are not reused
     frames: list[dict[str, np.ndarray]] = []
@@ -128,10 +169,12 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     scene_id = scene_id_of(cfg.env_id, run_seed, episode)
     ego_id = agent_of[id(ego)]
     # Another vehicle that crashed is no example of driving; the recorded ego always stays a candidate.
-    crashed = {agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego}
+    # Neither is a cutting-in vehicle (``cut_in``): its lane changes break the expert's safety rule on purpose.
+    excluded = ({agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego}
+                | {agent_of[id(v)] for v in cutting_in})
     present = np.bincount(columns["agent_id"], minlength=len(agent_of))
     long_enough = np.flatnonzero(present >= round(cfg.min_candidate_s * SIM_HZ) + 1)
-    candidates = sorted({ego_id} | {int(a) for a in long_enough if a not in crashed})
+    candidates = sorted({ego_id} | {int(a) for a in long_enough if a not in excluded})
     meta = SceneMeta(
         scene_id=scene_id, source=SOURCE, dt=SIM_DT, n_frames=len(frames), road=road_from_env(road),
         ego_candidates=candidates, seed=env_seed, recorded_ego=ego_id, crashed=bool(ego.crashed),
@@ -140,7 +183,9 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
         generator={"config": to_dict(cfg), "run_seed": run_seed, "episode": episode, "env_seed": env_seed,
                    "expert_seed": expert_seed, **({"noise_seed": noise_seed(run_seed, episode)}
                                                   if cfg.noise.enabled else {}),
-                   **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {})},
+                   **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {}),
+                   **({"cut_in_seed": cut_in_seed(run_seed, episode),
+                       "cutting_in": sorted(agent_of[id(v)] for v in cutting_in)} if cfg.cut_in.enabled else {})},
         extra={"expert": ego.params.to_json(), "expert_lane_changes": dict(ego.stats), "end": end},
     )
     return meta, agents_frame(columns, scene_id)
