@@ -7,9 +7,10 @@ highway:
   workers: 2
 highway_fast:               # faster traffic: other vehicles and the expert at 25-30 m/s, the ego speeds the probes
   config: highway-fast.yaml #   ask about and highway-fast-v0's own traffic never reaches (its own run seed).
-  count: 0                  # off: 60 episodes (with highway-fast.yaml hold_fraction 0.3) lifted the probes (lateral
-                            # 8 -> 61 %, heading 56 -> 78 %) but greedy VQ-BeT then drifted off the road in 6 of 100
-                            # closed-loop episodes (2 collisions); see README "Demo results"
+  count: 120                # 120 episodes: 28-30 m/s samples 0 -> 5,965; VQ-BeT probes lateral_offset 14 -> 53 %,
+                            # heading_error 59 -> 69 %, closed loop still at every target (README "Demo results").
+                            # With highway-fast.yaml hold_fraction 0.3 (60 episodes) or 0.15 (120) as well, greedy
+                            # VQ-BeT or its DAgger round drifted off the road in 6 resp. 5 of 100 episodes
   workers: 2
   seed: 4000
   overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]"]

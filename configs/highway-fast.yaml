@@ -25,7 +25,8 @@ noise:                 # DART-style perturbation bursts (recovery data); targets
   min_interval_s: 8.0           # s from a burst's end to that vehicle's next one
   vehicles: all                 # every vehicle (all are ego candidates); "ego" perturbs only the expert
   hold_fraction: 0.0            # share of bursts that are lateral holds: 2.5-4 s parallel to the lane, 0.2-0.6 m off
-                                # (0.3 with 60 fast-traffic episodes: better probes, worse greedy driving; README)
+                                # (beside the demo's fast traffic, 0.3: greedy VQ-BeT off the road in 6 of 100 closed-
+                                # loop episodes; 0.15: its DAgger round in 5 of 100 at density 1.5; README "Demo results")
   hold_offset_m: [0.2, 0.6]     # m beside the lane centre, random side
   hold_duration_s: [2.5, 4.0]   # s
 cut_in:                # traffic that cuts in close (what the cut_in probes ask about; highway-env's MOBIL never imposes
