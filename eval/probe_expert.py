@@ -146,13 +146,6 @@ def expert_drive(state: np.ndarray, size: np.ndarray, command: int, agents: np.n
     return out, bool(ego.crashed)
 
 
-class ExpertReference:
-    """The probe planner kind ``expert`` (no network): ``expert_plans`` with these parameters."""
-
-    def __init__(self, cfg: ExpertProbeConfig):
-        self.cfg = cfg
-
-
 def expert_plans(cases: ProbeCases, geometry: RoadGeometry, obs_cfg: ObservationConfig, cfg: ProbesConfig,
                  expert: ExpertProbeConfig) -> tuple[np.ndarray, np.ndarray]:
     """((B, 1 + num_samples, T, 3) float64 ego-frame plans, (B,) bool crashed in highway-env) of the ``expert``
@@ -164,6 +157,7 @@ def expert_plans(cases: ProbeCases, geometry: RoadGeometry, obs_cfg: Observation
     snap = cases.snapshot
     plans = np.empty((len(cases.params), obs_cfg.future_steps, 3))
     crashed = np.zeros(len(cases.params), dtype=bool)
+    road = env_road(cfg.lanes, cfg.lane_width, cfg.road_length)  # one road; each drive sets its vehicles
     for b in range(len(cases.params)):  # one highway-env simulation per case: the simulator is sequential
         present = snap.agents_mask[b]
         agents = snap.agents[b][present]
@@ -172,7 +166,6 @@ def expert_plans(cases: ProbeCases, geometry: RoadGeometry, obs_cfg: Observation
         if aware.any():
             poses[aware] = rollout_lane_aware(agents[aware], times, geometry)[..., :3]
         world, crashed[b] = expert_drive(snap.ego_track[b, -1], snap.ego_size[b], int(cases.command[b]), agents,
-                                         poses.reshape(len(agents), n, 3),
-                                         env_road(cfg.lanes, cfg.lane_width, cfg.road_length), expert, obs_cfg.dt)
+                                         poses.reshape(len(agents), n, 3), road, expert, obs_cfg.dt)
         plans[b] = world_to_ego(world[stride - 1::stride], snap.ego_track[b, -1, :3])
     return np.repeat(plans[:, None], 1 + cfg.num_samples, axis=1), crashed

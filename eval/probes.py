@@ -414,11 +414,29 @@ def summarise(cases: ProbeCases, plans: np.ndarray, verdict: dict[str, np.ndarra
 
 @dataclass
 class ProbePlanner:
+    """One row of the report: a learned or CV planner (``planner.plan(obs, ...)``), or for kind ``expert``
+    the reference expert's ``ExpertProbeConfig``."""
+
     name: str
     kind: str
     run: str | None
     planner: Any
     obs_cfg: ObservationConfig
+
+    def plan_family(self, cases: ProbeCases, geometry: RoadGeometry, cfg: ProbesConfig,
+                    seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+        """(B, 1 + K, T, 3) ego-frame plans on one family, and figures of this planner's own for the report
+        (the expert: its crashes in highway-env's own, unmargined, collision check)."""
+        if self.kind == "expert":
+            from eval.probe_expert import expert_plans
+
+            plans, crashed = expert_plans(cases, geometry, self.obs_cfg, cfg, self.planner)
+            return plans, {"highway_env_crashes": int(crashed.sum())}
+        return plan_cases(self.planner, cases, geometry, self.obs_cfg, cfg, seed), {}
+
+    def describe(self) -> dict[str, Any]:
+        """metrics.json's entry: kind, run folder, and the expert's parameters."""
+        return {"kind": self.kind, "run": self.run, **({"params": to_dict(self.planner)} if self.kind == "expert" else {})}
 
 
 def load_probe_planners(runs: list[str], compare: list[str], data: str | None, with_cv: bool,
@@ -429,7 +447,6 @@ def load_probe_planners(runs: list[str], compare: list[str], data: str | None, w
     from eval.closed_loop.evaluate import observation_config
     from eval.open_loop import parse_planner_specs
     from eval.planners import ConstantVelocityPlanner
-    from eval.probe_expert import ExpertReference
 
     specs: list[tuple[str, str, str | None]] = []
     loaded: dict[str, Any] = {}
@@ -451,7 +468,7 @@ def load_probe_planners(runs: list[str], compare: list[str], data: str | None, w
     for name, kind, run in specs:
         obs_cfg = observation_config(run, data)[0] if run is not None else ObservationConfig()
         if kind == "expert":
-            planner = ExpertReference(expert)
+            planner = expert
         elif kind == "cv":
             planner = ConstantVelocityPlanner.from_features(observation_features(obs_cfg), obs_cfg.future_steps,
                                                             1.0 / obs_cfg.future_hz)
@@ -468,8 +485,6 @@ def run_probes(planners: list[ProbePlanner], cfg: ProbesConfig,
     """Every planner on every family -> (metrics, drawings: family -> cases, plans and verdicts per planner)."""
     from tqdm import tqdm
 
-    from eval.probe_expert import ExpertReference, expert_plans
-
     road = probe_road(cfg)
     geometry = RoadGeometry(road)
     families: dict[str, Any] = {}
@@ -478,23 +493,16 @@ def run_probes(planners: list[ProbePlanner], cfg: ProbesConfig,
     for p in planners:
         waypoint_dt = 1.0 / p.obs_cfg.future_hz
         for family, cases in build_cases(cfg, p.obs_cfg).items():
-            if isinstance(p.planner, ExpertReference):
-                plans, crashed = expert_plans(cases, geometry, p.obs_cfg, cfg, p.planner.cfg)
-            else:
-                plans = plan_cases(p.planner, cases, geometry, p.obs_cfg, cfg, family_seed(cfg.seed, family))
+            plans, own = p.plan_family(cases, geometry, cfg, family_seed(cfg.seed, family))
             verdict = judge(cases, plans, geometry, cfg, waypoint_dt)
             fam = families.setdefault(family, {"criterion": cases.criterion, "planners": {}})
-            fam["planners"][p.name] = summarise(cases, plans, verdict)
-            if isinstance(p.planner, ExpertReference):  # crashes inside highway-env's own (unmargined) check
-                fam["planners"][p.name]["highway_env_crashes"] = int(crashed.sum())
+            fam["planners"][p.name] = {**summarise(cases, plans, verdict), **own}
             drawings.setdefault(family, {"cases": cases, "road": road, "geometry": geometry, "planners": {}})["planners"][p.name] = (
                 plans, verdict["passed"])
             bar.update()
     bar.close()
     metrics = {"format": FORMAT, "version": 1, "config": to_dict(cfg),
-               "planners": {p.name: {"kind": p.kind, "run": p.run} for p in planners}, "families": families}
-    if "expert" in metrics["planners"]:
-        metrics["planners"]["expert"]["params"] = to_dict(next(p.planner.cfg for p in planners if p.name == "expert"))
+               "planners": {p.name: p.describe() for p in planners}, "families": families}
     return metrics, drawings
 
 

@@ -191,9 +191,9 @@ def test_a_cutting_in_vehicle_takes_a_gap_that_highway_envs_mobil_refuses():
         slow = IDMVehicle(road, lanes[0].position(125.0, 0.0), speed=15.0, target_speed=15.0)
         follower = IDMVehicle(road, lanes[1].position(55.0, 0.0), speed=25.0, target_speed=25.0)
         road.vehicles += [me, slow, follower]
-        return me, follower, road.network.get_lane(("0", "1", 1)), ("0", "1", 1)
+        return me, follower, ("0", "1", 1)
 
-    me, follower, lane, target = scene()
+    me, follower, target = scene()
     imposed = me.acceleration(ego_vehicle=follower, front_vehicle=me)
     assert -6.0 < imposed < -2.0  # the follower would have to brake 2-6 m/s^2
     assert not me.mobil(target)  # highway-env's default: at most 2 m/s^2 imposed
@@ -201,7 +201,7 @@ def test_a_cutting_in_vehicle_takes_a_gap_that_highway_envs_mobil_refuses():
     assert record.make_cutting_in([me], cfg, np.random.default_rng(0)) == [me]
     assert me.mobil(target)
     assert IDMVehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED == 2.0  # class constant untouched: other vehicles keep it
-    other, _, _, _ = scene()
+    other, _, _ = scene()
     assert not other.mobil(target)
     drawn = record.make_cutting_in([other, follower], record.CutInConfig(fraction=0.0), np.random.default_rng(0))
     assert drawn == [] and not other.mobil(target)

@@ -138,11 +138,11 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     env = make_env(cfg.env_id, cfg.env_config, env_seed)
     ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
     road = env.unwrapped.road
+    others = [v for v in road.vehicles if v is not ego]
     if cfg.traffic_speed is not None:
-        set_traffic_speed([v for v in road.vehicles if v is not ego], cfg.traffic_speed,
-                          np.random.default_rng(traffic_seed(run_seed, episode)))
-    cutting_in = make_cutting_in([v for v in road.vehicles if v is not ego], cfg.cut_in,
-                                 np.random.default_rng(cut_in_seed(run_seed, episode))) if cfg.cut_in.enabled else []
+        set_traffic_speed(others, cfg.traffic_speed, np.random.default_rng(traffic_seed(run_seed, episode)))
+    cutting_in = (make_cutting_in(others, cfg.cut_in, np.random.default_rng(cut_in_seed(run_seed, episode)))
+                  if cfg.cut_in.enabled else [])
     lane_id_of = {key: i for i, key in enumerate(lane_keys(road))}
     agent_of: dict[int, int] = {}  # id(vehicle) -> agent id; vehicles live the whole episode, so ids are not reused
     frames: list[dict[str, np.ndarray]] = []
@@ -170,8 +170,8 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     ego_id = agent_of[id(ego)]
     # Another vehicle that crashed is no example of driving; the recorded ego always stays a candidate.
     # Neither is a cutting-in vehicle (``cut_in``): its lane changes break the expert's safety rule on purpose.
-    excluded = ({agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego}
-                | {agent_of[id(v)] for v in cutting_in})
+    cut_ids = sorted(agent_of[id(v)] for v in cutting_in)
+    excluded = {agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego} | set(cut_ids)
     present = np.bincount(columns["agent_id"], minlength=len(agent_of))
     long_enough = np.flatnonzero(present >= round(cfg.min_candidate_s * SIM_HZ) + 1)
     candidates = sorted({ego_id} | {int(a) for a in long_enough if a not in excluded})
@@ -185,7 +185,7 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
                                                   if cfg.noise.enabled else {}),
                    **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {}),
                    **({"cut_in_seed": cut_in_seed(run_seed, episode),
-                       "cutting_in": sorted(agent_of[id(v)] for v in cutting_in)} if cfg.cut_in.enabled else {})},
+                       "cutting_in": cut_ids} if cfg.cut_in.enabled else {})},
         extra={"expert": ego.params.to_json(), "expert_lane_changes": dict(ego.stats), "end": end},
     )
     return meta, agents_frame(columns, scene_id)
