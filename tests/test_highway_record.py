@@ -222,3 +222,82 @@ def test_cut_in_traffic_is_never_an_ego_candidate_and_off_keeps_the_bytes(record
     assert next((tmp_path / "off").rglob(scene)).read_bytes() == next(out0.rglob(scene)).read_bytes()
     with pytest.raises(ConfigError, match="cut_in.fraction"):
         load_config(TINY, record.HighwayRecordConfig, ["cut_in.fraction=1.5"])
+
+
+def _events_scene(gap: float):
+    """Two straight lanes: a cutting-in car in lane 0 ``gap`` m (bumper) ahead of a lane-1 follower, both 25 m/s."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    road = Road(network=RoadNetwork.straight_road_network(lanes=2, length=2000.0))
+    lanes = road.network.lanes_list()
+    cutter = IDMVehicle(road, lanes[0].position(100.0 + gap + 5.0, 0.0), speed=25.0, target_speed=25.0,
+                        enable_lane_change=False)
+    follower = IDMVehicle(road, lanes[1].position(100.0, 0.0), speed=25.0, target_speed=25.0, enable_lane_change=False)
+    road.vehicles += [cutter, follower]
+    return road, cutter, follower
+
+
+def test_a_forced_cut_in_crosses_in_front_of_the_follower_which_brakes_hard():
+    road, cutter, follower = _events_scene(gap=12.0)
+    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_gap_m=(8.0, 30.0), forced_slower_mps=(4.0, 4.0))
+    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    fired = 0
+    while not ev.log:  # 600 / min at 10 Hz: p = 1 per step
+        ev.step(road, 1, {id(cutter): 0, id(follower): 1})
+        fired += 1
+    assert fired == 1
+    (e,) = ev.log
+    assert e == {"frame": 1, "kind": "cut_in", "agent": 0, "follower": 1, "gap_m": 12.0, "target_speed": 21.0}
+    assert cutter.target_lane_index == follower.lane_index and cutter.target_speed == 21.0
+    speeds, lateral = [], []
+    for _ in range(40):  # 4 s at 10 Hz
+        road.act()
+        road.step(0.1)
+        speeds.append(follower.speed)
+        lateral.append(cutter.position[1])
+    assert cutter.lane_index == follower.lane_index and abs(lateral[-1] - 4.0) < 0.3  # now in the follower's lane
+    assert min(np.diff(speeds)) / 0.1 <= -5.9  # the follower's IDM brakes at its 6 m/s^2 limit
+    assert not follower.crashed and not cutter.crashed
+    # done: the follower is now behind it in its own lane, the side lane holds no follower - no cut-in left
+    assert ev._options(road, True, (8.0, 30.0)) == []
+
+
+def test_events_pick_only_gaps_in_range_and_slowdowns_lower_the_target_speed():
+    road, cutter, follower = _events_scene(gap=40.0)
+    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, brake_per_min=600.0, brake_gap_m=(5.0, 10.0),
+                             brake_drop_mps=(6.0, 6.0))
+    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    ev.step(road, 3, {id(cutter): 0, id(follower): 1})
+    assert ev.log == [] and cutter.target_lane_index == cutter.lane_index  # 40 m: beyond forced_gap_m's 30 m
+    road2, cutter2, follower2 = _events_scene(gap=20.0)
+    road2.vehicles.remove(follower2)  # a follower in the cutter's own lane, 7 m behind
+    from highway_env.vehicle.behavior import IDMVehicle
+    rear = IDMVehicle(road2, road2.network.lanes_list()[0].position(100.0 + 20.0 + 5.0 - 12.0, 0.0), speed=25.0)
+    road2.vehicles.append(rear)
+    ev2 = record.CutInEvents(cfg, [cutter2], np.random.default_rng(0))
+    ev2.step(road2, 3, {id(cutter2): 0, id(rear): 1})
+    assert [e["kind"] for e in ev2.log] == ["slowdown"] and ev2.log[0]["gap_m"] == 7.0
+    assert cutter2.target_speed == 19.0 and cutter2.target_lane_index == cutter2.lane_index
+    # a follower that is itself a cutting-in vehicle is never used
+    assert record.CutInEvents(cfg, [cutter2, rear], np.random.default_rng(0))._options(road2, False, (5.0, 10.0)) == []
+
+
+def test_scripted_events_are_recorded_seeded_and_need_cut_in_vehicles(tmp_path):
+    sets = ["cut_in.fraction=0.5", "cut_in.forced_per_min=60", "cut_in.brake_per_min=60"]
+    cfg = load_config(TINY, record.HighwayRecordConfig, sets)
+    record.record_highway(cfg, 1, seed=0, out=tmp_path / "a", workers=1, progress=False)
+    record.record_highway(cfg, 1, seed=0, out=tmp_path / "b", workers=1, progress=False)
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    (meta,), _ = read_scene_log(tmp_path / "a")
+    events = meta.generator["events"]
+    assert meta.generator["events_seed"] == record.events_seed(0, 0) and events
+    cutting = set(meta.generator["cutting_in"])
+    for e in events:  # events are driven by cutting-in vehicles, in front of followers that are not
+        assert e["agent"] in cutting and e["follower"] not in cutting
+        lo, hi = cfg.cut_in.forced_gap_m if e["kind"] == "cut_in" else cfg.cut_in.brake_gap_m
+        assert lo <= e["gap_m"] <= hi
+    with pytest.raises(ConfigError, match="cut_in.forced_per_min"):
+        load_config(TINY, record.HighwayRecordConfig, ["cut_in.forced_per_min=6"])
+    with pytest.raises(ConfigError, match="cut_in.brake_gap_m"):
+        load_config(TINY, record.HighwayRecordConfig, ["cut_in.fraction=0.5", "cut_in.brake_gap_m=[10.0, 5.0]"])

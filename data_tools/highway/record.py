@@ -53,11 +53,32 @@ class CutInConfig:
     max_braking_imposed: float = 6.0    # m/s^2 their new follower may be made to brake (highway-env ACC_MAX)
     min_acc_gain: float = 0.0           # m/s^2 MOBIL incentive threshold (highway-env 0.2)
     politeness: float = 0.0             # MOBIL p (highway-env 0)
+    # Scripted events by those vehicles (``CutInEvents``), per minute of an episode; 0 = none (same bytes).
+    # MOBIL, even allowed 6 m/s^2, almost never cuts in closer than ~30 m (its IDM prediction of the
+    # follower's braking for a 10-20 m cut-in is tens of m/s^2), so close cut-ins must be scripted.
+    forced_per_min: float = 0.0         # forced lane changes in front of a non-cutting-in follower
+    forced_gap_m: tuple[float, float] = (8.0, 30.0)      # bumper gap to that follower when the change starts
+    forced_slower_mps: tuple[float, float] = (0.0, 6.0)  # the cutter's new target speed below the follower's
+    brake_per_min: float = 0.0          # sudden slowdowns in front of a non-cutting-in follower
+    brake_gap_m: tuple[float, float] = (5.0, 40.0)       # bumper gap to that follower
+    brake_drop_mps: tuple[float, float] = (4.0, 10.0)    # drop of the target speed (IDM then brakes hard)
 
     def __post_init__(self) -> None:
         require(0.0 <= self.fraction <= 1.0, "cut_in.fraction", "must lie in [0, 1]")
         require(self.max_braking_imposed > 0, "cut_in.max_braking_imposed", "must be > 0 m/s^2")
         require(self.politeness >= 0, "cut_in.politeness", "must be >= 0")
+        for name in ("forced_per_min", "brake_per_min"):
+            rate = getattr(self, name)
+            require(rate >= 0, f"cut_in.{name}", "must be >= 0")
+            require(rate == 0 or self.fraction > 0, f"cut_in.{name}",
+                    "needs cut_in.fraction > 0: the events are driven by the cutting-in vehicles")
+        for name in ("forced_gap_m", "forced_slower_mps", "brake_gap_m", "brake_drop_mps"):
+            lo, hi = getattr(self, name)
+            require(0 <= lo <= hi, f"cut_in.{name}", f"expected 0 <= low <= high, got {[lo, hi]}")
+
+    @property
+    def events(self) -> bool:
+        return self.forced_per_min > 0 or self.brake_per_min > 0
 
     @property
     def enabled(self) -> bool:
@@ -115,6 +136,11 @@ def cut_in_seed(run_seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([run_seed, episode]).generate_state(5)[4])
 
 
+def events_seed(run_seed: int, episode: int) -> int:
+    """Seed of one episode's scripted cut-ins and slowdowns (``CutInEvents``; a stream of its own)."""
+    return int(np.random.SeedSequence([run_seed, episode]).generate_state(6)[5])
+
+
 def make_cutting_in(vehicles: list, cfg: CutInConfig, rng: np.random.Generator) -> list:
     """Draw each of ``vehicles`` with probability ``cfg.fraction`` and give the drawn ones the aggressive
     MOBIL parameters (instance attributes shadowing IDMVehicle's class constants); returns them."""
@@ -124,6 +150,73 @@ def make_cutting_in(vehicles: list, cfg: CutInConfig, rng: np.random.Generator) 
         v.LANE_CHANGE_MIN_ACC_GAIN = cfg.min_acc_gain
         v.POLITENESS = cfg.politeness
     return drawn
+
+
+MIN_EVENT_TARGET_SPEED = 5.0  # m/s: no event sets a target speed below this (a standstill is no highway)
+
+
+class CutInEvents:
+    """Scripted close cut-ins and sudden slowdowns by the cutting-in vehicles (``CutInConfig`` rates).
+
+    Before each simulation step each kind fires with probability rate x dt / 60. A forced cut-in
+    picks, uniformly among every (cutting-in vehicle keeping its lane, side lane, follower there that
+    is not a cutting-in vehicle, bumper gap in ``forced_gap_m``), one and sets that vehicle's target
+    lane to the follower's and its target speed ``forced_slower_mps`` below the follower's speed:
+    highway-env's lane-change controller then steers it across (about 1 m/s laterally) and its IDM
+    slows it, while the follower reacts as it would to any car entering its lane. A slowdown picks a
+    cutting-in vehicle with such a follower behind it in its own lane (gap ``brake_gap_m``) and lowers
+    its target speed by ``brake_drop_mps`` (its IDM brakes at up to 6 m/s^2). ``log`` lists every event.
+    """
+
+    def __init__(self, cfg: CutInConfig, cutting_in: list, rng: np.random.Generator):
+        self.cfg, self.pool, self.rng = cfg, cutting_in, rng
+        self.log: list[dict[str, Any]] = []
+
+    @staticmethod
+    def _gap(front: Any, rear: Any) -> float:
+        """Bumper gap, m, along ``rear``'s lane from ``rear`` to ``front``."""
+        return float(rear.lane_distance_to(front) - 0.5 * (front.LENGTH + rear.LENGTH))
+
+    def _options(self, road: Any, side: bool, gaps: tuple[float, float]) -> list[tuple[Any, Any, Any]]:
+        """(vehicle, lane index, follower) triples an event may use now."""
+        pool = {id(v) for v in self.pool}
+        out = []
+        for v in self.pool:
+            if v.crashed or v.lane_index != v.target_lane_index:
+                continue
+            lanes = road.network.side_lanes(v.lane_index) if side else [v.lane_index]
+            for lane in lanes:
+                _, follower = road.neighbour_vehicles(v, lane)
+                if follower is None or id(follower) in pool or follower.crashed:
+                    continue
+                if gaps[0] <= self._gap(v, follower) <= gaps[1]:
+                    out.append((v, lane, follower))
+        return out
+
+    def step(self, road: Any, frame: int, agent_of: dict[int, int]) -> None:
+        """Maybe fire each kind of event before the simulation step that produces ``frame``."""
+        c = self.cfg
+        for kind, rate in (("cut_in", c.forced_per_min), ("slowdown", c.brake_per_min)):
+            if rate <= 0:
+                continue
+            u, pick, amount = self.rng.random(3)
+            if u >= rate * SIM_DT / 60.0:
+                continue
+            cut = kind == "cut_in"
+            options = self._options(road, cut, c.forced_gap_m if cut else c.brake_gap_m)
+            if not options:
+                continue
+            v, lane, follower = options[min(int(pick * len(options)), len(options) - 1)]
+            lo, hi = c.forced_slower_mps if cut else c.brake_drop_mps
+            delta = lo + amount * (hi - lo)
+            gap = self._gap(v, follower)
+            if cut:
+                v.target_lane_index = lane
+                v.target_speed = max(float(follower.speed) - delta, MIN_EVENT_TARGET_SPEED)
+            else:
+                v.target_speed = max(float(v.target_speed) - delta, MIN_EVENT_TARGET_SPEED)
+            self.log.append({"frame": frame, "kind": kind, "agent": agent_of[id(v)], "follower": agent_of[id(follower)],
+                             "gap_m": round(gap, 3), "target_speed": round(float(v.target_speed), 3)})
 
 
 def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
@@ -149,7 +242,13 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     end, crash_frame = "duration", -1
     bursts = BurstInjector(cfg.noise, np.random.default_rng(noise_seed(run_seed, episode)), SIM_DT)
     perturbed = [ego] if cfg.noise.vehicles == "ego" else road.vehicles
+    events = (CutInEvents(cfg.cut_in, cutting_in, np.random.default_rng(events_seed(run_seed, episode)))
+              if cfg.cut_in.events else None)
     for frame in range(round(cfg.duration_s * SIM_HZ) + 1):
+        if events is not None and frame > 0:
+            for v in road.vehicles:  # ids in first-appearance order, as the rows below give them
+                agent_of.setdefault(id(v), len(agent_of))
+            events.step(road, frame, agent_of)
         perturb = partial(bursts.perturb, perturbed, frame) if cfg.noise.enabled else None
         terminated = frame > 0 and step_simulation(env, perturb)
         vehicles = road.vehicles
@@ -185,7 +284,9 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
                                                   if cfg.noise.enabled else {}),
                    **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {}),
                    **({"cut_in_seed": cut_in_seed(run_seed, episode),
-                       "cutting_in": cut_ids} if cfg.cut_in.enabled else {})},
+                       "cutting_in": cut_ids} if cfg.cut_in.enabled else {}),
+                   **({"events_seed": events_seed(run_seed, episode), "events": events.log} if events is not None
+                      else {})},
         extra={"expert": ego.params.to_json(), "expert_lane_changes": dict(ego.stats), "end": end},
     )
     return meta, agents_frame(columns, scene_id)
