@@ -406,6 +406,7 @@ def summarise(cases: ProbeCases, plans: np.ndarray, verdict: dict[str, np.ndarra
                  "greedy_end_offset_m": _r(verdict["end_offset"][b, 0])} for b, prm in enumerate(cases.params)]
     return {"cases": len(cases.params), "samples": int(p.shape[1] - 1), "greedy_pass_rate": _r(p[:, 0].mean()),
             "sampled_pass_rate": _r(p[:, 1:].mean()), "greedy_lane_change_rate": _r(verdict["lane_change"][:, 0].mean()),
+            "greedy_pass_in_lane_rate": _r((p[:, 0] & ~verdict["lane_change"][:, 0]).mean()),
             "sampled_lane_change_rate": _r(verdict["lane_change"][:, 1:].mean()), "per_case": per_case}
 
 
@@ -567,6 +568,12 @@ def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
               "| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
     for n in names:
         lines.append(f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n]["greedy_lane_change_rate"])
+                                              for f in fams) + " |")
+    lines += ["", "Greedy pass rate without a lane change (the plan passes and keeps its lane: under the keep "
+              "command of the braking families, what the expert does):", "",
+              "| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
+    for n in names:
+        lines.append(f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n]["greedy_pass_in_lane_rate"])
                                               for f in fams) + " |")
     lines += ["", "Greedy pass rate by ego speed (all families pooled):", "", *speed_table(metrics)]
     lines += ["", "## Plots", "", *[f"![{p}](plots/{p})" for p in plots], ""]

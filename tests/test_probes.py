@@ -211,6 +211,10 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
         assert a == b and 0.0 <= a["greedy_pass_rate"] <= 1.0 and a["samples"] == 2
         assert a["cases"] == len(a["per_case"])
     assert m["families"]["stopped_car"]["planners"]["cv"]["greedy_pass_rate"] == 0.0
+    for family in ("leader_closing", "stopped_car", "cut_in"):  # the keep command: the teacher passes in its lane
+        assert m["families"][family]["planners"]["expert"]["greedy_pass_in_lane_rate"] == 1.0
+    assert m["families"]["lane_change_free"]["planners"]["expert"]["greedy_pass_in_lane_rate"] == 0.0
+    assert "Greedy pass rate without a lane change" in (tmp_path / "a" / "report.md").read_text()
     for family in probes.FAMILIES:
         assert (tmp_path / "a" / "plots" / f"{family}.png").is_file()
     report = (tmp_path / "a" / "report.md").read_text()
@@ -259,3 +263,21 @@ def test_cases_needing_more_in_lane_braking_than_the_limit_are_left_out():
     cases = build_cases(load_config(default_config_path("probes.yaml"), ProbesConfig), OBS)
     need = [q["in_lane_decel_needed"] for q in cases["stopped_car"].params]
     assert len(need) == 18 and max(need) <= 6.0 and len(cases["leader_closing"].params) == 54
+
+
+def test_summary_counts_a_pass_by_lane_change_apart(setup):
+    cfg, geometry, cases = setup
+    c = cases["leader_closing"]
+    B = len(c.params)
+    assert B == 12
+    passed = np.zeros((B, 3), dtype=bool)
+    lane_change = np.zeros((B, 3), dtype=bool)
+    passed[:4, 0] = True           # 4 greedy passes, 1 of them by changing lanes; a lane change that fails
+    lane_change[[0, 5], 0] = True  # counts in neither
+    passed[:, 1:] = True
+    verdict = {"passed": passed, "lane_change": lane_change, "end_offset": np.zeros((B, 3))}
+    plans = np.zeros((B, 3, 12, 3))
+    out = probes.summarise(c, plans, verdict)
+    assert out["greedy_pass_rate"] == round(4 / B, 4)
+    assert out["greedy_pass_in_lane_rate"] == round(3 / B, 4)
+    assert out["greedy_lane_change_rate"] == round(2 / B, 4) and out["sampled_pass_rate"] == 1.0
