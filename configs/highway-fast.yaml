@@ -35,3 +35,10 @@ cut_in:                # traffic that cuts in close (what the cut_in probes ask 
   max_braking_imposed: 6.0      # m/s^2 they may make their new follower brake (highway-env's ACC_MAX)
   min_acc_gain: 0.0             # m/s^2 MOBIL incentive threshold (highway-env 0.2)
   politeness: 0.0               # MOBIL p
+  # scripted events by those vehicles (MOBIL, even at 6 m/s^2, almost never cuts in closer than ~30 m), per minute:
+  forced_per_min: 0.0           # close cut-ins: a cutting-in car keeping its lane is sent across in front of a follower
+  forced_gap_m: [8.0, 30.0]     #   m, bumper gap to that follower when it starts
+  forced_slower_mps: [0.0, 6.0] #   its new target speed this far below the follower's
+  brake_per_min: 0.0            # sudden slowdowns of a cutting-in car with a follower behind it
+  brake_gap_m: [5.0, 40.0]      #   m, bumper gap to that follower
+  brake_drop_mps: [4.0, 10.0]   #   drop of its target speed (its IDM then brakes at up to 6 m/s^2)

@@ -165,7 +165,8 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     elif out.exists() and any(out.iterdir()):
         raise DataError(f"{out}: run folder exists and is not empty (pass --resume to continue it)")
     pool = sample_pool(manifest, load_samples(data, "train", keys=["scene_index"])["scene_index"], cfg.train.repeat,
-                       str(data))
+                       str(data), closing_repeats(train_arrays, cfg.train.repeat_closing, cfg.train.closing_ttc_s,
+                                              str(data)))
     if min(cfg.train.batch_size, len(pool)) < world:
         raise ConfigError(f"train.batch_size: {min(cfg.train.batch_size, len(pool))} samples per step cannot be "
                           f"split over {world} processes")
@@ -187,9 +188,31 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     return summary
 
 
-def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str) -> np.ndarray:
+CLOSING_MIN_MPS = 0.5  # m/s: a leader closing in slower than this is no closing leader
+
+
+def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
+    """(B,) bool: the in-lane leader (``NEIGHBOUR_SLOTS`` slot 0, ego_ahead) is present and closes in at more
+    than ``CLOSING_MIN_MPS`` with gap / closing speed < ``ttc_s`` (a gap <= 0 counts: the boxes overlap)."""
+    gap, closing = neighbours[:, 0, 0].astype(np.float64), neighbours[:, 0, 1].astype(np.float64)
+    return mask[:, 0] & (closing > CLOSING_MIN_MPS) & (gap < ttc_s * closing)
+
+
+def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, where: str) -> np.ndarray | None:
+    """Per-sample draw counts from ``train.repeat_closing`` (None when 1: every sample once)."""
+    if times == 1:
+        return None
+    if "neighbours" not in arrays:
+        raise ConfigError(f"train.repeat_closing: {where} has no neighbours array (build the samples with "
+                          "observation.neighbours: true)")
+    return np.where(closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s), times, 1)
+
+
+def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str,
+                sample_repeats: np.ndarray | None = None) -> np.ndarray:
     """The train-sample indices one epoch draws from: every sample once, those of a scene whose
-    source is in ``repeat`` that many times (oversampling a small source such as DAgger labels)."""
+    source is in ``repeat`` that many times (oversampling a small source such as DAgger labels),
+    times ``sample_repeats`` (per sample, e.g. ``closing_repeats``) where given."""
     sources = np.array([s.get("source", "") for s in manifest["scenes"]] or [""])
     unknown = sorted(set(repeat) - set(sources.tolist()))
     if unknown:
@@ -198,6 +221,8 @@ def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[
     counts = np.ones(len(scene_index), np.int64)
     for source, times in repeat.items():
         counts[sources[scene_index] == source] = times
+    if sample_repeats is not None:
+        counts = counts * sample_repeats
     return np.repeat(np.arange(len(scene_index)), counts)
 
 

@@ -44,6 +44,12 @@ class TrainConfig:
     progress: bool = True            # tqdm bar
     repeat: dict[str, int] = field(default_factory=dict)  # scene source -> times each of its train samples is
                                      # drawn per epoch, e.g. {dagger: 20} (sources: highway-env, sumo, dagger, highd)
+    # samples whose observation shows an in-lane leader closing in (``neighbours`` slot ego_ahead: gap / closing
+    # speed < closing_ttc_s, closing > 0.5 m/s) are drawn repeat_closing times per epoch (car following under a
+    # closing leader is under 1 % of highway driving, and the planner must brake there); needs samples built
+    # with ``observation.neighbours``
+    repeat_closing: int = 1
+    closing_ttc_s: float = 6.0
     init: str | None = None          # warm start from this run folder: its weights, its normalisation stats and
                                      # its one-shot fits (RVQ codebooks, bins, merges); stage 1 is skipped
 
@@ -62,6 +68,9 @@ class TrainConfig:
         require(self.checkpoint_every >= 1, "checkpoint_every", f"must be >= 1, got {self.checkpoint_every}")
         require(self.val_every >= 0, "val_every", f"must be >= 0, got {self.val_every}")
         require(self.val_limit >= 1, "val_limit", f"must be >= 1, got {self.val_limit}")
+        require(not isinstance(self.repeat_closing, bool) and isinstance(self.repeat_closing, int)
+                and self.repeat_closing >= 1, "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
+        require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
         bad = {k: v for k, v in self.repeat.items() if isinstance(v, bool) or not isinstance(v, int) or v < 1}
         require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")
 

@@ -10,7 +10,7 @@ from safetensors.torch import load_file
 
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
-from drivebet.train import sample_pool, train
+from drivebet.train import closing_leader, closing_repeats, sample_pool, train
 from drivebet.train_config import RunConfig
 from eval.bench.model import synthetic_samples
 
@@ -69,3 +69,28 @@ def test_sample_pool_repeats_the_named_sources():
         sample_pool(manifest, scene_index, {"highd": 2}, "S")
     with pytest.raises(ConfigError, match="repeat"):
         _cfg("train.repeat={dagger: 0}")
+
+
+def test_closing_leaders_are_drawn_more_often():
+    # slot 0 = ego_ahead (gap m, closing m/s); TTC 6 s: 20 m at 4 m/s (5 s) counts, 30 m at 4 m/s (7.5 s) does not,
+    # 10 m at 0.4 m/s (too slow to count), an opening leader, an absent one, an overlapping leader closing in
+    nb = np.zeros((6, 6, 2), np.float32)
+    nb[:, 0] = [[20.0, 4.0], [30.0, 4.0], [1.0, 0.4], [5.0, -2.0], [10.0, 5.0], [-1.0, 1.0]]
+    mask = np.ones((6, 6), bool)
+    mask[4, 0] = False
+    nb[1, 1] = [1.0, 9.0]  # a closing car behind (slot 1) does not count
+    assert closing_leader(nb, mask, 6.0).tolist() == [True, False, False, False, False, True]
+    assert closing_leader(nb, mask, 8.0).tolist() == [True, True, False, False, False, True]
+    arrays = {"neighbours": nb, "neighbours_mask": mask}
+    assert closing_repeats(arrays, 1, 6.0, "S") is None
+    reps = closing_repeats(arrays, 4, 6.0, "S")
+    assert reps.tolist() == [4, 1, 1, 1, 1, 4]
+    manifest = {"scenes": [{"source": "highway-env"}, {"source": "dagger"}]}
+    pool = sample_pool(manifest, np.array([0, 0, 1, 0, 0, 1], np.int32), {"dagger": 2}, "S", reps)
+    assert np.bincount(pool).tolist() == [4, 1, 2, 1, 1, 8]   # the two factors multiply
+    with pytest.raises(ConfigError, match="train.repeat_closing: S has no neighbours array"):
+        closing_repeats({}, 4, 6.0, "S")
+    with pytest.raises(ConfigError, match="repeat_closing"):
+        _cfg("train.repeat_closing=0")
+    with pytest.raises(ConfigError, match="closing_ttc_s"):
+        _cfg("train.closing_ttc_s=0")
