@@ -240,6 +240,13 @@ def _scene_rng(seed: int, scene_id: str) -> np.random.Generator:
 TRAIN_ONLY_SOURCES = ("dagger",)   # labels at a planner's own states: training data, never val/test
 
 
+def train_only(meta: SceneMeta) -> bool:
+    """Training data only, never val/test: a DAgger branch (``TRAIN_ONLY_SOURCES``), or a highway-env episode
+    recorded with scripted cut-ins and slowdowns (``generator.events_seed``): traffic made aggressive on purpose,
+    so the val and test splits stay natural driving and open-loop figures comparable with and without it."""
+    return meta.source in TRAIN_ONLY_SOURCES or "events_seed" in meta.generator
+
+
 def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int,
                  train_only: list[str] | None = None) -> dict[str, list[str]]:
     """Assign scenes to splits, deterministic in (seed, scene ids).
@@ -247,7 +254,7 @@ def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int,
     Scenes are ranked by a hash of (seed, scene id); the first ``round(n * val)`` go to val,
     the next ``round(n * test)`` to test, the rest to train. With n >= 3 every split whose
     fraction is > 0 gets at least one scene (train keeps at least one unless its fraction is 0).
-    ``train_only`` scenes (DAgger branches) go to train and take no part in the ranking, so adding
+    ``train_only`` scenes (DAgger branches, scripted events: ``train_only``) go to train and take no part in the ranking, so adding
     them leaves every other scene's split as it was: a DAgger round's test split is the round
     before's.
     """
@@ -675,7 +682,7 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
             seen[meta.scene_id] = folder
             scenes.append((meta, folder))
     assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed,
-                              [m.scene_id for m, _ in scenes if m.source in TRAIN_ONLY_SOURCES])
+                              [m.scene_id for m, _ in scenes if train_only(m)])
     split_of = {sid: split for split, ids in assignment.items() for sid in ids}
     tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
     # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays; in

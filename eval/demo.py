@@ -32,7 +32,8 @@ from drivebet.errors import DataError, DrivebetError
 from drivebet.io import read_json_object, write_json, write_text
 
 STAGES_FILE = "stages.json"
-STAGE_ORDER = ("record highway-env", "record highway-env (fast traffic)", "record SUMO", "build samples", "train vqbet",
+STAGE_ORDER = ("record highway-env", "record highway-env (fast traffic)", "record highway-env (scripted cut-ins)",
+               "record SUMO", "build samples", "train vqbet",
                "train mlp", "DAgger round 1: drive", "DAgger round 1: build", "DAgger round 1: train", "behaviour probes",
                "open-loop evaluation", "closed-loop driving", "closed-loop driving (DAgger round 1)")
 
@@ -100,6 +101,9 @@ class DemoConfig:
     seed: int = 0
     highway: SourceStage = field(default_factory=lambda: SourceStage("highway.yaml", 24))
     highway_fast: FastTrafficStage = field(default_factory=lambda: FastTrafficStage("highway.yaml", 0))
+    # episodes with scripted close cut-ins and slowdowns (``cut_in.*`` overrides): training data only (data build
+    # keeps them out of val/test); their own run seed as well
+    highway_events: FastTrafficStage = field(default_factory=lambda: FastTrafficStage("highway.yaml", 0, seed=5000))
     sumo: SourceStage = field(default_factory=lambda: SourceStage("sumo.yaml", 6))
     samples: str = "samples.yaml"
     vqbet: TrainStage = field(default_factory=TrainStage)
@@ -116,6 +120,9 @@ class DemoConfig:
         require(self.highway_fast.count >= 0, "highway_fast.count", "must be >= 0 (0: no fast-traffic episodes)")
         require(self.highway_fast.seed != self.seed, "highway_fast.seed",
                 "must differ from the demo seed (its episodes would repeat the main recording's scene ids)")
+        require(self.highway_events.count >= 0, "highway_events.count", "must be >= 0 (0: no scripted cut-ins)")
+        require(self.highway_events.seed not in (self.seed, self.highway_fast.seed), "highway_events.seed",
+                "must differ from the demo seed and highway_fast.seed (its scene ids would repeat theirs)")
         require(self.highway.count + self.sumo.count >= 3, "highway.count",
                 "need >= 3 scenes in all (highway + sumo) so train, val and test each get one")
         require(self.open_loop.samples >= 1, "open_loop.samples", "must be >= 1")
@@ -232,6 +239,10 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
         logs.append(out / "logs" / "highway_fast")
         st.run("record highway-env (fast traffic)", logs[-1] / "scenes.json",
                _record_argv("record-highway", cfg.highway_fast, str(cfg.highway_fast.seed), logs[-1], base))
+    if cfg.highway_events.count:
+        logs.append(out / "logs" / "highway_events")
+        st.run("record highway-env (scripted cut-ins)", logs[-1] / "scenes.json",
+               _record_argv("record-highway", cfg.highway_events, str(cfg.highway_events.seed), logs[-1], base))
     if cfg.sumo.count:
         logs.append(out / "logs" / "sumo")
         st.run("record SUMO", logs[-1] / "scenes.json", _record_argv("record-sumo", cfg.sumo, seed, logs[-1], base))

@@ -267,3 +267,17 @@ def test_dagger_scenes_go_to_train_and_leave_every_other_split_unchanged():
     assert mixed["train"] == sorted(base["train"] + dagger)
     # without train_only the same scenes would reshuffle the base scenes' splits (what this guards against)
     assert split_scenes(ids + dagger, SplitConfig(), seed=3)["test"] != base["test"]
+
+
+def test_dagger_branches_and_scripted_event_episodes_are_train_only():
+    from data_tools.build import train_only
+    from drivebet.scenelog import Road, SceneMeta
+
+    def meta(source, generator):
+        return SceneMeta(scene_id="s", source=source, dt=0.1, n_frames=10, road=Road(lanes=[]), ego_candidates=[0],
+                         generator=generator)
+
+    assert train_only(meta("dagger", {}))
+    assert train_only(meta("highway-env", {"events_seed": 7, "events": []}))  # recorded with events on, none fired
+    assert not train_only(meta("highway-env", {"cut_in_seed": 3, "cutting_in": [2]}))  # MOBIL cut-ins alone: natural
+    assert not train_only(meta("sumo", {}))

@@ -39,6 +39,11 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
     # the fast-traffic episode is among the samples' scenes, with its own seed in the scene id
     built = json.loads((out / "samples" / "manifest.json").read_text())["scenes"]
     assert "hw-highway-fast-v0-4000-0000" in {sc["scene_id"] for sc in built}
+    # the scripted cut-in episode fired events and is training data only
+    manifest = json.loads((out / "samples" / "manifest.json").read_text())
+    events = json.loads((out / "logs" / "highway_events" / "scenes.json").read_text())["scenes"]
+    assert [sc["scene_id"] for sc in events] == ["hw-highway-fast-v0-5000-0000"] and events[0]["generator"]["events"]
+    assert "hw-highway-fast-v0-5000-0000" in manifest["splits"]["train"]["scenes"]
     # the DAgger round: dagger scenes in the rebuilt samples, a warm start (no stage 1, the first run's stats)
     d1 = json.loads((out / "samples_dagger1" / "manifest.json").read_text())
     assert any(sc["source"] == "dagger" for sc in d1["scenes"])

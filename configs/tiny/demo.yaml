@@ -9,6 +9,12 @@ highway_fast:               # faster traffic: other vehicles at 26-28 m/s
   count: 1
   workers: 1
   overrides: ["traffic_speed=[26.0, 28.0]"]
+highway_events:             # scripted close cut-ins and slowdowns: train split only
+  config: highway.yaml
+  count: 1
+  workers: 1
+  seed: 5000
+  overrides: ["cut_in.fraction=0.5", "cut_in.forced_per_min=60", "cut_in.brake_per_min=30"]
 sumo:
   config: sumo.yaml
   count: 1
