@@ -40,7 +40,16 @@ def optional_keys(arrays: dict[str, Any]) -> tuple[str, ...]:
 class Normalizer:
     """Per-feature standardisation of observations and the (T, 3) target chunk."""
 
-    def __init__(self, stats: dict[str, Any]) -> None:
+    def __init__(self, stats: dict[str, Any], cv_times: np.ndarray | None = None) -> None:
+        """``cv_times`` (T,) s: the target is normalised relative to the ego's constant-velocity chunk at those
+        waypoint times (``target`` / ``untarget`` then need the ego speed); None: the target itself."""
+        self.cv_times = None if cv_times is None else torch.tensor(np.asarray(cv_times, np.float32))
+        if cv_times is not None and CV_KEY not in stats:
+            raise DataError(f"normalisation stats: missing entry '{CV_KEY}' (a run planning relative to constant "
+                            "velocity stores the statistics of the target minus the constant-velocity chunk)")
+        self.cv = None if cv_times is None else {k: torch.tensor(np.maximum(np.asarray(stats[CV_KEY][k], np.float32),
+                                                                            1e-3 if k == "std" else -np.inf))
+                                                  for k in ("mean", "std")}
         missing = [k for k in STAT_KEYS if k not in stats]
         if missing:
             raise DataError(f"normalisation stats: missing entry '{missing[0]}' (need {list(STAT_KEYS)})")
@@ -72,13 +81,56 @@ class Normalizer:
             **extra,
         }
 
-    def target(self, target: torch.Tensor) -> torch.Tensor:
-        """(B, T, 3) ego-frame x, y, yaw -> normalised."""
-        return (target - self.mean["target"]) / self.std["target"]
+    def _base(self, like: torch.Tensor, speed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(offset, scale) a chunk shaped like ``like`` (B, ..., T, 3) is normalised with: the target's mean and
+        std, or with ``cv_times`` the constant-velocity chunk of each of the B ego speeds ``speed`` (B,) m/s
+        plus the residual's mean, and the residual's std."""
+        if self.cv_times is None:
+            return self.mean["target"], self.std["target"]
+        if speed is None:
+            raise ValueError("this normaliser plans relative to constant velocity: pass the ego speed")
+        return cv_chunk(speed.to(like.dtype), self.cv_times, like.dim()) + self.cv["mean"], self.cv["std"]
 
-    def untarget(self, target_norm: torch.Tensor) -> torch.Tensor:
-        """Normalised (..., T, 3) -> ego-frame x (m), y (m), yaw (rad)."""
-        return target_norm * self.std["target"] + self.mean["target"]
+    def target(self, target: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, 3) ego-frame x, y, yaw -> normalised (``speed`` (B,): the ego speed, with ``cv_times``)."""
+        offset, scale = self._base(target, speed)
+        return (target - offset) / scale
+
+    def untarget(self, target_norm: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised (B, ..., T, 3) -> ego-frame x (m), y (m), yaw (rad) (``speed`` as in ``target``)."""
+        offset, scale = self._base(target_norm, speed)
+        return target_norm * scale + offset
+
+
+CV_KEY = "target_cv"  # stats of target minus the constant-velocity chunk (runs with rvq.residual: cv)
+
+
+def cv_chunk(speed: torch.Tensor, times: torch.Tensor, dim: int = 3) -> torch.Tensor:
+    """Ego-frame constant-velocity chunks x = speed * t, y = 0, yaw = 0: speed (B,), times (T,) ->
+    (B, 1 x (dim - 3), T, 3)."""
+    v = speed.reshape(-1, *([1] * (dim - 2)))                                  # (B, 1.., 1)
+    x = v * times.to(speed.dtype)                                              # (B, 1.., T)
+    return torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], dim=-1)
+
+
+def cv_residual_stats(target: np.ndarray, mask: np.ndarray, speed: np.ndarray, times: np.ndarray) -> dict[str, Any]:
+    """Mean and std (T, 3) over the valid waypoints of target (N, T, 3) minus the constant-velocity chunk."""
+    r = target.astype(np.float64) - cv_chunk(torch.from_numpy(speed.astype(np.float64)),
+                                             torch.from_numpy(np.asarray(times, np.float64))).numpy()
+    w = mask.astype(np.float64)[..., None]                                     # (N, T, 1)
+    n = np.maximum(w.sum(0), 1.0)
+    mean = (r * w).sum(0) / n
+    std = np.sqrt((((r - mean) ** 2) * w).sum(0) / n)
+    return {"mean": mean.tolist(), "std": std.tolist()}
+
+
+def cv_times(cfg: Any, dims: dict[str, int], observation: dict[str, Any] | None) -> np.ndarray | None:
+    """The waypoint times (T,) s a VQ-BeT run with ``rvq.residual: cv`` plans against (None otherwise), from
+    the run's horizon and its samples' observation config (``future_hz``)."""
+    if cfg.model != "vqbet" or cfg.rvq.residual != "cv":
+        return None
+    hz = float((observation or {}).get("future_hz", 2.0))
+    return np.arange(1, dims["horizon"] + 1, dtype=np.float64) / hz
 
 
 def feature_dims(arrays: dict[str, np.ndarray]) -> dict[str, int]:

@@ -18,7 +18,7 @@ from torch import nn
 from drivebet.checkpoint import load_model
 from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
-from drivebet.normalize import Normalizer, feature_dims
+from drivebet.normalize import Normalizer, cv_times, feature_dims
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
 from drivebet.train_config import RunConfig
 
@@ -34,12 +34,12 @@ class Planner:
     """A trained model with its normalisation; ``name`` is ``"vqbet"`` or ``"mlp"``."""
 
     def __init__(self, model: nn.Module, cfg: RunConfig, dims: dict[str, int], stats: dict[str, Any],
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", observation: dict[str, Any] | None = None):
         self.device = device if isinstance(device, torch.device) else resolve_device(device, "device")
         self.model = model.eval().to(self.device)
         self.cfg = cfg
         self.dims = dims
-        self.normalizer = Normalizer(stats)
+        self.normalizer = Normalizer(stats, cv_times(cfg, dims, observation))
         self.name: str = cfg.model
 
     @classmethod
@@ -50,7 +50,7 @@ class Planner:
         sees a GPU) or a torch.device. Inputs are normalised on the CPU and moved there; plans come
         back as numpy arrays either way."""
         model, header, cfg, stats = load_model(run_dir)
-        return cls(model, cfg, header["dims"], stats, device)
+        return cls(model, cfg, header["dims"], stats, device, header.get("observation"))
 
     def observation_tensors(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """Check shapes against the model's feature layout; numpy -> normalised torch tensors."""
@@ -100,7 +100,8 @@ class Planner:
                     raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
                 extra["primary_bias"] = torch.as_tensor(primary_bias, dtype=torch.float32, device=self.device)
             chunk, codes, probs = self.model.plan(x, num_samples, greedy, temperature, top_k, generator, **extra)
-            traj = self.normalizer.untarget(chunk.cpu())                       # (B, S, T, 3)
+            speed = torch.as_tensor(np.asarray(obs["ego_state"])[:, 0])
+            traj = self.normalizer.untarget(chunk.cpu(), speed)                # (B, S, T, 3)
         return Plan(
             trajectories=traj.numpy().astype(np.float32),
             codes=None if codes is None else codes.cpu().numpy().astype(np.int64),

@@ -56,7 +56,16 @@ from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json, write_text
 from drivebet.model.config import CHANNELS
 from drivebet.model.registry import fit_data, stage1_steps
-from drivebet.normalize import Normalizer, check_layout, compare_layout, feature_dims, stat_keys
+from drivebet.normalize import (
+    CV_KEY,
+    Normalizer,
+    check_layout,
+    compare_layout,
+    cv_residual_stats,
+    cv_times,
+    feature_dims,
+    stat_keys,
+)
 from drivebet.samples import (
     ALL_ARRAYS,
     OBS_KEYS,
@@ -154,6 +163,10 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     dims = feature_dims(train_arrays)
     stats = {k: manifest["stats"][k] for k in stat_keys(manifest["stats"])}
     header = run_header(cfg, dims, features, manifest["config"].get("observation"))
+    times = cv_times(cfg, dims, header.get("observation"))
+    if times is not None and not cfg.train.init:  # a warm start keeps its run's statistics, these included
+        stats[CV_KEY] = cv_residual_stats(train_arrays["target"], train_arrays["target_mask"],
+                                          train_arrays["ego_state"][:, 0], times)
 
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg, dims)
@@ -176,7 +189,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     if group.main:
         out.mkdir(parents=True, exist_ok=True)
         write_header(out, header, stats)
-    normalizer = Normalizer(stats)
+    normalizer = Normalizer(stats, times)
     trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads,
                        device, precision, group)
     try:
@@ -249,7 +262,8 @@ def _tensors(arrays: dict[str, np.ndarray], normalizer: Normalizer) -> dict[str,
     raw = {k: torch.from_numpy(np.array(arrays[k])) for k in OBS_KEYS + TARGET_KEYS if k in arrays}
     out = normalizer.observation(raw)
     out["target_raw"] = raw["target"]
-    out["target"] = normalizer.target(raw["target"])
+    out["speed_raw"] = raw["ego_state"][:, 0]
+    out["target"] = normalizer.target(raw["target"], out["speed_raw"])
     out["target_mask"] = raw["target_mask"]
     return out
 
@@ -532,7 +546,7 @@ class _Trainer:
             _, logs = self.model.rvq_loss(val["target"], mask)
             record.update({k: float(v) for k, v in logs.items()})
             chunk = self.model.rvq(val["target"], mask)["recon"]
-            record["recon_ade_m"] = float(_masked_l2(self._metres(chunk), val["target_raw"], mask)
+            record["recon_ade_m"] = float(_masked_l2(self._metres(chunk, val["speed_raw"]), val["target_raw"], mask)
                                           .sum() / mask.sum().clamp_min(1))
             return record
         obs = observation_arrays(val)
@@ -540,7 +554,7 @@ class _Trainer:
         record["loss"] = float(loss)
         record.update({k: float(v) for k, v in logs.items()})
         chunk, _, _ = self.model.plan(obs, 1, True, 1.0, None, None)
-        err = _masked_l2(self._metres(chunk[:, 0]), val["target_raw"], mask)   # (B, T)
+        err = _masked_l2(self._metres(chunk[:, 0], val["speed_raw"]), val["target_raw"], mask)   # (B, T)
         per_step = err.sum(0) / mask.sum(0).clamp_min(1)                                  # (T,)
         for name, k in self.horizons.items():
             record[f"l2_{name}"] = float(per_step[k])
@@ -551,10 +565,10 @@ class _Trainer:
             write_json(self.out / "best.json", self.best)
         return record
 
-    def _metres(self, chunk: torch.Tensor) -> torch.Tensor:
-        """Normalised chunks (..., T, 3) on the device -> metres / radians there (the normaliser's
-        statistics stay on the CPU; validation is rare enough for the round trip)."""
-        return self.normalizer.untarget(chunk.cpu()).to(self.device)
+    def _metres(self, chunk: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """Normalised chunks (B, ..., T, 3) on the device, ego speeds (B,) -> metres / radians there (the
+        normaliser's statistics stay on the CPU; validation is rare enough for the round trip)."""
+        return self.normalizer.untarget(chunk.cpu(), speed.cpu()).to(self.device)
 
     def _checkpoint(self, step: int, stage: int, opt: torch.optim.Optimizer | None,
                     sched: torch.optim.lr_scheduler.LambdaLR | None, wall_s: float) -> None:

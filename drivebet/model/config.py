@@ -41,9 +41,14 @@ class RVQConfig:
     ema_decay: float = 0.95          # EMA decay of codebook statistics
     commitment: float = 0.25         # weight of ||z - sg(q)||^2
     dead_code_threshold: float = 0.5  # a code whose EMA batch count falls below this is re-initialised
+    # "cv": the chunk is tokenised (and planned) relative to the ego's constant-velocity chunk (x = speed * t, y = 0,
+    # yaw = 0, ego frame), so the codes spend themselves on braking, speeding up and lateral moves instead of
+    # on the speed the observation already holds; "none": the chunk itself (runs trained before this key)
+    residual: str = "none"
 
     def __post_init__(self) -> None:
         require(self.num_quantizers >= 1, "num_quantizers", f"must be >= 1, got {self.num_quantizers}")
+        require(self.residual in ("none", "cv"), "residual", f"must be 'none' or 'cv', got {self.residual!r}")
         require(self.codebook_size >= 2, "codebook_size", f"must be >= 2, got {self.codebook_size}")
         require(self.latent_dim > 0, "latent_dim", f"must be > 0, got {self.latent_dim}")
         require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")
