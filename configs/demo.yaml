@@ -14,6 +14,13 @@ highway_fast:               # faster traffic: other vehicles and the expert at 2
   workers: 2
   seed: 4000
   overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]"]
+highway_events:             # scripted close cut-ins and sudden slowdowns (data_tools/highway/record.py CutInEvents) in
+  config: highway-fast.yaml #   the same fast traffic: the followers' hard braking that no other recording shows (the
+  count: 120                #   probes' closing-leader and cut-in cases). Training data only: data build keeps these
+  workers: 2                #   scenes out of val/test, so the open-loop test split is the natural driving it was
+  seed: 5000
+  overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]", "cut_in.fraction=0.3",
+              "cut_in.forced_per_min=30", "cut_in.brake_per_min=20"]
 sumo:
   config: sumo.yaml
   count: 6                  # scenes
