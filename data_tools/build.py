@@ -254,8 +254,8 @@ def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int,
     Scenes are ranked by a hash of (seed, scene id); the first ``round(n * val)`` go to val,
     the next ``round(n * test)`` to test, the rest to train. With n >= 3 every split whose
     fraction is > 0 gets at least one scene (train keeps at least one unless its fraction is 0).
-    ``train_only`` scenes (DAgger branches, scripted events: ``train_only``) go to train and take no part in the ranking, so adding
-    them leaves every other scene's split as it was: a DAgger round's test split is the round
+    ``train_only`` scenes (DAgger branches, scripted-event episodes: see ``train_only``) go to train and
+    take no part in the ranking, so adding them leaves every other scene's split as it was: a DAgger round's test split is the round
     before's.
     """
     extra = sorted(set(train_only or ()))

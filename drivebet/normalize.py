@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from drivebet.errors import DataError
+from drivebet.observation import ObservationConfig
 
 STAT_KEYS = ("ego_history", "ego_state", "objects", "target")
 # optional observation array -> its mask; stats per position (shape array.shape[1:])
@@ -27,9 +28,12 @@ OPTIONAL_STATS = {"lanes_ahead": "lanes_ahead_mask", "neighbours": "neighbours_m
 FEATURE_KEYS = ("ego_history", "ego_state", "objects")
 
 
+CV_KEY = "target_cv"  # stats of target minus the constant-velocity chunk (runs with rvq.residual: cv)
+
+
 def stat_keys(stats: dict[str, Any]) -> tuple[str, ...]:
-    """The keys of ``stats`` a run keeps: ``STAT_KEYS`` and the optional arrays it has stats for."""
-    return STAT_KEYS + tuple(k for k in OPTIONAL_STATS if k in stats)
+    """The keys of ``stats`` a run keeps: ``STAT_KEYS``, the optional arrays it has stats for and ``CV_KEY``."""
+    return STAT_KEYS + tuple(k for k in (*OPTIONAL_STATS, CV_KEY) if k in stats)
 
 
 def optional_keys(arrays: dict[str, Any]) -> tuple[str, ...]:
@@ -47,9 +51,6 @@ class Normalizer:
         if cv_times is not None and CV_KEY not in stats:
             raise DataError(f"normalisation stats: missing entry '{CV_KEY}' (a run planning relative to constant "
                             "velocity stores the statistics of the target minus the constant-velocity chunk)")
-        self.cv = None if cv_times is None else {k: torch.tensor(np.maximum(np.asarray(stats[CV_KEY][k], np.float32),
-                                                                            1e-3 if k == "std" else -np.inf))
-                                                  for k in ("mean", "std")}
         missing = [k for k in STAT_KEYS if k not in stats]
         if missing:
             raise DataError(f"normalisation stats: missing entry '{missing[0]}' (need {list(STAT_KEYS)})")
@@ -89,7 +90,7 @@ class Normalizer:
             return self.mean["target"], self.std["target"]
         if speed is None:
             raise ValueError("this normaliser plans relative to constant velocity: pass the ego speed")
-        return cv_chunk(speed.to(like.dtype), self.cv_times, like.dim()) + self.cv["mean"], self.cv["std"]
+        return cv_chunk(speed.to(like.dtype), self.cv_times, like.dim()) + self.mean[CV_KEY], self.std[CV_KEY]
 
     def target(self, target: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
         """(B, T, 3) ego-frame x, y, yaw -> normalised (``speed`` (B,): the ego speed, with ``cv_times``)."""
@@ -102,9 +103,6 @@ class Normalizer:
         return target_norm * scale + offset
 
 
-CV_KEY = "target_cv"  # stats of target minus the constant-velocity chunk (runs with rvq.residual: cv)
-
-
 def cv_chunk(speed: torch.Tensor, times: torch.Tensor, dim: int = 3) -> torch.Tensor:
     """Ego-frame constant-velocity chunks x = speed * t, y = 0, yaw = 0: speed (B,), times (T,) ->
     (B, 1 x (dim - 3), T, 3)."""
@@ -115,8 +113,8 @@ def cv_chunk(speed: torch.Tensor, times: torch.Tensor, dim: int = 3) -> torch.Te
 
 def cv_residual_stats(target: np.ndarray, mask: np.ndarray, speed: np.ndarray, times: np.ndarray) -> dict[str, Any]:
     """Mean and std (T, 3) over the valid waypoints of target (N, T, 3) minus the constant-velocity chunk."""
-    r = target.astype(np.float64) - cv_chunk(torch.from_numpy(speed.astype(np.float64)),
-                                             torch.from_numpy(np.asarray(times, np.float64))).numpy()
+    r = target.astype(np.float64)                                              # (N, T, 3), a copy
+    r[..., 0] -= speed.astype(np.float64)[:, None] * np.asarray(times, np.float64)
     w = mask.astype(np.float64)[..., None]                                     # (N, T, 1)
     n = np.maximum(w.sum(0), 1.0)
     mean = (r * w).sum(0) / n
@@ -126,10 +124,10 @@ def cv_residual_stats(target: np.ndarray, mask: np.ndarray, speed: np.ndarray, t
 
 def cv_times(cfg: Any, dims: dict[str, int], observation: dict[str, Any] | None) -> np.ndarray | None:
     """The waypoint times (T,) s a VQ-BeT run with ``rvq.residual: cv`` plans against (None otherwise), from
-    the run's horizon and its samples' observation config (``future_hz``)."""
+    the run's horizon and its samples' observation config (``future_hz``; the builder's default if none)."""
     if cfg.model != "vqbet" or cfg.rvq.residual != "cv":
         return None
-    hz = float((observation or {}).get("future_hz", 2.0))
+    hz = float((observation or {}).get("future_hz", ObservationConfig.future_hz))
     return np.arange(1, dims["horizon"] + 1, dtype=np.float64) / hz
 
 

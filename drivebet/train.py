@@ -66,6 +66,7 @@ from drivebet.normalize import (
     feature_dims,
     stat_keys,
 )
+from drivebet.observation import NEIGHBOUR_SLOTS
 from drivebet.samples import (
     ALL_ARRAYS,
     OBS_KEYS,
@@ -205,10 +206,11 @@ CLOSING_MIN_MPS = 0.5  # m/s: a leader closing in slower than this is no closing
 
 
 def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
-    """(B,) bool: the in-lane leader (``NEIGHBOUR_SLOTS`` slot 0, ego_ahead) is present and closes in at more
+    """(B,) bool: the in-lane leader (``NEIGHBOUR_SLOTS`` slot ego_ahead) is present and closes in at more
     than ``CLOSING_MIN_MPS`` with gap / closing speed < ``ttc_s`` (a gap <= 0 counts: the boxes overlap)."""
-    gap, closing = neighbours[:, 0, 0].astype(np.float64), neighbours[:, 0, 1].astype(np.float64)
-    return mask[:, 0] & (closing > CLOSING_MIN_MPS) & (gap < ttc_s * closing)
+    slot = NEIGHBOUR_SLOTS.index("ego_ahead")
+    gap, closing = neighbours[:, slot, 0].astype(np.float64), neighbours[:, slot, 1].astype(np.float64)
+    return mask[:, slot] & (closing > CLOSING_MIN_MPS) & (gap < ttc_s * closing)
 
 
 def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, where: str) -> np.ndarray | None:

@@ -19,6 +19,11 @@ from drivebet.model.config import (
 from drivebet.model.registry import MODEL_KINDS
 
 
+def _is_count(v: object) -> bool:
+    """A repeat count: an integer >= 1 (not a bool)."""
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+
 @dataclass
 class TrainConfig:
     """Optimisation and bookkeeping. Stage 1 (RVQ-VAE) runs ``rvq_steps``, stage 2 ``steps``."""
@@ -68,10 +73,9 @@ class TrainConfig:
         require(self.checkpoint_every >= 1, "checkpoint_every", f"must be >= 1, got {self.checkpoint_every}")
         require(self.val_every >= 0, "val_every", f"must be >= 0, got {self.val_every}")
         require(self.val_limit >= 1, "val_limit", f"must be >= 1, got {self.val_limit}")
-        require(not isinstance(self.repeat_closing, bool) and isinstance(self.repeat_closing, int)
-                and self.repeat_closing >= 1, "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
+        require(_is_count(self.repeat_closing), "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
-        bad = {k: v for k, v in self.repeat.items() if isinstance(v, bool) or not isinstance(v, int) or v < 1}
+        bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
         require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")
 
 

@@ -235,14 +235,12 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     seed = str(cfg.seed)
     logs = [out / "logs" / "highway"]
     st.run("record highway-env", logs[0] / "scenes.json", _record_argv("record-highway", cfg.highway, seed, logs[0], base))
-    if cfg.highway_fast.count:
-        logs.append(out / "logs" / "highway_fast")
-        st.run("record highway-env (fast traffic)", logs[-1] / "scenes.json",
-               _record_argv("record-highway", cfg.highway_fast, str(cfg.highway_fast.seed), logs[-1], base))
-    if cfg.highway_events.count:
-        logs.append(out / "logs" / "highway_events")
-        st.run("record highway-env (scripted cut-ins)", logs[-1] / "scenes.json",
-               _record_argv("record-highway", cfg.highway_events, str(cfg.highway_events.seed), logs[-1], base))
+    for folder, label, stage in (("highway_fast", "fast traffic", cfg.highway_fast),
+                                 ("highway_events", "scripted cut-ins", cfg.highway_events)):
+        if stage.count:
+            logs.append(out / "logs" / folder)
+            st.run(f"record highway-env ({label})", logs[-1] / "scenes.json",
+                   _record_argv("record-highway", stage, str(stage.seed), logs[-1], base))
     if cfg.sumo.count:
         logs.append(out / "logs" / "sumo")
         st.run("record SUMO", logs[-1] / "scenes.json", _record_argv("record-sumo", cfg.sumo, seed, logs[-1], base))

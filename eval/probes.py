@@ -522,6 +522,14 @@ def pass_rate_table(metrics: dict[str, Any]) -> list[str]:
     return lines
 
 
+def family_rate_table(metrics: dict[str, Any], key: str) -> list[str]:
+    """Markdown rows: planner x family, each cell one rate of the family's summary (``key``)."""
+    fams = list(metrics["families"])
+    return ["| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams),
+            *[f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n][key]) for f in fams) + " |"
+              for n in metrics["planners"]]]
+
+
 def speed_table(metrics: dict[str, Any]) -> list[str]:
     """Markdown rows: planner x ego speed, greedy pass rate over every family's cases at that speed
     (a planner that only fails at speeds its training data lacks shows it here)."""
@@ -565,16 +573,10 @@ def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
         first = metrics["families"][f]["planners"][names[0]]
         lines.append(f"| {f} | {first['cases']} | {metrics['families'][f]['criterion']} |")
     lines += ["", "Greedy lane-change rate (some waypoint centre outside the ego's lane):", "",
-              "| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
-    for n in names:
-        lines.append(f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n]["greedy_lane_change_rate"])
-                                              for f in fams) + " |")
-    lines += ["", "Greedy pass rate without a lane change (the plan passes and keeps its lane: under the keep "
+              *family_rate_table(metrics, "greedy_lane_change_rate"),
+              "", "Greedy pass rate without a lane change (the plan passes and keeps its lane: under the keep "
               "command of the braking families, what the expert does):", "",
-              "| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
-    for n in names:
-        lines.append(f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n]["greedy_pass_in_lane_rate"])
-                                              for f in fams) + " |")
+              *family_rate_table(metrics, "greedy_pass_in_lane_rate")]
     lines += ["", "Greedy pass rate by ego speed (all families pooled):", "", *speed_table(metrics)]
     lines += ["", "## Plots", "", *[f"![{p}](plots/{p})" for p in plots], ""]
     return "\n".join(lines)

@@ -177,8 +177,8 @@ class CutInEvents:
         """Bumper gap, m, along ``rear``'s lane from ``rear`` to ``front``."""
         return float(rear.lane_distance_to(front) - 0.5 * (front.LENGTH + rear.LENGTH))
 
-    def _options(self, road: Any, side: bool, gaps: tuple[float, float]) -> list[tuple[Any, Any, Any]]:
-        """(vehicle, lane index, follower) triples an event may use now."""
+    def _options(self, road: Any, side: bool, gaps: tuple[float, float]) -> list[tuple[Any, Any, Any, float]]:
+        """(vehicle, lane index, follower, bumper gap) an event may use now."""
         pool = {id(v) for v in self.pool}
         out = []
         for v in self.pool:
@@ -189,8 +189,9 @@ class CutInEvents:
                 _, follower = road.neighbour_vehicles(v, lane)
                 if follower is None or id(follower) in pool or follower.crashed:
                     continue
-                if gaps[0] <= self._gap(v, follower) <= gaps[1]:
-                    out.append((v, lane, follower))
+                gap = self._gap(v, follower)
+                if gaps[0] <= gap <= gaps[1]:
+                    out.append((v, lane, follower, gap))
         return out
 
     def step(self, road: Any, frame: int, agent_of: dict[int, int]) -> None:
@@ -206,10 +207,9 @@ class CutInEvents:
             options = self._options(road, cut, c.forced_gap_m if cut else c.brake_gap_m)
             if not options:
                 continue
-            v, lane, follower = options[min(int(pick * len(options)), len(options) - 1)]
+            v, lane, follower, gap = options[min(int(pick * len(options)), len(options) - 1)]
             lo, hi = c.forced_slower_mps if cut else c.brake_drop_mps
             delta = lo + amount * (hi - lo)
-            gap = self._gap(v, follower)
             if cut:
                 v.target_lane_index = lane
                 v.target_speed = max(float(follower.speed) - delta, MIN_EVENT_TARGET_SPEED)
@@ -245,9 +245,7 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     events = (CutInEvents(cfg.cut_in, cutting_in, np.random.default_rng(events_seed(run_seed, episode)))
               if cfg.cut_in.events else None)
     for frame in range(round(cfg.duration_s * SIM_HZ) + 1):
-        if events is not None and frame > 0:
-            for v in road.vehicles:  # ids in first-appearance order, as the rows below give them
-                agent_of.setdefault(id(v), len(agent_of))
+        if events is not None and frame > 0:  # every vehicle on the road has its id from the frame before
             events.step(road, frame, agent_of)
         perturb = partial(bursts.perturb, perturbed, frame) if cfg.noise.enabled else None
         terminated = frame > 0 and step_simulation(env, perturb)
