@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from drivebet.errors import DataError
-from drivebet.observation import ObservationConfig
+from drivebet.observation import EGO_STATE_FEATURES, ObservationConfig
 
 STAT_KEYS = ("ego_history", "ego_state", "objects", "target")
 # optional observation array -> its mask; stats per position (shape array.shape[1:])
@@ -29,11 +29,26 @@ FEATURE_KEYS = ("ego_history", "ego_state", "objects")
 
 
 CV_KEY = "target_cv"  # stats of target minus the constant-velocity chunk (runs with rvq.residual: cv)
+# stats of the target in the ego's lane frame (rvq.frame: lane), without / with the constant-velocity residual
+LANE_KEY, LANE_CV_KEY = "target_lane", "target_lane_cv"
+PLAN_KEYS = (CV_KEY, LANE_KEY, LANE_CV_KEY)
+FRAMES = ("ego", "lane")
+_EGO = {name: i for i, (name, _) in enumerate(EGO_STATE_FEATURES)}
+SPEED, LANE_LATERAL, LANE_YAW = _EGO["speed"], _EGO["lane_lateral"], _EGO["lane_yaw"]
+
+
+def plan_key(cv: bool, frame: str) -> str:
+    """The stats entry a run's target is standardised with: ``target`` (ego frame, the chunk itself) or one of
+    ``PLAN_KEYS``, which training computes from the train split (``plan_stats``) and stores in the run."""
+    if frame not in FRAMES:
+        raise ValueError(f"frame: must be one of {list(FRAMES)}, got {frame!r}")
+    return {(False, "ego"): "target", (True, "ego"): CV_KEY, (False, "lane"): LANE_KEY,
+            (True, "lane"): LANE_CV_KEY}[(bool(cv), frame)]
 
 
 def stat_keys(stats: dict[str, Any]) -> tuple[str, ...]:
-    """The keys of ``stats`` a run keeps: ``STAT_KEYS``, the optional arrays it has stats for and ``CV_KEY``."""
-    return STAT_KEYS + tuple(k for k in (*OPTIONAL_STATS, CV_KEY) if k in stats)
+    """The keys of ``stats`` a run keeps: ``STAT_KEYS``, the optional arrays and the ``PLAN_KEYS`` it has."""
+    return STAT_KEYS + tuple(k for k in (*OPTIONAL_STATS, *PLAN_KEYS) if k in stats)
 
 
 def optional_keys(arrays: dict[str, Any]) -> tuple[str, ...]:
@@ -44,16 +59,21 @@ def optional_keys(arrays: dict[str, Any]) -> tuple[str, ...]:
 class Normalizer:
     """Per-feature standardisation of observations and the (T, 3) target chunk."""
 
-    def __init__(self, stats: dict[str, Any], cv_times: np.ndarray | None = None) -> None:
+    def __init__(self, stats: dict[str, Any], cv_times: np.ndarray | None = None, frame: str = "ego") -> None:
         """``cv_times`` (T,) s: the target is normalised relative to the ego's constant-velocity chunk at those
-        waypoint times (``target`` / ``untarget`` then need the ego speed); None: the target itself."""
+        waypoint times; ``frame`` "lane": the target is first turned into the ego's lane frame (``to_lane_frame``).
+        Either way ``target`` / ``untarget`` then need the raw ego state; defaults: the ego-frame chunk itself."""
         self.cv_times = None if cv_times is None else torch.tensor(np.asarray(cv_times, np.float32))
-        if cv_times is not None and CV_KEY not in stats:
-            raise DataError(f"normalisation stats: missing entry '{CV_KEY}' (a run planning relative to constant "
-                            "velocity stores the statistics of the target minus the constant-velocity chunk)")
+        self.frame = frame
+        self.key = plan_key(cv_times is not None, frame)
         missing = [k for k in STAT_KEYS if k not in stats]
         if missing:
             raise DataError(f"normalisation stats: missing entry '{missing[0]}' (need {list(STAT_KEYS)})")
+        if self.key not in stats:
+            how = " and ".join(w for w, on in (("relative to constant velocity", cv_times is not None),
+                                                ("in the lane frame", frame == "lane")) if on)
+            raise DataError(f"normalisation stats: missing entry '{self.key}' (a run planning {how} stores the "
+                            "statistics of its target as its model sees it)")
         keys = stat_keys(stats)
         self.stats = {k: {"mean": stats[k]["mean"], "std": stats[k]["std"]} for k in keys}
         self.mean = {k: torch.tensor(np.asarray(stats[k]["mean"], np.float32)) for k in keys}
@@ -82,39 +102,83 @@ class Normalizer:
             **extra,
         }
 
-    def _base(self, like: torch.Tensor, speed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(offset, scale) a chunk shaped like ``like`` (B, ..., T, 3) is normalised with: the target's mean and
-        std, or with ``cv_times`` the constant-velocity chunk of each of the B ego speeds ``speed`` (B,) m/s
-        plus the residual's mean, and the residual's std."""
+    def _base(self, like: torch.Tensor, ego_state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(offset, scale) a chunk shaped like ``like`` (B, ..., T, 3), in the run's frame, is standardised with:
+        the stats entry's mean and std, plus (with ``cv_times``) the constant-velocity chunk of each of the B
+        ego speeds of ``ego_state`` (B, F)."""
         if self.cv_times is None:
-            return self.mean["target"], self.std["target"]
-        if speed is None:
-            raise ValueError("this normaliser plans relative to constant velocity: pass the ego speed")
-        return cv_chunk(speed.to(like.dtype), self.cv_times, like.dim()) + self.mean[CV_KEY], self.std[CV_KEY]
+            return self.mean[self.key], self.std[self.key]
+        speed = self._ego(ego_state)[:, SPEED]
+        return cv_chunk(speed.to(like.dtype), self.cv_times, like.dim()) + self.mean[self.key], self.std[self.key]
 
-    def target(self, target: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, T, 3) ego-frame x, y, yaw -> normalised (``speed`` (B,): the ego speed, with ``cv_times``)."""
-        offset, scale = self._base(target, speed)
+    def _ego(self, ego_state: torch.Tensor | None) -> torch.Tensor:
+        if ego_state is None:
+            raise ValueError("this normaliser plans relative to the ego (constant velocity or its lane frame): "
+                             "pass the raw ego state")
+        return ego_state
+
+    def target(self, target: torch.Tensor, ego_state: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, 3) ego-frame x, y, yaw -> normalised (``ego_state`` (B, F) raw: with ``cv_times`` or the lane
+        frame)."""
+        if self.frame == "lane":
+            ego = self._ego(ego_state)
+            target = to_lane_frame(target, ego[:, LANE_LATERAL], ego[:, LANE_YAW])
+        offset, scale = self._base(target, ego_state)
         return (target - offset) / scale
 
-    def untarget(self, target_norm: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
-        """Normalised (B, ..., T, 3) -> ego-frame x (m), y (m), yaw (rad) (``speed`` as in ``target``)."""
-        offset, scale = self._base(target_norm, speed)
-        return target_norm * scale + offset
+    def untarget(self, target_norm: torch.Tensor, ego_state: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised (B, ..., T, 3) -> ego-frame x (m), y (m), yaw (rad) (``ego_state`` as in ``target``)."""
+        offset, scale = self._base(target_norm, ego_state)
+        chunk = target_norm * scale + offset
+        if self.frame == "lane":
+            ego = self._ego(ego_state)
+            chunk = from_lane_frame(chunk, ego[:, LANE_LATERAL], ego[:, LANE_YAW])
+        return chunk
+
+
+def _per_sample(v: torch.Tensor, dim: int) -> torch.Tensor:
+    """(B,) -> (B, 1, ..., 1) broadcasting against a (B, ..., T) tensor of ``dim - 1`` dims."""
+    return v.reshape(-1, *([1] * (dim - 2)))
+
+
+def to_lane_frame(chunk: torch.Tensor, lateral: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """Ego-frame chunks (B, ..., T, 3) -> the ego's lane frame: origin at the ego's foot point on its lane's
+    centreline, x along the lane's direction there, y to its left, yaw from that direction. ``lateral`` (B,) m
+    is the ego's offset from the lane centre (left positive) and ``yaw`` (B,) rad the ego's yaw minus the lane
+    direction (``ego_state``'s lane_lateral and lane_yaw): rotate by +yaw, shift by +lateral. A keep-lane chunk
+    ends at y = 0 whatever the ego's offset and heading error now; a lane change at y = +-lane width."""
+    c, s = _per_sample(torch.cos(yaw), chunk.dim()), _per_sample(torch.sin(yaw), chunk.dim())
+    x, y, h = chunk.unbind(-1)
+    return torch.stack([c * x - s * y, s * x + c * y + _per_sample(lateral, chunk.dim()),
+                        h + _per_sample(yaw, chunk.dim())], dim=-1)
+
+
+def from_lane_frame(chunk: torch.Tensor, lateral: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """The inverse of ``to_lane_frame``: lane-frame chunks (B, ..., T, 3) -> ego frame."""
+    c, s = _per_sample(torch.cos(yaw), chunk.dim()), _per_sample(torch.sin(yaw), chunk.dim())
+    x, y, h = chunk.unbind(-1)
+    y = y - _per_sample(lateral, chunk.dim())
+    return torch.stack([c * x + s * y, -s * x + c * y, h - _per_sample(yaw, chunk.dim())], dim=-1)
 
 
 def cv_chunk(speed: torch.Tensor, times: torch.Tensor, dim: int = 3) -> torch.Tensor:
-    """Ego-frame constant-velocity chunks x = speed * t, y = 0, yaw = 0: speed (B,), times (T,) ->
-    (B, 1 x (dim - 3), T, 3)."""
-    v = speed.reshape(-1, *([1] * (dim - 2)))                                  # (B, 1.., 1)
-    x = v * times.to(speed.dtype)                                              # (B, 1.., T)
+    """Constant-velocity chunks x = speed * t, y = 0, yaw = 0 (in the run's frame: straight ahead of the ego,
+    or along its lane's centre in the lane frame): speed (B,), times (T,) -> (B, 1 x (dim - 3), T, 3)."""
+    x = _per_sample(speed, dim) * times.to(speed.dtype)                        # (B, 1.., T)
     return torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], dim=-1)
 
 
-def cv_residual_stats(target: np.ndarray, mask: np.ndarray, speed: np.ndarray, times: np.ndarray) -> dict[str, Any]:
-    """Mean and std (T, 3) over the valid waypoints of target (N, T, 3) minus the constant-velocity chunk."""
-    r = target.astype(np.float64)                                              # (N, T, 3), a copy
-    r[..., 0] -= speed.astype(np.float64)[:, None] * np.asarray(times, np.float64)
+def plan_stats(target: np.ndarray, mask: np.ndarray, ego_state: np.ndarray, times: np.ndarray | None,
+               frame: str) -> dict[str, Any]:
+    """Mean and std (T, 3) over the valid waypoints of target (N, T, 3) as the model sees it: in ``frame``,
+    minus the constant-velocity chunk at ``times`` (None: not). ``ego_state`` (N, F) raw."""
+    r = torch.from_numpy(np.asarray(target, np.float64))                      # (N, T, 3)
+    ego = torch.from_numpy(np.asarray(ego_state, np.float64))
+    if frame == "lane":
+        r = to_lane_frame(r, ego[:, LANE_LATERAL], ego[:, LANE_YAW])
+    if times is not None:
+        r = r - cv_chunk(ego[:, SPEED], torch.from_numpy(np.asarray(times, np.float64)))
+    r = r.numpy()
     w = mask.astype(np.float64)[..., None]                                     # (N, T, 1)
     n = np.maximum(w.sum(0), 1.0)
     mean = (r * w).sum(0) / n
@@ -129,6 +193,11 @@ def cv_times(cfg: Any, dims: dict[str, int], observation: dict[str, Any] | None)
         return None
     hz = float((observation or {}).get("future_hz", ObservationConfig.future_hz))
     return np.arange(1, dims["horizon"] + 1, dtype=np.float64) / hz
+
+
+def plan_frame(cfg: Any) -> str:
+    """The frame a run's model sees its target in: ``rvq.frame`` for VQ-BeT, else the ego frame."""
+    return cfg.rvq.frame if cfg.model == "vqbet" else "ego"
 
 
 def feature_dims(arrays: dict[str, np.ndarray]) -> dict[str, int]:

@@ -18,7 +18,7 @@ from torch import nn
 from drivebet.checkpoint import load_model
 from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
-from drivebet.normalize import Normalizer, cv_times, feature_dims
+from drivebet.normalize import Normalizer, cv_times, feature_dims, plan_frame
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
 from drivebet.train_config import RunConfig
 
@@ -39,7 +39,7 @@ class Planner:
         self.model = model.eval().to(self.device)
         self.cfg = cfg
         self.dims = dims
-        self.normalizer = Normalizer(stats, cv_times(cfg, dims, observation))
+        self.normalizer = Normalizer(stats, cv_times(cfg, dims, observation), plan_frame(cfg))
         self.name: str = cfg.model
 
     @classmethod
@@ -100,8 +100,8 @@ class Planner:
                     raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
                 extra["primary_bias"] = torch.as_tensor(primary_bias, dtype=torch.float32, device=self.device)
             chunk, codes, probs = self.model.plan(x, num_samples, greedy, temperature, top_k, generator, **extra)
-            speed = torch.as_tensor(np.asarray(obs["ego_state"])[:, 0])
-            traj = self.normalizer.untarget(chunk.cpu(), speed)                # (B, S, T, 3)
+            ego = torch.as_tensor(np.asarray(obs["ego_state"], np.float32))
+            traj = self.normalizer.untarget(chunk.cpu(), ego)                  # (B, S, T, 3)
         return Plan(
             trajectories=traj.numpy().astype(np.float32),
             codes=None if codes is None else codes.cpu().numpy().astype(np.int64),

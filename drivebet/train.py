@@ -57,13 +57,14 @@ from drivebet.io import write_json, write_text
 from drivebet.model.config import CHANNELS
 from drivebet.model.registry import fit_data, stage1_steps
 from drivebet.normalize import (
-    CV_KEY,
     Normalizer,
     check_layout,
     compare_layout,
-    cv_residual_stats,
     cv_times,
     feature_dims,
+    plan_frame,
+    plan_key,
+    plan_stats,
     stat_keys,
 )
 from drivebet.observation import NEIGHBOUR_SLOTS
@@ -164,10 +165,11 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     dims = feature_dims(train_arrays)
     stats = {k: manifest["stats"][k] for k in stat_keys(manifest["stats"])}
     header = run_header(cfg, dims, features, manifest["config"].get("observation"))
-    times = cv_times(cfg, dims, header.get("observation"))
-    if times is not None and not cfg.train.init:  # a warm start keeps its run's statistics, these included
-        stats[CV_KEY] = cv_residual_stats(train_arrays["target"], train_arrays["target_mask"],
-                                          train_arrays["ego_state"][:, 0], times)
+    times, frame = cv_times(cfg, dims, header.get("observation")), plan_frame(cfg)
+    key = plan_key(times is not None, frame)
+    if key != "target" and not cfg.train.init:  # a warm start keeps its run's statistics, these included
+        stats[key] = plan_stats(train_arrays["target"], train_arrays["target_mask"], train_arrays["ego_state"],
+                                times, frame)
 
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg, dims)
@@ -190,7 +192,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     if group.main:
         out.mkdir(parents=True, exist_ok=True)
         write_header(out, header, stats)
-    normalizer = Normalizer(stats, times)
+    normalizer = Normalizer(stats, times, frame)
     trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads,
                        device, precision, group)
     try:
@@ -264,8 +266,8 @@ def _tensors(arrays: dict[str, np.ndarray], normalizer: Normalizer) -> dict[str,
     raw = {k: torch.from_numpy(np.array(arrays[k])) for k in OBS_KEYS + TARGET_KEYS if k in arrays}
     out = normalizer.observation(raw)
     out["target_raw"] = raw["target"]
-    out["speed_raw"] = raw["ego_state"][:, 0]
-    out["target"] = normalizer.target(raw["target"], out["speed_raw"])
+    out["ego_raw"] = raw["ego_state"]
+    out["target"] = normalizer.target(raw["target"], out["ego_raw"])
     out["target_mask"] = raw["target_mask"]
     return out
 
@@ -548,7 +550,7 @@ class _Trainer:
             _, logs = self.model.rvq_loss(val["target"], mask)
             record.update({k: float(v) for k, v in logs.items()})
             chunk = self.model.rvq(val["target"], mask)["recon"]
-            record["recon_ade_m"] = float(_masked_l2(self._metres(chunk, val["speed_raw"]), val["target_raw"], mask)
+            record["recon_ade_m"] = float(_masked_l2(self._metres(chunk, val["ego_raw"]), val["target_raw"], mask)
                                           .sum() / mask.sum().clamp_min(1))
             return record
         obs = observation_arrays(val)
@@ -556,7 +558,7 @@ class _Trainer:
         record["loss"] = float(loss)
         record.update({k: float(v) for k, v in logs.items()})
         chunk, _, _ = self.model.plan(obs, 1, True, 1.0, None, None)
-        err = _masked_l2(self._metres(chunk[:, 0], val["speed_raw"]), val["target_raw"], mask)   # (B, T)
+        err = _masked_l2(self._metres(chunk[:, 0], val["ego_raw"]), val["target_raw"], mask)   # (B, T)
         per_step = err.sum(0) / mask.sum(0).clamp_min(1)                                  # (T,)
         for name, k in self.horizons.items():
             record[f"l2_{name}"] = float(per_step[k])
@@ -567,10 +569,10 @@ class _Trainer:
             write_json(self.out / "best.json", self.best)
         return record
 
-    def _metres(self, chunk: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
-        """Normalised chunks (B, ..., T, 3) on the device, ego speeds (B,) -> metres / radians there (the
+    def _metres(self, chunk: torch.Tensor, ego_state: torch.Tensor) -> torch.Tensor:
+        """Normalised chunks (B, ..., T, 3) on the device, raw ego states (B, F) -> metres / radians there (the
         normaliser's statistics stay on the CPU; validation is rare enough for the round trip)."""
-        return self.normalizer.untarget(chunk.cpu(), speed.cpu()).to(self.device)
+        return self.normalizer.untarget(chunk.cpu(), ego_state.cpu()).to(self.device)
 
     def _checkpoint(self, step: int, stage: int, opt: torch.optim.Optimizer | None,
                     sched: torch.optim.lr_scheduler.LambdaLR | None, wall_s: float) -> None:

@@ -45,10 +45,15 @@ class RVQConfig:
     # yaw = 0, ego frame), so the codes spend themselves on braking, speeding up and lateral moves instead of
     # on the speed the observation already holds; "none": the chunk itself (runs trained before this key)
     residual: str = "none"
+    # "lane": the chunk is tokenised (and planned) in the ego's lane frame - origin at the ego's foot point on its
+    # lane's centreline, x along the lane (drivebet.normalize.to_lane_frame) - so every keep-lane chunk ends at
+    # y = 0 whatever the ego's offset and heading error now; "ego": the ego frame (runs trained before this key)
+    frame: str = "ego"
 
     def __post_init__(self) -> None:
         require(self.num_quantizers >= 1, "num_quantizers", f"must be >= 1, got {self.num_quantizers}")
         require(self.residual in ("none", "cv"), "residual", f"must be 'none' or 'cv', got {self.residual!r}")
+        require(self.frame in ("ego", "lane"), "frame", f"must be 'ego' or 'lane', got {self.frame!r}")
         require(self.codebook_size >= 2, "codebook_size", f"must be >= 2, got {self.codebook_size}")
         require(self.latent_dim > 0, "latent_dim", f"must be > 0, got {self.latent_dim}")
         require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")
