@@ -8,7 +8,7 @@ encoder:
   use_command: false       # the command is derived from the future lane: off, so plans stay multimodal
   dropout: 0.0
 rvq:
-  num_quantizers: 2
+  num_quantizers: 3        # with cv + lane: braking and off-centre chunks reconstruct 2x closer than with 2 (README)
   codebook_size: 16
   latent_dim: 32
   hidden: 256
@@ -16,6 +16,8 @@ rvq:
   ema_decay: 0.95
   commitment: 0.25
   dead_code_threshold: 0.5
+  residual: cv             # tokens for the chunk minus the constant-velocity chunk (none: the chunk itself)
+  frame: lane              # ... in the ego's lane frame: a keep-lane chunk ends at y = 0 whatever the offset now
 gpt:
   n_layer: 6
   n_head: 6

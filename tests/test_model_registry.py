@@ -68,4 +68,6 @@ def test_without_the_offset_head_the_plan_is_the_decoded_codes():
         assert torch.equal(chunk.flatten(0, 1), model.rvq.decode_codes(codes.flatten(0, 1)))
         target, mask = torch.randn(2, 12, 3), torch.ones(2, 12, dtype=torch.bool)
         loss, logs = model.policy_loss(obs, target, mask)
-    assert torch.allclose(loss, logs["code0_loss"] + 0.5 * logs["code1_loss"])   # no offset term
+    later = sum(logs[f"code{i}_loss"] for i in range(1, cfg.rvq.num_quantizers))
+    assert cfg.rvq.num_quantizers == 3
+    assert torch.allclose(loss, logs["code0_loss"] + 0.5 * later)                # no offset term
