@@ -14,6 +14,7 @@ observation:
   lanes_ahead_step: 10.0   # m of arc length between points: 10, 20, ..., 200 m ahead (6 s at 33 m/s)
   lanes_ahead_points: 20
   neighbours: true         # neighbours (B, 6, 2): gap, closing speed of the nearest observed car ahead / behind per lane
+  neighbour_lateral: false # true: neighbours (B, 6, 4) with each car's offset from the ego lane centre and speed across it
 anchor_interval_s: 0.5
 min_future_s: 6.0          # keep only anchors with the full 6 s future
 min_history_s: 0.0         # a partial (masked) history is allowed

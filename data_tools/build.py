@@ -61,6 +61,7 @@ from drivebet.observation import (
     ObservationConfig,
     WorldSnapshot,
     build_observation,
+    neighbour_features,
     observation_features,
     to_ego_frame,
 )
@@ -534,7 +535,7 @@ def _row_shapes(cfg: BuildConfig) -> dict[str, tuple[int, ...]]:
         shapes.update(lanes_ahead=(len(LANE_ROWS), o.lanes_ahead_points, 2),
                       lanes_ahead_mask=(len(LANE_ROWS), o.lanes_ahead_points))
     if o.neighbours:
-        shapes.update(neighbours=(len(NEIGHBOUR_SLOTS), 2), neighbours_mask=(len(NEIGHBOUR_SLOTS),))
+        shapes.update(neighbours=(len(NEIGHBOUR_SLOTS), len(neighbour_features(o))), neighbours_mask=(len(NEIGHBOUR_SLOTS),))
     return {k: shapes.get(k, ()) for k in (*ARRAYS, *STORED, *(k for k in OPTIONAL_ARRAYS if k in shapes))}
 
 

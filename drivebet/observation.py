@@ -56,6 +56,10 @@ class ObservationConfig:
     lanes_ahead_step: float = 10.0   # m of arc length between lane points
     lanes_ahead_points: int = 20     # P points at step, 2 step, ..., P step ahead (200 m: 6 s at 33 m/s)
     neighbours: bool = False
+    # two more neighbour features: each slot's vehicle's offset from the ego lane's centre and its speed across
+    # the lane (a car cutting in shows as a side-lane car >= 1 m towards the ego lane, moving in); off when a
+    # stored config lacks it
+    neighbour_lateral: bool = False
 
     def __post_init__(self) -> None:
         require(self.dt > 0, "dt", "must be > 0")
@@ -73,6 +77,7 @@ class ObservationConfig:
         require(self.occlusion_candidates >= self.max_objects, "occlusion_candidates", "must be >= max_objects")
         require(_is_multiple(self.kinematics_window_s, self.dt), "kinematics_window_s", "must be a multiple of dt")
         require(self.kinematics_window_s <= self.history_s, "kinematics_window_s", "must be <= history_s")
+        require(self.neighbours or not self.neighbour_lateral, "neighbour_lateral", "needs neighbours: true")
         require(self.lanes_ahead_step > 0, "lanes_ahead_step", "must be > 0")
         require(self.lanes_ahead_points >= 1, "lanes_ahead_points", "must be >= 1")
 
@@ -155,6 +160,15 @@ NEIGHBOUR_FEATURES = [
     ("gap", "m, bumper to bumper along the ego lane (negative: the boxes overlap alongside)"),
     ("closing", "m/s, rate at which the gap shrinks (positive = closing)"),
 ]
+NEIGHBOUR_LATERAL_FEATURES = [   # with neighbour_lateral
+    ("lateral", "m, the vehicle's centre from the ego lane's centre, left positive"),
+    ("lateral_speed", "m/s, its speed across the lane, left positive"),
+]
+
+
+def neighbour_features(cfg: ObservationConfig) -> list[tuple[str, str]]:
+    """The neighbour features (name, unit) of ``cfg``: gap and closing, with ``neighbour_lateral`` the two more."""
+    return NEIGHBOUR_FEATURES + (NEIGHBOUR_LATERAL_FEATURES if cfg.neighbour_lateral else [])
 
 
 def _named(features: list[tuple[str, str]]) -> list[dict[str, str]]:
@@ -183,7 +197,8 @@ def _lane_features(cfg: ObservationConfig) -> dict[str, list[dict[str, str]]]:
         out["lanes_ahead"] = [{"name": n, "unit": f"{u}; lane centre, {where}"} for n, u in LANE_POINT_FEATURES]
         out["lanes_ahead_mask"] = [{"name": "valid", "unit": f"bool, the lane exists there ({where})"}]
     if cfg.neighbours:
-        out["neighbours"] = [{"name": n, "unit": f"{u}; slots {list(NEIGHBOUR_SLOTS)}"} for n, u in NEIGHBOUR_FEATURES]
+        out["neighbours"] = [{"name": n, "unit": f"{u}; slots {list(NEIGHBOUR_SLOTS)}"}
+                             for n, u in neighbour_features(cfg)]
         out["neighbours_mask"] = [{"name": "present", "unit": f"bool, an observed vehicle fills the slot "
                                                               f"({list(NEIGHBOUR_SLOTS)})"}]
     return out
@@ -370,8 +385,8 @@ def _lanes_ahead(geom: RoadGeometry, chain: dict[str, np.ndarray], offsets: np.n
 
 
 def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.ndarray, present: np.ndarray,
-                pose: np.ndarray, ego_length: np.ndarray, speed: np.ndarray, align_cos: float
-                ) -> tuple[np.ndarray, np.ndarray]:
+                pose: np.ndarray, ego_length: np.ndarray, speed: np.ndarray, align_cos: float,
+                lateral: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Nearest observed vehicle ahead and behind in the ego, left and right lane.
 
     objects (B, K, Fo) / present (B, K): the observation's object slots (``OBJECT_FEATURES``,
@@ -384,7 +399,9 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     both lengths; closing = ego minus object speed along the lane (ahead), the reverse (behind),
     each speed taken along the lane direction at its place (the chain points' lane headings,
     interpolated).
-    Returns (B, 6, 2) gap, closing in ``NEIGHBOUR_SLOTS`` order (0 where empty) and present (B, 6).
+    With ``lateral`` also d and the object's velocity along the lane's left normal at its place.
+    Returns (B, 6, F) gap, closing[, d, lateral speed] in ``NEIGHBOUR_SLOTS`` order (0 where empty)
+    and present (B, 6).
     """
     B, K = present.shape
     cx, cy = _ego_frame_xy(chain["xy"][..., 0], chain["xy"][..., 1], pose)     # (B, J) chain points
@@ -438,8 +455,14 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     gap, closing = np.zeros((B, K)), np.zeros((B, K))
     gap.ravel()[idx] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])
     closing.ravel()[idx] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)
+    per_object = [gap, closing]
+    if lateral:
+        offset, across = np.zeros((B, K)), np.zeros((B, K))
+        offset.ravel()[idx] = lat
+        across.ravel()[idx] = -(o[:, 2] + speed[b]) * ly + o[:, 3] * lx       # velocity on the lane's left normal
+        per_object += [offset, across]
     rows = np.repeat(np.arange(B), n_slots)
-    feats = np.stack([gap[rows, pick], closing[rows, pick]], -1).reshape(B, n_slots, 2)
+    feats = np.stack([f[rows, pick] for f in per_object], -1).reshape(B, n_slots, len(per_object))
     return np.where(found[..., None], feats, 0.0), found
 
 
@@ -485,7 +508,8 @@ def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: Obser
     left, right lane) every ``lanes_ahead_step`` m of arc length ahead of the ego's projection on
     its lane, following the lane onto the lanes it leads to, and lanes_ahead_mask (B, 3, P) bool
     (False past a lane end or where no lane lies beside; zeros there). With ``cfg.neighbours``:
-    neighbours (B, 6, 2) float32 gap (m), closing speed (m/s) of the nearest observed vehicle
+    neighbours (B, 6, F) float32 gap (m), closing speed (m/s) [, lateral offset (m), lateral speed (m/s)
+    with ``cfg.neighbour_lateral``] of the nearest observed vehicle
     ahead / behind in the ego, left and right lane (``NEIGHBOUR_SLOTS``, ``_neighbours``) and
     neighbours_mask (B, 6) bool. Vectorised over B and N.
     """
@@ -528,6 +552,6 @@ def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: Obser
         out.update(lanes_ahead=points, lanes_ahead_mask=mask)
     if cfg.neighbours:
         feats, mask = _neighbours(chain, offsets, objects, objects_mask, pose, snap.ego_size[:, 0], speed,
-                                  geom.align_cos)
+                                  geom.align_cos, cfg.neighbour_lateral)
         out.update(neighbours=feats.astype(np.float32), neighbours_mask=mask)
     return out

@@ -17,8 +17,10 @@ What ``load_samples`` returns (``ARRAYS``; what the observation builder produces
   lanes_ahead       float32 (B, 3, P, 2) optional: centre points of the ego / left / right lane ahead,
                                         ego frame (observation.lanes_ahead; 0 where the mask is False)
   lanes_ahead_mask  bool    (B, 3, P)   the lane exists at that point
-  neighbours        float32 (B, 6, 2)   optional: gap (m), closing speed (m/s) of the nearest observed
-                                        vehicle ahead / behind in the ego, left, right lane
+  neighbours        float32 (B, 6, F)   optional: gap (m), closing speed (m/s) of the nearest observed
+                                        vehicle ahead / behind in the ego, left, right lane (F = 2), with
+                                        observation.neighbour_lateral its lateral offset (m) and speed (m/s)
+                                        from / across the ego lane as well (F = 4)
   neighbours_mask   bool    (B, 6)      the slot is filled
   target            float32 (B, T, 3)   future ego (x, y, yaw) in the ego frame at the anchor
   target_mask       bool    (B, T)

@@ -3,7 +3,7 @@ import pytest
 from synthetic import known_scene, straight_road
 
 from data_tools.build import scene_samples
-from drivebet.errors import DataError
+from drivebet.errors import ConfigError, DataError
 from drivebet.observation import (
     EGO_STATE_FEATURES,
     NEIGHBOUR_SLOTS,
@@ -274,6 +274,29 @@ def test_leader_and_neighbours_are_hand_computed():
     snap2 = _ego_at(_snapshot(np.array([[[150.0, 4.0], [130.0, 4.0]]]), cfg), 4.0)
     assert build_observation(snap2, _four_metre_road(), cfg)["neighbours"][0, SLOT["ego_ahead"], 0] == \
         pytest.approx(25.5, abs=1e-4)
+
+
+def test_neighbour_lateral_offset_and_speed_are_hand_computed():
+    # ego (100, 4) at 25 m/s in the middle lane: a car 20 m ahead in the right lane 1 m towards the ego lane
+    # (y = 1; its lane centre y = 0), moving across at 1 m/s, 4 m/s slower: a cut-in starting; a left-lane car
+    # 10 m behind 0.3 m left of its lane centre; a leader 50 m ahead on the ego lane's centre
+    on = ObservationConfig(neighbour_lateral=True, **LANES_ON)
+    snap = _ego_at(_snapshot(np.array([[[120.0, 1.0], [90.0, 8.3], [150.0, 4.0]]]), on), 4.0)
+    snap.agents[0, 0, 3:5] = 21.0, 1.0
+    obs = build_observation(snap, _four_metre_road(), on)
+    nb = obs["neighbours"][0]
+    assert nb.shape == (6, 4)
+    assert nb[SLOT["right_ahead"]].tolist() == pytest.approx([20.0 - 4.5, 4.0, -3.0, 1.0], abs=1e-4)
+    assert nb[SLOT["left_behind"]].tolist() == pytest.approx([10.0 - 4.5, 0.0, 4.3, 0.0], abs=1e-4)
+    assert nb[SLOT["ego_ahead"]].tolist() == pytest.approx([50.0 - 4.5, 0.0, 0.0, 0.0], abs=1e-4)
+    assert not nb[~obs["neighbours_mask"][0]].any()
+    # the first two features are the plain neighbours' own, and the feature names follow the width
+    plain = build_observation(snap, _four_metre_road(), ObservationConfig(**LANES_ON))["neighbours"][0]
+    assert np.array_equal(plain, nb[:, :2])
+    assert [f["name"] for f in observation_features(on)["neighbours"]] == ["gap", "closing", "lateral",
+                                                                         "lateral_speed"]
+    with pytest.raises(ConfigError, match="neighbour_lateral"):
+        ObservationConfig(neighbour_lateral=True)
 
 
 def test_an_occluded_car_is_not_a_neighbour_and_oncoming_cars_are_not_leaders():
