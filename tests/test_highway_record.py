@@ -263,6 +263,44 @@ def test_a_forced_cut_in_crosses_in_front_of_the_follower_which_brakes_hard():
     assert ev._options(road, True, (8.0, 30.0)) == []
 
 
+def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_says():
+    road, cutter, follower = _events_scene(gap=20.0)
+    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_slower_mps=(4.0, 4.0),
+                             forced_lateral_tau_s=(3.0, 3.0 + 1e-9))
+    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    ev.step(road, 1, {id(cutter): 0, id(follower): 1})
+    (e,) = ev.log
+    assert e["lateral_tau_s"] == 3.0 and cutter.KP_LATERAL == pytest.approx(1.0 / 3.0)
+    assert "KP_LATERAL" not in vars(follower)        # the class's gain everywhere else
+    ys, t_cross = [], None
+    for k in range(100):  # 10 s
+        road.act()
+        road.step(0.1)
+        ys.append(cutter.position[1])
+        if t_cross is None and cutter.lane_index == follower.lane_index:
+            t_cross = (k + 1) * 0.1
+    ys = np.array(ys)
+    one_m = int(np.argmax(ys >= 1.0))                    # 1 m off its lane centre (lane 0 at y = 0, lane 1 at 4)
+    across = (ys[one_m + 1] - ys[one_m - 1]) / 0.2
+    assert 0.6 <= across <= 1.4                          # ~(4 - 1) / 3 = 1 m/s, as the cut_in probe's car
+    assert t_cross == pytest.approx(3.0 * np.log(2.0), abs=0.4)   # 4 m -> 2 m from its new lane's centre: tau ln 2
+    assert abs(ys[-1] - 4.0) < 0.5 and not follower.crashed and not cutter.crashed
+    # equal ends draw nothing: the event stream and the cutter's gain stay those of before the key
+    road2, cutter2, follower2 = _events_scene(gap=20.0)
+    ev2 = record.CutInEvents(record.CutInConfig(fraction=1.0, forced_per_min=600.0), [cutter2], np.random.default_rng(0))
+    ev2.step(road2, 1, {id(cutter2): 0, id(follower2): 1})
+    assert "lateral_tau_s" not in ev2.log[0] and "KP_LATERAL" not in vars(cutter2)
+    t_default = None
+    for k in range(30):
+        road2.act()
+        road2.step(0.1)
+        if t_default is None and cutter2.lane_index == follower2.lane_index:
+            t_default = (k + 1) * 0.1
+    assert t_default is not None and t_default < 1.5     # highway-env's own 0.6 s crosses in under 1.5 s
+    with pytest.raises(ConfigError, match="forced_lateral_tau_s"):
+        record.CutInConfig(fraction=1.0, forced_lateral_tau_s=(0.0, 1.0))
+
+
 def test_events_pick_only_gaps_in_range_and_slowdowns_lower_the_target_speed():
     road, cutter, follower = _events_scene(gap=40.0)
     cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, brake_per_min=600.0, brake_gap_m=(5.0, 10.0),

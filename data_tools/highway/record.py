@@ -59,6 +59,10 @@ class CutInConfig:
     forced_per_min: float = 0.0         # forced lane changes in front of a non-cutting-in follower
     forced_gap_m: tuple[float, float] = (8.0, 30.0)      # bumper gap to that follower when the change starts
     forced_slower_mps: tuple[float, float] = (0.0, 6.0)  # the cutter's new target speed below the follower's
+    # s, the cutter's lateral time constant for that change, drawn per event (highway-env's TAU_LATERAL: 0.6 s,
+    # a 2 s lane change at up to ~5 m/s across; 3 s: ~1 m/s across 1 m into its move, as the cut_in probe and
+    # slower human lane changes); equal ends: no draw (the same bytes as before this key)
+    forced_lateral_tau_s: tuple[float, float] = (0.6, 0.6)
     brake_per_min: float = 0.0          # sudden slowdowns in front of a non-cutting-in follower
     brake_gap_m: tuple[float, float] = (5.0, 40.0)       # bumper gap to that follower
     brake_drop_mps: tuple[float, float] = (4.0, 10.0)    # drop of the target speed (IDM then brakes hard)
@@ -72,9 +76,10 @@ class CutInConfig:
             require(rate >= 0, f"cut_in.{name}", "must be >= 0")
             require(rate == 0 or self.fraction > 0, f"cut_in.{name}",
                     "needs cut_in.fraction > 0: the events are driven by the cutting-in vehicles")
-        for name in ("forced_gap_m", "forced_slower_mps", "brake_gap_m", "brake_drop_mps"):
+        for name in ("forced_gap_m", "forced_slower_mps", "brake_gap_m", "brake_drop_mps", "forced_lateral_tau_s"):
             lo, hi = getattr(self, name)
             require(0 <= lo <= hi, f"cut_in.{name}", f"expected 0 <= low <= high, got {[lo, hi]}")
+        require(self.forced_lateral_tau_s[0] > 0, "cut_in.forced_lateral_tau_s", "must be > 0 s")
 
     @property
     def events(self) -> bool:
@@ -210,13 +215,19 @@ class CutInEvents:
             v, lane, follower, gap = options[min(int(pick * len(options)), len(options) - 1)]
             lo, hi = c.forced_slower_mps if cut else c.brake_drop_mps
             delta = lo + amount * (hi - lo)
+            extra = {}
             if cut:
                 v.target_lane_index = lane
                 v.target_speed = max(float(follower.speed) - delta, MIN_EVENT_TARGET_SPEED)
+                t_lo, t_hi = c.forced_lateral_tau_s
+                if t_hi > t_lo:  # this car's lateral gain from now on (an instance attribute over the class's)
+                    tau = t_lo + self.rng.random() * (t_hi - t_lo)
+                    v.KP_LATERAL = 1.0 / tau
+                    extra["lateral_tau_s"] = round(tau, 3)
             else:
                 v.target_speed = max(float(v.target_speed) - delta, MIN_EVENT_TARGET_SPEED)
             self.log.append({"frame": frame, "kind": kind, "agent": agent_of[id(v)], "follower": agent_of[id(follower)],
-                             "gap_m": round(gap, 3), "target_speed": round(float(v.target_speed), 3)})
+                             "gap_m": round(gap, 3), "target_speed": round(float(v.target_speed), 3), **extra})
 
 
 def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
