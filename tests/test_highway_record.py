@@ -301,6 +301,19 @@ def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_sa
         record.CutInConfig(fraction=1.0, forced_lateral_tau_s=(0.0, 1.0))
 
 
+def test_forced_cut_ins_can_be_limited_to_followers_closing_in():
+    road, cutter, follower = _events_scene(gap=20.0)          # both at 25 m/s: closing 0
+    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_closing_mps=(1.0, 6.0))
+    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    ev.step(road, 1, {id(cutter): 0, id(follower): 1})
+    assert ev.log == [] and cutter.target_lane_index == cutter.lane_index
+    cutter.speed = 21.0                                         # now 4 m/s slower than its follower
+    ev.step(road, 2, {id(cutter): 0, id(follower): 1})
+    assert [e["kind"] for e in ev.log] == ["cut_in"] and cutter.target_lane_index == follower.lane_index
+    with pytest.raises(ConfigError, match="forced_closing_mps"):
+        record.CutInConfig(fraction=1.0, forced_closing_mps=(3.0, 1.0))
+
+
 def test_events_pick_only_gaps_in_range_and_slowdowns_lower_the_target_speed():
     road, cutter, follower = _events_scene(gap=40.0)
     cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, brake_per_min=600.0, brake_gap_m=(5.0, 10.0),

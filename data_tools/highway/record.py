@@ -63,6 +63,9 @@ class CutInConfig:
     # a 2 s lane change at up to ~5 m/s across; 3 s: ~1 m/s across 1 m into its move, as the cut_in probe and
     # slower human lane changes); equal ends: no draw (the same bytes as before this key)
     forced_lateral_tau_s: tuple[float, float] = (0.6, 0.6)
+    # m/s, only followers already closing on the cutter by this much (follower minus cutter speed) are cut in on: a
+    # slower car cutting in close, as the cut_in probe's (4 m/s); None: any (the same bytes as before this key)
+    forced_closing_mps: tuple[float, float] | None = None
     brake_per_min: float = 0.0          # sudden slowdowns in front of a non-cutting-in follower
     brake_gap_m: tuple[float, float] = (5.0, 40.0)       # bumper gap to that follower
     brake_drop_mps: tuple[float, float] = (4.0, 10.0)    # drop of the target speed (IDM then brakes hard)
@@ -80,6 +83,8 @@ class CutInConfig:
             lo, hi = getattr(self, name)
             require(0 <= lo <= hi, f"cut_in.{name}", f"expected 0 <= low <= high, got {[lo, hi]}")
         require(self.forced_lateral_tau_s[0] > 0, "cut_in.forced_lateral_tau_s", "must be > 0 s")
+        require(self.forced_closing_mps is None or self.forced_closing_mps[0] <= self.forced_closing_mps[1],
+                "cut_in.forced_closing_mps", f"expected low <= high or null, got {self.forced_closing_mps}")
 
     @property
     def events(self) -> bool:
@@ -182,8 +187,10 @@ class CutInEvents:
         """Bumper gap, m, along ``rear``'s lane from ``rear`` to ``front``."""
         return float(rear.lane_distance_to(front) - 0.5 * (front.LENGTH + rear.LENGTH))
 
-    def _options(self, road: Any, side: bool, gaps: tuple[float, float]) -> list[tuple[Any, Any, Any, float]]:
-        """(vehicle, lane index, follower, bumper gap) an event may use now."""
+    def _options(self, road: Any, side: bool, gaps: tuple[float, float],
+                 closing: tuple[float, float] | None = None) -> list[tuple[Any, Any, Any, float]]:
+        """(vehicle, lane index, follower, bumper gap) an event may use now (``closing``: only followers faster
+        than the vehicle by that much, m/s)."""
         pool = {id(v) for v in self.pool}
         out = []
         for v in self.pool:
@@ -195,6 +202,8 @@ class CutInEvents:
                 if follower is None or id(follower) in pool or follower.crashed:
                     continue
                 gap = self._gap(v, follower)
+                if closing is not None and not closing[0] <= follower.speed - v.speed <= closing[1]:
+                    continue
                 if gaps[0] <= gap <= gaps[1]:
                     out.append((v, lane, follower, gap))
         return out
@@ -209,7 +218,8 @@ class CutInEvents:
             if u >= rate * SIM_DT / 60.0:
                 continue
             cut = kind == "cut_in"
-            options = self._options(road, cut, c.forced_gap_m if cut else c.brake_gap_m)
+            options = self._options(road, cut, c.forced_gap_m if cut else c.brake_gap_m,
+                                    c.forced_closing_mps if cut else None)
             if not options:
                 continue
             v, lane, follower, gap = options[min(int(pick * len(options)), len(options) - 1)]
