@@ -1,21 +1,12 @@
-"""VQ-BeT with ``rvq.residual: cv``: chunks tokenised relative to the ego's constant-velocity chunk."""
-
-import json
+"""VQ-BeT with ``rvq.residual: cv``: chunks tokenised relative to the ego's constant-velocity chunk (a trained run
+end to end: tests/test_lane_frame.py)."""
 
 import numpy as np
 import pytest
 import torch
 
-from drivebet.config import default_config_path, load_config
-from drivebet.errors import ConfigError, DataError
-from drivebet.normalize import CV_KEY, Normalizer, cv_chunk, cv_times, plan_stats
-from drivebet.planner import Planner
-from drivebet.samples import OBS_KEYS, load_samples
-from drivebet.train import train
-from drivebet.train_config import RunConfig
-from eval.bench.model import synthetic_samples
-
-BASE = ["train.rvq_steps=20", "train.steps=20", "train.batch_size=32", "train.progress=false", "train.threads=1"]
+from drivebet.errors import DataError
+from drivebet.normalize import CV_KEY, Normalizer, cv_chunk, plan_stats
 
 
 def _stats(T=3):
@@ -64,28 +55,3 @@ def test_normaliser_round_trips_relative_to_constant_velocity():
         Normalizer(_stats(), np.array([0.5, 1.0, 1.5]))
     plain = Normalizer(_stats())                                       # residual off: the old normalisation
     assert torch.allclose(plain.target(target), (target - 5.0) / 2.0)
-
-
-def test_a_cv_residual_run_stores_its_statistics_and_plans_in_metres(tmp_path):
-    data = synthetic_samples(tmp_path / "s", 300, 64, seed=1)
-    cfg = load_config(default_config_path("tiny/vqbet.yaml"), RunConfig, BASE + ["rvq.residual=cv"])
-    train(cfg, data, tmp_path / "run")
-    stats = json.loads((tmp_path / "run" / "stats.json").read_text())
-    arrays = load_samples(data, "train")
-    times = cv_times(cfg, {"horizon": arrays["target"].shape[1]}, None)
-    assert times.tolist() == (np.arange(1, arrays["target"].shape[1] + 1) / 2.0).tolist()
-    want = plan_stats(arrays["target"], arrays["target_mask"], arrays["ego_state"], times, "ego")
-    assert np.allclose(stats[CV_KEY]["mean"], want["mean"]) and np.allclose(stats[CV_KEY]["std"], want["std"])
-    planner = Planner.load(tmp_path / "run")
-    obs = {k: v for k, v in load_samples(data, "val", limit=6).items() if k in OBS_KEYS}
-    plan = planner.plan(obs, greedy=True).trajectories[:, 0]
-    # by hand: the model's normalised chunk, times the residual std, plus the residual mean and v t
-    with torch.no_grad():
-        chunk, _, _ = planner.model.plan(planner.observation_tensors(obs), 1, True, 1.0, None, None)
-    v = obs["ego_state"][:, 0][:, None]
-    x = chunk[:, 0, :, 0].numpy() * np.array(stats[CV_KEY]["std"])[:, 0] + np.array(stats[CV_KEY]["mean"])[:, 0]
-    assert np.allclose(plan[..., 0], x + v * times, atol=1e-4)
-    # the residual statistics are what a reloaded run plans with: the same plan twice, bit for bit
-    assert np.array_equal(Planner.load(tmp_path / "run").plan(obs, greedy=True).trajectories[:, 0], plan)
-    with pytest.raises(ConfigError, match="rvq.residual"):
-        load_config(default_config_path("tiny/vqbet.yaml"), RunConfig, ["rvq.residual=speed"])

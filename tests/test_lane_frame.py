@@ -1,4 +1,5 @@
-"""VQ-BeT with ``rvq.frame: lane``: chunks tokenised in the ego's lane frame (drivebet.normalize.to_lane_frame)."""
+"""VQ-BeT with ``rvq.frame: lane``: chunks tokenised in the ego's lane frame (drivebet.normalize.to_lane_frame);
+end to end also with ``rvq.residual: cv`` in either frame."""
 
 import json
 import math
@@ -9,7 +10,16 @@ import torch
 
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError, DataError
-from drivebet.normalize import LANE_CV_KEY, LANE_KEY, Normalizer, from_lane_frame, plan_stats, to_lane_frame
+from drivebet.normalize import (
+    CV_KEY,
+    LANE_CV_KEY,
+    LANE_KEY,
+    Normalizer,
+    cv_times,
+    from_lane_frame,
+    plan_stats,
+    to_lane_frame,
+)
 from drivebet.planner import Planner
 from drivebet.samples import OBS_KEYS, load_samples
 from drivebet.train import train
@@ -81,16 +91,21 @@ def test_lane_frame_statistics_and_normaliser_by_hand():
         Normalizer(stats, None, "lane")
 
 
-@pytest.mark.parametrize("residual, key", [("none", LANE_KEY), ("cv", LANE_CV_KEY)])
-def test_a_lane_frame_run_stores_its_statistics_and_plans_in_the_ego_frame(tmp_path, residual, key):
+@pytest.mark.parametrize("frame, residual, key", [("lane", "none", LANE_KEY), ("lane", "cv", LANE_CV_KEY),
+                                                   ("ego", "cv", CV_KEY)])
+def test_a_run_stores_its_target_statistics_and_plans_in_the_ego_frame(tmp_path, frame, residual, key):
     data = synthetic_samples(tmp_path / "s", 300, 64, seed=1)
     cfg = load_config(default_config_path("tiny/vqbet.yaml"), RunConfig,
-                      BASE + ["rvq.frame=lane", f"rvq.residual={residual}"])
+                      BASE + [f"rvq.frame={frame}", f"rvq.residual={residual}"])
     train(cfg, data, tmp_path / "run")
     stats = json.loads((tmp_path / "run" / "stats.json").read_text())
     arrays = load_samples(data, "train")
-    times = None if residual == "none" else np.arange(1, arrays["target"].shape[1] + 1) / 2.0
-    want = plan_stats(arrays["target"], arrays["target_mask"], arrays["ego_state"], times, "lane")
+    times = cv_times(cfg, {"horizon": arrays["target"].shape[1]}, None)
+    assert (times is None) == (residual == "none")
+    if times is not None:                                                        # the samples' 2 Hz waypoints
+        assert times.tolist() == (np.arange(1, arrays["target"].shape[1] + 1) / 2.0).tolist()
+    assert not {LANE_KEY, LANE_CV_KEY, CV_KEY} - {key} & set(stats)              # only its own entry is stored
+    want = plan_stats(arrays["target"], arrays["target_mask"], arrays["ego_state"], times, frame)
     assert np.allclose(stats[key]["mean"], want["mean"]) and np.allclose(stats[key]["std"], want["std"])
     planner = Planner.load(tmp_path / "run")
     obs = {k: v for k, v in load_samples(data, "val", limit=6).items() if k in OBS_KEYS}
@@ -102,10 +117,13 @@ def test_a_lane_frame_run_stores_its_statistics_and_plans_in_the_ego_frame(tmp_p
     if times is not None:
         lane[..., 0] += torch.from_numpy(obs["ego_state"][:, 0]).double()[:, None] * torch.from_numpy(times)
     ego = torch.from_numpy(obs["ego_state"]).double()
-    assert np.allclose(plan, from_lane_frame(lane, ego[:, 3], ego[:, 4]).numpy(), atol=1e-3)
+    want_plan = from_lane_frame(lane, ego[:, 3], ego[:, 4]) if frame == "lane" else lane
+    assert np.allclose(plan, want_plan.numpy(), atol=1e-3)
     assert np.array_equal(Planner.load(tmp_path / "run").plan(obs, greedy=True).trajectories[:, 0], plan)
 
 
-def test_an_unknown_frame_is_a_config_error():
+def test_an_unknown_frame_or_residual_is_a_config_error():
     with pytest.raises(ConfigError, match="rvq.frame"):
         load_config(default_config_path("tiny/vqbet.yaml"), RunConfig, ["rvq.frame=world"])
+    with pytest.raises(ConfigError, match="rvq.residual"):
+        load_config(default_config_path("tiny/vqbet.yaml"), RunConfig, ["rvq.residual=speed"])
