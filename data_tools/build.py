@@ -256,8 +256,8 @@ def split_scenes(scene_ids: list[str], splits: SplitConfig, seed: int,
     the next ``round(n * test)`` to test, the rest to train. With n >= 3 every split whose
     fraction is > 0 gets at least one scene (train keeps at least one unless its fraction is 0).
     ``train_only`` scenes (DAgger branches, scripted-event episodes: see ``train_only``) go to train and
-    take no part in the ranking, so adding them leaves every other scene's split as it was: a DAgger round's test split is the round
-    before's.
+    take no part in the ranking, so adding them leaves every other scene's split as it was: a DAgger
+    round's test split is the round before's.
     """
     extra = sorted(set(train_only or ()))
     if extra:
@@ -535,7 +535,8 @@ def _row_shapes(cfg: BuildConfig) -> dict[str, tuple[int, ...]]:
         shapes.update(lanes_ahead=(len(LANE_ROWS), o.lanes_ahead_points, 2),
                       lanes_ahead_mask=(len(LANE_ROWS), o.lanes_ahead_points))
     if o.neighbours:
-        shapes.update(neighbours=(len(NEIGHBOUR_SLOTS), len(neighbour_features(o))), neighbours_mask=(len(NEIGHBOUR_SLOTS),))
+        shapes.update(neighbours=(len(NEIGHBOUR_SLOTS), len(neighbour_features(o))),
+                      neighbours_mask=(len(NEIGHBOUR_SLOTS),))
     return {k: shapes.get(k, ()) for k in (*ARRAYS, *STORED, *(k for k in OPTIONAL_ARRAYS if k in shapes))}
 
 

@@ -32,18 +32,15 @@ CV_KEY = "target_cv"  # stats of target minus the constant-velocity chunk (runs 
 # stats of the target in the ego's lane frame (rvq.frame: lane), without / with the constant-velocity residual
 LANE_KEY, LANE_CV_KEY = "target_lane", "target_lane_cv"
 PLAN_KEYS = (CV_KEY, LANE_KEY, LANE_CV_KEY)
-FRAMES = ("ego", "lane")
 _EGO = {name: i for i, (name, _) in enumerate(EGO_STATE_FEATURES)}
 SPEED, LANE_LATERAL, LANE_YAW = _EGO["speed"], _EGO["lane_lateral"], _EGO["lane_yaw"]
 
 
 def plan_key(cv: bool, frame: str) -> str:
     """The stats entry a run's target is standardised with: ``target`` (ego frame, the chunk itself) or one of
-    ``PLAN_KEYS``, which training computes from the train split (``plan_stats``) and stores in the run."""
-    if frame not in FRAMES:
-        raise ValueError(f"frame: must be one of {list(FRAMES)}, got {frame!r}")
-    return {(False, "ego"): "target", (True, "ego"): CV_KEY, (False, "lane"): LANE_KEY,
-            (True, "lane"): LANE_CV_KEY}[(bool(cv), frame)]
+    ``PLAN_KEYS``, which training computes from the train split (``plan_stats``) and stores in the run.
+    ``frame`` is "ego" or "lane" (``RVQConfig`` checks it)."""
+    return "target" + ("_lane" if frame == "lane" else "") + ("_cv" if cv else "")
 
 
 def stat_keys(stats: dict[str, Any]) -> tuple[str, ...]:

@@ -452,17 +452,13 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     found = np.isfinite(key[np.arange(B * n_slots), pick]).reshape(B, n_slots)
     j0 = int(np.searchsorted(offsets, 0.0))                                    # the chain point at the ego
     obj_along = (o[:, 2] + speed[b]) * lx + (o[:, 3] + 0.0) * ly               # relative velocity + ego's, along the lane
-    gap, closing = np.zeros((B, K)), np.zeros((B, K))
-    gap.ravel()[idx] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])
-    closing.ravel()[idx] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)
-    per_object = [gap, closing]
+    columns = [np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6]),                   # gap
+               np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)]  # closing
     if lateral:
-        offset, across = np.zeros((B, K)), np.zeros((B, K))
-        offset.ravel()[idx] = lat
-        across.ravel()[idx] = -(o[:, 2] + speed[b]) * ly + o[:, 3] * lx       # velocity on the lane's left normal
-        per_object += [offset, across]
-    rows = np.repeat(np.arange(B), n_slots)
-    feats = np.stack([f[rows, pick] for f in per_object], -1).reshape(B, n_slots, len(per_object))
+        columns += [lat, -(o[:, 2] + speed[b]) * ly + o[:, 3] * lx]   # offset; velocity on the lane's left normal
+    per_object = np.zeros((B * K, len(columns)))
+    per_object[idx] = np.stack(columns, -1)                                     # (P, F) scattered to slots
+    feats = per_object.reshape(B, K, -1)[np.arange(B)[:, None], pick.reshape(B, n_slots)]   # (B, 6, F)
     return np.where(found[..., None], feats, 0.0), found
 
 

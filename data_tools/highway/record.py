@@ -201,9 +201,9 @@ class CutInEvents:
                 _, follower = road.neighbour_vehicles(v, lane)
                 if follower is None or id(follower) in pool or follower.crashed:
                     continue
-                gap = self._gap(v, follower)
                 if closing is not None and not closing[0] <= follower.speed - v.speed <= closing[1]:
                     continue
+                gap = self._gap(v, follower)
                 if gaps[0] <= gap <= gaps[1]:
                     out.append((v, lane, follower, gap))
         return out
