@@ -301,6 +301,32 @@ def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_sa
         record.CutInConfig(fraction=1.0, forced_lateral_tau_s=(0.0, 1.0))
 
 
+def test_with_anticipate_lane_changes_followers_brake_for_a_cut_in_before_it_crosses():
+    """A slow cut-in (tau 3 s) 20 m ahead of a follower at equal speed: highway-env's rule takes the cutter as the
+    follower's leader only once its centre is within 3 m of the lane centre (3 ln(4/3) = 0.86 s in); with
+    ``signal_lane_changes`` it is the leader from the first step of its change, and the follower brakes at once."""
+    speeds = {}
+    for anticipate in (False, True):
+        road, cutter, follower = _events_scene(gap=20.0)
+        if anticipate:
+            record.signal_lane_changes(road)
+        assert road.neighbour_vehicles(follower) == (None, None)   # keeping its lane, the cutter is nobody's leader
+        cutter.target_lane_index, cutter.target_speed, cutter.KP_LATERAL = follower.lane_index, 21.0, 1.0 / 3.0
+        assert road.neighbour_vehicles(follower)[0] is (cutter if anticipate else None)
+        assert road.neighbour_vehicles(cutter, follower.lane_index) == (None, follower)  # its own new follower: as before
+        v = []
+        for _ in range(8):
+            road.act()
+            road.step(0.1)
+            v.append(follower.speed)
+        speeds[anticipate] = np.array(v)
+        assert abs(cutter.position[1] - 4.0) > 3.0   # 0.8 s in: still outside highway-env's 3 m
+        cutter.target_lane_index = cutter.lane_index                           # aborted: nobody's leader again
+        assert road.neighbour_vehicles(follower)[0] is None
+    assert np.all(speeds[False] == 25.0)          # no reaction in the first 0.8 s
+    assert speeds[True][2] < 24.0 and np.all(np.diff(speeds[True]) < 0)   # braking from the first step
+
+
 def test_forced_cut_ins_can_be_limited_to_followers_closing_in():
     road, cutter, follower = _events_scene(gap=20.0)          # both at 25 m/s: closing 0
     cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_closing_mps=(1.0, 6.0))

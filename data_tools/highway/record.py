@@ -109,6 +109,11 @@ class HighwayRecordConfig:
     # traffic than highway-env's 0.7-0.8 x the 30 m/s limit); None: the env's own
     traffic_speed: tuple[float, float] | None = None
     cut_in: CutInConfig = field(default_factory=CutInConfig)
+    # every vehicle (the expert and traffic) counts a car changing into its lane as in that lane from the start of
+    # the change (``signal_lane_changes``), as SUMO's continuous lane changes do (the changer occupies both lanes), so
+    # followers brake for a cut-in before it crosses; False: highway-env's rule alone (a car counts once its centre is
+    # within 1 m of the lane's edge; the same bytes as before this key)
+    anticipate_lane_changes: bool = False
 
     def __post_init__(self) -> None:
         check_env_id(self.env_id)
@@ -240,6 +245,34 @@ class CutInEvents:
                              "gap_m": round(gap, 3), "target_speed": round(float(v.target_speed), 3), **extra})
 
 
+def signal_lane_changes(road: Any) -> None:
+    """Make ``road.neighbour_vehicles`` (every IDM's leader and MOBIL's gaps) also count a vehicle changing into
+    the lane asked about, from the start of its change (``anticipate_lane_changes``)."""
+    road.neighbour_vehicles = partial(_neighbours_with_changes, road)
+
+
+def _neighbours_with_changes(road: Any, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
+    """(leader, follower) of ``vehicle`` in ``lane_index`` (default its own): highway-env's answer, or a vehicle
+    still in another lane whose target is this lane, if that one is nearer along the lane."""
+    front, rear = type(road).neighbour_vehicles(road, vehicle, lane_index)
+    lane_index = lane_index or vehicle.lane_index
+    if not lane_index:
+        return front, rear
+    lane = road.network.get_lane(lane_index)
+    s = lane.local_coordinates(vehicle.position)[0]
+    s_front = np.inf if front is None else lane.local_coordinates(front.position)[0]
+    s_rear = -np.inf if rear is None else lane.local_coordinates(rear.position)[0]
+    for v in road.vehicles:
+        if v is vehicle or v.target_lane_index != lane_index or v.lane_index == lane_index:
+            continue
+        s_v = lane.local_coordinates(v.position)[0]
+        if s <= s_v < s_front:
+            front, s_front = v, s_v
+        elif s_rear < s_v < s:
+            rear, s_rear = v, s_v
+    return front, rear
+
+
 def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
     """Give every vehicle of ``vehicles`` a speed and IDM target speed drawn uniformly from ``speeds`` m/s."""
     for v, speed in zip(vehicles, rng.uniform(*speeds, size=len(vehicles)), strict=True):
@@ -252,6 +285,8 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     env = make_env(cfg.env_id, cfg.env_config, env_seed)
     ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
     road = env.unwrapped.road
+    if cfg.anticipate_lane_changes:
+        signal_lane_changes(road)
     others = [v for v in road.vehicles if v is not ego]
     if cfg.traffic_speed is not None:
         set_traffic_speed(others, cfg.traffic_speed, np.random.default_rng(traffic_seed(run_seed, episode)))
