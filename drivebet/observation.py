@@ -60,6 +60,10 @@ class ObservationConfig:
     # the lane (a car cutting in shows as a side-lane car >= 1 m towards the ego lane, moving in); off when a
     # stored config lacks it
     neighbour_lateral: bool = False
+    # s: a vehicle also takes an ego-lane slot when its offset from the ego lane's centre, moved on at its speed
+    # across the lane for this long, lies in the ego lane (a car cutting in fills the slot of the car ahead before
+    # it crosses, as a follower that anticipates lane changes sees it); 0: by its offset now
+    neighbour_lookahead_s: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.dt > 0, "dt", "must be > 0")
@@ -78,6 +82,8 @@ class ObservationConfig:
         require(_is_multiple(self.kinematics_window_s, self.dt), "kinematics_window_s", "must be a multiple of dt")
         require(self.kinematics_window_s <= self.history_s, "kinematics_window_s", "must be <= history_s")
         require(self.neighbours or not self.neighbour_lateral, "neighbour_lateral", "needs neighbours: true")
+        require(self.neighbour_lookahead_s >= 0, "neighbour_lookahead_s", "must be >= 0 s")
+        require(self.neighbours or not self.neighbour_lookahead_s, "neighbour_lookahead_s", "needs neighbours: true")
         require(self.lanes_ahead_step > 0, "lanes_ahead_step", "must be > 0")
         require(self.lanes_ahead_points >= 1, "lanes_ahead_points", "must be >= 1")
 
@@ -386,7 +392,7 @@ def _lanes_ahead(geom: RoadGeometry, chain: dict[str, np.ndarray], offsets: np.n
 
 def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.ndarray, present: np.ndarray,
                 pose: np.ndarray, ego_length: np.ndarray, speed: np.ndarray, align_cos: float,
-                lateral: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                lateral: bool = False, lookahead_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Nearest observed vehicle ahead and behind in the ego, left and right lane.
 
     objects (B, K, Fo) / present (B, K): the observation's object slots (``OBJECT_FEATURES``,
@@ -399,7 +405,8 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     both lengths; closing = ego minus object speed along the lane (ahead), the reverse (behind),
     each speed taken along the lane direction at its place (the chain points' lane headings,
     interpolated).
-    With ``lateral`` also d and the object's velocity along the lane's left normal at its place.
+    With ``lateral`` also d and the object's velocity along the lane's left normal at its place. With
+    ``lookahead_s`` > 0 an object is in the ego lane as well when |d + lookahead_s x that velocity| <= w/2.
     Returns (B, 6, F) gap, closing[, d, lateral speed] in ``NEIGHBOUR_SLOTS`` order (0 where empty)
     and present (B, 6).
     """
@@ -439,7 +446,11 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     h0 = hf[pj]
     hd = h0 + np.clip(t / lenf[ps], 0.0, 1.0) * wrap_angle(hf[pj + 1] - h0)
     lx, ly = np.cos(hd), np.sin(hd)
-    row = np.where(np.abs(lat) <= 0.5 * w, 0, np.where(lat > 0, 1, 2))
+    across = -(o[:, 2] + speed[b]) * ly + o[:, 3] * lx                          # velocity on the lane's left normal
+    in_ego = np.abs(lat) <= 0.5 * w
+    if lookahead_s > 0:
+        in_ego |= np.abs(lat + lookahead_s * across) <= 0.5 * w
+    row = np.where(in_ego, 0, np.where(lat > 0, 1, 2))
     aligned = o[:, 4] * lx + o[:, 5] * ly > align_cos
     ahead = s > 0.0
     slot = np.where((np.abs(lat) <= 1.5 * w) & aligned, 2 * row + ~ahead, -1)   # (P,) into NEIGHBOUR_SLOTS
@@ -455,7 +466,7 @@ def _neighbours(chain: dict[str, np.ndarray], offsets: np.ndarray, objects: np.n
     columns = [np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6]),                   # gap
                np.where(ahead, 1.0, -1.0) * ((speed * np.cos(h[:, j0]))[b] - obj_along)]  # closing
     if lateral:
-        columns += [lat, -(o[:, 2] + speed[b]) * ly + o[:, 3] * lx]   # offset; velocity on the lane's left normal
+        columns += [lat, across]                                               # offset; velocity across
     per_object = np.zeros((B * K, len(columns)))
     per_object[idx] = np.stack(columns, -1)                                     # (P, F) scattered to slots
     feats = per_object.reshape(B, K, -1)[np.arange(B)[:, None], pick.reshape(B, n_slots)]   # (B, 6, F)
@@ -548,6 +559,6 @@ def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: Obser
         out.update(lanes_ahead=points, lanes_ahead_mask=mask)
     if cfg.neighbours:
         feats, mask = _neighbours(chain, offsets, objects, objects_mask, pose, snap.ego_size[:, 0], speed,
-                                  geom.align_cos, cfg.neighbour_lateral)
+                                  geom.align_cos, cfg.neighbour_lateral, cfg.neighbour_lookahead_s)
         out.update(neighbours=feats.astype(np.float32), neighbours_mask=mask)
     return out

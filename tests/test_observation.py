@@ -341,3 +341,28 @@ def test_lane_and_neighbour_features_are_named_and_off_by_default():
                               ObservationConfig())
     assert not set(plain) & {"lanes_ahead", "lanes_ahead_mask", "neighbours", "neighbours_mask"}
     assert "lanes_ahead" not in observation_features(ObservationConfig())
+
+
+def test_neighbour_lookahead_puts_a_car_cutting_in_into_the_ego_lane_slot_before_it_crosses():
+    # the cut-in of the test above: 3 m from the ego lane's centre, moving in at 1 m/s, 20 m ahead; the leader 50 m
+    # ahead. Predicted 1.5 s on it is 1.5 m from the centre (inside the 2 m half-width): the ego lane's car ahead;
+    # 0.9 s on, 2.1 m: still the right lane's
+    snap = _ego_at(_snapshot(np.array([[[120.0, 1.0], [150.0, 4.0]]]), ObservationConfig(**LANES_ON)), 4.0)
+    snap.agents[0, 0, 3:5] = 21.0, 1.0
+    for look, slot, other in ((1.5, "ego_ahead", "right_ahead"), (0.9, "right_ahead", "ego_ahead")):
+        cfg = ObservationConfig(neighbour_lookahead_s=look, **LANES_ON)
+        obs = build_observation(snap, _four_metre_road(), cfg)
+        nb, m = obs["neighbours"][0], obs["neighbours_mask"][0]
+        assert nb[SLOT[slot]].tolist() == pytest.approx([20.0 - 4.5, 4.0], abs=1e-4)
+        assert m[SLOT[other]] == (other == "ego_ahead")     # the leader 50 m ahead, or no right-lane car at all
+        if other == "ego_ahead":
+            assert nb[SLOT[other]].tolist() == pytest.approx([50.0 - 4.5, 0.0], abs=1e-4)
+    # moving out of its lane away from the ego (-1 m/s) it stays where it is, whatever the lookahead
+    snap.agents[0, 0, 4] = -1.0
+    obs = build_observation(snap, _four_metre_road(), ObservationConfig(neighbour_lookahead_s=1.5, **LANES_ON))
+    assert obs["neighbours_mask"][0, SLOT["right_ahead"]] and obs["neighbours"][0, SLOT["ego_ahead"], 0] == \
+        pytest.approx(45.5, abs=1e-4)
+    with pytest.raises(ConfigError, match="neighbour_lookahead_s"):
+        ObservationConfig(neighbour_lookahead_s=-1.0, **LANES_ON)
+    with pytest.raises(ConfigError, match="neighbour_lookahead_s"):
+        ObservationConfig(neighbour_lookahead_s=1.0)
