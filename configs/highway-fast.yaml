@@ -42,7 +42,7 @@ cut_in:                # traffic that cuts in close (what the cut_in probes ask 
   brake_per_min: 0.0            # sudden slowdowns of a cutting-in car with a follower behind it
   brake_gap_m: [5.0, 40.0]      #   m, bumper gap to that follower
   brake_drop_mps: [4.0, 10.0]   #   drop of its target speed (its IDM then brakes at up to 6 m/s^2)
-anticipate_lane_changes: false  # true: every vehicle (expert and traffic) treats a car changing into its lane as in it
-                                # from the start of the change, as SUMO's continuous lane changes do, so followers brake
-                                # before a cut-in crosses; false: highway-env's rule (a car counts once its centre is
-                                # within 1 m of the lane's edge)
+anticipate_s: 0.0     # s: every vehicle (expert and traffic) also counts a car as in its lane when the car's offset,
+                      # moved on this long at its speed across the lane, lies in the lane: followers brake for a car
+                      # moving in (a cut-in or a drift) before it crosses; 0: highway-env's rule (a car counts once its
+                      # centre is within 1 m of the lane's edge)

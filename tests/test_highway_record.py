@@ -301,30 +301,46 @@ def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_sa
         record.CutInConfig(fraction=1.0, forced_lateral_tau_s=(0.0, 1.0))
 
 
-def test_with_anticipate_lane_changes_followers_brake_for_a_cut_in_before_it_crosses():
+def test_with_anticipate_s_followers_brake_for_a_cut_in_before_it_crosses():
     """A slow cut-in (tau 3 s) 20 m ahead of a follower at equal speed: highway-env's rule takes the cutter as the
     follower's leader only once its centre is within 3 m of the lane centre (3 ln(4/3) = 0.86 s in); with
-    ``signal_lane_changes`` it is the leader from the first step of its change, and the follower brakes at once."""
-    speeds = {}
-    for anticipate in (False, True):
+    ``anticipate_cut_ins(road, 1.5)`` as soon as its offset moved on 1.5 s at its speed across lies in the lane,
+    and the follower brakes then."""
+    speeds, leader = {}, {}
+    for horizon in (0.0, 1.5):
         road, cutter, follower = _events_scene(gap=20.0)
-        if anticipate:
-            record.signal_lane_changes(road)
+        if horizon:
+            record.anticipate_cut_ins(road, horizon)
         assert road.neighbour_vehicles(follower) == (None, None)   # keeping its lane, the cutter is nobody's leader
         cutter.target_lane_index, cutter.target_speed, cutter.KP_LATERAL = follower.lane_index, 21.0, 1.0 / 3.0
-        assert road.neighbour_vehicles(follower)[0] is (cutter if anticipate else None)
-        assert road.neighbour_vehicles(cutter, follower.lane_index) == (None, follower)  # its own new follower: as before
-        v = []
+        v, lead = [], []
         for _ in range(8):
             road.act()
             road.step(0.1)
             v.append(follower.speed)
-        speeds[anticipate] = np.array(v)
+            lead.append(road.neighbour_vehicles(follower)[0] is cutter)
         assert abs(cutter.position[1] - 4.0) > 3.0   # 0.8 s in: still outside highway-env's 3 m
-        cutter.target_lane_index = cutter.lane_index                           # aborted: nobody's leader again
-        assert road.neighbour_vehicles(follower)[0] is None
-    assert np.all(speeds[False] == 25.0)          # no reaction in the first 0.8 s
-    assert speeds[True][2] < 24.0 and np.all(np.diff(speeds[True]) < 0)   # braking from the first step
+        speeds[horizon], leader[horizon] = np.array(v), lead
+    assert np.all(speeds[0.0] == 25.0) and not any(leader[0.0])    # no reaction in the first 0.8 s
+    first = leader[1.5].index(True)
+    assert first <= 3 and all(leader[1.5][first:])                 # the leader within 0.4 s, and from then on
+    assert speeds[1.5][-1] < 24.0 and np.all(np.diff(speeds[1.5][first + 1:]) < 0)   # braking
+
+
+def test_anticipate_s_counts_what_an_observer_sees_a_drift_towards_the_lane_but_not_away():
+    from highway_env.vehicle.kinematics import Vehicle
+
+    road, cutter, follower = _events_scene(gap=20.0)
+    record.anticipate_cut_ins(road, 1.5)
+    drifter = Vehicle(road, np.array([140.0, 0.5]), heading=float(np.arcsin(1.2 / 25.0)), speed=25.0)
+    road.vehicles.append(drifter)              # 3.5 m from the follower's lane centre, 1.2 m/s across towards it
+    assert road.neighbour_vehicles(follower)[0] is drifter                     # 3.5 - 1.5 x 1.2 = 1.7 <= 2
+    drifter.heading = -drifter.heading                                          # the same drift away from it
+    assert road.neighbour_vehicles(follower)[0] is None
+    drifter.heading, drifter.position = float(np.arcsin(1.2 / 25.0)), np.array([140.0, -0.5])
+    assert road.neighbour_vehicles(follower)[0] is None                        # 4.5 - 1.8 = 2.7 > 2
+    with pytest.raises(ConfigError, match="anticipate_s"):
+        load_config(TINY, record.HighwayRecordConfig, ["anticipate_s=-1"])
 
 
 def test_forced_cut_ins_can_be_limited_to_followers_closing_in():

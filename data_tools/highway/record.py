@@ -109,11 +109,12 @@ class HighwayRecordConfig:
     # traffic than highway-env's 0.7-0.8 x the 30 m/s limit); None: the env's own
     traffic_speed: tuple[float, float] | None = None
     cut_in: CutInConfig = field(default_factory=CutInConfig)
-    # every vehicle (the expert and traffic) counts a car changing into its lane as in that lane from the start of
-    # the change (``signal_lane_changes``), as SUMO's continuous lane changes do (the changer occupies both lanes), so
-    # followers brake for a cut-in before it crosses; False: highway-env's rule alone (a car counts once its centre is
+    # s: every vehicle (the expert and traffic) also counts another as in its lane (its IDM leader or follower, MOBIL's
+    # gaps) when that one's offset from the lane's centre, moved on at its speed across the lane for this long, lies
+    # in the lane (``anticipate_cut_ins``): followers brake for a car moving in before it crosses, for what an
+    # observer sees (a drift as much as a lane change); 0: highway-env's rule alone (a car counts once its centre is
     # within 1 m of the lane's edge; the same bytes as before this key)
-    anticipate_lane_changes: bool = False
+    anticipate_s: float = 0.0
 
     def __post_init__(self) -> None:
         check_env_id(self.env_id)
@@ -123,6 +124,7 @@ class HighwayRecordConfig:
             require(0 < lo <= hi, "traffic_speed", f"expected 0 < low <= high m/s, got {[lo, hi]}")
         require(self.duration_s >= SIM_DT, "duration_s", f"must be >= {SIM_DT} s (one frame)")
         require(self.min_candidate_s >= 0, "min_candidate_s", "must be >= 0")
+        require(self.anticipate_s >= 0, "anticipate_s", "must be >= 0 s")
 
 
 def scene_id_of(env_id: str, run_seed: int, episode: int) -> str:
@@ -245,15 +247,16 @@ class CutInEvents:
                              "gap_m": round(gap, 3), "target_speed": round(float(v.target_speed), 3), **extra})
 
 
-def signal_lane_changes(road: Any) -> None:
-    """Make ``road.neighbour_vehicles`` (every IDM's leader and MOBIL's gaps) also count a vehicle changing into
-    the lane asked about, from the start of its change (``anticipate_lane_changes``)."""
-    road.neighbour_vehicles = partial(_neighbours_with_changes, road)
+def anticipate_cut_ins(road: Any, horizon_s: float) -> None:
+    """Make ``road.neighbour_vehicles`` (every IDM's leader and MOBIL's gaps) also count a vehicle predicted to be in
+    the lane asked about ``horizon_s`` s from now (``anticipate_s``)."""
+    road.neighbour_vehicles = partial(_neighbours_anticipating, road, horizon_s)
 
 
-def _neighbours_with_changes(road: Any, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
+def _neighbours_anticipating(road: Any, horizon_s: float, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
     """(leader, follower) of ``vehicle`` in ``lane_index`` (default its own): highway-env's answer, or a vehicle
-    still in another lane whose target is this lane, if that one is nearer along the lane."""
+    whose offset from that lane's centre, moved on ``horizon_s`` s at its speed across the lane, lies within the
+    lane's half width, if that one is nearer along the lane."""
     front, rear = type(road).neighbour_vehicles(road, vehicle, lane_index)
     lane_index = lane_index or vehicle.lane_index
     if not lane_index:
@@ -263,12 +266,17 @@ def _neighbours_with_changes(road: Any, vehicle: Any, lane_index: Any = None) ->
     s_front = np.inf if front is None else lane.local_coordinates(front.position)[0]
     s_rear = -np.inf if rear is None else lane.local_coordinates(rear.position)[0]
     for v in road.vehicles:
-        if v is vehicle or v.target_lane_index != lane_index or v.lane_index == lane_index:
+        if v is vehicle or v is front or v is rear:
             continue
-        s_v = lane.local_coordinates(v.position)[0]
-        if s <= s_v < s_front:
+        s_v, lat_v = lane.local_coordinates(v.position)
+        if not (s_rear < s_v < s_front) or abs(lat_v) > 1.5 * lane.width_at(s_v):
+            continue
+        across = v.speed * np.sin(v.heading - lane.heading_at(s_v))
+        if abs(lat_v + horizon_s * across) > 0.5 * lane.width_at(s_v):
+            continue
+        if s_v >= s:
             front, s_front = v, s_v
-        elif s_rear < s_v < s:
+        else:
             rear, s_rear = v, s_v
     return front, rear
 
@@ -285,8 +293,8 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
     env = make_env(cfg.env_id, cfg.env_config, env_seed)
     ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
     road = env.unwrapped.road
-    if cfg.anticipate_lane_changes:
-        signal_lane_changes(road)
+    if cfg.anticipate_s > 0:
+        anticipate_cut_ins(road, cfg.anticipate_s)
     others = [v for v in road.vehicles if v is not ego]
     if cfg.traffic_speed is not None:
         set_traffic_speed(others, cfg.traffic_speed, np.random.default_rng(traffic_seed(run_seed, episode)))
