@@ -5,6 +5,9 @@ highway:
   config: highway-fast.yaml # highway-fast-v0 traffic (3 lanes, 20 vehicles, 30 s), as driven closed-loop
   count: 240                # episodes (noise bursts drop ~23 % of anchors; 80 gave too few car-following states)
   workers: 2
+  overrides: ["anticipate_s=1.5"]   # every recorded driver brakes for a car predicted in its lane within 1.5 s (a
+                            # cut-in before it crosses): what the observation shows; highway-env's own rule (a car
+                            # counts 1 m past the lane's edge) left the cut_in probe at 33 % (README "Demo results")
 highway_fast:               # faster traffic: other vehicles and the expert at 25-30 m/s, the ego speeds the probes
   config: highway-fast.yaml #   ask about and highway-fast-v0's own traffic never reaches (its own run seed).
   count: 120                # 120 episodes: 28-30 m/s samples 0 -> 5,965; VQ-BeT probes lateral_offset 14 -> 53 %,
@@ -13,14 +16,15 @@ highway_fast:               # faster traffic: other vehicles and the expert at 2
                             # VQ-BeT or its DAgger round drifted off the road in 6 resp. 5 of 100 episodes
   workers: 2
   seed: 4000
-  overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]"]
+  overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]", "anticipate_s=1.5"]
 highway_events:             # scripted close cut-ins and sudden slowdowns (data_tools/highway/record.py CutInEvents) in
   config: highway-fast.yaml #   the same fast traffic: the followers' hard braking that no other recording shows (the
   count: 120                #   probes' closing-leader and cut-in cases). Training data only: data build keeps these
   workers: 2                #   scenes out of val/test, so the open-loop test split is the natural driving it was
   seed: 5000
   overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]", "cut_in.fraction=0.3",
-              "cut_in.forced_per_min=30", "cut_in.brake_per_min=20"]
+              "cut_in.forced_per_min=30", "cut_in.brake_per_min=20", "anticipate_s=1.5",
+              "cut_in.forced_lateral_tau_s=[0.6, 3.0]"]   # slow cut-ins too: ~1 m/s across, as the cut_in probe's
 sumo:
   config: sumo.yaml
   count: 6                  # scenes

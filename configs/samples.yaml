@@ -15,8 +15,9 @@ observation:
   lanes_ahead_points: 20
   neighbours: true         # neighbours (B, 6, 2): gap, closing speed of the nearest observed car ahead / behind per lane
   neighbour_lateral: false # true: neighbours (B, 6, 4) with each car's offset from the ego lane centre and speed across it
-  neighbour_lookahead_s: 0.0  # s: a car whose offset, moved on this long at its speed across the lane, lies in the ego
-                              # lane takes an ego-lane slot (a cut-in fills "ego_ahead" before it crosses); 0: offset now
+  neighbour_lookahead_s: 1.5  # s: a car whose offset, moved on this long at its speed across the lane, lies in the ego
+                              # lane takes an ego-lane slot (a cut-in fills "ego_ahead" before it crosses; the same
+                              # 1.5 s as the demo recordings' anticipate_s); 0: by its offset now
 anchor_interval_s: 0.5
 min_future_s: 6.0          # keep only anchors with the full 6 s future
 min_history_s: 0.0         # a partial (masked) history is allowed
