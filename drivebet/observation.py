@@ -203,7 +203,9 @@ def _lane_features(cfg: ObservationConfig) -> dict[str, list[dict[str, str]]]:
         out["lanes_ahead"] = [{"name": n, "unit": f"{u}; lane centre, {where}"} for n, u in LANE_POINT_FEATURES]
         out["lanes_ahead_mask"] = [{"name": "valid", "unit": f"bool, the lane exists there ({where})"}]
     if cfg.neighbours:
-        out["neighbours"] = [{"name": n, "unit": f"{u}; slots {list(NEIGHBOUR_SLOTS)}"}
+        ahead = (f"; a car whose offset {cfg.neighbour_lookahead_s} s on at its speed across the lane lies in the ego "
+                 "lane takes an ego-lane slot") if cfg.neighbour_lookahead_s > 0 else ""
+        out["neighbours"] = [{"name": n, "unit": f"{u}; slots {list(NEIGHBOUR_SLOTS)}{ahead}"}
                              for n, u in neighbour_features(cfg)]
         out["neighbours_mask"] = [{"name": "present", "unit": f"bool, an observed vehicle fills the slot "
                                                               f"({list(NEIGHBOUR_SLOTS)})"}]

@@ -362,6 +362,10 @@ def test_neighbour_lookahead_puts_a_car_cutting_in_into_the_ego_lane_slot_before
     obs = build_observation(snap, _four_metre_road(), ObservationConfig(neighbour_lookahead_s=1.5, **LANES_ON))
     assert obs["neighbours_mask"][0, SLOT["right_ahead"]] and obs["neighbours"][0, SLOT["ego_ahead"], 0] == \
         pytest.approx(45.5, abs=1e-4)
+    # the lookahead is part of the feature layout: a run trained with it is refused samples built without it
+    units = [f["unit"] for f in observation_features(ObservationConfig(neighbour_lookahead_s=1.5, **LANES_ON))["neighbours"]]
+    plain = [f["unit"] for f in observation_features(ObservationConfig(**LANES_ON))["neighbours"]]
+    assert all("1.5 s on" in u for u in units) and units != plain and not any("s on" in u for u in plain)
     with pytest.raises(ConfigError, match="neighbour_lookahead_s"):
         ObservationConfig(neighbour_lookahead_s=-1.0, **LANES_ON)
     with pytest.raises(ConfigError, match="neighbour_lookahead_s"):
