@@ -45,4 +45,4 @@ cut_in:                # traffic that cuts in close (what the cut_in probes ask 
 anticipate_s: 0.0     # s: every vehicle (expert and traffic) also counts a car as in its lane when the car's offset,
                       # moved on this long at its speed across the lane, lies in the lane: followers brake for a car
                       # moving in (a cut-in or a drift) before it crosses; 0: highway-env's rule (a car counts once its
-                      # centre is within 1 m of the lane's edge)
+                      # centre is less than 1 m outside the lane's edge)

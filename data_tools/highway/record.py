@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from highway_env.road.lane import StraightLane
 
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
 from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
@@ -113,7 +114,7 @@ class HighwayRecordConfig:
     # gaps) when that one's offset from the lane's centre, moved on at its speed across the lane for this long, lies
     # in the lane (``anticipate_cut_ins``): followers brake for a car moving in before it crosses, for what an
     # observer sees (a drift as much as a lane change); 0: highway-env's rule alone (a car counts once its centre is
-    # within 1 m of the lane's edge; the same bytes as before this key)
+    # less than 1 m outside the lane's edge; the same bytes as before this key)
     anticipate_s: float = 0.0
 
     def __post_init__(self) -> None:
@@ -265,20 +266,33 @@ def _neighbours_anticipating(road: Any, horizon_s: float, vehicle: Any, lane_ind
     s = lane.local_coordinates(vehicle.position)[0]
     s_front = np.inf if front is None else lane.local_coordinates(front.position)[0]
     s_rear = -np.inf if rear is None else lane.local_coordinates(rear.position)[0]
-    for v in road.vehicles:
+    for v in _near_lane(road.vehicles, lane, s_rear, s_front):
         if v is vehicle or v is front or v is rear:
             continue
         s_v, lat_v = lane.local_coordinates(v.position)
-        if not (s_rear < s_v < s_front) or abs(lat_v) > 1.5 * lane.width_at(s_v):
+        half = 0.5 * lane.width_at(s_v)
+        if not (s_rear < s_v < s_front) or abs(lat_v) > 3.0 * half:
             continue
         across = v.speed * np.sin(v.heading - lane.heading_at(s_v))
-        if abs(lat_v + horizon_s * across) > 0.5 * lane.width_at(s_v):
+        if abs(lat_v + horizon_s * across) > half:
             continue
         if s_v >= s:
             front, s_front = v, s_v
         else:
             rear, s_rear = v, s_v
     return front, rear
+
+
+def _near_lane(vehicles: list, lane: Any, lo: float, hi: float) -> list:
+    """Those of ``vehicles`` (in order) that may lie between ``lo`` and ``hi`` m along ``lane`` and within 1.5 widths
+    of its centre: on a straight lane one projection of all positions at once, kept with 1 mm to spare (the caller
+    tests each exactly, with the lane's own ``local_coordinates``); on any other lane all of them."""
+    if not isinstance(lane, StraightLane) or not vehicles:
+        return vehicles
+    d = np.array([v.position for v in vehicles]) - lane.start
+    s, lat = d @ lane.direction, d @ lane.direction_lateral
+    keep = (s > lo - 1e-3) & (s < hi + 1e-3) & (np.abs(lat) <= 1.5 * lane.width + 1e-3)
+    return [vehicles[i] for i in np.flatnonzero(keep)]
 
 
 def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
