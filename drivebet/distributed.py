@@ -152,6 +152,20 @@ def leave(group: Group, failed: bool = False) -> None:
         dist.destroy_process_group()
 
 
+def exit_rank(code: int) -> None:
+    """End a data-parallel process whose work is done (files closed, group left) without Python's
+    and C++'s teardown: gloo's worker threads can still be alive when static destructors run,
+    and torch then aborts the finished process ("terminate called without an active exception",
+    exit -6; 3 of ~15 two-process test runs on this machine, in the rank's exit after its last
+    line of output). Output is flushed first."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def rank_threads(setting: int | str, local_world: int) -> int:
     """``train.threads`` for one of ``local_world`` processes on this machine: a number as given;
     ``auto`` alone as ``drivebet.cpu.auto_threads`` decides, else the cores split evenly (at least
@@ -234,3 +248,4 @@ def _rank_main(rank: int, n: int, port: int, failures: Any, target: Callable[...
     except BaseException:
         failures.put((time.monotonic(), rank, 1, None))
         raise
+    exit_rank(0)

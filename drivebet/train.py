@@ -54,6 +54,7 @@ from drivebet.cpu import SlowdownWatch
 from drivebet.device import autocast, resolve_device, resolve_precision
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json, write_text
+from drivebet.model import kernels
 from drivebet.model.config import CHANNELS
 from drivebet.model.registry import fit_data, stage1_steps
 from drivebet.normalize import (
@@ -121,9 +122,10 @@ def train_and_report(cfg: RunConfig, data: str | Path, out: str | Path, resume: 
         figures = "  ".join(f"{k[3:]}={best[k]:.3f}" for k in best if k.startswith("l2_") and k != "l2_avg")
         print(f"best val L2 (m, greedy, at t): {figures}  avg={best['l2_avg']:.3f} at step {best['step']}")
     procs = f"{summary['world']} processes x " if summary["world"] > 1 else ""
+    on_cpu = summary["device"] == "cpu"
     print(f"{summary['steps']} steps in {summary['seconds']:.1f} s "
           f"({summary['samples_per_s']:.0f} samples/s, {procs}{summary['threads']} threads, {summary['precision']}, "
-          f"{summary['device']}); run folder {out}")
+          f"{summary['device']}{'; ' + kernels.describe() if on_cpu else ''}); run folder {out}")
 
 
 def resolve_config(path: str | None, out: str | Path, resume: bool, overrides: list[str]) -> RunConfig:

@@ -1,5 +1,6 @@
 """MiniGPT causality and presence masking; the object-set encoder ignores absent objects."""
 
+import pytest
 import torch
 
 from drivebet.model.config import EncoderConfig, GPTConfig
@@ -75,3 +76,32 @@ def test_pooled_object_encoder_equals_masked_amax_in_value_and_gradient():
     for want, got in zip(*results, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
     assert results[1][1][~mask].abs().max() == 0 and results[1][1][mask].abs().max() > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_pooled_max_kernel_equals_the_torch_pool_in_value_and_gradient(dtype):
+    """The C masked max (drivebet/model/pool.py) against the torch code it replaces on the CPU, on
+    distinct values (exact in bf16: no ties), with absent objects and an empty scene."""
+    from drivebet.model import kernels, pool
+
+    if not pool.pool_available():
+        pytest.skip("no pool kernel here")
+    torch.manual_seed(0)
+    enc = ObjectSetEncoder(5, 8, EncoderConfig(hidden=16, objects="pooled"))
+    values = (torch.randperm(6 * 7 * 8).float() - 150.0) / 8.0                   # distinct, exact in bf16
+    tok = values.view(6, 7, 8).to(dtype)
+    mask = torch.rand(6, 7) < 0.5
+    mask[0] = True
+    mask[1] = False
+    g = torch.randn(6, 1, 8).to(dtype)
+    got_tok = tok.clone().requires_grad_()
+    got = pool.masked_max_pool(got_tok, mask)
+    got.backward(g)
+    enc.net = torch.nn.Identity()                                                 # the torch pool on tok itself
+    want_tok = tok.clone().requires_grad_()
+    with kernels.only([]):
+        want = enc(want_tok, mask)
+    want.backward(g)
+    assert got.dtype == dtype and torch.equal(got, want)
+    assert torch.equal(got_tok.grad, want_tok.grad)
+    assert torch.equal(got[1], torch.zeros(1, 8, dtype=dtype))

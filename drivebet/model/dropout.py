@@ -1,20 +1,45 @@
-"""Dropout with a cheaper mask sampler than torch's on CPU.
+"""Dropout with cheaper mask samplers than torch's on CPU.
 
 torch's CPU Bernoulli sampler draws one Mersenne-Twister number per element through a
 generic distribution object; in a VQ-BeT training step its 19 dropout masks cost more than
-all attention maths. ``keep_mask`` draws one int32 per two elements instead (~4x faster),
-from torch's global generator, so seeding and checkpointed RNG state work as before.
+all attention maths. Two cheaper ones:
+
+- ``keep_mask``: one int32 from torch's global generator per two elements (~4x faster than
+  torch's), p resolved to 2^-15; used on other devices and where the C kernels are off;
+- the C kernel ``kernels/dropout.c`` (CPU float32 / bfloat16 tensors, where it compiles): a
+  counter-based mask (splitmix64 of a seed and the element's index, p resolved to 2^-16)
+  applied in one pass and regenerated from the seed in the backward pass, so no mask is
+  stored. The seed is one draw from torch's global generator, so seeding, checkpointed RNG
+  state and resumes work as with ``keep_mask``.
+
+The two give different masks for one seed (the same distribution): a run's bits depend on
+whether the kernels were used (``DRIVEBET_KERNELS=0`` turns them off).
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import torch
 from torch import nn
 
+from drivebet.model import kernels
+
 _KEEP_BITS = 15                     # resolution of the dropout probability: 2^-15
 _FIELD = (1 << _KEEP_BITS) - 1
+KERNEL_BITS = 16                    # the C kernel's resolution: 2^-16
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64, u64, u32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_uint64, ctypes.c_uint32
+    lib.dropout_mask.argtypes = [p, i64, u64, u32]
+    lib.dropout_apply.argtypes = [p, p, i64, u64, u32, ctypes.c_float, ctypes.c_int]
+    lib.dropout_mask.restype = lib.dropout_apply.restype = None
+
+
+def _kernel() -> ctypes.CDLL | None:
+    return kernels.library("dropout", _declare)
 
 
 def keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> torch.Tensor:
@@ -30,15 +55,56 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> torch.Tensor:
     return torch.cat([(r & _FIELD) >= t, r >= t << (_KEEP_BITS + 1)])[:n].view(shape)
 
 
+def _seed() -> int:
+    """One draw from torch's global generator: the seed of a kernel mask."""
+    return int(torch.randint(0, 2 ** 62, (), dtype=torch.int64))
+
+
+def _threshold(p: float) -> int:
+    return round(p * (1 << KERNEL_BITS))
+
+
+def fast_keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> torch.Tensor:
+    """A keep mask as ``keep_mask`` gives, from the C kernel where it is available (p to 2^-16)."""
+    lib = _kernel()
+    if lib is None:
+        return keep_mask(shape, p)
+    keep = torch.empty(shape, dtype=torch.bool)
+    lib.dropout_mask(keep.data_ptr(), keep.numel(), _seed(), _threshold(p))
+    return keep
+
+
+class _KernelDropout(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, seed: int, threshold: int, scale: float) -> torch.Tensor:
+        x = x.detach().contiguous()
+        y = torch.empty_like(x)
+        lib = ctx.lib = _kernel()
+        lib.dropout_apply(x.data_ptr(), y.data_ptr(), x.numel(), seed, threshold, scale, x.dtype == torch.bfloat16)
+        ctx.mask = (seed, threshold, scale)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy: torch.Tensor):
+        seed, threshold, scale = ctx.mask
+        g = dy.contiguous()
+        dx = torch.empty_like(g)
+        ctx.lib.dropout_apply(g.data_ptr(), dx.data_ptr(), g.numel(), seed, threshold, scale,
+                              g.dtype == torch.bfloat16)
+        return dx, None, None, None
+
+
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """Inverted dropout (as ``F.dropout``) with the cheaper ``keep_mask`` sampler."""
+    """Inverted dropout (as ``F.dropout``) with one of the cheaper samplers (module docstring)."""
     if not training or p == 0.0:
         return x
+    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16) and _kernel() is not None:
+        return _KernelDropout.apply(x, _seed(), _threshold(p), 1.0 / (1.0 - p))
     return x * keep_mask(x.shape, p).to(x.device) * (1.0 / (1.0 - p))
 
 
 class Dropout(nn.Module):
-    """``nn.Dropout`` drawing its mask with ``keep_mask``."""
+    """``nn.Dropout`` drawing its mask with the cheaper samplers of ``dropout``."""
 
     def __init__(self, p: float):
         super().__init__()

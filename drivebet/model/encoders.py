@@ -19,6 +19,7 @@ from torch import nn
 
 from drivebet.model.config import EncoderConfig
 from drivebet.model.dropout import Dropout
+from drivebet.model.pool import masked_max_pool, pool_available
 
 
 def mlp(sizes: list[int], dropout: float = 0.0) -> nn.Sequential:
@@ -83,6 +84,8 @@ class ObjectSetEncoder(nn.Module):
         tok = self.net(objects)                                                       # (B, K, D)
         if not self.pooled:
             return tok * mask[..., None]
+        if tok.device.type == "cpu" and tok.dtype in (torch.float32, torch.bfloat16) and pool_available():
+            return masked_max_pool(tok, mask)                                         # the same, in C
         # masked max: an absent slot must never win (-inf added; the add passes gradients through
         # unchanged), and a scene with no objects pools to zeros. max with indices: its backward
         # scatters into the winning slot (a tie goes to one slot, not shared as amax's would)

@@ -1,21 +1,21 @@
 """A small causal transformer (nanoGPT-style) over observation tokens and an action query.
 
-For speed on CPU, with the same maths as the textbook version: dropout uses the cheaper
-sampler of ``drivebet.model.dropout``, and ``MiniGPT(..., last_only=True)`` runs the final
-block for the last token only (a caller that reads only the action query's output needs no
-other output of the last block).
+For speed on CPU, with the same maths as the textbook version: the attention runs in one C
+pass each way where it can (``drivebet.model.attention``), dropout uses the cheaper samplers of
+``drivebet.model.dropout``, and ``MiniGPT(..., last_only=True)`` runs the final block for the
+last token only (a caller that reads only the action query's output needs no other output of
+the last block).
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from drivebet.model.attention import attention
 from drivebet.model.config import GPTConfig
-from drivebet.model.dropout import Dropout, dropout
+from drivebet.model.dropout import Dropout
 
 
 class CausalSelfAttention(nn.Module):
@@ -30,16 +30,7 @@ class CausalSelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, attend: torch.Tensor, queries: int) -> torch.Tensor:
         """x (B, L, D); attend (B, 1, L, L) bool, True where query i may read key j -> the outputs
         of the last ``queries`` positions, (B, queries, D)."""
-        b, n, d = x.shape
-        hd = d // self.n_head
-        q, k, v = self.qkv(x).split(d, dim=2)
-        q = q[:, n - queries:]
-        q = q.reshape(b, queries, self.n_head, hd).transpose(1, 2)             # (B, h, Q, d/h)
-        k, v = (t.reshape(b, n, self.n_head, hd).transpose(1, 2) for t in (k, v))  # (B, h, L, d/h)
-        att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(hd))                # (B, h, Q, L)
-        att = att.masked_fill(~attend[:, :, n - queries:], float("-inf")).softmax(dim=-1)
-        y = dropout(att, self.dropout, self.training) @ v                      # (B, h, Q, d/h)
-        y = y.transpose(1, 2).reshape(b, queries, d)                           # (B, Q, D)
+        y = attention(self.qkv(x), attend, queries, self.n_head, self.dropout, self.training)
         return self.resid_drop(self.proj(y))
 
 

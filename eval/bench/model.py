@@ -22,6 +22,7 @@ import torch
 from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config
 from drivebet.cpu import cores_busy_elsewhere, usable_cores
+from drivebet.model import kernels
 from drivebet.model.registry import stage1_steps
 from drivebet.planner import Planner
 from drivebet.samples import OBS_KEYS, load_samples, write_samples
@@ -133,6 +134,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contention", action="store_true",
                         help="instead: stage-2 ms/step quiet (1 thread, the config's threads) and with a busy "
                              "process on one core (the config's threads, 2 threads pinned)")
+    parser.add_argument("--kernels", action="store_true",
+                        help="instead: stage-2 ms/step with the C kernels added one at a time (none, then each "
+                             "more), alternating in one process for --rounds rounds")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of --kernels (default 2)")
     add_set_argument(parser, "encoder.objects=tokens")
 
 
@@ -141,6 +146,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, RunConfig, overrides)
     if args.contention:
         lines = contention_benchmark(cfg, args.data, args.train_steps)
+    elif args.kernels:
+        lines = kernels_benchmark(cfg, args.data, args.train_steps, args.rounds)
     else:
         lines = benchmark(cfg, args.data, args.train_steps, args.samples, args.repeats)
     for line in lines:
@@ -206,6 +213,31 @@ def contention_benchmark(cfg: RunConfig, data: str | None, steps: int) -> list[s
     return lines
 
 
+def kernels_benchmark(cfg: RunConfig, data: str | None, steps: int, rounds: int) -> list[str]:
+    """Stage-2 ms/step of ``cfg`` with no C kernel, then with each kernel added in turn (see
+    ``drivebet.model.kernels``), the variants alternating in one process; median of ``rounds``."""
+    every = kernels.names()
+    built = [n for n in every if kernels.library(n) is not None]
+    lines = [f"model {cfg.model}, batch {cfg.train.batch_size}, train.threads: {cfg.train.threads}, {steps} stage-2 "
+             f"steps per figure, {rounds} rounds; {kernels.describe()}"]
+    variants = [built[:i] for i in range(len(built) + 1)]
+    figures: dict[int, list[float]] = {i: [] for i in range(len(variants))}
+    with tempfile.TemporaryDirectory(prefix="drivebet-bench-") as tmp:
+        if data is None:
+            data = str(synthetic_samples(Path(tmp) / "samples", 20000, 512))
+        for _ in range(rounds):
+            for i, names in enumerate(variants):
+                with kernels.only(names):
+                    figures[i].append(_stage2_ms(cfg, data, steps, Path(tmp), cfg.train.threads)[0])
+    base = float(np.median(figures[0]))
+    for i, names in enumerate(variants):
+        ms = float(np.median(figures[i]))
+        label = "torch ops only" if not names else "+ " + names[-1]
+        runs = ", ".join(f"{v:.1f}" for v in figures[i])
+        lines.append(f"{label:16s} {ms:6.1f} ms/step ({runs}) = {base / ms:.2f}x the torch ops' speed")
+    return lines
+
+
 def benchmark(cfg: RunConfig, data: str | None, train_steps: int, num_samples: int, repeats: int) -> list[str]:
     """Run the benchmark; returns the printed lines (figures with units)."""
     full_stage1 = stage1_steps(cfg)
@@ -222,7 +254,7 @@ def benchmark(cfg: RunConfig, data: str | None, train_steps: int, num_samples: i
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{usable_cores()} CPU cores"
     lines = [f"model {cfg.model}, {sum(p.numel() for p in planner.model.parameters()):,} parameters, "
              f"batch {bs}, {summary['threads']} threads (train.threads: {cfg.train.threads}), "
-             f"stage-2 precision {summary['precision']}, device {device} ({where})"]
+             f"stage-2 precision {summary['precision']}, device {device} ({where}); {kernels.describe()}"]
     projected = 0.0
     for stage, seconds in summary["stage_seconds"].items():
         rate = train_steps * bs / seconds

@@ -1,0 +1,150 @@
+"""Small C kernels for CPU hot spots, compiled with the machine's C compiler on first use.
+
+``library(name)`` compiles ``kernels/<name>.c`` into a shared library in a per-user cache
+(``$DRIVEBET_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/drivebet/kernels``, else
+``~/.cache/drivebet/kernels``), keyed by the source, the flags, the compiler's version and the
+CPU's instruction-set flags (the code is built for this CPU), and loads it with ctypes. It
+returns None where the kernel is off (``DRIVEBET_KERNELS=0`` turns all off; a comma-separated list
+of names, e.g. ``attention,pool``, keeps only those), where no compiler is found or where
+compiling fails (the reason is kept in ``unavailable_reason``): callers then use their
+plain torch version, which computes the same function.
+
+No torch headers are needed: the kernels take raw pointers to contiguous float32 / uint8
+buffers, so compiling takes well under a second.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-shared", "-fPIC", "-std=c11")
+SOURCES = Path(__file__).resolve().parent
+_lock = threading.Lock()
+_loaded: dict[str, ctypes.CDLL | None] = {}
+_declared: set[str] = set()          # libraries whose functions got their argument types
+_only: set[str] | None = None          # set by ``only``: these kernels and no others, whatever the environment
+unavailable_reason: dict[str, str] = {}
+
+
+def enabled(name: str | None = None) -> bool:
+    """Whether kernel ``name`` (any kernel, when None) may be used: ``DRIVEBET_KERNELS`` unset, 1, on,
+    true, yes or all -> every kernel; 0, off, false, no or empty -> none; else a comma-separated
+    list of the kernels to use (the others run as torch ops)."""
+    if _only is not None:
+        return bool(_only) if name is None else name in _only
+    setting = os.environ.get("DRIVEBET_KERNELS", "1").strip().lower()
+    if setting in ("1", "on", "true", "yes", "all"):
+        return True
+    if setting in ("0", "off", "false", "no", ""):
+        return False
+    chosen = {part.strip() for part in setting.split(",")}
+    return bool(chosen) if name is None else name in chosen
+
+
+def cache_dir() -> Path:
+    if os.environ.get("DRIVEBET_KERNEL_CACHE"):
+        return Path(os.environ["DRIVEBET_KERNEL_CACHE"])
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "drivebet" / "kernels"
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return name
+    return None
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return os.uname().machine
+
+
+def _build(name: str) -> ctypes.CDLL:
+    source = SOURCES / f"{name}.c"
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    key = hashlib.sha256("\0".join([source.read_text(), " ".join(FLAGS), version, _cpu_flags()]).encode())
+    target = cache_dir() / f"{name}-{key.hexdigest()[:16]}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # compile to a temporary name and rename: processes starting together (data-parallel
+        # ranks) never load a half-written library
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+        os.close(fd)
+        try:
+            done = subprocess.run([cc, *FLAGS, "-o", tmp, str(source), "-lm"], capture_output=True, text=True,
+                                  check=False)
+            if done.returncode != 0:
+                raise RuntimeError(f"{cc} failed on {source}: {done.stderr.strip()[-500:]}")
+            os.replace(tmp, target)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return ctypes.CDLL(str(target))
+
+
+def library(name: str, setup: Callable[[ctypes.CDLL], None] | None = None) -> ctypes.CDLL | None:
+    """The compiled ``kernels/<name>.c``, or None (see the module docstring). ``setup`` (declaring
+    the functions' argument types) runs once per library, at the first call that passes it. Cheap after the
+    first call: callers ask on every use, so ``only`` takes effect at once."""
+    if not enabled(name):
+        return None
+    if name not in _loaded:
+        with _lock:
+            if name not in _loaded:
+                try:
+                    _loaded[name] = _build(name)
+                except (OSError, RuntimeError) as err:
+                    _loaded[name] = None
+                    unavailable_reason[name] = str(err)
+    lib = _loaded[name]
+    if lib is not None and setup is not None and name not in _declared:
+        with _lock:
+            if name not in _declared:
+                setup(lib)
+                _declared.add(name)
+    return lib
+
+
+@contextmanager
+def only(names: Iterable[str]) -> Iterator[None]:
+    """Use just these kernels (the others as torch ops) inside the block: for A/B timings in one process."""
+    global _only
+    before, _only = _only, set(names)
+    try:
+        yield
+    finally:
+        _only = before
+
+
+def names() -> list[str]:
+    """Every kernel there is a source for."""
+    return sorted(p.stem for p in SOURCES.glob("*.c"))
+
+
+def describe() -> str:
+    """One line for benchmarks: which kernels this process uses, or why none."""
+    if not enabled():
+        return "C kernels off (DRIVEBET_KERNELS=0): torch ops"
+    every = names()
+    built = [n for n in every if library(n) is not None]
+    missing = [f"{n} ({unavailable_reason.get(n, 'off by DRIVEBET_KERNELS')})" for n in every if n not in built]
+    text = f"C kernels: {', '.join(built) if built else 'none'}"
+    return text + (f"; not built: {'; '.join(missing)}" if missing else "")

@@ -1,0 +1,77 @@
+/* Inverted dropout for CPU tensors with a counter-based mask: no mask is stored.
+ *
+ * Element i of a call with seed s is kept when its 16-bit uniform u(s, i) >= threshold
+ * (threshold = p * 2^16, rounded): u(s, i) is field i % 4 of splitmix64's output for the
+ * counter s + (i / 4 + 1) * golden gamma. Forward and backward regenerate the same mask from
+ * (seed, i), so the backward pass needs only the seed. Kept values are scaled by `scale`
+ * (1 / (1 - p)); x, y, dy, dx are float32 or, when bf16 != 0, bfloat16 (the product is taken
+ * in fp32 and rounded to nearest even, as torch rounds).
+ */
+#include <stdint.h>
+#include <string.h>
+
+static inline uint64_t mix(uint64_t z) {
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+
+static inline float from_bf16(uint16_t h) {
+    const uint32_t u = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &u, sizeof f);
+    return f;
+}
+
+static inline uint16_t to_bf16(float f) {
+    uint32_t u;
+    memcpy(&u, &f, sizeof u);
+    if ((u & 0x7fffffffu) > 0x7f800000u) return (uint16_t)((u >> 16) | 0x40u);
+    return (uint16_t)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
+}
+
+static inline uint64_t word(uint64_t seed, int64_t w) {
+    return mix(seed + (uint64_t)(w + 1) * 0x9E3779B97F4A7C15ull);
+}
+
+/* keep[i] = 1 where element i of a call with this seed is kept (for masks used elsewhere) */
+void dropout_mask(uint8_t *restrict keep, int64_t n, uint64_t seed, uint32_t threshold) {
+    const int64_t full = n / 4;
+#pragma omp simd
+    for (int64_t w = 0; w < full; w++) {
+        const uint64_t r = word(seed, w);
+        for (int f = 0; f < 4; f++) keep[w * 4 + f] = ((r >> (16 * f)) & 0xffffu) >= threshold;
+    }
+    const uint64_t r = word(seed, full);
+    for (int64_t i = full * 4; i < n; i++) keep[i] = ((r >> (16 * (i % 4))) & 0xffffu) >= threshold;
+}
+
+/* y = keep ? x * scale : 0 (the backward pass is the same map applied to dy) */
+void dropout_apply(const void *x, void *y, int64_t n, uint64_t seed, uint32_t threshold, float scale, int bf16) {
+    const int64_t full = n / 4;
+    if (bf16) {
+        const uint16_t *restrict a = x;
+        uint16_t *restrict b = y;
+#pragma omp simd
+        for (int64_t w = 0; w < full; w++) {
+            const uint64_t r = word(seed, w);
+            for (int f = 0; f < 4; f++)
+                b[w * 4 + f] = to_bf16(from_bf16(a[w * 4 + f]) * (((r >> (16 * f)) & 0xffffu) >= threshold ? scale : 0.0f));
+        }
+        const uint64_t r = word(seed, full);
+        for (int64_t i = full * 4; i < n; i++)
+            b[i] = to_bf16(from_bf16(a[i]) * (((r >> (16 * (i % 4))) & 0xffffu) >= threshold ? scale : 0.0f));
+    } else {
+        const float *restrict a = x;
+        float *restrict b = y;
+#pragma omp simd
+        for (int64_t w = 0; w < full; w++) {
+            const uint64_t r = word(seed, w);
+            for (int f = 0; f < 4; f++)
+                b[w * 4 + f] = a[w * 4 + f] * (((r >> (16 * f)) & 0xffffu) >= threshold ? scale : 0.0f);
+        }
+        const uint64_t r = word(seed, full);
+        for (int64_t i = full * 4; i < n; i++)
+            b[i] = a[i] * (((r >> (16 * (i % 4))) & 0xffffu) >= threshold ? scale : 0.0f);
+    }
+}
