@@ -46,32 +46,27 @@ void dropout_mask(uint8_t *restrict keep, int64_t n, uint64_t seed, uint32_t thr
     for (int64_t i = full * 4; i < n; i++) keep[i] = ((r >> (16 * (i % 4))) & 0xffffu) >= threshold;
 }
 
+/* The factor of element f of a word r: scale where kept, else 0 */
+#define FACTOR(r, f) ((((r) >> (16 * (f))) & 0xffffu) >= threshold ? scale : 0.0f)
+
+/* b[i] = a[i] * factor over the whole buffer, for one element type: LOAD(v) to float, STORE(f) back */
+#define APPLY(T, LOAD, STORE)                                                          \
+    do {                                                                               \
+        const T *restrict a = x;                                                       \
+        T *restrict b = y;                                                             \
+        _Pragma("omp simd") for (int64_t w = 0; w < full; w++) {                       \
+            const uint64_t r = word(seed, w);                                          \
+            for (int f = 0; f < 4; f++) b[w * 4 + f] = STORE(LOAD(a[w * 4 + f]) * FACTOR(r, f)); \
+        }                                                                              \
+        const uint64_t r = word(seed, full);                                           \
+        for (int64_t i = full * 4; i < n; i++) b[i] = STORE(LOAD(a[i]) * FACTOR(r, i % 4)); \
+    } while (0)
+
+#define AS_IS(v) (v)
+
 /* y = keep ? x * scale : 0 (the backward pass is the same map applied to dy) */
 void dropout_apply(const void *x, void *y, int64_t n, uint64_t seed, uint32_t threshold, float scale, int bf16) {
     const int64_t full = n / 4;
-    if (bf16) {
-        const uint16_t *restrict a = x;
-        uint16_t *restrict b = y;
-#pragma omp simd
-        for (int64_t w = 0; w < full; w++) {
-            const uint64_t r = word(seed, w);
-            for (int f = 0; f < 4; f++)
-                b[w * 4 + f] = to_bf16(from_bf16(a[w * 4 + f]) * (((r >> (16 * f)) & 0xffffu) >= threshold ? scale : 0.0f));
-        }
-        const uint64_t r = word(seed, full);
-        for (int64_t i = full * 4; i < n; i++)
-            b[i] = to_bf16(from_bf16(a[i]) * (((r >> (16 * (i % 4))) & 0xffffu) >= threshold ? scale : 0.0f));
-    } else {
-        const float *restrict a = x;
-        float *restrict b = y;
-#pragma omp simd
-        for (int64_t w = 0; w < full; w++) {
-            const uint64_t r = word(seed, w);
-            for (int f = 0; f < 4; f++)
-                b[w * 4 + f] = a[w * 4 + f] * (((r >> (16 * f)) & 0xffffu) >= threshold ? scale : 0.0f);
-        }
-        const uint64_t r = word(seed, full);
-        for (int64_t i = full * 4; i < n; i++)
-            b[i] = a[i] * (((r >> (16 * (i % 4))) & 0xffffu) >= threshold ? scale : 0.0f);
-    }
+    if (bf16) APPLY(uint16_t, from_bf16, to_bf16);
+    else APPLY(float, AS_IS, AS_IS);
 }
