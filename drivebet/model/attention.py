@@ -5,9 +5,10 @@ Two implementations of one function:
 - ``attention_torch``: the textbook form (split heads, q k^T / sqrt(E), mask, softmax, dropout,
   times v); runs anywhere, in the autocast dtype;
 - ``attention_fused``: the same in one C pass per direction (``kernels/attention.c``) for CPU
-  tensors, reading and writing bf16 or fp32 as given, with the maths in fp32. A VQ-BeT sequence has 4 tokens: torch spends most of the attention's time
-  on ~15 small ops and 3x20 batched matrix products (~2.3 ms per layer forward + backward in
-  a stage-2 step on 2 cores, a fifth of the step); the kernel needs a small fraction of that.
+  tensors, reading and writing bf16 or fp32 as given, with the maths in fp32. A VQ-BeT sequence
+  has 4 tokens: torch spends the attention's time on ~15 small ops and 3x20 batched matrix
+  products (~2.2 ms per layer forward + backward in a stage-2 step on 2 cores, about a fifth of
+  the step); the kernel needs about a third of that.
 
 ``attention`` picks the fused one where it applies (CPU, the kernel compiled, <= 64 tokens).
 The fused one draws its attention-dropout mask with ``dropout.fast_keep_mask`` (the C mask
@@ -97,8 +98,8 @@ class _FusedAttention(torch.autograd.Function):
         g = dy.to(x.dtype).contiguous()
         dx = torch.empty_like(x)
         ctx.lib.attention_backward(x.data_ptr(), None if keep is None else keep.data_ptr(), keep_scale,
-                                     probs.data_ptr(), g.data_ptr(), dx.data_ptr(), x.dtype == torch.bfloat16, b, n,
-                                     queries, n_head, hd)
+                                   probs.data_ptr(), g.data_ptr(), dx.data_ptr(), x.dtype == torch.bfloat16, b, n,
+                                   queries, n_head, hd)
         return dx.to(dtype), None, None, None, None, None
 
 

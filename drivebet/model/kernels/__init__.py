@@ -9,8 +9,8 @@ of names, e.g. ``attention,pool``, keeps only those), where no compiler is found
 compiling fails (the reason is kept in ``unavailable_reason``): callers then use their
 plain torch version, which computes the same function.
 
-No torch headers are needed: the kernels take raw pointers to contiguous float32 / uint8
-buffers, so compiling takes well under a second.
+No torch headers are needed: the kernels take raw pointers to contiguous float32 / bfloat16 /
+uint8 buffers, so compiling takes well under a second.
 """
 
 from __future__ import annotations
@@ -102,8 +102,8 @@ def _build(name: str) -> ctypes.CDLL:
 
 def library(name: str, setup: Callable[[ctypes.CDLL], None] | None = None) -> ctypes.CDLL | None:
     """The compiled ``kernels/<name>.c``, or None (see the module docstring). ``setup`` (declaring
-    the functions' argument types) runs once per library, at the first call that passes it. Cheap after the
-    first call: callers ask on every use, so ``only`` takes effect at once."""
+    the functions' argument types) runs once per library, at the first call that passes it.
+    Cheap after the first call: callers ask on every use, so ``only`` takes effect at once."""
     if not enabled(name):
         return None
     if name not in _loaded:
