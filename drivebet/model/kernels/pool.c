@@ -5,6 +5,8 @@
  *   out  (B, D) same dtype: channel-wise max over the present objects, 0 where none is present
  *   arg  (B, D) int32: the object that gave it (the first of equal ones), -1 where none
  *   backward: dtok (B, K, D) = g (B, D) at the winning object of each channel, 0 elsewhere
+ * A NaN token value is not propagated as torch's max would (it never wins a comparison); the builder
+ * refuses non-finite features, so none reaches here from samples.
  */
 #include <stdint.h>
 #include <string.h>
