@@ -40,13 +40,14 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.attention_forward.restype = lib.attention_backward.restype = None
 
 
-def _kernel() -> ctypes.CDLL | None:
-    return kernels.library("attention", _declare)
+def _kernel(*tensors: torch.Tensor) -> ctypes.CDLL | None:
+    return kernels.for_tensors("attention", _declare, *tensors)
 
 
-def fused_available() -> bool:
-    """Whether ``attention`` can use the C kernel here (see ``kernels.unavailable_reason``)."""
-    return _kernel() is not None
+def fused_available(*tensors: torch.Tensor) -> bool:
+    """Whether ``attention`` can use the C kernel here, for these tensors (see ``kernels.for_tensors``;
+    the reason when not: ``kernels.unavailable_reason``)."""
+    return _kernel(*tensors) is not None
 
 
 def attention_torch(qkv: torch.Tensor, attend: torch.Tensor, queries: int, n_head: int, p: float,
@@ -77,10 +78,7 @@ class _FusedAttention(torch.autograd.Function):
                 queries: int, n_head: int) -> torch.Tensor:
         b, n, d3 = qkv.shape
         d = d3 // 3
-        x = qkv.detach()
-        if x.dtype not in (torch.float32, torch.bfloat16):
-            x = x.float()
-        x = x.contiguous()
+        x = qkv.detach().contiguous()
         y = torch.empty(b, queries, d, dtype=x.dtype)
         probs = torch.empty(b, n_head, queries, n)
         lib = ctx.lib = _kernel()
@@ -88,26 +86,25 @@ class _FusedAttention(torch.autograd.Function):
                               probs.data_ptr(), y.data_ptr(), x.dtype == torch.bfloat16, b, n, queries, n_head,
                               d // n_head)
         ctx.save_for_backward(x, probs, keep)
-        ctx.shape = (b, n, queries, n_head, d // n_head, keep_scale, qkv.dtype)
+        ctx.shape = (b, n, queries, n_head, d // n_head, keep_scale)
         return y
 
     @staticmethod
     def backward(ctx, dy: torch.Tensor):
         x, probs, keep = ctx.saved_tensors
-        b, n, queries, n_head, hd, keep_scale, dtype = ctx.shape
+        b, n, queries, n_head, hd, keep_scale = ctx.shape
         g = dy.to(x.dtype).contiguous()
         dx = torch.empty_like(x)
         ctx.lib.attention_backward(x.data_ptr(), None if keep is None else keep.data_ptr(), keep_scale,
                                    probs.data_ptr(), g.data_ptr(), dx.data_ptr(), x.dtype == torch.bfloat16, b, n,
                                    queries, n_head, hd)
-        return dx.to(dtype), None, None, None, None, None
+        return dx, None, None, None, None, None
 
 
 def attention_fused(qkv: torch.Tensor, attend: torch.Tensor, queries: int, n_head: int, p: float,
                     training: bool) -> torch.Tensor:
-    """``attention_torch`` in the C kernel (CPU tensors, <= 64 tokens, width <= 1024, the kernel compiled).
-    Float32 and bfloat16 qkv are read as they are (the output has their dtype), others as float32;
-    the maths is float32 either way."""
+    """``attention_torch`` in the C kernel (CPU float32 / bfloat16 qkv, <= 64 tokens, width <= 1024, the
+    kernel compiled); the output has qkv's dtype, the maths is float32 either way."""
     b, n, d3 = qkv.shape
     allowed = attend.expand(b, 1, n, n).reshape(b, n, n).to(torch.uint8).contiguous()   # (B, L, L)
     keep, scale = None, 1.0
@@ -120,7 +117,6 @@ def attention_fused(qkv: torch.Tensor, attend: torch.Tensor, queries: int, n_hea
 def attention(qkv: torch.Tensor, attend: torch.Tensor, queries: int, n_head: int, p: float,
               training: bool) -> torch.Tensor:
     """The attention of the last ``queries`` positions (see ``attention_torch``), fused where it can be."""
-    if (qkv.device.type == "cpu" and qkv.shape[1] <= MAX_TOKENS and qkv.shape[2] // 3 <= MAX_WIDTH
-            and fused_available()):
+    if qkv.shape[1] <= MAX_TOKENS and qkv.shape[2] // 3 <= MAX_WIDTH and fused_available(qkv):
         return attention_fused(qkv, attend, queries, n_head, p, training)
     return attention_torch(qkv, attend, queries, n_head, p, training)

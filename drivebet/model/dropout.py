@@ -38,8 +38,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.dropout_mask.restype = lib.dropout_apply.restype = None
 
 
-def _kernel() -> ctypes.CDLL | None:
-    return kernels.library("dropout", _declare)
+def _kernel(*tensors: torch.Tensor) -> ctypes.CDLL | None:
+    return kernels.for_tensors("dropout", _declare, *tensors)
 
 
 def keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> torch.Tensor:
@@ -98,7 +98,7 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """Inverted dropout (as ``F.dropout``) with one of the cheaper samplers (module docstring)."""
     if not training or p == 0.0:
         return x
-    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16) and _kernel() is not None:
+    if _kernel(x) is not None:
         return _KernelDropout.apply(x, _seed(), _threshold(p), 1.0 / (1.0 - p))
     return x * keep_mask(x.shape, p).to(x.device) * (1.0 / (1.0 - p))
 

@@ -84,7 +84,7 @@ class ObjectSetEncoder(nn.Module):
         tok = self.net(objects)                                                       # (B, K, D)
         if not self.pooled:
             return tok * mask[..., None]
-        if tok.device.type == "cpu" and tok.dtype in (torch.float32, torch.bfloat16) and pool_available():
+        if pool_available(tok):
             return masked_max_pool(tok, mask)                                         # the same, in C
         # masked max: an absent slot must never win (-inf added; the add passes gradients through
         # unchanged), and a scene with no objects pools to zeros. max with indices: its backward

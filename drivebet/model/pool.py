@@ -23,12 +23,13 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.pool_max_forward.restype = lib.pool_max_backward.restype = None
 
 
-def _kernel() -> ctypes.CDLL | None:
-    return kernels.library("pool", _declare)
+def _kernel(*tensors: torch.Tensor) -> ctypes.CDLL | None:
+    return kernels.for_tensors("pool", _declare, *tensors)
 
 
-def pool_available() -> bool:
-    return _kernel() is not None
+def pool_available(*tensors: torch.Tensor) -> bool:
+    """Whether ``masked_max_pool`` can run here, for these tensors (``kernels.for_tensors``)."""
+    return _kernel(*tensors) is not None
 
 
 class _MaskedMax(torch.autograd.Function):

@@ -2,12 +2,13 @@
 
 ``library(name)`` compiles ``kernels/<name>.c`` into a shared library in a per-user cache
 (``$DRIVEBET_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/drivebet/kernels``, else
-``~/.cache/drivebet/kernels``), keyed by the source, the flags, the compiler's version and the
-CPU's instruction-set flags (the code is built for this CPU), and loads it with ctypes. It
+``~/.cache/drivebet/kernels``), keyed by the source and the headers beside it, the flags, the
+compiler's version and the CPU's instruction-set flags (the code is built for this CPU), and loads it with ctypes. It
 returns None where the kernel is off (``DRIVEBET_KERNELS=0`` turns all off; a comma-separated list
 of names, e.g. ``attention,pool``, keeps only those), where no compiler is found or where
 compiling fails (the reason is kept in ``unavailable_reason``): callers then use their
-plain torch version, which computes the same function.
+plain torch version, which computes the same function. ``for_tensors`` is the check every caller
+makes: the kernel, where all the given tensors are CPU float32 / bfloat16 ones.
 
 No torch headers are needed: the kernels take raw pointers to contiguous float32 / bfloat16 /
 uint8 buffers, so compiling takes well under a second.
@@ -16,6 +17,7 @@ uint8 buffers, so compiling takes well under a second.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -26,6 +28,8 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import torch
+
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-shared", "-fPIC", "-std=c11")
 SOURCES = Path(__file__).resolve().parent
 _lock = threading.Lock()
@@ -33,6 +37,7 @@ _loaded: dict[str, ctypes.CDLL | None] = {}
 _declared: set[str] = set()          # libraries whose functions got their argument types
 _only: set[str] | None = None          # set by ``only``: these kernels and no others, whatever the environment
 unavailable_reason: dict[str, str] = {}
+DTYPES = (torch.float32, torch.bfloat16)   # what the kernels read and write
 
 
 def enabled(name: str | None = None) -> bool:
@@ -64,6 +69,12 @@ def _compiler() -> str | None:
     return None
 
 
+@functools.cache
+def _compiler_version(cc: str) -> str:
+    return subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+
+
+@functools.cache
 def _cpu_flags() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -79,8 +90,8 @@ def _build(name: str) -> ctypes.CDLL:
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256("\0".join([source.read_text(), " ".join(FLAGS), version, _cpu_flags()]).encode())
+    texts = [source.read_text()] + [h.read_text() for h in sorted(SOURCES.glob("*.h"))]
+    key = hashlib.sha256("\0".join([*texts, " ".join(FLAGS), _compiler_version(cc), _cpu_flags()]).encode())
     target = cache_dir() / f"{name}-{key.hexdigest()[:16]}.so"
     if not target.exists():
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -121,6 +132,14 @@ def library(name: str, setup: Callable[[ctypes.CDLL], None] | None = None) -> ct
                 setup(lib)
                 _declared.add(name)
     return lib
+
+
+def for_tensors(name: str, setup: Callable[[ctypes.CDLL], None], *tensors: torch.Tensor) -> ctypes.CDLL | None:
+    """``library(name, setup)`` where every one of ``tensors`` is a CPU float32 / bfloat16 tensor, else None
+    (the caller's torch version then runs: other devices, other dtypes)."""
+    if all(t.device.type == "cpu" and t.dtype in DTYPES for t in tensors):
+        return library(name, setup)
+    return None
 
 
 @contextmanager

@@ -19,6 +19,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "bf16.h"
+
 #define MAXL 64
 #define MAXD 1024
 #define INLINE static inline __attribute__((always_inline))
@@ -31,27 +33,18 @@ static inline void load(const void *src, int bf16, int64_t at, int64_t n, float 
     }
     const uint16_t *restrict h = (const uint16_t *)src + at;
 #pragma omp simd
-    for (int64_t e = 0; e < n; e++) {
-        const uint32_t u = (uint32_t)h[e] << 16;
-        float f;
-        memcpy(&f, &u, sizeof f);
-        dst[e] = f;
-    }
+    for (int64_t e = 0; e < n; e++) dst[e] = from_bf16(h[e]);
 }
 
-/* n fp32 values into a float32 or bfloat16 buffer at element at (bf16: round to nearest even, NaN kept) */
+/* n fp32 values into a float32 or bfloat16 buffer at element at */
 static inline void store(void *dst, int bf16, int64_t at, int64_t n, const float *restrict src) {
     if (!bf16) {
         memcpy((float *)dst + at, src, sizeof(float) * n);
         return;
     }
     uint16_t *restrict h = (uint16_t *)dst + at;
-    for (int64_t e = 0; e < n; e++) {
-        uint32_t u;
-        memcpy(&u, &src[e], sizeof u);
-        if ((u & 0x7fffffffu) > 0x7f800000u) h[e] = (uint16_t)((u >> 16) | 0x40u);
-        else h[e] = (uint16_t)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
-    }
+#pragma omp simd
+    for (int64_t e = 0; e < n; e++) h[e] = to_bf16(src[e]);
 }
 
 /* Per-head sums of the elementwise product of a and b (D = H * E wide): out[h] = a_h . b_h.

@@ -11,13 +11,7 @@
 #include <stdint.h>
 #include <string.h>
 
-static inline float ld(const void *p, int bf16, int64_t i) {
-    if (!bf16) return ((const float *)p)[i];
-    const uint32_t u = (uint32_t)((const uint16_t *)p)[i] << 16;
-    float f;
-    memcpy(&f, &u, sizeof f);
-    return f;
-}
+#include "bf16.h"
 
 void pool_max_forward(const void *tok, const uint8_t *restrict mask, void *out, int32_t *restrict arg, int bf16,
                       int64_t B, int64_t K, int64_t D) {
@@ -40,7 +34,7 @@ void pool_max_forward(const void *tok, const uint8_t *restrict mask, void *out, 
             for (int64_t k = first + 1; k < K; k++) {
                 if (!mask[b * K + k]) continue;
                 for (int64_t d = 0; d < D; d++)
-                    if (ld(t, 1, k * D + d) > ld(o, 1, d)) { o[d] = t[k * D + d]; a[d] = (int32_t)k; }
+                    if (from_bf16(t[k * D + d]) > from_bf16(o[d])) { o[d] = t[k * D + d]; a[d] = (int32_t)k; }
             }
         } else {
             const float *t = (const float *)tok + b * K * D;
