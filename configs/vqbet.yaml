@@ -32,7 +32,7 @@ heads:
   sequential: true
 train:
   seed: 0
-  threads: auto            # idle cores at start, one kept free on <= 4-core machines; drops to 1 on contention
+  threads: auto            # the idle cores, following other jobs' load during the run (drivebet.cpu)
   precision: auto          # bf16 autocast in stage 2 where the CPU has bf16 matrix hardware (AMX, AVX-512 BF16);
                            # on CUDA bf16 where the GPU has it, else fp16 with a gradient scaler
   device: auto             # cuda when torch sees a GPU, else cpu (data-parallel: one GPU per process)

@@ -3,10 +3,13 @@
 Why this exists: on a machine with few cores an intra-op thread that another process has
 descheduled stalls every parallel region of the step (OpenMP threads meet at a barrier after
 each op), so a 2-thread training run next to one busy process ran 13x slower (80 -> 1,029 ms
-per step) while a 1-thread run lost nothing. ``train.threads: auto`` therefore counts the
-cores other processes leave idle when the job starts, keeps one of them free as headroom on
-small machines, and the trainer's ``SlowdownWatch`` drops to one thread when the step time
-shows contention that arrived later.
+per step, Intel, session 2; 2.0x with the C kernels on an AMD EPYC) while a 1-thread run lost
+nothing. A load that comes and goes costs far less: next to a process busy 10 % or 30 % of each
+100 ms, 2 threads still beat 1 (53.5 / 54.6 vs 65.6 / 67.1 ms per step). ``train.threads: auto``
+therefore uses the cores other processes leave idle when the job starts, and during the run a
+``ThreadGovernor`` follows the other processes' load (from /proc/stat, every 50 steps): it
+gives cores back when another job keeps one busy, takes them again when it has gone, and drops
+to one thread at once when the step time shows contention that /proc/stat does not.
 
 Results depend on the thread count in the last bits (reductions split differently), so a run
 records the counts it used; pin ``train.threads`` to a number for bit-identical reruns.
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -42,25 +46,39 @@ def _cpu_busy_seconds() -> float | None:
     return (sum(ticks[:8]) - idle) / os.sysconf("SC_CLK_TCK")
 
 
+class OtherLoad:
+    """Cores other processes kept busy between one call and the last (the machine's busy time
+    from /proc/stat minus this process's CPU time, all its threads): ``load()`` -> cores, or
+    None off Linux."""
+
+    def __init__(self) -> None:
+        self._mark = self._read()
+
+    @staticmethod
+    def _read() -> tuple[float | None, float, float]:
+        return _cpu_busy_seconds(), time.process_time(), time.perf_counter()
+
+    def __call__(self) -> float | None:
+        (busy0, own0, t0), self._mark = self._mark, self._read()
+        busy1, own1, t1 = self._mark
+        if busy0 is None or busy1 is None or t1 <= t0:
+            return None
+        return max(0.0, ((busy1 - busy0) - (own1 - own0)) / (t1 - t0))
+
+
 def cores_busy_elsewhere(interval: float = 0.3) -> float:
     """Cores kept busy by other processes over the next ``interval`` seconds (0 if unknown)."""
-    before, own0, t0 = _cpu_busy_seconds(), time.process_time(), time.perf_counter()
-    if before is None:
-        return 0.0
+    load = OtherLoad()
     time.sleep(interval)
-    after, own1, t1 = _cpu_busy_seconds(), time.process_time(), time.perf_counter()
-    return max(0.0, ((after - before) - (own1 - own0)) / (t1 - t0))
+    return load() or 0.0
 
 
 def auto_threads(busy_elsewhere: float | None = None, cores: int | None = None) -> int:
-    """The thread count ``auto`` means: the idle cores, minus one kept free on machines with
-    at most 4 cores (a second job or a browser then costs nothing), at least 1, at most 8."""
+    """The thread count ``auto`` means: the cores other processes leave idle (a core counts as
+    busy from half a core's load), at least 1, at most 8."""
     cores = usable_cores() if cores is None else cores
     busy = cores_busy_elsewhere() if busy_elsewhere is None else busy_elsewhere
-    idle = cores - int(busy + 0.5)
-    if cores <= 4:
-        idle -= 1
-    return max(1, min(MAX_AUTO_THREADS, idle))
+    return max(1, min(MAX_AUTO_THREADS, cores - int(busy + 0.5)))
 
 
 def resolve_threads(setting: int | str) -> int:
@@ -112,3 +130,62 @@ class SlowdownWatch:
         """Forget the history (after the thread count changed)."""
         self.times.clear()
         self.best = None
+
+
+class ThreadGovernor:
+    """``train.threads: auto`` during a run. ``observe(seconds)`` per step returns a message when
+    the thread count ``threads`` should change (the caller then sets torch's):
+
+    - every ``every`` steps it reads the other processes' load since the last reading and moves
+      to ``auto_threads`` of it: fewer threads when another job keeps cores busy, more when it
+      has gone (a load that comes and goes, below half a core, keeps every thread: module docstring);
+    - at once to 1 thread when the step time rises ``watch.factor``-fold (``SlowdownWatch``):
+      contention /proc/stat does not show (another VM on the host). Threads come back after such
+      a drop only when the load readings allow it for ``hold`` readings running, and ``hold``
+      doubles with each such drop (at most 64), so a slowdown that the load cannot explain is not
+      retried every few seconds.
+    """
+
+    def __init__(self, threads: int, cores: int | None = None, every: int = 50,
+                 load: Callable[[], float | None] | None = None, watch: SlowdownWatch | None = None):
+        self.threads = threads
+        self.cores = usable_cores() if cores is None else cores
+        self.every = every
+        self.load = OtherLoad() if load is None else load
+        self.watch = SlowdownWatch() if watch is None else watch
+        self.steps = 0
+        self.hold = 1               # readings in a row that must allow more threads before they are taken
+        self.allowing = 0
+
+    def reset(self) -> None:
+        """A new stage: its own step time."""
+        self.watch.reset()
+
+    def observe(self, seconds: float) -> str | None:
+        if self.threads > 1 and self.watch.observe(seconds):
+            best = self.watch.best * 1e3
+            text = (f"steps slowed from {best:.0f} ms to >{self.watch.factor * best:.0f} ms with {self.threads} "
+                    "threads: other processes share the CPU; continuing with 1 thread")
+            self.hold = min(64, self.hold * 2)
+            return self._set(1, text)
+        self.steps += 1
+        if self.steps < self.every:
+            return None
+        self.steps = 0
+        busy = self.load()
+        if busy is None:
+            return None
+        target = auto_threads(busy, self.cores)
+        if target < self.threads:
+            return self._set(target, f"other processes keep {busy:.1f} cores busy: continuing with {target} "
+                                     f"thread{'s' if target > 1 else ''}")
+        self.allowing = self.allowing + 1 if target > self.threads else 0
+        if self.allowing >= self.hold:
+            return self._set(target, f"other processes' load fell to {busy:.1f} cores: continuing with {target} "
+                                     "threads")
+        return None
+
+    def _set(self, threads: int, text: str) -> str:
+        self.threads, self.allowing, self.steps = threads, 0, 0
+        self.watch.reset()
+        return text

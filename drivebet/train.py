@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import time
@@ -50,7 +51,7 @@ from drivebet.checkpoint import (
 )
 from drivebet.cliargs import add_set_argument, positive_int
 from drivebet.config import apply_overrides, default_config_path, from_dict, load_config, to_dict
-from drivebet.cpu import SlowdownWatch
+from drivebet.cpu import SlowdownWatch, ThreadGovernor
 from drivebet.device import autocast, resolve_device, resolve_precision
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json, write_text
@@ -344,8 +345,16 @@ def batch_indices(seed: int, stage: int, step: int, n: int, batch_size: int) -> 
     bs = min(batch_size, n)
     per_epoch = n // bs
     epoch, pos = divmod(step, per_epoch)
+    return _epoch_permutation(seed, stage, epoch, n)[pos * bs:(pos + 1) * bs].copy()
+
+
+@functools.lru_cache(maxsize=2)
+def _epoch_permutation(seed: int, stage: int, epoch: int, n: int) -> np.ndarray:
+    """One epoch's order of the ``n`` samples, drawn once per epoch (each step only slices it: drawing
+    a permutation of ~100k samples took ~3.5 ms, a tenth of a stage-2 step). Read-only: shared."""
     perm = np.random.default_rng([seed, stage, epoch]).permutation(n)
-    return perm[pos * bs:(pos + 1) * bs]
+    perm.flags.writeable = False
+    return perm
 
 
 def waypoint_horizons(manifest: dict[str, Any], horizon: int) -> dict[str, int]:
@@ -382,8 +391,11 @@ class _Trainer:
         self.watch = SlowdownWatch()
         self.slow_warned = False
         self.device = device or torch.device("cpu")
-        self.precision = precision
         self.group = group or distributed.Group()
+        # auto in a lone CPU process follows the machine's load; data-parallel ranks keep their share
+        self.governor = (ThreadGovernor(threads) if cfg.train.threads == "auto" and self.group.local_world == 1
+                         and self.device.type == "cpu" else None)
+        self.precision = precision
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision == "fp16")   # stage 2 under fp16
         self.no_scaler = torch.amp.GradScaler(self.device.type, enabled=False)
         self.model, self.header, self.stats, self.normalizer, self.out = model, header, stats, normalizer, out
@@ -437,6 +449,8 @@ class _Trainer:
                 if local == 0 or opt is None:
                     opt, sched = self._optimiser(stage)
                     self.watch.reset()             # a new stage has its own step time
+                    if self.governor is not None:
+                        self.governor.reset()
                 if stage == 2 and local == 0 and self.group.rank > 0:
                     torch.manual_seed(_rank_seed(self.tc.seed, self.group.rank))   # its own dropout stream
                 self._set_mode(stage, training=True)
@@ -500,21 +514,22 @@ class _Trainer:
                 "world": self.group.world}
 
     def _watch_speed(self, seconds: float, bar: tqdm) -> None:
-        """React to a sudden slowdown (other processes now share the cores): with ``threads: auto``
-        drop to one thread, which a busy neighbour cannot stall; with a pinned count, say so once."""
+        """Follow other processes' load: with ``threads: auto`` the ``ThreadGovernor`` changes the
+        thread count (a busy neighbour cannot stall one thread); with a pinned count a sudden
+        slowdown is reported once."""
+        if self.governor is not None:
+            text = self.governor.observe(seconds)
+            if text is not None:
+                bar.write(f"train: {text}")
+                self.threads = self.governor.threads
+                torch.set_num_threads(self.threads)
+            return
         if self.threads == 1 or self.slow_warned or not self.watch.observe(seconds):
             return
-        auto = self.tc.threads == "auto"
         best = self.watch.best * 1e3
         bar.write(f"train: steps slowed from {best:.0f} ms to >{self.watch.factor * best:.0f} ms with {self.threads} "
-                  "threads: other processes share the CPU; " + ("continuing with 1 thread" if auto else
-                  "--set train.threads=1 or auto is robust to that"))
-        if auto:
-            self.threads = 1
-            torch.set_num_threads(1)
-            self.watch.reset()
-        else:
-            self.slow_warned = True                # warn once; a pinned count stays
+                  "threads: other processes share the CPU; --set train.threads=1 or auto is robust to that")
+        self.slow_warned = True                # warn once; a pinned count stays
 
     def _wall(self, t0: float) -> float:
         return self.wall_offset + time.perf_counter() - t0

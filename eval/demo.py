@@ -28,6 +28,7 @@ from typing import Any
 
 from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
+from drivebet.cpu import usable_cores
 from drivebet.errors import DataError, DrivebetError
 from drivebet.io import read_json_object, write_json, write_text
 
@@ -108,7 +109,7 @@ class DemoConfig:
     samples: str = "samples.yaml"
     vqbet: TrainStage = field(default_factory=TrainStage)
     mlp: TrainStage = field(default_factory=lambda: TrainStage("mlp.yaml"))
-    side_by_side: bool = True  # train the MLP in a second process while VQ-BeT trains (both one thread)
+    side_by_side: bool = True  # train the MLP in a second process while VQ-BeT trains (half the cores each)
     dagger: DaggerStage = field(default_factory=DaggerStage)
     open_loop: OpenLoopStage = field(default_factory=OpenLoopStage)
     probes: ProbesStage = field(default_factory=ProbesStage)
@@ -248,10 +249,14 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     st.run("build samples", samples / "manifest.json",
            ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), "--out", str(samples)])
     runs = {"vqbet": out / "runs" / "vqbet", "mlp": out / "runs" / "mlp"}
-    mlp_argv = _train_argv(runs["mlp"], samples, _resolve(cfg.mlp.config, base), cfg.mlp.overrides)
+    # trainings that run beside another job get half the cores, pinned: `auto` would follow the other
+    # job's load, and the thread count changes a run's last bits (same seed, same bytes on one machine)
+    share = [f"train.threads={max(1, usable_cores() // 2)}"]
+    pair = share if cfg.side_by_side else []
+    mlp_argv = _train_argv(runs["mlp"], samples, _resolve(cfg.mlp.config, base), [*pair, *cfg.mlp.overrides])
     mlp_job = st.start("train mlp", runs["mlp"] / "train_done.json", mlp_argv) if cfg.side_by_side else None
     _train(st, "train vqbet", runs["vqbet"], _train_argv(runs["vqbet"], samples, _resolve(cfg.vqbet.config, base),
-                                                         cfg.vqbet.overrides))
+                                                         [*pair, *cfg.vqbet.overrides]))
     if cfg.side_by_side:
         st.finish(mlp_job)
         _mark_trained(runs["mlp"])
@@ -272,7 +277,7 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
                 str(dagger_logs), "--out", str(samples_d1)])
         runs["vqbet_dagger1"] = out / "runs" / "vqbet_dagger1"
         d1_argv = _train_argv(runs["vqbet_dagger1"], samples_d1, _resolve(cfg.vqbet.config, base),
-                              [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}",
+                              [*share, *cfg.vqbet.overrides, f"train.init={runs['vqbet']}",
                                f"train.repeat={{dagger: {d.repeat}}}", *d.overrides])
         dagger_job = st.start("DAgger round 1: train", runs["vqbet_dagger1"] / "train_done.json", d1_argv)
     pr = out / "probes"      # runs while the DAgger round trains in its own process

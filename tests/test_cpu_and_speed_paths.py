@@ -1,9 +1,10 @@
 """Thread policy, precision choice and the speed paths of training (same maths, cheaper ops)."""
 
+import numpy as np
 import torch
 
 from drivebet.config import default_config_path, load_config
-from drivebet.cpu import SlowdownWatch, auto_threads, resolve_precision, resolve_threads
+from drivebet.cpu import SlowdownWatch, ThreadGovernor, auto_threads, resolve_precision, resolve_threads
 from drivebet.model.config import GPTConfig
 from drivebet.model.dropout import dropout, keep_mask
 from drivebet.model.gpt import MiniGPT
@@ -14,14 +15,63 @@ from drivebet.train_config import RunConfig
 DIMS = {"history": 4, "history_features": 4, "ego_features": 10, "objects": 16, "object_features": 10, "horizon": 12}
 
 
-def test_auto_threads_keeps_a_core_free_on_small_machines_and_counts_busy_cores():
-    assert auto_threads(busy_elsewhere=0.0, cores=2) == 1
-    assert auto_threads(busy_elsewhere=1.0, cores=2) == 1           # never below one
-    assert auto_threads(busy_elsewhere=0.0, cores=4) == 3
+def test_auto_threads_uses_the_cores_other_processes_leave_idle():
+    assert auto_threads(busy_elsewhere=0.0, cores=2) == 2
+    assert auto_threads(busy_elsewhere=0.4, cores=2) == 2           # under half a core: not a busy core
+    assert auto_threads(busy_elsewhere=0.6, cores=2) == 1
+    assert auto_threads(busy_elsewhere=2.0, cores=2) == 1           # never below one
+    assert auto_threads(busy_elsewhere=0.0, cores=4) == 4
     assert auto_threads(busy_elsewhere=0.0, cores=16) == 8          # capped
     assert auto_threads(busy_elsewhere=5.6, cores=16) == 8          # 16 - 6 = 10 idle, capped at 8
     assert auto_threads(busy_elsewhere=12.2, cores=16) == 4
     assert resolve_threads(3) == 3
+
+
+class _Readings:
+    """Other processes' load, one value per reading the governor takes."""
+
+    def __init__(self, *values: float):
+        self.values, self.taken = list(values), 0
+
+    def __call__(self) -> float:
+        self.taken += 1
+        return self.values.pop(0)
+
+
+def _run(gov: ThreadGovernor, steps: int, seconds: float) -> list[tuple[int, int, str]]:
+    """(step, new thread count, message) for every change in ``steps`` steps of ``seconds``."""
+    changes = []
+    for i in range(steps):
+        text = gov.observe(seconds)
+        if text is not None:
+            changes.append((i, gov.threads, text))
+    return changes
+
+
+def test_thread_governor_follows_another_jobs_load_down_and_up():
+    load = _Readings(0.0, 0.9, 1.0, 0.3, 0.0)
+    gov = ThreadGovernor(2, cores=2, every=10, load=load, watch=SlowdownWatch(window=1000))
+    changes = _run(gov, 50, 0.05)
+    assert load.taken == 5                                          # one reading per 10 steps
+    assert [(i, t) for i, t, _ in changes] == [(19, 1), (39, 2)]    # busy at reading 2, a light load at 4
+    assert "keep 0.9 cores busy: continuing with 1 thread" in changes[0][2]
+    assert "fell to 0.3 cores: continuing with 2 threads" in changes[1][2]
+
+
+def test_thread_governor_drops_on_a_slowdown_and_waits_longer_each_time():
+    load = _Readings(*[0.0] * 20)                                    # /proc/stat sees nothing
+    gov = ThreadGovernor(2, cores=2, every=10, load=load, watch=SlowdownWatch(window=5, factor=1.6))
+    changes = _run(gov, 10, 0.05)                                    # the 2-thread step time is learnt
+    assert changes == []
+    changes = _run(gov, 5, 0.2)                                      # 4x slower: a neighbour load can't show
+    assert [(i, t) for i, t, _ in changes] == [(4, 1)] and "slowed from 50 ms" in changes[0][2]
+    assert gov.hold == 2
+    changes = _run(gov, 30, 0.05)                                    # back after 2 idle readings, not 1
+    assert [(i, t) for i, t, _ in changes] == [(19, 2)]
+    changes = _run(gov, 10, 0.05) + _run(gov, 5, 0.2)                # slowed again: now 4 readings
+    assert [(i, t) for i, t, _ in changes] == [(4, 1)] and gov.hold == 4
+    changes = _run(gov, 50, 0.05)
+    assert [(i, t) for i, t, _ in changes] == [(39, 2)]
 
 
 def test_precision_setting_is_passed_through_and_auto_is_a_real_choice():
@@ -80,6 +130,17 @@ def _tiny(kind: str) -> torch.nn.Module:
 
 
 def test_policy_targets_once_per_sample_equal_the_per_step_ones_bit_for_bit():
+    # bit for bit at one thread; with more, a matrix product's split over threads depends on its
+    # row count (7-row blocks here vs a 16-row batch), so the decoded targets agree to rounding only
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _check_policy_targets()
+    finally:
+        torch.set_num_threads(before)
+
+
+def _check_policy_targets():
     model = _tiny("vqbet")
     model.train()
     model.rvq.eval()                                                  # as the trainer's stage 2
@@ -107,3 +168,17 @@ def test_policy_targets_once_per_sample_equal_the_per_step_ones_bit_for_bit():
             loss, logs = model.policy_loss(*batch, *extra)
         losses.append(torch.stack([loss, *logs.values()]))
     assert torch.equal(losses[0], losses[1])
+
+
+def test_batch_indices_partition_each_epoch_in_a_seeded_order_and_are_the_callers_to_keep():
+    from drivebet.train import batch_indices
+    n, bs = 1003, 100                                                # 10 full batches per epoch, 3 left out
+    epoch0 = [batch_indices(5, 2, s, n, bs) for s in range(10)]
+    drawn = np.concatenate(epoch0)
+    assert len(np.unique(drawn)) == 1000                             # no sample twice within an epoch
+    assert drawn.tolist() == np.random.default_rng([5, 2, 0]).permutation(n)[:1000].tolist()
+    again = batch_indices(5, 2, 13, n, bs)                           # epoch 1, its 4th batch
+    assert again.tolist() == np.random.default_rng([5, 2, 1]).permutation(n)[300:400].tolist()
+    assert not np.array_equal(batch_indices(5, 1, 0, n, bs), epoch0[0])   # each stage its own order
+    epoch0[1][:] = -1                                                # a caller may change its copy ...
+    assert batch_indices(5, 2, 1, n, bs).min() >= 0                  # ... without changing later draws

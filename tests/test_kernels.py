@@ -194,3 +194,46 @@ def test_bench_kernels_times_each_set_of_kernels_in_one_process(tmp_path):
     runs = {tuple(names): used.count(names) for names in used}
     assert set(runs) == {tuple(built[:i]) for i in range(built.index("attention") + 1, len(built) + 1)}
     assert len(set(runs.values())) == 1 and min(runs.values()) >= 3 * cfg.gpt.n_layer
+
+
+@needs_kernel
+def test_threaded_kernels_share_torchs_openmp_and_give_the_same_bits_at_any_thread_count():
+    from drivebet.model.dropout import dropout
+    if not kernels.torch_uses_libgomp():
+        pytest.skip("torch does not run on GNU OpenMP here: the kernels are built single-threaded")
+    assert kernels.threads("attention") == torch.get_num_threads()
+    gomp = {line.split()[-1] for line in open("/proc/self/maps") if "libgomp" in line}
+    assert len(gomp) == 1, gomp                     # torch's runtime, not a second pool of workers
+    qkv, attend = _case(64, 5, 4, 16, seed=3)
+    qkv = qkv.bfloat16().requires_grad_()
+    x = torch.randn(40_000, dtype=torch.bfloat16, requires_grad=True)   # above the dropout's split size
+    before, results = torch.get_num_threads(), []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            torch.manual_seed(7)
+            y = A.attention_fused(qkv, attend, 3, 4, 0.2, True)
+            (dq,) = torch.autograd.grad(y, qkv, torch.linspace(-1, 1, y.numel()).view_as(y))
+            z = dropout(x, 0.3, True)
+            (dx,) = torch.autograd.grad(z, x, torch.ones_like(z))
+            results.append([t.detach().float() for t in (y, dq, z, dx, fast_keep_mask((50_000,), 0.3).float())])
+    finally:
+        torch.set_num_threads(before)
+    for other in results[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(results[0], other, strict=True))
+
+
+@needs_kernel
+def test_where_openmp_does_not_build_the_kernels_are_built_single_threaded(tmp_path):
+    cc = tmp_path / "bin" / "cc-no-openmp"
+    cc.parent.mkdir()
+    cc.write_text('#!/bin/sh\nfor a in "$@"; do [ "$a" = -fopenmp ] && { echo "no libgomp" >&2; exit 1; }; done\n'
+                  'exec gcc "$@"\n')
+    cc.chmod(0o755)
+    code = ("import torch; from drivebet.model import attention as A, kernels; torch.set_num_threads(2); "
+            "print(A.fused_available(), kernels.threads('attention')); print(kernels.describe())")
+    done = _fresh(code, CC=str(cc), DRIVEBET_KERNEL_CACHE=str(tmp_path / "cache"))
+    assert done.returncode == 0, done.stderr
+    first, line = done.stdout.splitlines()[:2]
+    assert first == "True 1"
+    assert "attention (1 thread)" in line

@@ -34,14 +34,19 @@ _i64 = ctypes.c_int64
 
 def _declare(lib: ctypes.CDLL) -> None:
     lib.attention_forward.argtypes = [_ptr, _ptr, _ptr, ctypes.c_float, _ptr, _ptr, ctypes.c_int, _i64, _i64, _i64,
-                                      _i64, _i64]
+                                      _i64, _i64, _ptr, ctypes.c_int]
     lib.attention_backward.argtypes = [_ptr, _ptr, ctypes.c_float, _ptr, _ptr, _ptr, ctypes.c_int, _i64, _i64, _i64,
-                                       _i64, _i64]
+                                       _i64, _i64, _ptr, ctypes.c_int]
     lib.attention_forward.restype = lib.attention_backward.restype = None
 
 
 def _kernel(*tensors: torch.Tensor) -> ctypes.CDLL | None:
     return kernels.for_tensors("attention", _declare, *tensors)
+
+
+def _workspace(threads: int, n: int, width: int) -> torch.Tensor:
+    """The kernels' fp32 scratch: one sample's qkv and its gradient per thread."""
+    return torch.empty(threads, 2 * n * 3 * width)
 
 
 def fused_available(*tensors: torch.Tensor) -> bool:
@@ -82,9 +87,11 @@ class _FusedAttention(torch.autograd.Function):
         y = torch.empty(b, queries, d, dtype=x.dtype)
         probs = torch.empty(b, n_head, queries, n)
         lib = ctx.lib = _kernel()
+        threads = kernels.threads("attention")
+        work = _workspace(threads, n, d)          # kept referenced until the call returns
         lib.attention_forward(x.data_ptr(), attend.data_ptr(), None if keep is None else keep.data_ptr(), keep_scale,
                               probs.data_ptr(), y.data_ptr(), x.dtype == torch.bfloat16, b, n, queries, n_head,
-                              d // n_head)
+                              d // n_head, work.data_ptr(), threads)
         ctx.save_for_backward(x, probs, keep)
         ctx.shape = (b, n, queries, n_head, d // n_head, keep_scale)
         return y
@@ -95,9 +102,11 @@ class _FusedAttention(torch.autograd.Function):
         b, n, queries, n_head, hd, keep_scale = ctx.shape
         g = dy.to(x.dtype).contiguous()
         dx = torch.empty_like(x)
+        threads = kernels.threads("attention")
+        work = _workspace(threads, n, n_head * hd)
         ctx.lib.attention_backward(x.data_ptr(), None if keep is None else keep.data_ptr(), keep_scale,
                                    probs.data_ptr(), g.data_ptr(), dx.data_ptr(), x.dtype == torch.bfloat16, b, n,
-                                   queries, n_head, hd)
+                                   queries, n_head, hd, work.data_ptr(), threads)
         return dx, None, None, None, None, None
 
 

@@ -33,8 +33,8 @@ KERNEL_BITS = 16                    # the C kernel's resolution: 2^-16
 
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, u64, u32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_uint64, ctypes.c_uint32
-    lib.dropout_mask.argtypes = [p, i64, u64, u32]
-    lib.dropout_apply.argtypes = [p, p, i64, u64, u32, ctypes.c_float, ctypes.c_int]
+    lib.dropout_mask.argtypes = [p, i64, u64, u32, ctypes.c_int]
+    lib.dropout_apply.argtypes = [p, p, i64, u64, u32, ctypes.c_float, ctypes.c_int, ctypes.c_int]
     lib.dropout_mask.restype = lib.dropout_apply.restype = None
 
 
@@ -70,7 +70,7 @@ def fast_keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> torch.Tenso
     if lib is None:
         return keep_mask(shape, p)
     keep = torch.empty(shape, dtype=torch.bool)
-    lib.dropout_mask(keep.data_ptr(), keep.numel(), _seed(), _threshold(p))
+    lib.dropout_mask(keep.data_ptr(), keep.numel(), _seed(), _threshold(p), kernels.threads("dropout"))
     return keep
 
 
@@ -80,7 +80,8 @@ class _KernelDropout(torch.autograd.Function):
         x = x.detach().contiguous()
         y = torch.empty_like(x)
         lib = ctx.lib = _kernel()
-        lib.dropout_apply(x.data_ptr(), y.data_ptr(), x.numel(), seed, threshold, scale, x.dtype == torch.bfloat16)
+        lib.dropout_apply(x.data_ptr(), y.data_ptr(), x.numel(), seed, threshold, scale, x.dtype == torch.bfloat16,
+                          kernels.threads("dropout"))
         ctx.mask = (seed, threshold, scale)
         return y
 
@@ -90,7 +91,7 @@ class _KernelDropout(torch.autograd.Function):
         g = dy.contiguous()
         dx = torch.empty_like(g)
         ctx.lib.dropout_apply(g.data_ptr(), dx.data_ptr(), g.numel(), seed, threshold, scale,
-                              g.dtype == torch.bfloat16)
+                              g.dtype == torch.bfloat16, kernels.threads("dropout"))
         return dx, None, None, None
 
 

@@ -12,6 +12,13 @@ makes: the kernel, where all the given tensors are CPU float32 / bfloat16 ones.
 
 No torch headers are needed: the kernels take raw pointers to contiguous float32 / bfloat16 /
 uint8 buffers, so compiling takes well under a second.
+
+Threads: where torch runs its intra-op threads on GNU OpenMP (libgomp, as the Linux wheels do),
+the kernels are built with ``-fopenmp`` and split their loops over ``torch.get_num_threads()``
+threads of that same runtime (the dynamic loader reuses the libgomp torch loaded, so there is one
+thread pool and no second set of spinning workers); elsewhere, or where ``-fopenmp`` does not
+build, they are built single-threaded (``THREADED_FLAGS`` vs ``FLAGS``). The kernels split work
+by sample or by element, never inside a sum, so their results do not depend on the thread count.
 """
 
 from __future__ import annotations
@@ -31,10 +38,12 @@ from pathlib import Path
 import torch
 
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-shared", "-fPIC", "-std=c11")
+THREADED_FLAGS = tuple(f if f != "-fopenmp-simd" else "-fopenmp" for f in FLAGS)
 SOURCES = Path(__file__).resolve().parent
 _lock = threading.Lock()
 _loaded: dict[str, ctypes.CDLL | None] = {}
 _declared: set[str] = set()          # libraries whose functions got their argument types
+_threaded: set[str] = set()          # libraries built with -fopenmp (their loops use torch's threads)
 _only: set[str] | None = None          # set by ``only``: these kernels and no others, whatever the environment
 unavailable_reason: dict[str, str] = {}
 DTYPES = (torch.float32, torch.bfloat16)   # what the kernels read and write
@@ -85,30 +94,54 @@ def _cpu_flags() -> str:
     return os.uname().machine
 
 
+def torch_uses_libgomp() -> bool:
+    """True where torch's intra-op threads are GNU OpenMP's and its libgomp is loaded in this process:
+    a kernel built with ``-fopenmp`` then shares torch's thread pool."""
+    if "OpenMP" not in torch.__config__.parallel_info():
+        return False
+    try:
+        return "libgomp" in Path("/proc/self/maps").read_text()
+    except OSError:
+        return False
+
+
+def _compile(cc: str, source: Path, flags: tuple[str, ...], target: Path) -> str | None:
+    """Compile ``source`` into ``target`` (via a temporary name and a rename: processes starting
+    together, data-parallel ranks, never load a half-written library); the compiler's error or None."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        done = subprocess.run([cc, *flags, "-o", tmp, str(source), "-lm"], capture_output=True, text=True, check=False)
+        if done.returncode != 0:
+            return f"{cc} failed on {source}: {done.stderr.strip()[-500:]}"
+        os.replace(tmp, target)
+        return None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def _build(name: str) -> ctypes.CDLL:
     source = SOURCES / f"{name}.c"
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
     texts = [source.read_text()] + [h.read_text() for h in sorted(SOURCES.glob("*.h"))]
-    key = hashlib.sha256("\0".join([*texts, " ".join(FLAGS), _compiler_version(cc), _cpu_flags()]).encode())
-    target = cache_dir() / f"{name}-{key.hexdigest()[:16]}.so"
-    if not target.exists():
-        target.parent.mkdir(parents=True, exist_ok=True)
-        # compile to a temporary name and rename: processes starting together (data-parallel
-        # ranks) never load a half-written library
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
-        os.close(fd)
-        try:
-            done = subprocess.run([cc, *FLAGS, "-o", tmp, str(source), "-lm"], capture_output=True, text=True,
-                                  check=False)
-            if done.returncode != 0:
-                raise RuntimeError(f"{cc} failed on {source}: {done.stderr.strip()[-500:]}")
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    return ctypes.CDLL(str(target))
+    error = None
+    for flags in ((THREADED_FLAGS, FLAGS) if torch_uses_libgomp() else (FLAGS,)):
+        key = hashlib.sha256("\0".join([*texts, " ".join(flags), _compiler_version(cc), _cpu_flags()]).encode())
+        target = cache_dir() / f"{name}-{key.hexdigest()[:16]}.so"
+        if target.exists() or (error := _compile(cc, source, flags, target)) is None:
+            if flags is THREADED_FLAGS:
+                _threaded.add(name)
+            return ctypes.CDLL(str(target))
+    raise RuntimeError(error)
+
+
+def threads(name: str) -> int:
+    """The thread count to pass kernel ``name``: torch's intra-op count where it was built threaded, else 1."""
+    return torch.get_num_threads() if name in _threaded else 1
 
 
 def library(name: str, setup: Callable[[ctypes.CDLL], None] | None = None) -> ctypes.CDLL | None:
@@ -165,5 +198,5 @@ def describe() -> str:
     every = names()
     built = [n for n in every if library(n) is not None]
     missing = [f"{n} ({unavailable_reason.get(n, 'off by DRIVEBET_KERNELS')})" for n in every if n not in built]
-    text = f"C kernels: {', '.join(built) if built else 'none'}"
+    text = f"C kernels: {', '.join(n + ('' if n in _threaded else ' (1 thread)') for n in built) or 'none'}"
     return text + (f"; not built: {'; '.join(missing)}" if missing else "")

@@ -1,4 +1,4 @@
-/* Causal self-attention over short sequences, forward and backward, for one CPU thread.
+/* Causal self-attention over short sequences, forward and backward, on CPU threads.
  *
  * drivebet's transformer attends over a handful of tokens (VQ-BeT: 4), so torch spends its
  * time on the ~15 small ops around two batched 4x20 matrix products per head, not on maths.
@@ -12,14 +12,24 @@
  *   probs  (B, H, Q, L) float: softmax weights before dropout (written by forward, read by backward)
  *   y      (B, Q, D): output of the last Q positions, heads side by side
  *   dqkv   (B, L, 3D): gradient of qkv (written whole; rows before L-Q get no query gradient)
+ *   work   (threads, 2 L 3D) float: scratch, one slice per thread
  * A query that may read no key gets all-zero weights (torch would give NaN). D <= 1024, L <= 64.
+ * Samples are split over `threads` OpenMP threads (torch's own pool where the library is built with
+ * -fopenmp: the process then has one libgomp); each sample's maths is the same whatever thread runs
+ * it, so results do not depend on the thread count.
  */
 #include <math.h>
 #include <stdint.h>
-#include <stdlib.h>
 #include <string.h>
 
 #include "bf16.h"
+
+#ifdef _OPENMP
+#include <omp.h>
+#define THREAD omp_get_thread_num()
+#else
+#define THREAD 0
+#endif
 
 #define MAXL 64
 #define MAXD 1024
@@ -75,12 +85,14 @@ INLINE void fma_into(float *restrict out, const float *restrict wide, const floa
 
 INLINE void forward_impl(const void *qkv, const uint8_t *restrict attend, const uint8_t *restrict keep,
                          float keep_scale, float *restrict probs, void *y, int bf16, int64_t B, int64_t L,
-                         int64_t Q, int64_t H, const int64_t E) {
+                         int64_t Q, int64_t H, const int64_t E, float *work, int threads) {
     const int64_t D = H * E, row = 3 * D;
     const float scale = 1.0f / sqrtf((float)E);
+#pragma omp parallel num_threads(threads) if (threads > 1 && B > 1)
+    {
     float tmp[MAXD], s[MAXL][MAXL], w[MAXL], out[MAXD];   /* s[j][h]: score of key j in head h */
-    float *base = malloc(sizeof(float) * L * row);           /* one sample's qkv in fp32 */
-    if (!base) return;
+    float *base = work + (int64_t)THREAD * 2 * L * row;     /* one sample's qkv in fp32 */
+#pragma omp for schedule(static)
     for (int64_t b = 0; b < B; b++) {
         load(qkv, bf16, b * L * row, L * row, base);
         for (int64_t qi = 0; qi < Q; qi++) {
@@ -114,17 +126,19 @@ INLINE void forward_impl(const void *qkv, const uint8_t *restrict attend, const 
             store(y, bf16, (b * Q + qi) * D, D, out);
         }
     }
-    free(base);
+    }
 }
 
 INLINE void backward_impl(const void *qkv, const uint8_t *restrict keep, float keep_scale,
                           const float *restrict probs, const void *dy, void *dqkv, int bf16, int64_t B,
-                          int64_t L, int64_t Q, int64_t H, const int64_t E) {
+                          int64_t L, int64_t Q, int64_t H, const int64_t E, float *work, int threads) {
     const int64_t D = H * E, row = 3 * D;
     const float scale = 1.0f / sqrtf((float)E);
+#pragma omp parallel num_threads(threads) if (threads > 1 && B > 1)
+    {
     float tmp[MAXD], dp[MAXL][MAXL], w[MAXL], dq[MAXD], g[MAXD];   /* dp[j][h] */
-    float *base = malloc(sizeof(float) * 2 * L * row), *dbase = base + L * row;   /* one sample, fp32 */
-    if (!base) return;
+    float *base = work + (int64_t)THREAD * 2 * L * row, *dbase = base + L * row;   /* one sample, fp32 */
+#pragma omp for schedule(static)
     for (int64_t b = 0; b < B; b++) {
         load(qkv, bf16, b * L * row, L * row, base);
         memset(dbase, 0, sizeof(float) * L * row);
@@ -160,7 +174,7 @@ INLINE void backward_impl(const void *qkv, const uint8_t *restrict keep, float k
         }
         store(dqkv, bf16, b * L * row, L * row, dbase);
     }
-    free(base);
+    }
 }
 
 /* The public entry points: common head widths get their own copy of the loops (a constant
@@ -177,16 +191,17 @@ INLINE void backward_impl(const void *qkv, const uint8_t *restrict keep, float k
     }
 
 void attention_forward(const void *qkv, const uint8_t *attend, const uint8_t *keep, float keep_scale,
-                       float *probs, void *y, int bf16, int64_t B, int64_t L, int64_t Q, int64_t H, int64_t E) {
-#define FWD(W) forward_impl(qkv, attend, keep, keep_scale, probs, y, bf16, B, L, Q, H, W)
+                       float *probs, void *y, int bf16, int64_t B, int64_t L, int64_t Q, int64_t H, int64_t E,
+                       float *work, int threads) {
+#define FWD(W) forward_impl(qkv, attend, keep, keep_scale, probs, y, bf16, B, L, Q, H, W, work, threads)
     BY_WIDTH(FWD, E)
 #undef FWD
 }
 
 void attention_backward(const void *qkv, const uint8_t *keep, float keep_scale, const float *probs,
                         const void *dy, void *dqkv, int bf16, int64_t B, int64_t L, int64_t Q, int64_t H,
-                        int64_t E) {
-#define BWD(W) backward_impl(qkv, keep, keep_scale, probs, dy, dqkv, bf16, B, L, Q, H, W)
+                        int64_t E, float *work, int threads) {
+#define BWD(W) backward_impl(qkv, keep, keep_scale, probs, dy, dqkv, bf16, B, L, Q, H, W, work, threads)
     BY_WIDTH(BWD, E)
 #undef BWD
 }
