@@ -114,12 +114,13 @@ class SlowdownWatch:
         self.window, self.factor = window, factor
         self.times: list[float] = []
         self.best: float | None = None
+        self.last: float | None = None     # the median of the last full window
 
     def observe(self, seconds: float) -> bool:
         self.times.append(seconds)
         if len(self.times) < self.window:
             return False
-        median = sorted(self.times)[len(self.times) // 2]
+        median = self.last = sorted(self.times)[len(self.times) // 2]
         self.times.clear()
         if self.best is None or median < self.best:
             self.best = median
@@ -134,17 +135,22 @@ class SlowdownWatch:
 
 class ThreadGovernor:
     """``train.threads: auto`` during a run. ``observe(seconds)`` per step returns a message when
-    the thread count ``threads`` should change (the caller then sets torch's):
+    it changed the thread count ``threads`` (the caller then sets torch's) or tested another one:
 
     - every ``every`` steps it reads the other processes' load since the last reading and moves
-      to ``auto_threads`` of it: fewer threads when another job keeps cores busy, more when it
-      has gone (a load that comes and goes, below half a core, keeps every thread: module docstring);
-    - at once to 1 thread when the step time rises ``watch.factor``-fold (``SlowdownWatch``):
-      contention /proc/stat does not show (another VM on the host). Threads come back after such
-      a drop only when the load readings allow it for ``hold`` readings running, and ``hold``
-      doubles with each such drop (at most 64), so a slowdown that the load cannot explain is not
-      retried every few seconds.
+      to ``auto_threads`` of it: fewer threads at once when another job keeps cores busy; more
+      when it has gone, after ``hold`` readings in a row allow them;
+    - a trial decides what the load readings cannot: 1 thread for one window of steps
+      (``watch.window``), then whichever of 1 thread and the count before was faster. It runs when
+      the step time rises ``watch.factor``-fold with no busy core to explain it (another VM on the
+      host, or the whole machine got slower, which these VMs do for minutes at a time), and
+      when another process keeps ``LIGHT_LOAD`` or more of a core busy (a load that comes and
+      goes, like a browser tab: 2 threads beat 1 next to it in some measurements and lost in
+      others). When 1 thread wins, ``hold`` doubles (at most 64); when it loses, the wait before
+      the next light-load trial doubles, so neither verdict is retried every few seconds.
     """
+
+    LIGHT_LOAD = 0.15
 
     def __init__(self, threads: int, cores: int | None = None, every: int = 50,
                  load: Callable[[], float | None] | None = None, watch: SlowdownWatch | None = None):
@@ -156,18 +162,24 @@ class ThreadGovernor:
         self.steps = 0
         self.hold = 1               # readings in a row that must allow more threads before they are taken
         self.allowing = 0
+        self.explore_wait = 1       # light-load readings in a row before a trial
+        self.light = 0
+        self.recent: list[float] = []   # the last window of step times at the current count
+        self.trial: tuple[int, float, list[float]] | None = None   # (threads before, their step time, 1-thread steps)
 
     def reset(self) -> None:
         """A new stage: its own step time."""
         self.watch.reset()
+        self.recent.clear()
 
     def observe(self, seconds: float) -> str | None:
+        if self.trial is not None:
+            return self._judge(seconds)
+        self.recent = [*self.recent[1 - self.watch.window:], seconds]
         if self.threads > 1 and self.watch.observe(seconds):
-            best = self.watch.best * 1e3
-            text = (f"steps slowed from {best:.0f} ms to >{self.watch.factor * best:.0f} ms with {self.threads} "
-                    "threads: other processes share the CPU; continuing with 1 thread")
-            self.hold = min(64, self.hold * 2)
-            return self._set(1, text)
+            best, slowed = self.watch.best, self.watch.last
+            return self._try(slowed, f"steps slowed from {best * 1e3:.0f} to {slowed * 1e3:.0f} ms with "
+                                     f"{self.threads} threads")
         self.steps += 1
         if self.steps < self.every:
             return None
@@ -183,9 +195,34 @@ class ThreadGovernor:
         if self.allowing >= self.hold:
             return self._set(target, f"other processes' load fell to {busy:.1f} cores: continuing with {target} "
                                      "threads")
+        self.light = self.light + 1 if self.threads > 1 and target == self.threads and busy >= self.LIGHT_LOAD else 0
+        if self.light >= self.explore_wait and len(self.recent) == self.watch.window:
+            step = sorted(self.recent)[len(self.recent) // 2]
+            return self._try(step, f"other processes keep {busy:.1f} cores busy now and then, "
+                                   f"{step * 1e3:.0f} ms per step with {self.threads} threads")
         return None
 
+    def _try(self, step: float, why: str) -> str:
+        self.trial = (self.threads, step, [])
+        return self._set(1, f"{why}: trying 1 thread")
+
+    def _judge(self, seconds: float) -> str | None:
+        """One step of the 1-thread trial; its verdict after a window of steps."""
+        threads, before, times = self.trial
+        times.append(seconds)
+        if len(times) < self.watch.window:
+            return None
+        self.trial = None
+        one = sorted(times)[len(times) // 2]
+        verdict = f"1 thread: {one * 1e3:.0f} ms per step, {threads} threads: {before * 1e3:.0f}"
+        if one < before:
+            self.hold = min(64, self.hold * 2)
+            return self._set(1, f"{verdict}: other processes share the CPU; continuing with 1 thread")
+        self.explore_wait = min(64, self.explore_wait * 2)
+        return self._set(threads, f"{verdict}: back to {threads} threads")
+
     def _set(self, threads: int, text: str) -> str:
-        self.threads, self.allowing, self.steps = threads, 0, 0
+        self.threads, self.allowing, self.light, self.steps = threads, 0, 0, 0
+        self.recent.clear()
         self.watch.reset()
         return text

@@ -123,9 +123,11 @@ def train_and_report(cfg: RunConfig, data: str | Path, out: str | Path, resume: 
         figures = "  ".join(f"{k[3:]}={best[k]:.3f}" for k in best if k.startswith("l2_") and k != "l2_avg")
         print(f"best val L2 (m, greedy, at t): {figures}  avg={best['l2_avg']:.3f} at step {best['step']}")
     procs = f"{summary['world']} processes x " if summary["world"] > 1 else ""
+    used = summary["threads_used"]
+    threads = f"{used[0]}-{used[-1]} (ended with {summary['threads']})" if len(used) > 1 else str(summary["threads"])
     on_cpu = summary["device"] == "cpu"
     print(f"{summary['steps']} steps in {summary['seconds']:.1f} s "
-          f"({summary['samples_per_s']:.0f} samples/s, {procs}{summary['threads']} threads, {summary['precision']}, "
+          f"({summary['samples_per_s']:.0f} samples/s, {procs}{threads} threads, {summary['precision']}, "
           f"{summary['device']}{'; ' + kernels.describe() if on_cpu else ''}); run folder {out}")
 
 
@@ -149,7 +151,8 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
 
     Returns {"best": validation figures of the best model, "steps" run now, "seconds" (wall),
     "stage_seconds" ({stage: seconds spent in its optimisation steps}), "stage_cpu_seconds" (the
-    same in this process's CPU time), "samples_per_s" (all processes together), "threads", "precision", "device", "rank", "world"}.
+    same in this process's CPU time), "samples_per_s" (all processes together), "threads" (at the end), "threads_used" (every count the run
+    trained with, sorted: ``threads: auto`` follows other jobs' load), "precision", "device", "rank", "world"}.
 
     Launched data-parallel (torchrun, or ``launch`` for ``--ddp``), every process calls this; see
     ``_Trainer`` for how the work is split.
@@ -388,6 +391,7 @@ class _Trainer:
                  device: torch.device | None = None, precision: str = "fp32", group: distributed.Group | None = None):
         self.cfg, self.tc = cfg, cfg.train
         self.threads = threads
+        self.threads_used = {threads}
         self.watch = SlowdownWatch()
         self.slow_warned = False
         self.device = device or torch.device("cpu")
@@ -510,6 +514,7 @@ class _Trainer:
         return {"best": self.best, "steps": done, "seconds": seconds, "stage_seconds": stage_seconds,
                 "stage_cpu_seconds": stage_cpu,
                 "samples_per_s": done * bs / seconds if seconds > 0 else 0.0, "threads": self.threads,
+                "threads_used": sorted(self.threads_used),
                 "precision": self.precision, "device": str(self.device), "rank": self.group.rank,
                 "world": self.group.world}
 
@@ -522,6 +527,7 @@ class _Trainer:
             if text is not None:
                 bar.write(f"train: {text}")
                 self.threads = self.governor.threads
+                self.threads_used.add(self.threads)
                 torch.set_num_threads(self.threads)
             return
         if self.threads == 1 or self.slow_warned or not self.watch.observe(seconds):

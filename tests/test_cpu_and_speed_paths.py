@@ -58,20 +58,49 @@ def test_thread_governor_follows_another_jobs_load_down_and_up():
     assert "fell to 0.3 cores: continuing with 2 threads" in changes[1][2]
 
 
-def test_thread_governor_drops_on_a_slowdown_and_waits_longer_each_time():
+def test_thread_governor_tries_one_thread_on_a_slowdown_and_keeps_the_faster():
     load = _Readings(*[0.0] * 20)                                    # /proc/stat sees nothing
     gov = ThreadGovernor(2, cores=2, every=10, load=load, watch=SlowdownWatch(window=5, factor=1.6))
-    changes = _run(gov, 10, 0.05)                                    # the 2-thread step time is learnt
-    assert changes == []
+    assert _run(gov, 10, 0.05) == []                                 # the 2-thread step time is learnt
     changes = _run(gov, 5, 0.2)                                      # 4x slower: a neighbour load can't show
-    assert [(i, t) for i, t, _ in changes] == [(4, 1)] and "slowed from 50 ms" in changes[0][2]
+    assert [(i, t) for i, t, _ in changes] == [(4, 1)]
+    assert "slowed from 50 to 200 ms with 2 threads: trying 1" in changes[0][2]
+    changes = _run(gov, 5, 0.1)                                      # 1 thread beats the slowed 2: contention
+    assert [(i, t) for i, t, _ in changes] == [(4, 1)] and "continuing with 1 thread" in changes[0][2]
     assert gov.hold == 2
     changes = _run(gov, 30, 0.05)                                    # back after 2 idle readings, not 1
     assert [(i, t) for i, t, _ in changes] == [(19, 2)]
-    changes = _run(gov, 10, 0.05) + _run(gov, 5, 0.2)                # slowed again: now 4 readings
-    assert [(i, t) for i, t, _ in changes] == [(4, 1)] and gov.hold == 4
+    changes = _run(gov, 10, 0.05) + _run(gov, 5, 0.2) + _run(gov, 5, 0.1)   # again: now 4 readings
+    assert [t for _, t, _ in changes] == [1, 1] and gov.hold == 4
     changes = _run(gov, 50, 0.05)
     assert [(i, t) for i, t, _ in changes] == [(39, 2)]
+
+
+def test_thread_governor_goes_back_at_once_when_one_thread_is_no_faster():
+    gov = ThreadGovernor(2, cores=2, every=1000, load=_Readings(), watch=SlowdownWatch(window=5, factor=1.6))
+    _run(gov, 10, 0.05)
+    assert [t for _, t, _ in _run(gov, 5, 0.12)] == [1]              # the whole machine got slower ...
+    changes = _run(gov, 5, 0.2)                                      # ... and 1 thread is slower still
+    assert [(i, t) for i, t, _ in changes] == [(4, 2)] and "1 thread: 200 ms per step, 2 threads: 120: back to 2 threads" in changes[0][2]
+    assert gov.hold == 1
+    assert _run(gov, 20, 0.12) == []                                 # the slower level is the new baseline
+
+
+def test_thread_governor_tries_one_thread_next_to_a_light_load_and_waits_longer_after_each_verdict():
+    load = _Readings(*[0.3] * 40)                                    # a process busy 30 % of the time
+    gov = ThreadGovernor(2, cores=2, every=10, load=load, watch=SlowdownWatch(window=5, factor=10))
+    changes = _run(gov, 10, 0.05)                                    # reading 1: a light load, 2 threads kept
+    assert [(i, t) for i, t, _ in changes] == [(9, 1)]               # ... but tested against 1 thread
+    assert "0.3 cores busy now and then, 50 ms per step with 2 threads: trying 1 thread" in changes[0][2]
+    changes = _run(gov, 5, 0.08)                                     # 1 thread is slower: back to 2
+    assert [(i, t) for i, t, _ in changes] == [(4, 2)] and gov.explore_wait == 2
+    changes = _run(gov, 20, 0.05)                                    # the next trial after 2 light readings
+    assert [(i, t) for i, t, _ in changes] == [(19, 1)]
+    changes = _run(gov, 5, 0.04)                                     # now 1 thread wins: it stays ...
+    assert [(i, t) for i, t, _ in changes] == [(4, 1)] and "continuing with 1 thread" in changes[0][2]
+    assert gov.hold == 2 and gov.explore_wait == 2
+    changes = _run(gov, 20, 0.04)                                    # ... until 2 readings allow 2 again
+    assert [(i, t) for i, t, _ in changes] == [(19, 2)]
 
 
 def test_precision_setting_is_passed_through_and_auto_is_a_real_choice():

@@ -155,12 +155,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _spin(seconds: float) -> None:
-    """A busy process: one core of pure-Python work, like a second job or a browser tab."""
+def _spin(seconds: float, duty: float = 1.0, period: float = 0.1) -> None:
+    """A busy process: pure-Python work on one core, like a second job, for ``duty`` of every
+    ``period`` seconds (a browser tab: a load that comes and goes)."""
     end = time.perf_counter() + seconds
     x = 0
     while time.perf_counter() < end:
-        x += 1
+        burst = time.perf_counter() + duty * period
+        while time.perf_counter() < burst:
+            x += 1
+        if duty < 1.0:
+            time.sleep((1.0 - duty) * period)
 
 
 def timing_config(cfg: RunConfig, stage1_steps: int, steps: int, threads: int | str | None = None) -> RunConfig:
@@ -174,16 +179,19 @@ def timing_config(cfg: RunConfig, stage1_steps: int, steps: int, threads: int | 
     return c
 
 
-def _stage2_ms(cfg: RunConfig, data: str, steps: int, tmp: Path, threads: int | str) -> tuple[float, int]:
+def _stage2_ms(cfg: RunConfig, data: str, steps: int, tmp: Path, threads: int | str) -> tuple[float, str]:
     """Train ``steps`` steps per stage with ``train.threads = threads``; stage-2 ms/step and the
-    thread count the run ended with."""
+    thread counts the run used ("2", or "1-2, ended with 1" where ``auto`` changed it)."""
     run_dir = Path(tempfile.mkdtemp(prefix="run-", dir=tmp))
     summary = train(timing_config(cfg, min(cfg.train.rvq_steps, 5), steps, threads), data, run_dir)
-    return summary["stage_seconds"][2] / steps * 1e3, summary["threads"]
+    used = summary["threads_used"]
+    counts = f"{used[0]}-{used[-1]}, ended with {summary['threads']}" if len(used) > 1 else str(used[0])
+    return summary["stage_seconds"][2] / steps * 1e3, counts
 
 
 def contention_benchmark(cfg: RunConfig, data: str | None, steps: int) -> list[str]:
-    """Stage-2 ms/step of ``cfg`` quiet and next to one busy process, in one process and run."""
+    """Stage-2 ms/step of ``cfg`` quiet, next to one busy process and next to one busy 30 % of the
+    time, in one process and run."""
     ctx = multiprocessing.get_context("spawn")
     lines = [f"model {cfg.model}, batch {cfg.train.batch_size}, {usable_cores()} cores, train.threads: "
              f"{cfg.train.threads}, {steps} stage-2 steps per figure; other load before: "
@@ -194,22 +202,28 @@ def contention_benchmark(cfg: RunConfig, data: str | None, steps: int) -> list[s
         quiet1, _ = _stage2_ms(cfg, data, steps, Path(tmp), 1)
         quiet, quiet_threads = _stage2_ms(cfg, data, steps, Path(tmp), cfg.train.threads)
         figures = {}
-        for label, threads in (("config", cfg.train.threads), ("2 threads pinned", 2)):
-            busy = ctx.Process(target=_spin, args=(3600.0,), daemon=True)
+        # the light load gets at least 250 steps: time for auto's load readings and a 1-thread trial
+        light_steps = max(steps, 250)
+        for label, threads, duty in (("config", cfg.train.threads, 1.0), ("2 threads pinned", 2, 1.0),
+                                     ("light", cfg.train.threads, 0.3), ("light, 1 thread", 1, 0.3)):
+            busy = ctx.Process(target=_spin, args=(3600.0, duty), daemon=True)
             busy.start()
             try:
                 time.sleep(0.5)
-                figures[label] = _stage2_ms(cfg, data, steps, Path(tmp), threads)
+                figures[label] = _stage2_ms(cfg, data, light_steps if duty < 1.0 else steps, Path(tmp), threads)
             finally:
                 busy.terminate()
                 busy.join()
     lines.append(f"quiet, 1 thread: {quiet1:.1f} ms/step")
     lines.append(f"quiet, train.threads={cfg.train.threads} ({quiet_threads} threads): {quiet:.1f} ms/step")
     ms, used = figures["config"]
-    lines.append(f"one busy process, train.threads={cfg.train.threads} (ended with {used} threads): {ms:.1f} ms/step "
+    lines.append(f"one busy process, train.threads={cfg.train.threads} ({used} threads): {ms:.1f} ms/step "
                  f"= {ms / quiet1:.2f}x the quiet 1-thread figure (target <= 1.5x)")
     ms2, _ = figures["2 threads pinned"]
     lines.append(f"one busy process, 2 threads pinned: {ms2:.1f} ms/step = {ms2 / quiet1:.2f}x the quiet 1-thread figure")
+    (light, light_used), (light1, _) = figures["light"], figures["light, 1 thread"]
+    lines.append(f"one process busy 30 % of each 100 ms ({light_steps} steps), train.threads={cfg.train.threads} "
+                 f"({light_used} threads): {light:.1f} ms/step; 1 thread pinned: {light1:.1f} ms/step")
     return lines
 
 

@@ -90,41 +90,41 @@ INLINE void forward_impl(const void *qkv, const uint8_t *restrict attend, const 
     const float scale = 1.0f / sqrtf((float)E);
 #pragma omp parallel num_threads(threads) if (threads > 1 && B > 1)
     {
-    float tmp[MAXD], s[MAXL][MAXL], w[MAXL], out[MAXD];   /* s[j][h]: score of key j in head h */
-    float *base = work + (int64_t)THREAD * 2 * L * row;     /* one sample's qkv in fp32 */
+        float tmp[MAXD], s[MAXL][MAXL], w[MAXL], out[MAXD];   /* s[j][h]: score of key j in head h */
+        float *base = work + (int64_t)THREAD * 2 * L * row;     /* one sample's qkv in fp32 */
 #pragma omp for schedule(static)
-    for (int64_t b = 0; b < B; b++) {
-        load(qkv, bf16, b * L * row, L * row, base);
-        for (int64_t qi = 0; qi < Q; qi++) {
-            const int64_t i = L - Q + qi;
-            const uint8_t *ok = attend + (b * L + i) * L;
-            const float *q = base + i * row;
-            memset(out, 0, sizeof(float) * D);
-            for (int64_t j = 0; j < L; j++)
-                if (ok[j]) head_dots(q, base + j * row + D, s[j], tmp, H, E);
-            for (int64_t h = 0; h < H; h++) {
-                float m = -INFINITY, total = 0.0f;
+        for (int64_t b = 0; b < B; b++) {
+            load(qkv, bf16, b * L * row, L * row, base);
+            for (int64_t qi = 0; qi < Q; qi++) {
+                const int64_t i = L - Q + qi;
+                const uint8_t *ok = attend + (b * L + i) * L;
+                const float *q = base + i * row;
+                memset(out, 0, sizeof(float) * D);
                 for (int64_t j = 0; j < L; j++)
-                    if (ok[j] && s[j][h] * scale > m) m = s[j][h] * scale;
-                float *p = probs + ((b * H + h) * Q + qi) * L;
-                for (int64_t j = 0; j < L; j++) {
-                    p[j] = ok[j] ? expf(s[j][h] * scale - m) : 0.0f;
-                    total += p[j];
-                }
-                const float inv = total > 0.0f ? 1.0f / total : 0.0f;
-                for (int64_t j = 0; j < L; j++) p[j] *= inv;
-            }
-            for (int64_t j = 0; j < L; j++) {
-                if (!ok[j]) continue;
+                    if (ok[j]) head_dots(q, base + j * row + D, s[j], tmp, H, E);
                 for (int64_t h = 0; h < H; h++) {
-                    const int64_t at = ((b * H + h) * Q + qi) * L + j;
-                    w[h] = keep ? (keep[at] ? probs[at] * keep_scale : 0.0f) : probs[at];
+                    float m = -INFINITY, total = 0.0f;
+                    for (int64_t j = 0; j < L; j++)
+                        if (ok[j] && s[j][h] * scale > m) m = s[j][h] * scale;
+                    float *p = probs + ((b * H + h) * Q + qi) * L;
+                    for (int64_t j = 0; j < L; j++) {
+                        p[j] = ok[j] ? expf(s[j][h] * scale - m) : 0.0f;
+                        total += p[j];
+                    }
+                    const float inv = total > 0.0f ? 1.0f / total : 0.0f;
+                    for (int64_t j = 0; j < L; j++) p[j] *= inv;
                 }
-                widen(w, tmp, H, E);
-                fma_into(out, tmp, base + j * row + 2 * D, D);
+                for (int64_t j = 0; j < L; j++) {
+                    if (!ok[j]) continue;
+                    for (int64_t h = 0; h < H; h++) {
+                        const int64_t at = ((b * H + h) * Q + qi) * L + j;
+                        w[h] = keep ? (keep[at] ? probs[at] * keep_scale : 0.0f) : probs[at];
+                    }
+                    widen(w, tmp, H, E);
+                    fma_into(out, tmp, base + j * row + 2 * D, D);
+                }
+                store(y, bf16, (b * Q + qi) * D, D, out);
             }
-            store(y, bf16, (b * Q + qi) * D, D, out);
-        }
     }
     }
 }
@@ -136,43 +136,43 @@ INLINE void backward_impl(const void *qkv, const uint8_t *restrict keep, float k
     const float scale = 1.0f / sqrtf((float)E);
 #pragma omp parallel num_threads(threads) if (threads > 1 && B > 1)
     {
-    float tmp[MAXD], dp[MAXL][MAXL], w[MAXL], dq[MAXD], g[MAXD];   /* dp[j][h] */
-    float *base = work + (int64_t)THREAD * 2 * L * row, *dbase = base + L * row;   /* one sample, fp32 */
+        float tmp[MAXD], dp[MAXL][MAXL], w[MAXL], dq[MAXD], g[MAXD];   /* dp[j][h] */
+        float *base = work + (int64_t)THREAD * 2 * L * row, *dbase = base + L * row;   /* one sample, fp32 */
 #pragma omp for schedule(static)
-    for (int64_t b = 0; b < B; b++) {
-        load(qkv, bf16, b * L * row, L * row, base);
-        memset(dbase, 0, sizeof(float) * L * row);
-        for (int64_t qi = 0; qi < Q; qi++) {
-            const int64_t i = L - Q + qi;
-            load(dy, bf16, (b * Q + qi) * D, D, g);
-            float dot_pdp[MAXL] = {0};
-            for (int64_t j = 0; j < L; j++) {
-                head_dots(g, base + j * row + 2 * D, dp[j], tmp, H, E);           /* dy . v_j per head */
-                for (int64_t h = 0; h < H; h++) {
-                    const int64_t at = ((b * H + h) * Q + qi) * L + j;
-                    const float kw = keep ? (keep[at] ? keep_scale : 0.0f) : 1.0f;
-                    w[h] = probs[at] * kw;
-                    dp[j][h] *= kw;
-                    dot_pdp[h] += probs[at] * dp[j][h];
+        for (int64_t b = 0; b < B; b++) {
+            load(qkv, bf16, b * L * row, L * row, base);
+            memset(dbase, 0, sizeof(float) * L * row);
+            for (int64_t qi = 0; qi < Q; qi++) {
+                const int64_t i = L - Q + qi;
+                load(dy, bf16, (b * Q + qi) * D, D, g);
+                float dot_pdp[MAXL] = {0};
+                for (int64_t j = 0; j < L; j++) {
+                    head_dots(g, base + j * row + 2 * D, dp[j], tmp, H, E);           /* dy . v_j per head */
+                    for (int64_t h = 0; h < H; h++) {
+                        const int64_t at = ((b * H + h) * Q + qi) * L + j;
+                        const float kw = keep ? (keep[at] ? keep_scale : 0.0f) : 1.0f;
+                        w[h] = probs[at] * kw;
+                        dp[j][h] *= kw;
+                        dot_pdp[h] += probs[at] * dp[j][h];
+                    }
+                    widen(w, tmp, H, E);
+                    fma_into(dbase + j * row + 2 * D, tmp, g, D);                     /* dv_j += w dy */
                 }
-                widen(w, tmp, H, E);
-                fma_into(dbase + j * row + 2 * D, tmp, g, D);                     /* dv_j += w dy */
-            }
-            memset(dq, 0, sizeof(float) * D);
-            for (int64_t j = 0; j < L; j++) {
-                for (int64_t h = 0; h < H; h++) {
-                    const int64_t at = ((b * H + h) * Q + qi) * L + j;
-                    w[h] = probs[at] * (dp[j][h] - dot_pdp[h]) * scale;           /* d score */
+                memset(dq, 0, sizeof(float) * D);
+                for (int64_t j = 0; j < L; j++) {
+                    for (int64_t h = 0; h < H; h++) {
+                        const int64_t at = ((b * H + h) * Q + qi) * L + j;
+                        w[h] = probs[at] * (dp[j][h] - dot_pdp[h]) * scale;           /* d score */
+                    }
+                    widen(w, tmp, H, E);
+                    fma_into(dq, tmp, base + j * row + D, D);                         /* dq += ds k_j */
+                    fma_into(dbase + j * row + D, tmp, base + i * row, D);            /* dk_j += ds q */
                 }
-                widen(w, tmp, H, E);
-                fma_into(dq, tmp, base + j * row + D, D);                         /* dq += ds k_j */
-                fma_into(dbase + j * row + D, tmp, base + i * row, D);            /* dk_j += ds q */
-            }
-            float *dqi = dbase + i * row;
+                float *dqi = dbase + i * row;
 #pragma omp simd
-            for (int64_t e = 0; e < D; e++) dqi[e] += dq[e];
-        }
-        store(dqkv, bf16, b * L * row, L * row, dbase);
+                for (int64_t e = 0; e < D; e++) dqi[e] += dq[e];
+            }
+            store(dqkv, bf16, b * L * row, L * row, dbase);
     }
     }
 }
