@@ -175,7 +175,8 @@ class ThreadGovernor:
     def observe(self, seconds: float) -> str | None:
         if self.trial is not None:
             return self._judge(seconds)
-        self.recent = [*self.recent[1 - self.watch.window:], seconds]
+        self.recent.append(seconds)
+        del self.recent[:-self.watch.window]
         if self.threads > 1 and self.watch.observe(seconds):
             best, slowed = self.watch.best, self.watch.last
             return self._try(slowed, f"steps slowed from {best * 1e3:.0f} to {slowed * 1e3:.0f} ms with "

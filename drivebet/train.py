@@ -151,8 +151,9 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
 
     Returns {"best": validation figures of the best model, "steps" run now, "seconds" (wall),
     "stage_seconds" ({stage: seconds spent in its optimisation steps}), "stage_cpu_seconds" (the
-    same in this process's CPU time), "samples_per_s" (all processes together), "threads" (at the end), "threads_used" (every count the run
-    trained with, sorted: ``threads: auto`` follows other jobs' load), "precision", "device", "rank", "world"}.
+    same in this process's CPU time), "samples_per_s" (all processes together), "threads" (at the end),
+    "threads_used" (every count the run trained with, sorted: ``threads: auto`` follows other jobs'
+    load), "precision", "device", "rank", "world"}.
 
     Launched data-parallel (torchrun, or ``launch`` for ``--ddp``), every process calls this; see
     ``_Trainer`` for how the work is split.
