@@ -120,16 +120,21 @@ def test_kernels_off_and_without_a_compiler_the_torch_attention_is_used(tmp_path
     assert nocc.stdout.startswith("False True no C compiler")
 
 
+def _with_compiler(tmp_path, script: str, code: str) -> list[str]:
+    """The first two lines ``code`` prints in a fresh process whose C compiler is the shell ``script``."""
+    cc = tmp_path / "bin" / "cc"
+    cc.parent.mkdir()
+    cc.write_text("#!/bin/sh\n" + script)
+    cc.chmod(0o755)
+    done = _fresh(code, CC=str(cc), DRIVEBET_KERNEL_CACHE=str(tmp_path / "cache"))
+    assert done.returncode == 0, done.stderr
+    return done.stdout.splitlines()[:2]
+
+
 def test_a_failing_compiler_is_reported_and_leaves_no_partial_library(tmp_path):
-    fake = tmp_path / "bin" / "badcc"
-    fake.parent.mkdir()
-    fake.write_text("#!/bin/sh\necho 'badcc: broken' >&2\nexit 1\n")
-    fake.chmod(0o755)
     code = ("from drivebet.model import attention as A, kernels; "
             "print(A.fused_available()); print(kernels.unavailable_reason['attention'])")
-    done = _fresh(code, CC=str(fake), DRIVEBET_KERNEL_CACHE=str(tmp_path / "cache"))
-    assert done.returncode == 0, done.stderr
-    first, reason = done.stdout.splitlines()[:2]
+    first, reason = _with_compiler(tmp_path, "echo 'badcc: broken' >&2\nexit 1\n", code)
     assert first == "False"
     assert "attention.c" in reason and "badcc: broken" in reason
     assert list((tmp_path / "cache").iterdir()) == []
@@ -225,15 +230,9 @@ def test_threaded_kernels_share_torchs_openmp_and_give_the_same_bits_at_any_thre
 
 @needs_kernel
 def test_where_openmp_does_not_build_the_kernels_are_built_single_threaded(tmp_path):
-    cc = tmp_path / "bin" / "cc-no-openmp"
-    cc.parent.mkdir()
-    cc.write_text('#!/bin/sh\nfor a in "$@"; do [ "$a" = -fopenmp ] && { echo "no libgomp" >&2; exit 1; }; done\n'
-                  'exec gcc "$@"\n')
-    cc.chmod(0o755)
+    refuses_openmp = 'for a in "$@"; do [ "$a" = -fopenmp ] && { echo "no libgomp" >&2; exit 1; }; done\nexec gcc "$@"\n'
     code = ("import torch; from drivebet.model import attention as A, kernels; torch.set_num_threads(2); "
             "print(A.fused_available(), kernels.threads('attention')); print(kernels.describe())")
-    done = _fresh(code, CC=str(cc), DRIVEBET_KERNEL_CACHE=str(tmp_path / "cache"))
-    assert done.returncode == 0, done.stderr
-    first, line = done.stdout.splitlines()[:2]
+    first, line = _with_compiler(tmp_path, refuses_openmp, code)
     assert first == "True 1"
     assert "attention (1 thread)" in line
