@@ -211,3 +211,26 @@ def test_batch_indices_partition_each_epoch_in_a_seeded_order_and_are_the_caller
     assert not np.array_equal(batch_indices(5, 1, 0, n, bs), epoch0[0])   # each stage its own order
     epoch0[1][:] = -1                                                # a caller may change its copy ...
     assert batch_indices(5, 2, 1, n, bs).min() >= 0                  # ... without changing later draws
+
+
+def test_bench_contention_runs_each_case_and_auto_gives_a_core_to_a_busy_neighbour(tmp_path):
+    from drivebet.cpu import usable_cores
+    from eval.bench.model import contention_benchmark, synthetic_samples
+
+    data = synthetic_samples(tmp_path / "samples", 600, 64)
+    cfg = load_config(default_config_path("tiny/vqbet.yaml"), RunConfig, ["train.threads=auto"])
+    before = torch.get_num_threads()
+    try:
+        lines = contention_benchmark(cfg, str(data), 3)
+    finally:
+        torch.set_num_threads(before)
+    assert lines[0].startswith(f"model vqbet, batch {cfg.train.batch_size}, {usable_cores()} cores, train.threads: auto, "
+                               "3 stage-2 steps")
+    busy = next(line for line in lines if line.startswith("one busy process, train.threads=auto"))
+    used = int(busy.split("(")[1].split(" threads")[0].split("-")[0])
+    assert used <= max(1, usable_cores() - 1)                        # the busy core was left to its process
+    assert "target <= 1.5x" in busy
+    assert any(line.startswith("one busy process, 2 threads pinned: ") for line in lines)
+    light = next(line for line in lines if line.startswith("one process busy 30 % of each 100 ms (250 steps)"))
+    assert "1 thread pinned: " in light
+    assert all(float(line.split(" ms/step")[0].split()[-1]) > 0 for line in lines[1:])
