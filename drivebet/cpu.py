@@ -3,13 +3,13 @@
 Why this exists: on a machine with few cores an intra-op thread that another process has
 descheduled stalls every parallel region of the step (OpenMP threads meet at a barrier after
 each op), so a 2-thread training run next to one busy process ran 13x slower (80 -> 1,029 ms
-per step, Intel, session 2; 2.0x with the C kernels on an AMD EPYC) while a 1-thread run lost
-nothing. A load that comes and goes costs far less: next to a process busy 10 % or 30 % of each
-100 ms, 2 threads still beat 1 (53.5 / 54.6 vs 65.6 / 67.1 ms per step). ``train.threads: auto``
-therefore uses the cores other processes leave idle when the job starts, and during the run a
-``ThreadGovernor`` follows the other processes' load (from /proc/stat, every 50 steps): it
-gives cores back when another job keeps one busy, takes them again when it has gone, and drops
-to one thread at once when the step time shows contention that /proc/stat does not.
+per step, Intel, session 2; 1.6-2.7x with the C kernels on an AMD EPYC) while a 1-thread run
+lost nothing; next to a load that comes and goes (a process busy 30 % of each 100 ms) 2 threads
+beat 1 in some measurements and lost in others. ``train.threads: auto`` therefore uses the cores
+other processes leave idle when the job starts, and during the run a ``ThreadGovernor`` follows
+the other processes' load (from /proc/stat, every 50 steps): it gives cores back when another
+job keeps one busy, takes them again when it has gone, and settles what a reading cannot (a
+slowdown no busy core explains, a light load) by timing 1 thread against the current count.
 
 Results depend on the thread count in the last bits (reductions split differently), so a run
 records the counts it used; pin ``train.threads`` to a number for bit-identical reruns.
@@ -18,6 +18,7 @@ records the counts it used; pin ``train.threads`` to a number for bit-identical 
 from __future__ import annotations
 
 import os
+import statistics
 import time
 from collections.abc import Callable
 
@@ -120,7 +121,7 @@ class SlowdownWatch:
         self.times.append(seconds)
         if len(self.times) < self.window:
             return False
-        median = self.last = sorted(self.times)[len(self.times) // 2]
+        median = self.last = statistics.median_high(self.times)
         self.times.clear()
         if self.best is None or median < self.best:
             self.best = median
@@ -130,7 +131,7 @@ class SlowdownWatch:
     def reset(self) -> None:
         """Forget the history (after the thread count changed)."""
         self.times.clear()
-        self.best = None
+        self.best = self.last = None
 
 
 class ThreadGovernor:
@@ -164,19 +165,15 @@ class ThreadGovernor:
         self.allowing = 0
         self.explore_wait = 1       # light-load readings in a row before a trial
         self.light = 0
-        self.recent: list[float] = []   # the last window of step times at the current count
         self.trial: tuple[int, float, list[float]] | None = None   # (threads before, their step time, 1-thread steps)
 
     def reset(self) -> None:
         """A new stage: its own step time."""
         self.watch.reset()
-        self.recent.clear()
 
     def observe(self, seconds: float) -> str | None:
         if self.trial is not None:
             return self._judge(seconds)
-        self.recent.append(seconds)
-        del self.recent[:-self.watch.window]
         if self.threads > 1 and self.watch.observe(seconds):
             best, slowed = self.watch.best, self.watch.last
             return self._try(slowed, f"steps slowed from {best * 1e3:.0f} to {slowed * 1e3:.0f} ms with "
@@ -197,8 +194,8 @@ class ThreadGovernor:
             return self._set(target, f"other processes' load fell to {busy:.1f} cores: continuing with {target} "
                                      "threads")
         self.light = self.light + 1 if self.threads > 1 and target == self.threads and busy >= self.LIGHT_LOAD else 0
-        if self.light >= self.explore_wait and len(self.recent) == self.watch.window:
-            step = sorted(self.recent)[len(self.recent) // 2]
+        step = self.watch.last            # the median of the last window at this count
+        if self.light >= self.explore_wait and step is not None:
             return self._try(step, f"other processes keep {busy:.1f} cores busy now and then, "
                                    f"{step * 1e3:.0f} ms per step with {self.threads} threads")
         return None
@@ -214,7 +211,7 @@ class ThreadGovernor:
         if len(times) < self.watch.window:
             return None
         self.trial = None
-        one = sorted(times)[len(times) // 2]
+        one = statistics.median_high(times)
         verdict = f"1 thread: {one * 1e3:.0f} ms per step, {threads} threads: {before * 1e3:.0f}"
         if one < before:
             self.hold = min(64, self.hold * 2)
@@ -224,6 +221,5 @@ class ThreadGovernor:
 
     def _set(self, threads: int, text: str) -> str:
         self.threads, self.allowing, self.light, self.steps = threads, 0, 0, 0
-        self.recent.clear()
         self.watch.reset()
         return text

@@ -123,12 +123,17 @@ def train_and_report(cfg: RunConfig, data: str | Path, out: str | Path, resume: 
         figures = "  ".join(f"{k[3:]}={best[k]:.3f}" for k in best if k.startswith("l2_") and k != "l2_avg")
         print(f"best val L2 (m, greedy, at t): {figures}  avg={best['l2_avg']:.3f} at step {best['step']}")
     procs = f"{summary['world']} processes x " if summary["world"] > 1 else ""
-    used = summary["threads_used"]
-    threads = f"{used[0]}-{used[-1]} (ended with {summary['threads']})" if len(used) > 1 else str(summary["threads"])
     on_cpu = summary["device"] == "cpu"
     print(f"{summary['steps']} steps in {summary['seconds']:.1f} s "
-          f"({summary['samples_per_s']:.0f} samples/s, {procs}{threads} threads, {summary['precision']}, "
+          f"({summary['samples_per_s']:.0f} samples/s, {procs}{threads_text(summary)} threads, {summary['precision']}, "
           f"{summary['device']}{'; ' + kernels.describe() if on_cpu else ''}); run folder {out}")
+
+
+def threads_text(summary: dict[str, Any]) -> str:
+    """The thread counts a run used, from ``train``'s summary: "2", or "1-2 (ended with 2)" where
+    ``threads: auto`` changed it."""
+    used = summary["threads_used"]
+    return f"{used[0]}-{used[-1]} (ended with {summary['threads']})" if len(used) > 1 else str(used[0])
 
 
 def resolve_config(path: str | None, out: str | Path, resume: bool, overrides: list[str]) -> RunConfig:
@@ -393,7 +398,7 @@ class _Trainer:
         self.cfg, self.tc = cfg, cfg.train
         self.threads = threads
         self.threads_used = {threads}
-        self.watch = SlowdownWatch()
+        self.watch = SlowdownWatch()          # pinned counts: a sudden slowdown is reported once
         self.slow_warned = False
         self.device = device or torch.device("cpu")
         self.group = group or distributed.Group()
@@ -453,9 +458,7 @@ class _Trainer:
                 local = step - (self.stage1_steps if stage == 2 else 0)
                 if local == 0 or opt is None:
                     opt, sched = self._optimiser(stage)
-                    self.watch.reset()             # a new stage has its own step time
-                    if self.governor is not None:
-                        self.governor.reset()
+                    (self.governor or self.watch).reset()   # a new stage has its own step time
                 if stage == 2 and local == 0 and self.group.rank > 0:
                     torch.manual_seed(_rank_seed(self.tc.seed, self.group.rank))   # its own dropout stream
                 self._set_mode(stage, training=True)

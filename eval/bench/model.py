@@ -26,7 +26,7 @@ from drivebet.model import kernels
 from drivebet.model.registry import stage1_steps
 from drivebet.planner import Planner
 from drivebet.samples import OBS_KEYS, load_samples, write_samples
-from drivebet.train import train
+from drivebet.train import threads_text, train
 from drivebet.train_config import RunConfig
 
 EGO_FEATURES = ("speed", "accel_long", "yaw_rate", "lane_offset", "lane_index", "num_lanes",
@@ -132,8 +132,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where to train and plan (default: the config's train.device, auto = cuda when torch "
                              "sees a GPU)")
     parser.add_argument("--contention", action="store_true",
-                        help="instead: stage-2 ms/step quiet (1 thread, the config's threads) and with a busy "
-                             "process on one core (the config's threads, 2 threads pinned)")
+                        help="instead: stage-2 ms/step quiet (1 thread, the config's threads), with a busy "
+                             "process on one core (the config's threads, 2 threads pinned) and with one busy 30 %% "
+                             "of the time (the config's threads, 1 thread pinned)")
     parser.add_argument("--kernels", action="store_true",
                         help="instead: stage-2 ms/step with the C kernels added one at a time (none, then each "
                              "more), alternating in one process for --rounds rounds")
@@ -181,12 +182,10 @@ def timing_config(cfg: RunConfig, stage1_steps: int, steps: int, threads: int | 
 
 def _stage2_ms(cfg: RunConfig, data: str, steps: int, tmp: Path, threads: int | str) -> tuple[float, str]:
     """Train ``steps`` steps per stage with ``train.threads = threads``; stage-2 ms/step and the
-    thread counts the run used ("2", or "1-2, ended with 1" where ``auto`` changed it)."""
+    thread counts the run used (``drivebet.train.threads_text``)."""
     run_dir = Path(tempfile.mkdtemp(prefix="run-", dir=tmp))
     summary = train(timing_config(cfg, min(cfg.train.rvq_steps, 5), steps, threads), data, run_dir)
-    used = summary["threads_used"]
-    counts = f"{used[0]}-{used[-1]}, ended with {summary['threads']}" if len(used) > 1 else str(used[0])
-    return summary["stage_seconds"][2] / steps * 1e3, counts
+    return summary["stage_seconds"][2] / steps * 1e3, threads_text(summary)
 
 
 def contention_benchmark(cfg: RunConfig, data: str | None, steps: int) -> list[str]:
@@ -230,8 +229,7 @@ def contention_benchmark(cfg: RunConfig, data: str | None, steps: int) -> list[s
 def kernels_benchmark(cfg: RunConfig, data: str | None, steps: int, rounds: int) -> list[str]:
     """Stage-2 ms/step of ``cfg`` with no C kernel, then with each kernel added in turn (see
     ``drivebet.model.kernels``), the variants alternating in one process; median of ``rounds``."""
-    every = kernels.names()
-    built = [n for n in every if kernels.library(n) is not None]
+    built = [n for n in kernels.names() if kernels.library(n) is not None]
     lines = [f"model {cfg.model}, batch {cfg.train.batch_size}, train.threads: {cfg.train.threads}, {steps} stage-2 "
              f"steps per figure, {rounds} rounds; {kernels.describe()}"]
     variants = [built[:i] for i in range(len(built) + 1)]
