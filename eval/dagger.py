@@ -141,8 +141,8 @@ class _Labeller:
         self.step = 0
         self.scenes: list[tuple[SceneMeta, pd.DataFrame]] = []
 
-    def __call__(self, env, decision, anchor, plan) -> None:
-        base = env.unwrapped
+    def __call__(self, world, decision, anchor, plan) -> None:
+        env = base = world.env
         if self.frames is None:
             self.frames = _Frames(base.road, {})
         self.step += 1

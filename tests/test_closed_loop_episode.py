@@ -27,13 +27,13 @@ class StoppedCarAhead(ConstantVelocityDriver):
 
     name = "cv-into-stopped-car"
 
-    def install(self, env, tracker, expert_seed):
-        ego = super().install(env, tracker, expert_seed)
+    def install(self, world, tracker, expert_seed):
+        super().install(world, tracker, expert_seed)
+        env, ego = world.env, world.ego
         lane = ego.lane
         s = lane.local_coordinates(ego.position)[0]
         env.unwrapped.road.vehicles.append(Vehicle(env.unwrapped.road, lane.position(s + 30.0, 0.0),
                                                    lane.heading_at(s + 30.0), 0.0))
-        return ego
 
 
 class NaNPlanner(ConstantVelocityDriver):

@@ -12,6 +12,7 @@ from drivebet.samples import OBS_KEYS, load_samples
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ExpertDriver
 from eval.closed_loop.harness import run_episode
+from eval.closed_loop.world import snapshot
 
 
 class ObservingExpert(ExpertDriver):
@@ -23,7 +24,7 @@ class ObservingExpert(ExpertDriver):
 
     def decide(self, scene, track, replan, seed):
         t = round(replan * 0.5, 6)
-        self.seen[t] = build_observation(scene.snapshot(track), scene.geometry, self.obs_cfg)
+        self.seen[t] = build_observation(snapshot(scene, track), scene.geometry, self.obs_cfg)
         return super().decide(scene, track, replan, seed)
 
 

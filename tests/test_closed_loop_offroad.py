@@ -13,7 +13,7 @@ from eval.closed_loop.drivers import ConstantVelocityDriver, Decision
 from eval.closed_loop.frames import world_to_ego
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.metrics import episode_metrics
-from eval.closed_loop.world import LiveScene
+from eval.closed_loop.world import HighwayWorld
 
 DRIFT = 1.0  # m/s to the right of the rightmost lane's centre
 
@@ -26,7 +26,7 @@ def tiny_cfg(**over) -> ClosedLoopConfig:
 
 def test_live_drivable_area_is_highway_envs_road_mirrored():
     env = make_env("highway-fast-v0", {"vehicles_count": 5}, 0)
-    scene = LiveScene(env)
+    scene = HighwayWorld(env)
     lanes = [env.unwrapped.road.network.get_lane(key) for key in sorted(scene.lane_id_of)]
     s = np.array([50.0, 400.0, 3000.0])
     for lane in lanes:
@@ -47,10 +47,9 @@ class DriftRight(ConstantVelocityDriver):
 
     name = "drift-right"
 
-    def install(self, env, tracker, expert_seed):
-        ego = super().install(env, tracker, expert_seed)
-        self.lane = ego.lane
-        return ego
+    def install(self, world, tracker, expert_seed):
+        super().install(world, tracker, expert_seed)
+        self.lane = world.ego.lane
 
     def decide(self, scene, track, replan, seed):
         state = scene.ego_state()

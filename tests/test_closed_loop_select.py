@@ -227,11 +227,11 @@ def tiny_cfg(duration_s: float) -> ClosedLoopConfig:
 
 
 class StoppedCarAhead(PlannerDriver):
-    def install(self, env, tracker, expert_seed):
-        ego = super().install(env, tracker, expert_seed)
+    def install(self, world, tracker, expert_seed):
+        super().install(world, tracker, expert_seed)
+        env, ego = world.env, world.ego
         s = ego.lane.local_coordinates(ego.position)[0]
         env.unwrapped.road.vehicles.append(Vehicle(env.unwrapped.road, ego.lane.position(s + 60.0, 0.0), 0.0, 0.0))
-        return ego
 
 
 def test_select_steers_around_a_stopped_car_that_the_greedy_plan_hits():
@@ -250,8 +250,9 @@ class CutInBeside(PlannerDriver):
     """A car 15 m ahead of the ego, two lanes to its left, at its speed, changing into the lane between:
     1 m and 0.08 rad (2 m/s) on its way there (highway-env's y points to the right of travel)."""
 
-    def install(self, env, tracker, expert_seed):
-        ego = super().install(env, tracker, expert_seed)
+    def install(self, world, tracker, expert_seed):
+        super().install(world, tracker, expert_seed)
+        env, ego = world.env, world.ego
         road = env.unwrapped.road
         far_left = road.network.get_lane((ego.lane_index[0], ego.lane_index[1], ego.lane_index[2] - 2))
         s = far_left.local_coordinates(ego.position)[0] + 15.0
@@ -259,7 +260,6 @@ class CutInBeside(PlannerDriver):
                          target_lane_index=(ego.lane_index[0], ego.lane_index[1], ego.lane_index[2] - 1),
                          target_speed=ego.speed, enable_lane_change=False)
         road.vehicles.append(car)
-        return ego
 
 
 def test_select_keeps_its_lane_when_a_car_cuts_into_the_target_lane():

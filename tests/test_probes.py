@@ -65,11 +65,11 @@ def test_probe_road_is_highway_fast_v0s_road_and_the_live_scene_agrees_with_the_
     from highway_env.vehicle.kinematics import Vehicle
 
     from data_tools.highway.env import make_env
-    from eval.closed_loop.world import LiveScene
+    from eval.closed_loop.world import HighwayWorld
 
     cfg, _, cases = setup
     env = make_env("highway-fast-v0", {"vehicles_count": 0}, seed=0)
-    scene = LiveScene(env)
+    scene = HighwayWorld(env)
     ours = probe_road(cfg).lanes
     assert [(ln.width, ln.centerline[0, 1]) for ln in scene.road.lanes] == [(ln.width, ln.centerline[0, 1]) for ln in ours]
     # a cut-in case re-enacted in highway-env (its y axis points down): the live scene's boxes are the scripted ones

@@ -1,6 +1,6 @@
 """The drivers the harness compares: the IDM/MOBIL expert, constant velocity and learned planners.
 
-A driver installs its ego vehicle into a freshly reset env (``install``) and, every
+A driver installs its ego into a freshly made ``World`` (``install``) and, every
 replanning step, returns a ``Decision`` (``decide``): a plan of T waypoints in the ego
 frame that the harness hands to the plan-tracking ego. The expert drives itself and
 returns no plan; the others all go through the same tracker, so their figures compare
@@ -13,14 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from data_tools.highway.expert import ExpertConfig, install_expert
+from data_tools.highway.expert import ExpertConfig
 from drivebet.model.registry import MODEL_KINDS
 from drivebet.observation import ObservationConfig, build_observation
 from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
-from eval.closed_loop.ego import install_tracking_ego
 from eval.closed_loop.ensemble import blend_with_previous
 from eval.closed_loop.frames import ego_to_world, world_to_ego
-from eval.closed_loop.lane_plan import distances_at, lane_plan
+from eval.closed_loop.lane_plan import distances_at
 from eval.closed_loop.select import (
     brake_along,
     check_times,
@@ -31,7 +30,7 @@ from eval.closed_loop.select import (
     rollout_lane_aware,
     score_proposals,
 )
-from eval.closed_loop.world import EgoTrack, LiveScene
+from eval.closed_loop.world import EgoTrack, World, snapshot
 
 DRIVERS = ("expert", "cv", *MODEL_KINDS)  # the references, then every learned model kind
 
@@ -67,11 +66,11 @@ class ExpertDriver:
         self.cfg = cfg
         self.obs_cfg = obs_cfg
 
-    def install(self, env, tracker: TrackerConfig, expert_seed: int):
-        """Replace the env's ego by an expert whose parameters come from ``expert_seed``."""
-        return install_expert(env, np.random.default_rng(expert_seed), self.cfg)
+    def install(self, world: World, tracker: TrackerConfig, expert_seed: int) -> None:
+        """Let the world's expert drive the ego, its parameters drawn from ``expert_seed``."""
+        world.install_expert(self.cfg, np.random.default_rng(expert_seed))
 
-    def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+    def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """The expert plans inside its own vehicle: no plan to hand over."""
         return Decision(trajectory=None)
 
@@ -85,9 +84,9 @@ class TrackingDriver:
         self.obs_cfg = obs_cfg
         self.times = np.arange(1, obs_cfg.future_steps + 1) / obs_cfg.future_hz   # (T,) s after the anchor
 
-    def install(self, env, tracker: TrackerConfig, expert_seed: int):
-        """Replace the env's ego by a plan-tracking ego in the same state."""
-        return install_tracking_ego(env, tracker)
+    def install(self, world: World, tracker: TrackerConfig, expert_seed: int) -> None:
+        """Make the world's ego a plan-tracking vehicle in the same state."""
+        world.install_tracker(tracker)
 
 
 class ConstantVelocityDriver(TrackingDriver):
@@ -95,12 +94,9 @@ class ConstantVelocityDriver(TrackingDriver):
 
     name = "cv"
 
-    def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
+    def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """A plan along the current lane at the current speed."""
-        ego = scene.ego
-        state = scene.ego_state()
-        plan = lane_plan(ego.lane, state[:3], ego.position, distances_at(self.times, state[3]))
-        return Decision(trajectory=plan)
+        return Decision(trajectory=world.lane_plan(distances_at(self.times, world.ego_state()[3])))
 
 
 class PlannerDriver(TrackingDriver):
@@ -126,17 +122,17 @@ class PlannerDriver(TrackingDriver):
         self._code: int | None = None
         self._planned_at = 0.0      # s since reset of the last plan of its own (planner.execute_s)
 
-    def decide(self, scene: LiveScene, track: EgoTrack, replan: int, seed: int) -> Decision:
-        """Observation from the live scene -> the planner's plan (or the best of K sampled ones).
+    def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
+        """Observation from the world -> the planner's plan (or the best of K sampled ones).
 
         ``replan`` counts the episode's replanning steps and ``seed`` is the episode's env seed:
         together they seed the sampling, so an episode repeats exactly.
         """
-        snap = scene.snapshot(track)
-        obs = build_observation(snap, scene.geometry, self.obs_cfg)
+        snap = snapshot(world, track)
+        obs = build_observation(snap, world.geometry, self.obs_cfg)
         sample_seed = plan_seed(seed, replan)
         if self.select_k <= 0:
-            now = float(scene.env.time)
+            now = world.time
             if replan > 0 and now - self._planned_at < self.planner_cfg.execute_s - 1e-6:
                 return Decision(trajectory=None, keep=True)
             self._planned_at = now
@@ -148,7 +144,7 @@ class PlannerDriver(TrackingDriver):
         finite = np.isfinite(plans).all(axis=(1, 2))
         if sc.brake_decel > 0:
             # each sampled path also driven braking: a way out when every sampled speed profile is unsafe
-            braked = brake_along(np.where(finite[:, None, None], plans, 0.0), float(scene.ego_state()[3]),
+            braked = brake_along(np.where(finite[:, None, None], plans, 0.0), float(world.ego_state()[3]),
                                  self.times, sc.brake_decel)
             plans = np.concatenate([plans, np.where(finite[:, None, None], braked, np.nan)])
             probs = None if probs is None else np.concatenate([probs, probs])
@@ -156,14 +152,14 @@ class PlannerDriver(TrackingDriver):
         times = check_times(self.times, sc.substeps)
         # Safe only if safe under both predictions of the others (see eval.closed_loop.select).
         boxes = np.concatenate([rollout_constant_velocity(agents[near], times),
-                                rollout_lane_aware(agents[near], times, scene.geometry)])
+                                rollout_lane_aware(agents[near], times, world.geometry)])
         # Non-finite plans cannot be scored; they rank last (the harness would brake on them anyway).
         finite = np.isfinite(plans).all(axis=(1, 2))
         scored = np.where(finite[:, None, None], plans, 0.0)
-        scores = score_proposals(scored, pose, snap.ego_size[0], boxes, scene.geometry, sc.substeps,
+        scores = score_proposals(scored, pose, snap.ego_size[0], boxes, world.geometry, sc.substeps,
                                  (sc.margin_length, sc.margin_width), sc.headway_s, float(self.times[0]))
         scores.safe_fraction = np.where(finite, scores.safe_fraction, -1.0)
-        now = float(scene.env.time)   # s since reset (highway-env steps at the policy rate, SIM_HZ)
+        now = world.time
         if replan == 0:
             self._previous = None
         previous, shift = (None, 0.0) if self._previous is None else (self._previous[0], now - self._previous[2])

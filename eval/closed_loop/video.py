@@ -60,12 +60,12 @@ class FrameRecorder:
         self.count = 0
         self.frames: list[np.ndarray] = []
 
-    def __call__(self, env, decision: Decision, anchor: np.ndarray | None, plan: np.ndarray | None) -> None:
+    def __call__(self, world, decision: Decision, anchor: np.ndarray | None, plan: np.ndarray | None) -> None:
         self.count += 1
         if (self.count - 1) % self.every:
             return
-        image = np.array(env.render(), dtype=np.uint8)
-        surface = env.unwrapped.viewer.sim_surface
+        image = np.array(world.env.render(), dtype=np.uint8)
+        surface = world.env.viewer.sim_surface
         origin, scaling = np.asarray(surface.origin, dtype=np.float64), float(surface.scaling)
         if anchor is not None and decision.proposals is not None:
             for i, p in enumerate(decision.proposals):
