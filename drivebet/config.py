@@ -147,6 +147,26 @@ def load_config(path: str | Path | None, cls: type[T], overrides: list[str] | No
         raise ConfigError(f"{path}: {e}" if path else str(e)) from None
 
 
+def with_overrides(cfg: T, overrides: dict[str, Any] | None, where: str = "overrides") -> T:
+    """A copy of dataclass config ``cfg`` with ``{"a.b": value}`` fields replaced, validated again.
+
+    A key that names no field of ``cfg`` (or a section as if it were a value) is a ConfigError naming it,
+    as is a value of the wrong type or one its ``__post_init__`` rejects; ``cfg`` itself is left alone."""
+    data = to_dict(cfg)
+    for key, value in (overrides or {}).items():
+        *sections, leaf = str(key).split(".")
+        node: Any = data
+        for part in sections:
+            node = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or leaf not in node or isinstance(node[leaf], dict):
+            raise ConfigError(f"{where}: {key!r} is not a {type(cfg).__name__} setting")
+        node[leaf] = value
+    try:
+        return from_dict(type(cfg), data)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A dataclass config as a plain nested dict (tuples become lists), for JSON/YAML."""
     def conv(v: Any) -> Any:

@@ -16,8 +16,10 @@ import torch
 from torch import nn
 
 from drivebet.checkpoint import load_model
+from drivebet.config import with_overrides
 from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
+from drivebet.model.registry import build_model
 from drivebet.normalize import Normalizer, cv_times, feature_dims, plan_frame
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
 from drivebet.train_config import RunConfig
@@ -28,6 +30,18 @@ class Plan:
     trajectories: np.ndarray   # (B, S, T, 3) float32 ego frame x, y, yaw
     codes: np.ndarray | None   # (B, S, Nq) int64 chosen codes (None for non-VQ planners)
     probs: np.ndarray | None   # (B, S) float32 probability of the chosen code tuple
+
+
+def rebuilt(model: nn.Module, cfg: RunConfig, dims: dict[str, int], where: str) -> nn.Module:
+    """A fresh model of ``cfg`` holding ``model``'s trained tensors, in eval mode; a ConfigError naming
+    ``where`` when ``cfg`` asks for other tensors than those trained."""
+    fresh = build_model(cfg, dims)
+    try:
+        fresh.load_state_dict(model.state_dict())
+    except RuntimeError as e:
+        raise ConfigError(f"{where}: change the model's tensors, not only how it plans: "
+                          f"{str(e).splitlines()[0]}") from None
+    return fresh.eval()
 
 
 class Planner:
@@ -43,13 +57,22 @@ class Planner:
         self.name: str = cfg.model
 
     @classmethod
-    def load(cls, run_dir: str | Path, device: str | torch.device = "cpu") -> Planner:
+    def load(cls, run_dir: str | Path, device: str | torch.device = "cpu", backend: str = "torch",
+             overrides: dict[str, Any] | None = None) -> Planner:
         """Read ``run_dir/config.json``, ``model.safetensors`` and ``stats.json`` (any model kind).
 
         ``device``: ``cpu`` (the default: fastest at batch 1), ``cuda``, ``auto`` (CUDA when torch
         sees a GPU) or a torch.device. Inputs are normalised on the CPU and moved there; plans come
-        back as numpy arrays either way."""
+        back as numpy arrays either way. ``backend``: what runs the network (``torch``).
+        ``overrides``: dotted RunConfig keys set before the model is built, for settings that keep the
+        trained weights, e.g. ``{"ditflow.steps": 3}`` (an unknown key, a bad value or one that changes
+        the tensors is a ConfigError naming it); the run folder is not touched."""
+        if backend != "torch":
+            raise ConfigError(f"backend {backend!r}: only 'torch' runs a planner here")
         model, header, cfg, stats = load_model(run_dir)
+        if overrides:
+            cfg = with_overrides(cfg, overrides, f"{run_dir}: overrides")
+            model = rebuilt(model, cfg, header["dims"], f"{run_dir}: overrides {sorted(overrides)}")
         return cls(model, cfg, header["dims"], stats, device, header.get("observation"))
 
     def observation_tensors(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
