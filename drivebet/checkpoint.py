@@ -10,6 +10,11 @@ A model folder (the run folder itself, holding the best model by validation L2, 
 
 A training checkpoint adds ``training_state.pt``: optimiser, scheduler, RNG state, step,
 stage and the best validation figure so far, enough to resume to identical results.
+
+Both hold ``files.json``, every file's size and sha256 (``drivebet.integrity``): a checkpoint's is
+written with it; a run folder's rewritten by the trainer whenever its files change
+(``write_best``). ``read_header``, ``load_model`` and ``load_training_state`` check the sizes of
+the files they read against it (sha256 too with ``DRIVEBET_VERIFY=1``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from torch import nn
 from drivebet.config import from_dict, to_dict
 from drivebet.device import to_cpu
 from drivebet.errors import ConfigError, DataError
+from drivebet.integrity import checked_read, write_file_list
 from drivebet.io import atomic_path, read_json_object, write_json
 from drivebet.model.registry import build_model
 from drivebet.train_config import RunConfig
@@ -33,6 +39,7 @@ from drivebet.train_config import RunConfig
 FORMAT = "drivebet-run"
 VERSION = 1
 CONFIG_FILE, STATS_FILE, WEIGHTS_FILE, STATE_FILE = "config.json", "stats.json", "model.safetensors", "training_state.pt"
+BEST_FILE, LOG_FILE, CHECKPOINT_DIR = "best.json", "log.jsonl", "checkpoint"
 
 
 def run_header(cfg: RunConfig, dims: dict[str, int], features: dict[str, list[str]],
@@ -62,15 +69,30 @@ def write_weights(folder: Path, model: nn.Module) -> None:
         save_file(state, str(tmp))
 
 
+def write_best(folder: Path, model: nn.Module, best: dict[str, Any]) -> None:
+    """Write the run's best model so far: ``model.safetensors``, ``best.json`` (its validation figures), then
+    the run's file list (``write_run_list``)."""
+    write_weights(folder, model)
+    write_json(folder / BEST_FILE, best)
+    write_run_list(folder)
+
+
+def write_run_list(folder: Path, finished: bool = False) -> None:
+    """Write a run folder's ``files.json``: every file but the ``checkpoint/`` sub-folder (it has its own
+    list) and, unless training has ``finished``, the ``log.jsonl`` it still appends to."""
+    write_file_list(folder, (CHECKPOINT_DIR,) if finished else (CHECKPOINT_DIR, LOG_FILE))
+
+
 def write_checkpoint(folder: Path, header: dict[str, Any], stats: dict[str, Any], model: nn.Module,
                      state: dict[str, Any]) -> None:
-    """Write a complete training checkpoint folder atomically (all files appear together)."""
+    """Write a complete training checkpoint folder atomically (all files, ``files.json`` last, appear together)."""
     with atomic_path(folder) as tmp:
         tmp.mkdir(parents=True)
         write_header(tmp, header, stats)
         write_weights(tmp, model)
         with atomic_path(tmp / STATE_FILE) as f:
             torch.save(to_cpu(state), f)                                     # CPU tensors: loads anywhere
+        write_file_list(tmp)
 
 
 def has_header(folder: str | Path) -> bool:
@@ -86,6 +108,11 @@ def read_header(folder: str | Path) -> tuple[dict[str, Any], RunConfig, dict[str
     for p in (cpath, spath):
         if not p.is_file():
             raise DataError(f"{p}: missing (not a drivebet run folder, or its training never wrote a model)")
+    with checked_read(folder, [CONFIG_FILE, STATS_FILE]):
+        return _read_header(cpath, spath)
+
+
+def _read_header(cpath: Path, spath: Path) -> tuple[dict[str, Any], RunConfig, dict[str, Any]]:
     header, stats = read_json_object(cpath), read_json_object(spath)
     if header.get("format") != FORMAT:
         raise DataError(f"{cpath}: field 'format' is {header.get('format')!r}, expected {FORMAT!r}")
@@ -111,10 +138,11 @@ def load_model(folder: str | Path) -> tuple[nn.Module, dict[str, Any], RunConfig
     wpath = folder / WEIGHTS_FILE
     if not wpath.is_file():
         raise DataError(f"{wpath}: missing")
-    try:
-        weights = load_file(str(wpath))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise DataError(f"{wpath}: unreadable (truncated or corrupt): {_first_line(e)}") from None
+    with checked_read(folder, [WEIGHTS_FILE]):
+        try:
+            weights = load_file(str(wpath))
+        except (SafetensorError, OSError, ValueError) as e:
+            raise DataError(f"{wpath}: unreadable (truncated or corrupt): {_first_line(e)}") from None
     try:
         missing, unexpected = model.load_state_dict(weights, strict=False)
     except RuntimeError as e:  # a tensor of the wrong shape
@@ -130,10 +158,11 @@ def load_training_state(folder: str | Path) -> dict[str, Any]:
     path = Path(folder) / STATE_FILE
     if not path.is_file():
         raise DataError(f"{path}: missing (no checkpoint to resume from)")
-    try:
-        return torch.load(path, weights_only=True, map_location="cpu")
-    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as e:
-        raise DataError(f"{path}: unreadable (truncated or corrupt): {_first_line(e)}") from None
+    with checked_read(folder, [STATE_FILE]):
+        try:
+            return torch.load(path, weights_only=True, map_location="cpu")
+        except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as e:
+            raise DataError(f"{path}: unreadable (truncated or corrupt): {_first_line(e)}") from None
 
 
 def _first_line(e: Exception) -> str:

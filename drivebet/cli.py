@@ -20,6 +20,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "import-highd"): ("data_tools.highd.importer", "convert highD recordings (NN_*.csv, 25 Hz) into 10 Hz scene logs"),
     ("data", "build"): ("data_tools.build", "scene logs -> ego-frame samples split by scene"),
     ("data", "inspect"): ("data_tools.inspect", "summarise (and plot) a scene-log or samples folder"),
+    ("data", "verify"): ("data_tools.verify", "check a samples, scene-log or run folder's files against files.json"),
     ("data", "dagger"): ("eval.dagger", "DAgger: expert labels at the states a learned planner visits, as scene logs"),
     ("train",): ("drivebet.train", "train a planner: VQ-BeT (RVQ-VAE, then GPT + heads) or a baseline kind"),
     ("eval", "open-loop"): ("eval.open_loop", "nuScenes-style open-loop L2 / collision / multimodality report"),

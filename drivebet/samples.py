@@ -1,6 +1,7 @@
 """The samples format: what training and open-loop evaluation read.
 
-A samples folder holds ``manifest.json`` (written last) and one sub-folder per split
+A samples folder holds ``manifest.json``, ``files.json`` (every other file's size and sha256,
+``drivebet.integrity``; both written last) and one sub-folder per split
 (``train``, ``val``, ``test``) with one ``.npy`` file per stored array (``.npy`` rather than
 ``.npz`` so the same data gives the same bytes, and arrays can be memory-mapped).
 B = samples, H = history steps, K = max objects, T = future waypoints, A = GT agent slots,
@@ -76,6 +77,7 @@ from typing import Any
 import numpy as np
 
 from drivebet.errors import DataError
+from drivebet.integrity import checked_read, write_file_list
 from drivebet.io import atomic_path, write_json
 
 FORMAT = "drivebet-samples"
@@ -351,10 +353,17 @@ def _write_folder(folder: Path, out: Path, splits: dict[str, dict[str, np.ndarra
                 np.save(path, np.ascontiguousarray(a), allow_pickle=False)
         info.update(n=n, gt_rows=rows)
     write_json(folder / "manifest.json", manifest)
+    write_file_list(folder)
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:
-    """Read and check a samples folder's manifest (format versions ``READABLE_VERSIONS``)."""
+    """Read and check a samples folder's manifest (format versions ``READABLE_VERSIONS``; its size, and
+    sha256 on request, against ``files.json``: ``drivebet.integrity.checked_read``)."""
+    with checked_read(path, ["manifest.json"]):
+        return _read_manifest(path)
+
+
+def _read_manifest(path: str | Path) -> dict[str, Any]:
     mpath = Path(path) / "manifest.json"
     if not Path(path).is_dir():
         raise DataError(f"{path}: samples folder not found")
@@ -403,15 +412,25 @@ def load_samples(path: str | Path, split: str = "train", limit: int | None = Non
     it can be passed to ``Planner.plan``. ``gt_boxes`` / ``gt_boxes_mask`` come dense, as arrays
     (``mmap=False``) or, with ``mmap=True``, as ``GtView``s that compute the dense boxes of the
     samples they are indexed with (``view[start:stop]`` is an ndarray), so a large split is never
-    densified at once. Raises DataError naming the file on any mismatch.
+    densified at once. Raises DataError naming the file on any mismatch, a file's size differing from
+    ``files.json`` included (its sha256 too with ``DRIVEBET_VERIFY=1``; ``drivebet.integrity``).
     """
     manifest = read_manifest(path)
     if split not in manifest["splits"]:
         raise DataError(f"{path}: no split '{split}' (have {sorted(manifest['splits'])})")
-    folder = Path(path) / split
     version = manifest["version"]
     want = tuple(k for k in keys or ALL_ARRAYS if k not in OPTIONAL_ARRAYS or k in manifest["features"])
     direct = [k for k in want if version == 1 or k not in DENSE_GT_KEYS]
+    gt_files = (*GT_INDEX, *GT_TABLE) if version == 2 and any(k in DENSE_GT_KEYS for k in want) else ()
+    with checked_read(path, [f"{split}/{k}.npy" for k in (*direct, *gt_files)]):
+        return _read_split(path, manifest, split, want, direct, limit, mmap)
+
+
+def _read_split(path: str | Path, manifest: dict[str, Any], split: str, want: tuple[str, ...], direct: list[str],
+                limit: int | None, mmap: bool) -> dict[str, Any]:
+    """``load_samples``' arrays ``want`` of one split; ``direct`` are those stored as they are returned."""
+    folder = Path(path) / split
+    version = manifest["version"]
     out: dict[str, Any] = {k: _load_npy(folder / f"{k}.npy", mmap)[:limit] for k in direct}
     info = manifest["splits"][split]
     if not isinstance(info.get("n"), int):

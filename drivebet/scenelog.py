@@ -3,7 +3,8 @@
 A scene-log folder holds
 
 - ``scenes.json``: ``{"format": "drivebet-scenelog", "version": 1, "scenes": [meta, ...]}``,
-  written last, so a folder without it is unfinished;
+  written after every agent table, so a folder without it is unfinished;
+- ``files.json``: every other file's size and sha256 (``drivebet.integrity``), written with it;
 - ``agents/<scene_id>.parquet``: one row per (frame, agent) of that scene with the columns
   in ``AGENT_COLUMNS`` (world frame: x east, y north, yaw CCW from +x; box centre; SI units).
 
@@ -29,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivebet.errors import DataError
+from drivebet.integrity import checked_read, write_file_list
 from drivebet.io import atomic_path, write_json
 
 FORMAT = "drivebet-scenelog"
@@ -160,21 +162,30 @@ def write_scene_agents(folder: str | Path, scene_id: str, df: pd.DataFrame) -> P
 
 
 def write_scenes_index(folder: str | Path, scenes: list[SceneMeta]) -> Path:
-    """Write ``scenes.json`` (last: its presence marks the folder complete)."""
+    """Finish a scene-log folder: write ``scenes.json`` (its presence marks the folder complete), then
+    ``files.json`` listing every file of the folder (``drivebet.integrity.write_file_list``). Every
+    recorder calls it last, inside the temporary folder it renames into place."""
     path = Path(folder) / "scenes.json"
     scenes = sorted(scenes, key=lambda s: s.scene_id)
     write_json(path, {"format": FORMAT, "version": VERSION, "scenes": [s.to_json() for s in scenes]})
+    write_file_list(folder)
     return path
 
 
 def read_scenes_index(folder: str | Path) -> list[SceneMeta]:
-    """Read and validate ``scenes.json`` of a scene-log folder."""
+    """Read and validate ``scenes.json`` of a scene-log folder (its size, and its sha256 with ``DRIVEBET_VERIFY=1``,
+    against ``files.json``: ``drivebet.integrity.checked_read``)."""
     folder = Path(folder)
     path = folder / "scenes.json"
     if not folder.is_dir():
         raise DataError(f"{folder}: scene-log folder not found")
     if not path.is_file():
         raise DataError(f"{path}: missing (not a scene-log folder, or its recording did not finish)")
+    with checked_read(folder, ["scenes.json"]):
+        return _read_scenes(path)
+
+
+def _read_scenes(path: Path) -> list[SceneMeta]:
     try:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -253,17 +264,19 @@ def read_scene_agents(folder: str | Path, scene_id: str, n_frames: int | None = 
     """Read one scene's agent table, validating columns, dtypes and values (frames below ``n_frames``,
     the scene's frame count, when given).
 
-    Raises DataError naming the file, the column and the first bad row.
+    Raises DataError naming the file, the column and the first bad row, or the file when its size (with
+    ``DRIVEBET_VERIFY=1`` its sha256) differs from ``files.json`` (``drivebet.integrity.checked_read``).
     """
     path = Path(folder) / "agents" / f"{scene_id}.parquet"
     if not path.is_file():
         raise DataError(f"{path}: missing agent table for scene {scene_id}")
-    try:
-        # one thread (the reader runs inside single-threaded builds and workers; Arrow's pool only adds CPU)
-        df = pq.ParquetFile(path, memory_map=True).read(use_threads=False).to_pandas(use_threads=False)
-    except (pa.ArrowException, OSError, ValueError) as e:
-        raise DataError(f"{path}: unreadable Parquet (truncated or corrupt): {str(e).splitlines()[0]}") from None
-    return validate_agents(df, str(path), n_frames)
+    with checked_read(folder, [f"agents/{scene_id}.parquet"]):
+        try:
+            # one thread (the reader runs inside single-threaded builds and workers; Arrow's pool only adds CPU)
+            df = pq.ParquetFile(path, memory_map=True).read(use_threads=False).to_pandas(use_threads=False)
+        except (pa.ArrowException, OSError, ValueError) as e:
+            raise DataError(f"{path}: unreadable Parquet (truncated or corrupt): {str(e).splitlines()[0]}") from None
+        return validate_agents(df, str(path), n_frames)
 
 
 def validate_agents(df: pd.DataFrame, where: str, n_frames: int | None = None) -> pd.DataFrame:

@@ -10,6 +10,8 @@ The run folder RUN gets
   perplexity and dead codes) and one per validation (``"split": "val"``);
 - ``best.json``: the validation figures of the model in ``model.safetensors``, and ``wall_s``,
   the wall-clock seconds of training (one-shot fits included) when it was validated.
+- ``files.json``: each file's size and sha256 (``drivebet.integrity``; ``log.jsonl`` from the end of
+  training on, ``checkpoint/`` in its own list).
 
 Batches are a pure function of (seed, stage, step), dropout and dead-code re-initialisation
 draw from torch's global RNG, which every checkpoint saves: a resumed run reproduces an
@@ -39,22 +41,25 @@ from tqdm import tqdm
 
 from drivebet import distributed
 from drivebet.checkpoint import (
+    CHECKPOINT_DIR,
+    LOG_FILE,
     build_model,
     has_header,
     load_model,
     load_training_state,
     read_header,
     run_header,
+    write_best,
     write_checkpoint,
     write_header,
-    write_weights,
+    write_run_list,
 )
 from drivebet.cliargs import add_set_argument, positive_int
 from drivebet.config import apply_overrides, default_config_path, from_dict, load_config, to_dict
 from drivebet.cpu import SlowdownWatch, ThreadGovernor
 from drivebet.device import autocast, resolve_device, resolve_precision
 from drivebet.errors import ConfigError, DataError
-from drivebet.io import write_json, write_text
+from drivebet.io import write_text
 from drivebet.model import kernels
 from drivebet.model.config import CHANNELS
 from drivebet.model.registry import fit_data, stage1_steps
@@ -81,8 +86,6 @@ from drivebet.samples import (
 )
 from drivebet.train_config import RunConfig
 
-CHECKPOINT_DIR = "checkpoint"
-LOG_FILE = "log.jsonl"
 # keys a resumed run may change: bookkeeping, and train.steps to extend a finished run
 RESUMABLE_KEYS = ("train.progress", "train.threads", "train.checkpoint_every", "train.steps", "train.device")
 
@@ -204,11 +207,14 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     if group.main:
         out.mkdir(parents=True, exist_ok=True)
         write_header(out, header, stats)
+        write_run_list(out)
     normalizer = Normalizer(stats, times, frame)
     trainer = _Trainer(cfg, model, header, stats, normalizer, out, manifest, dims["horizon"], threads,
                        device, precision, group)
     try:
         summary = trainer.fit(_tensors(train_arrays, normalizer), _tensors(val_arrays, normalizer), state, pool)
+        if group.main:
+            write_run_list(out, finished=True)
     except BaseException:
         distributed.leave(group, failed=True)
         raise
@@ -592,8 +598,7 @@ class _Trainer:
         record["l2_avg"] = float(np.mean([record[f"l2_{name}"] for name in self.horizons]))
         if not self.best or record["l2_avg"] < self.best["l2_avg"]:
             self.best = {**{k: v for k, v in record.items() if k != "split"}, "wall_s": wall_s}
-            write_weights(self.out, self.model)
-            write_json(self.out / "best.json", self.best)
+            write_best(self.out, self.model, self.best)
         return record
 
     def _metres(self, chunk: torch.Tensor, ego_state: torch.Tensor) -> torch.Tensor:

@@ -51,7 +51,7 @@ def test_same_seed_gives_identical_files(known_log, tmp_path):
     assert _build([known_log], tmp_path / "a") == 0
     assert _build([known_log], tmp_path / "b") == 0
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert len(files) == 1 + 3 * (len(STORED) + len(OPTIONAL_ARRAYS) + len(GT_TABLE))
+    assert len(files) == 2 + 3 * (len(STORED) + len(OPTIONAL_ARRAYS) + len(GT_TABLE))   # + manifest, file list
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
 
@@ -130,6 +130,7 @@ def _corrupt(folder: Path, how: str) -> str:
         index = json.loads((folder / "scenes.json").read_text())
         index["scenes"][1]["dt"] = 0.04
         (folder / "scenes.json").write_text(json.dumps(index))
+        (folder / "files.json").unlink()   # a sound index written by another tool: the build's own check tells
         return r"known-001 field 'dt' is 0.04"
     raise AssertionError(how)
 

@@ -62,6 +62,7 @@ def test_run_without_observation_config_needs_the_samples(trained, tmp_path, cap
     header = json.loads((old / "config.json").read_text())
     del header["observation"]  # a run folder written before runs carried their observation config
     (old / "config.json").write_text(json.dumps(header))
+    (old / "files.json").unlink()  # nor a file list
     rc = main(["eval", "closed-loop", "--driver", "mlp", "--run", str(old), "--config", TINY,
                "--episodes", "1", "--out", str(tmp_path / "r")])
     assert rc == 2

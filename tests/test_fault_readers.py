@@ -200,6 +200,7 @@ def test_manifest_count_that_disagrees_with_the_arrays_is_refused(samples, tmp_p
     m = json.loads((folder / "manifest.json").read_text())
     m["splits"]["train"]["n"] = 65
     (folder / "manifest.json").write_text(json.dumps(m))
+    (folder / "files.json").unlink()   # else the file list tells first that the manifest changed
     with pytest.raises(DataError, match="splits.train.n"):
         load_samples(folder, "train")
 

@@ -293,7 +293,8 @@ def test_cli_imports_chosen_recordings_with_workers_into_the_same_bytes(tmp_path
     assert "imported 2 highD recording(s) into 2 scenes (24 tracks" in capsys.readouterr().out
     assert main([*args, "--out", str(tmp_path / "b"), "--workers", "2"]) == 0
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert [str(f) for f in files] == ["agents/highd-01-000.parquet", "agents/highd-03-000.parquet", "scenes.json"]
+    assert [str(f) for f in files] == ["agents/highd-01-000.parquet", "agents/highd-03-000.parquet", "files.json",
+                                      "scenes.json"]
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
     index = json.loads((tmp_path / "a" / "scenes.json").read_text())

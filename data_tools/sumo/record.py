@@ -8,7 +8,9 @@ non-zero after writing the others); a scene still running after ``--scene-timeou
 ``i`` of a run with seed ``S`` is ``sumo-S-<i:04d>``; its network, traffic and SUMO seed derive
 from ``(S, i)`` alone, so the same seed gives the same bytes whatever ``--workers`` or the
 backend is.
-``scenes.json`` is written last, after every scene's agent table.
+The folder is written at a temporary name beside ``--out`` and renamed onto it at the end
+(``drivebet.io.atomic_path``), ``scenes.json`` and ``files.json`` last: an interrupted run leaves
+nothing that looks finished, and an earlier folder at ``--out`` stays whole until then.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from data_tools.sumo.recorder import SceneSpec, record_scene_task, scene_id, sce
 from drivebet import parallel
 from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config
-from drivebet.errors import ConfigError
+from drivebet.errors import ConfigError, DataError
+from drivebet.io import atomic_path
 from drivebet.scenelog import SceneMeta, write_scenes_index
 
 SCENE_TIMEOUT_S = 600.0  # s; a default scene takes about 4 s, a long dense one a few minutes
@@ -67,7 +70,8 @@ def record_dataset(cfg: SumoConfig, n_scenes: int, seed: int, out: str | Path, w
                    progress: bool = True, scene_timeout_s: float = 0.0,
                    task: Callable[[SceneSpec], tuple[SceneMeta, pd.DataFrame]] = record_scene_task,
                    backend: parallel.Backend | None = None) -> tuple[list[SceneMeta], list[tuple[str, str]]]:
-    """Record scenes ``0 .. n_scenes-1`` of run ``seed`` into ``out``, ``workers`` processes at a time.
+    """Record scenes ``0 .. n_scenes-1`` of run ``seed`` into ``out`` (replaced atomically), ``workers``
+    processes at a time.
 
     One task per scene on ``backend`` (default: local), each in a fresh process (libsumo holds one
     simulation per process; on Ray a worker that ends after one task); this process writes each
@@ -78,15 +82,14 @@ def record_dataset(cfg: SumoConfig, n_scenes: int, seed: int, out: str | Path, w
     """
     backend = backend or parallel.Backend("local", workers)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    index = out / "scenes.json"
-    if index.exists():  # the folder must not look finished while it is being rewritten
-        index.unlink()
+    if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
+        raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
     specs = [SceneSpec(scene_id(seed, i), scene_seed(seed, i), cfg, run_seed=seed, index=i) for i in range(n_scenes)]
     tasks = [parallel.Task(spec.scene_id, task, (spec,)) for spec in specs]
-    metas, failed = parallel.write_scene_outcomes(
-        parallel.run_tasks(tasks, backend, "sumo scenes", "scene", progress, fresh_process=True,
-                           timeout_s=scene_timeout_s), out, "SUMO scene")
-    failures = [(f.name, f.error) for f in failed]
-    write_scenes_index(out, metas)
-    return metas, failures
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        metas, failed = parallel.write_scene_outcomes(
+            parallel.run_tasks(tasks, backend, "sumo scenes", "scene", progress, fresh_process=True,
+                               timeout_s=scene_timeout_s), tmp, "SUMO scene")
+        write_scenes_index(tmp, metas)
+    return metas, [(f.name, f.error) for f in failed]
