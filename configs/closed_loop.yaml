@@ -7,7 +7,7 @@ torch_threads: 1            # per process, so figures do not depend on --workers
 env:                        # highway-env config overrides (unknown keys are rejected)
   common: {}                # for every env
   per_env: {}               # e.g. {highway-v0: {vehicles_count: 30}}
-expert:                     # the IDM/MOBIL expert (--driver expert), as in configs/highway.yaml
+expert:                     # the IDM/MOBIL expert (--planner expert), as in configs/highway.yaml
   desired_speed: [22.0, 30.0]
   politeness: [0.0, 0.5]
   time_headway: [1.0, 2.0]
@@ -30,7 +30,7 @@ tracker:                    # pure pursuit + P control on speed, inside the plan
   max_jerk: 4.0             # m/s^3: the acceleration command changes at most this fast per step (0: unlimited)
 fallback:
   decel: 4.0                # m/s^2: a NaN/inf or empty plan is replaced by braking in lane at this rate
-planner:                    # learned planners without --select
+planner:                    # learned planners without +selectK
   greedy: true
   temperature: 1.0
   top_k: null
@@ -38,7 +38,7 @@ planner:                    # learned planners without --select
   ensemble: 0.0             # weight of the previous plan where it overlaps the new one (0: off; 0.5 helped a
                             # model without lane/neighbour features, hurt the current one: see README)
   execute_s: 0.0            # s of each plan executed before planning again (0: replan at every replan_hz tick)
-select:                     # --select K: K sampled plans, scored, the best executed
+select:                     # NAME+selectK=RUN: K sampled plans, scored, the best executed
   temperature: 1.0
   top_k: null
   agent_range: 150.0        # m, agents rolled out (constant velocity, and following their lane)

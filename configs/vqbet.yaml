@@ -32,7 +32,8 @@ heads:
   sequential: true
 train:
   seed: 0
-  threads: auto            # the idle cores, following other jobs' load during the run (drivebet.cpu)
+  threads: 1               # intra-op threads: a number gives the same bits on any machine; auto (opt-in)
+                           # follows other jobs' load and changes the last bits (drivebet.cpu)
   precision: auto          # bf16 autocast in stage 2 where the CPU has bf16 matrix hardware (AMX, AVX-512 BF16);
                            # on CUDA bf16 where the GPU has it, else fp16 with a gradient scaler
   device: auto             # cuda when torch sees a GPU, else cpu (data-parallel: one GPU per process)

@@ -5,14 +5,16 @@ descheduled stalls every parallel region of the step (OpenMP threads meet at a b
 each op), so a 2-thread training run next to one busy process ran 13x slower (80 -> 1,029 ms
 per step, Intel, session 2; 1.6-2.7x with the C kernels on an AMD EPYC) while a 1-thread run
 lost nothing; next to a load that comes and goes (a process busy 30 % of each 100 ms) 2 threads
-beat 1 in some measurements and lost in others. ``train.threads: auto`` therefore uses the cores
-other processes leave idle when the job starts, and during the run a ``ThreadGovernor`` follows
-the other processes' load (from /proc/stat, every 50 steps): it gives cores back when another
-job keeps one busy, takes them again when it has gone, and settles what a reading cannot (a
-slowdown no busy core explains, a light load) by timing 1 thread against the current count.
+beat 1 in some measurements and lost in others. ``train.threads: auto`` (opt-in) therefore uses
+the cores other processes leave idle when the job starts, and during the run a ``ThreadGovernor``
+follows the other processes' load (from /proc/stat, every 50 steps): it gives cores back when
+another job keeps one busy, takes them again when it has gone, and settles what a reading cannot
+(a slowdown no busy core explains, a light load) by timing 1 thread against the current count.
 
-Results depend on the thread count in the last bits (reductions split differently), so a run
-records the counts it used; pin ``train.threads`` to a number for bit-identical reruns.
+Results depend on the thread count in the last bits (torch's reductions split differently: the
+losses of a few vqbet steps differ at 1 and 2 threads), so ``auto`` makes a run's bits depend on
+the machine and its load; the default, a fixed ``train.threads: 1``, does not. A run records the
+counts it used.
 """
 
 from __future__ import annotations

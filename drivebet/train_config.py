@@ -29,7 +29,7 @@ class TrainConfig:
     """Optimisation and bookkeeping. Stage 1 (RVQ-VAE) runs ``rvq_steps``, stage 2 ``steps``."""
 
     seed: int = 0
-    threads: int | Literal["auto"] = "auto"   # intra-op threads; auto: see drivebet.cpu.auto_threads
+    threads: int | Literal["auto"] = 1   # intra-op threads; auto (opt-in, load-following): drivebet.cpu
     precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"  # stage 2 autocast; auto: bf16 where the CPU has
                                      # bf16 hardware (else fp32); on CUDA bf16 where supported, else fp16 + grad scaler
     device: Literal["auto", "cpu", "cuda"] = "auto"      # auto: cuda when torch sees a GPU, else cpu

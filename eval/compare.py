@@ -1,8 +1,8 @@
 """``drivebet eval compare``: planners head to head on one samples folder, in one report folder.
 
-Example (the issue-10 comparison):
-``drivebet eval compare --run vqbet=runs/vqbet --run ditflow=runs/ditflow --run bet=runs/bet
---run arbet=runs/arbet --data SAMPLES --out reports/compare``.
+Example: ``drivebet eval compare --planner runs/vqbet --planner ditflow@10=runs/ditflow
+--planner ditflow@100=runs/ditflow --planner runs/bet --planner runs/arbet --planner cv
+--data SAMPLES --out reports/compare``.
 
 It combines the existing evaluations, with the same settings for every planner:
 
@@ -19,17 +19,17 @@ It combines the existing evaluations, with the same settings for every planner:
 - latency, throughput, size and training time (``eval.bench.planners``), ratios to VQ-BeT;
 - for ARBeT runs, the tokenizer's round-trip error on the same split.
 
-A ditflow run is compared at every ``--ditflow-steps`` Euler step count (``NAME@STEPS``); for
-the closed loop each count gets a variant run folder under ``variants/`` whose config sets
-``ditflow.steps`` (same weights). ``report.md`` holds one table and ``latency.png`` the
-closed-loop score and minADE_K against batch-1 latency; ``metrics.json`` every figure.
+Planners are ``--planner`` specs (``eval.planner_spec``: runs, ``NAME@STEPS=RUN`` for a DiTFlow
+run at STEPS Euler steps, loaded with ``ditflow.steps`` overridden, and ``cv``; the expert is
+always the closed-loop reference, and ``--select`` sets sample-and-select for all samplers).
+``report.md`` holds one table and ``latency.png`` the closed-loop score and minADE_K against
+batch-1 latency; ``metrics.json`` every figure.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +47,14 @@ from drivebet.io import atomic_path, read_json_object, write_json, write_text  #
 from drivebet.model.registry import MODEL_KINDS  # noqa: E402
 from drivebet.model.tokenizer import StepTokenizer  # noqa: E402
 from drivebet.samples import OBS_KEYS, load_samples  # noqa: E402
-from eval.bench.planners import DITFLOW_STEPS, Entry, benchmark, format_table, load_entries, parse_runs  # noqa: E402
-from eval.open_loop import EvalConfig, evaluate_open_loop, write_open_loop_report  # noqa: E402
+from eval.bench.planners import Entry, benchmark, format_table, load_entries  # noqa: E402
+from eval.open_loop import (  # noqa: E402
+    EvalConfig,
+    descriptions,
+    evaluate_open_loop,
+    write_open_loop_report,
+)
+from eval.planner_spec import parse_planner_specs, spec_help  # noqa: E402
 
 FORMAT = "drivebet-compare"
 
@@ -70,24 +76,7 @@ def tokenizer_round_trip(planner: Any, data: str | Path, split: str, limit: int 
             "merges": int(len(tok.merges)), "cell_m": tok.cell, "samples": int(len(xy))}
 
 
-def variant_run(entry: Entry, folder: Path) -> str:
-    """The run folder the closed loop loads for an entry: the run itself, or for a ditflow entry a copy
-    whose config.json sets ``ditflow.steps`` to the entry's step count."""
-    if entry.steps is None:
-        return entry.run
-    out = folder / entry.name.replace("@", "_")
-    out.mkdir(parents=True, exist_ok=True)
-    src = Path(entry.run)
-    header = json.loads((src / "config.json").read_text())
-    header["run"]["ditflow"]["steps"] = entry.steps
-    write_json(out / "config.json", header)
-    for name in ("stats.json", "model.safetensors", "best.json"):
-        shutil.copyfile(src / name, out / name)
-    return str(out)
-
-
-def closed_loop(entries: list[Entry], runs: dict[str, str], data: str, args: argparse.Namespace,
-                folder: Path) -> dict[str, Any]:
+def closed_loop(entries: list[Entry], data: str, args: argparse.Namespace, folder: Path) -> dict[str, Any]:
     """Drive every entry (greedy, and +selectK for samplers) plus the expert; write closed_loop/."""
     from eval.closed_loop.config import ClosedLoopConfig
     from eval.closed_loop.evaluate import DriverSpec, evaluate
@@ -96,9 +85,9 @@ def closed_loop(entries: list[Entry], runs: dict[str, str], data: str, args: arg
     cfg = load_config(args.closed_loop_config, ClosedLoopConfig, [])
     specs = [DriverSpec("expert")]
     for e in entries:
-        specs.append(DriverSpec(e.kind, runs[e.name], data, name=e.name))
-        if args.select and MODEL_KINDS[e.kind].samples:
-            specs.append(DriverSpec(e.kind, runs[e.name], data, args.select, name=e.name))
+        specs.append(DriverSpec.of(e.spec, data))
+        if args.select and not e.spec.is_reference and MODEL_KINDS[e.kind].samples:
+            specs.append(DriverSpec.of(dataclasses.replace(e.spec, select_k=args.select), data))
     unknown = sorted(set(args.skip) - {s.label for s in specs})
     if unknown:
         raise ConfigError(f"--skip {unknown[0]!r}: no such closed-loop driver (have {[s.label for s in specs]})")
@@ -130,8 +119,8 @@ def reused_drivers(paths: list[str], specs: list[Any], args: argparse.Namespace,
     """Drivers of ``specs`` (not the expert) found in earlier closed-loop metrics files -> (driver, file).
 
     A file must have been driven on the same env, episodes, seed and closed-loop config; a reused
-    driver must match the spec's kind, select K and samples folder, and its run folder (for a
-    ditflow step variant, the variant folder's name). The first file holding a label wins."""
+    driver must match the spec's kind, select K, samples folder and run folder (a step count is in
+    the label, ``NAME@STEPS``). The first file holding a label wins."""
     found: dict[str, tuple[dict[str, Any], Path]] = {}
     wanted = {s.label: s for s in specs if s.kind != "expert"}
     for path in paths:
@@ -151,8 +140,8 @@ def reused_drivers(paths: list[str], specs: list[Any], args: argparse.Namespace,
             if spec is None or label in found:
                 continue
             old = driver["spec"]
-            same_run = (Path(old["run"]).name == Path(spec.run).name if "variants" in Path(spec.run).parts
-                        else Path(old["run"]).resolve() == Path(spec.run).resolve())
+            same_run = (old["run"] is None) == (spec.run is None) and (
+                spec.run is None or Path(old["run"]).resolve() == Path(spec.run).resolve())
             if (old["kind"], old["select_k"], old["data"]) != (spec.kind, spec.select_k, spec.data) or not same_run:
                 raise ConfigError(f"{f}: driver {label!r} was {old}, this comparison's is {spec.kind} "
                                   f"run {spec.run} select {spec.select_k} data {spec.data}")
@@ -262,8 +251,7 @@ def plot_latency(rows: list[dict[str, Any]], k: int, path: Path) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", action="append", required=True, metavar="NAME=RUN",
-                        help="a trained run folder under a report name (any model kind); repeat for each planner")
+    parser.add_argument("--planner", action="append", required=True, metavar="SPEC", help=spec_help())
     parser.add_argument("--data", required=True, help="samples folder the runs were trained on")
     parser.add_argument("--out", required=True, help="report folder to write")
     parser.add_argument("--split", default="test", help="open-loop split (default test)")
@@ -283,8 +271,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--closed-loop-from", nargs="+", default=[], metavar="METRICS",
                         help="earlier closed-loop metrics (an eval compare or eval closed-loop folder, or its "
                              "metrics.json) to take drivers from instead of driving them again")
-    parser.add_argument("--ditflow-steps", type=positive_int, nargs="+", default=list(DITFLOW_STEPS),
-                        help="Euler step counts each ditflow run is compared at (default 10 100)")
     parser.add_argument("--repeats", type=positive_int, default=30, help="timed batch-1 calls per planner")
     parser.add_argument("--batch-repeats", type=positive_int, default=3, help="timed batch-256 calls per planner")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
@@ -293,21 +279,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
-    entries = load_entries(parse_runs(args.run), tuple(args.ditflow_steps))
+    specs = parse_planner_specs(args.planner)
     eval_cfg = load_config(args.eval_config, EvalConfig, [f"num_samples={args.samples}"])
+    entries = load_entries(specs, args.data, args.split, eval_cfg)
     out = Path(args.out)
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         ol = evaluate_open_loop({e.name: e.planner for e in entries}, args.data, args.split, eval_cfg,
                                 limit=args.limit, progress=not args.no_progress,
-                                descriptions={e.name: {"kind": e.kind, "run": e.run} for e in entries})
+                                descriptions=descriptions(specs))
         write_open_loop_report(tmp / "open_loop", ol)
         obs = load_samples(args.data, args.split, limit=256, keys=OBS_KEYS)
         bench = benchmark(entries, obs, 8, args.repeats, 256, args.batch_repeats, progress=not args.no_progress)
         closed = None
         if not args.no_closed_loop:
-            runs = {e.name: variant_run(e, tmp / "variants") for e in entries}
-            closed = closed_loop(entries, runs, args.data, args, tmp / "closed_loop")
+            closed = closed_loop(entries, args.data, args, tmp / "closed_loop")
         tokenizer = {e.name: tokenizer_round_trip(e.planner, args.data, args.split, args.limit)
                      for e in entries if e.kind == "arbet"}
         rows = summary_rows(entries, ol.metrics, bench, closed, args.select)

@@ -1,7 +1,7 @@
 """``drivebet data dagger``: expert labels at the states a learned planner visits (DAgger).
 
-The planner of ``--run`` drives highway-env episodes through the closed-loop harness
-(``eval.closed_loop.harness.run_episode``, the same seeds, observation builder and plan
+The planner of ``--planner SPEC`` (a run, ``NAME=RUN`` or ``cv``) drives highway-env episodes through
+the closed-loop harness (``eval.closed_loop.harness.run_episode``, the same seeds, observation builder and plan
 tracker as ``eval closed-loop``). Every ``--label-every-s`` of driving, once the ego has
 ``history_s`` of track, the simulation is copied (``copy.deepcopy`` of the env: road, every
 vehicle, random state), the copy's ego is replaced by the IDM/MOBIL expert in the same pose
@@ -17,7 +17,7 @@ A branch whose expert crashes is kept with ``crashed`` / ``crash_frame`` (no sam
 recordings). Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
 ``--workers`` local processes or ``--backend ray``), written in episode order by this process.
 
-    drivebet data dagger --run runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
+    drivebet data dagger --planner runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
     drivebet data build --logs data/highway data/dagger1 --out data/samples_dagger1
 """
 
@@ -41,10 +41,10 @@ from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import atomic_path
 from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
-from eval.closed_loop.cli import runs_by_kind
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.evaluate import DriverSpec, cached_driver, observation_config
+from eval.closed_loop.evaluate import DriverSpec, cached_driver
 from eval.closed_loop.harness import run_episode
+from eval.planner_spec import parse_planner_spec, spec_help
 
 SOURCE = "dagger"
 
@@ -174,18 +174,17 @@ def _dagger_task(spec: DriverSpec, env_id: str, run_seed: int, episode: int, cfg
     return dagger_episode(cached_driver(spec, cfg), env_id, run_seed, episode, cfg, label_every_s)
 
 
-def run_dagger(run: str, env_id: str, episodes: int, seed: int, out: str | Path, cfg: ClosedLoopConfig,
+def run_dagger(planner: str, env_id: str, episodes: int, seed: int, out: str | Path, cfg: ClosedLoopConfig,
                label_every_s: float = 1.0, data: str | None = None, progress: bool = True,
                backend: parallel.Backend | None = None) -> list[SceneMeta]:
-    """Label ``episodes`` closed-loop episodes of the planner in ``run``; write the scene log ``out``
-    atomically and return its scene metas.
+    """Label ``episodes`` closed-loop episodes of the ``--planner`` spec ``planner`` (not the expert);
+    write the scene log ``out`` atomically and return its scene metas.
 
     One task per episode on ``backend`` (default: in this process); this process writes each
     episode's scenes as they come back, in episode order (same bytes for any backend). Episodes
     that fail twice are left out, then ``drivebet.parallel.TasksFailed`` names them."""
-    (kind, path), = runs_by_kind([run]).items()
-    spec = DriverSpec(kind, path, data)
-    observation_config(spec.run, spec.data)  # a run without its observation config fails before any episode
+    spec = DriverSpec.of(parse_planner_spec(planner, select=True), data)
+    spec.check()
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
@@ -204,7 +203,8 @@ def run_dagger(run: str, env_id: str, episodes: int, seed: int, out: str | Path,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="trained run folder whose planner drives")
+    parser.add_argument("--planner", required=True, metavar="SPEC",
+                        help="the planner that drives: " + spec_help(select=True).removesuffix("; repeatable"))
     parser.add_argument("--data", default=None,
                         help="samples folder the run was trained on (only for a run folder without its observation config)")
     parser.add_argument("--env", default="highway-fast-v0", choices=SUPPORTED_ENVS, help="highway-env id")
@@ -228,7 +228,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
-    metas = run_dagger(args.run, args.env, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
+    metas = run_dagger(args.planner, args.env, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
                        progress=not args.no_progress, backend=parallel.backend_from_args(args))
     crashes = sum(m.crashed for m in metas)
     print(f"wrote {len(metas)} labelled states from {args.episodes} episodes ({crashes} expert branches crashed) "

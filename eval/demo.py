@@ -28,7 +28,6 @@ from typing import Any
 
 from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
-from drivebet.cpu import usable_cores
 from drivebet.errors import DataError, DrivebetError
 from drivebet.io import read_json_object, write_json, write_text
 
@@ -109,7 +108,7 @@ class DemoConfig:
     samples: str = "samples.yaml"
     vqbet: TrainStage = field(default_factory=TrainStage)
     mlp: TrainStage = field(default_factory=lambda: TrainStage("mlp.yaml"))
-    side_by_side: bool = True  # train the MLP in a second process while VQ-BeT trains (half the cores each)
+    side_by_side: bool = True  # train the MLP in a second process while VQ-BeT trains (one thread each: train.threads)
     dagger: DaggerStage = field(default_factory=DaggerStage)
     open_loop: OpenLoopStage = field(default_factory=OpenLoopStage)
     probes: ProbesStage = field(default_factory=ProbesStage)
@@ -249,14 +248,12 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     st.run("build samples", samples / "manifest.json",
            ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), "--out", str(samples)])
     runs = {"vqbet": out / "runs" / "vqbet", "mlp": out / "runs" / "mlp"}
-    # trainings that run beside another job get half the cores, pinned: `auto` would follow the other
-    # job's load, and the thread count changes a run's last bits (same seed, same bytes on one machine)
-    share = [f"train.threads={max(1, usable_cores() // 2)}"]
-    pair = share if cfg.side_by_side else []
-    mlp_argv = _train_argv(runs["mlp"], samples, _resolve(cfg.mlp.config, base), [*pair, *cfg.mlp.overrides])
+    # every training runs at its config's fixed thread count (train.threads: 1), so its bits do not depend
+    # on the machine's cores or on the job beside it
+    mlp_argv = _train_argv(runs["mlp"], samples, _resolve(cfg.mlp.config, base), cfg.mlp.overrides)
     mlp_job = st.start("train mlp", runs["mlp"] / "train_done.json", mlp_argv) if cfg.side_by_side else None
     _train(st, "train vqbet", runs["vqbet"], _train_argv(runs["vqbet"], samples, _resolve(cfg.vqbet.config, base),
-                                                         [*pair, *cfg.vqbet.overrides]))
+                                                         cfg.vqbet.overrides))
     if cfg.side_by_side:
         st.finish(mlp_job)
         _mark_trained(runs["mlp"])
@@ -267,7 +264,7 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
     if d.episodes:
         dagger_logs = out / "logs" / "dagger1"
         st.run("DAgger round 1: drive", dagger_logs / "scenes.json",
-               ["data", "dagger", "--run", str(runs["vqbet"]), "--env", cfg.closed_loop.env, "--episodes",
+               ["data", "dagger", "--planner", f"vqbet={runs['vqbet']}", "--env", cfg.closed_loop.env, "--episodes",
                 str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s), "--out",
                 str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--workers", str(d.workers),
                 "--no-progress", *_set_args(d.label_overrides)])
@@ -277,39 +274,41 @@ def run_demo(cfg: DemoConfig, out: Path, base: Path) -> str:
                 str(dagger_logs), "--out", str(samples_d1)])
         runs["vqbet_dagger1"] = out / "runs" / "vqbet_dagger1"
         d1_argv = _train_argv(runs["vqbet_dagger1"], samples_d1, _resolve(cfg.vqbet.config, base),
-                              [*share, *cfg.vqbet.overrides, f"train.init={runs['vqbet']}",
+                              [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}",
                                f"train.repeat={{dagger: {d.repeat}}}", *d.overrides])
         dagger_job = st.start("DAgger round 1: train", runs["vqbet_dagger1"] / "train_done.json", d1_argv)
     pr = out / "probes"      # runs while the DAgger round trains in its own process
     st.run("behaviour probes", pr / "metrics.json",
-           ["eval", "probes", "--run", str(runs["vqbet"]), "--run", str(runs["mlp"]), "--out", str(pr),
+           ["eval", "probes", "--planner", f"vqbet={runs['vqbet']}", "--planner", f"mlp={runs['mlp']}",
+            "--out", str(pr),
             "--config", _resolve(cfg.probes.config, base), "--no-progress"])
     ol = out / "open_loop"
     ol_argv = ["eval", "open-loop", "--data", str(samples), "--split", "test", "--out", str(ol),
                "--config", _resolve(cfg.open_loop.config, base), "--samples", str(cfg.open_loop.samples),
-               "--compare", f"vqbet=vqbet:{runs['vqbet']}", "--compare", f"mlp=mlp:{runs['mlp']}",
-               "--compare", "cv=cv"]
+               "--planner", f"vqbet={runs['vqbet']}", "--planner", f"mlp={runs['mlp']}", "--planner", "cv"]
     if d.episodes:  # the round's figures are on the same test split (built without DAgger scenes)
         st.finish(dagger_job)
         _mark_trained(runs["vqbet_dagger1"])
-        ol_argv += ["--compare", f"vqbet_dagger1=vqbet:{runs['vqbet_dagger1']}"]
+        ol_argv += ["--planner", f"vqbet_dagger1={runs['vqbet_dagger1']}"]
     st.run("open-loop evaluation", ol / "metrics.json", ol_argv)
     cl = out / "closed_loop"
     c = cfg.closed_loop
-    cl_argv = ["eval", "closed-loop", "--driver", "expert", "cv", "mlp", "vqbet",
-               "--run", str(runs["mlp"]), str(runs["vqbet"]), "--data", str(samples), "--env", c.env,
+    def drivers(vqbet: Path) -> list[str]:  # VQ-BeT, and with sample-and-select over c.select plans
+        select = ["--planner", f"vqbet+select{c.select}={vqbet}"] if c.select else []
+        return ["--planner", f"vqbet={vqbet}", *select]
+
+    cl_argv = ["eval", "closed-loop", "--planner", "expert", "--planner", "cv", "--planner", f"mlp={runs['mlp']}",
+               *drivers(runs["vqbet"]), "--data", str(samples), "--env", c.env,
                "--episodes", str(c.episodes), "--seed", str(c.seed), "--out", str(cl),
                "--config", _resolve(c.config, base), "--workers", str(c.workers)]
-    if c.select:
-        cl_argv += ["--select", str(c.select)]
     if c.video:
         cl_argv.append("--video")
     cl_argv += _set_args(c.overrides)
     st.run("closed-loop driving", cl / "metrics.json", cl_argv)
     if d.episodes:
         cl_d1 = out / "closed_loop_dagger1"
-        d1_argv = ["eval", "closed-loop", "--driver", "vqbet", "--run", str(runs["vqbet_dagger1"]), "--data",
-                   str(samples), *cl_argv[cl_argv.index("--env"):]]
+        d1_argv = ["eval", "closed-loop", *drivers(runs["vqbet_dagger1"]), "--data", str(samples),
+                   *cl_argv[cl_argv.index("--env"):]]
         d1_argv[d1_argv.index("--out") + 1] = str(cl_d1)
         st.run("closed-loop driving (DAgger round 1)", cl_d1 / "metrics.json", d1_argv)
     summary = summary_table(out)

@@ -44,7 +44,7 @@ from eval.metrics import (
     masked_mean,
     offroad_flags,
 )
-from eval.planners import PLANNER_KINDS, load_planner
+from eval.planner_spec import PlannerSpec, add_runtime_argument, parse_planner_specs, spec_help
 
 MODES = ("stp3", "centre_in_box", "exact")   # collision rules, METRICS.md; metrics key collision_<mode>_pct
 CONVENTIONS = {
@@ -426,54 +426,27 @@ def _slug(name: str) -> str:
 # ---------------------------------------------------------------- CLI
 
 
-def parse_planner_specs(planners: list[str] | None, runs: list[str] | None,
-                        compare: list[str] | None) -> list[tuple[str, str, str | None]]:
-    """(name, kind, run) of every planner to evaluate.
+def build_planners(specs: list[PlannerSpec], data: str | Path, split: str, cfg: EvalConfig, device: str = "cpu",
+                   runtime: str = "torch") -> dict[str, Any]:
+    """label -> planner object of every spec, for the samples ``data/split`` (cv: the manifest's speed
+    column, the split's waypoint count and ``cfg.waypoint_dt``)."""
+    manifest = read_manifest(data)
+    target = load_samples(data, split, keys=("target",), mmap=True)["target"]
+    if target.ndim != 3:
+        raise DataError(f"{data}/{split}: array 'target' has shape {list(target.shape)}, expected (B, T, 3)")
+    return {s.label: s.build(device, runtime, manifest["features"], target.shape[1], cfg.waypoint_dt) for s in specs}
 
-    ``--planner``/``--run``: the i-th run goes with the i-th non-cv planner (``--run`` alone
-    means vqbet); ``--compare NAME=KIND:RUN`` (``NAME=cv`` for the baseline) adds named ones.
-    """
-    runs = list(runs or [])
-    kinds = list(planners or (["vqbet"] * len(runs)))
-    for k in kinds:
-        if k not in PLANNER_KINDS:
-            raise ConfigError(f"--planner {k!r} is not one of {list(PLANNER_KINDS)}")
-    learned = [k for k in kinds if k != "cv"]
-    if len(learned) != len(runs):
-        raise ConfigError(f"{len(learned)} --planner value(s) need a run ({', '.join(learned) or 'none'}) "
-                          f"but {len(runs)} --run given")
-    specs: list[tuple[str, str, str | None]] = []
-    it = iter(runs)
-    for k in kinds:
-        specs.append((k, k, None if k == "cv" else next(it)))
-    for item in compare or []:
-        name, sep, rest = item.partition("=")
-        kind, _, run = rest.partition(":")
-        if not sep or not name or kind not in PLANNER_KINDS or (kind != "cv" and not run):
-            raise ConfigError(f"--compare {item!r}: expected NAME=KIND:RUN (KIND one of "
-                              f"{list(PLANNER_KINDS)}; NAME=cv for constant velocity)")
-        specs.append((name, kind, run or None))
-    if not specs:
-        raise ConfigError("nothing to evaluate: give --run RUN [--planner KIND], --planner cv, or --compare NAME=KIND:RUN")
-    names = [s[0] for s in specs]
-    if len(set(names)) != len(names):
-        # the same kind twice from --planner: tell them apart by run folder
-        specs = [(f"{n}:{Path(r).name}" if names.count(n) > 1 and r else n, k, r) for n, k, r in specs]
-        names = [s[0] for s in specs]
-        if len(set(names)) != len(names):
-            raise ConfigError(f"planner names repeat: {names}; name them with --compare NAME=KIND:RUN")
-    return specs
+
+def descriptions(specs: list[PlannerSpec]) -> dict[str, dict[str, Any]]:
+    """label -> {"kind", "run", "steps"}: what metrics.json records of each planner."""
+    return {s.label: {"kind": s.kind, "run": s.run, "steps": s.steps} for s in specs}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="samples folder (drivebet data build output)")
     parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
     parser.add_argument("--out", required=True, help="report folder to write (metrics.json, report.md, plots/)")
-    parser.add_argument("--run", action="append", help="trained run folder; repeat to pair with several --planner")
-    parser.add_argument("--planner", action="append", choices=PLANNER_KINDS,
-                        help="planner kind; repeatable, the i-th learned one takes the i-th --run (default: vqbet)")
-    parser.add_argument("--compare", action="append", metavar="NAME=KIND:RUN",
-                        help="add a named planner, e.g. mlp=mlp:runs/mlp or cv=cv; repeatable")
+    parser.add_argument("--planner", action="append", required=True, metavar="SPEC", help=spec_help())
     parser.add_argument("--samples", type=int, help="K sampled plans per sample (overrides num_samples)")
     parser.add_argument("--limit", type=int, help="evaluate only the first N samples of the split")
     parser.add_argument("--config", default=str(default_config_path("eval.yaml")),
@@ -481,23 +454,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_set_argument(parser, "batch_size=256")
     parser.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
                         help="where the learned planners run (auto: cuda when torch sees a GPU; default: cpu)")
+    add_runtime_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides) + ([f"num_samples={args.samples}"] if args.samples is not None else [])
     cfg = load_config(args.config, EvalConfig, overrides)
-    specs = parse_planner_specs(args.planner, args.run, args.compare)
-    manifest = read_manifest(args.data)
-    target = load_samples(args.data, args.split, keys=("target",), mmap=True)["target"]
-    if target.ndim != 3:
-        raise DataError(f"{args.data}/{args.split}: array 'target' has shape {list(target.shape)}, expected (B, T, 3)")
-    t = target.shape[1]
-    planners = {name: load_planner(kind, run_dir, manifest["features"], t, cfg.waypoint_dt, args.device)
-                for name, kind, run_dir in specs}
-    desc = {name: {"kind": kind, "run": run_dir} for name, kind, run_dir in specs}
+    specs = parse_planner_specs(args.planner)
+    planners = build_planners(specs, args.data, args.split, cfg, args.device, args.runtime)
     result = evaluate_open_loop(planners, args.data, args.split, cfg, limit=args.limit,
-                                progress=not args.no_progress, descriptions=desc)
+                                progress=not args.no_progress, descriptions=descriptions(specs))
     out = write_open_loop_report(args.out, result)
     from eval.report import render_tables
     print(render_tables(result.metrics))

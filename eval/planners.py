@@ -1,21 +1,15 @@
-"""Planners the open-loop evaluation compares: the learned ones and the constant-velocity baseline.
+"""The constant-velocity baseline planner (``cv``; the learned ones are ``drivebet.planner.Planner``).
 
-Every planner speaks the ``drivebet.planner.Planner`` interface: ``plan(obs, num_samples,
+It speaks the ``drivebet.planner.Planner`` interface: ``plan(obs, num_samples,
 greedy, temperature, top_k, seed) -> Plan`` with trajectories (B, S, T, 3) in the ego frame.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
-
 import numpy as np
 
-from drivebet.errors import ConfigError, DataError
-from drivebet.model.registry import MODEL_KINDS
-from drivebet.planner import Plan, Planner
-
-PLANNER_KINDS = (*MODEL_KINDS, "cv")
+from drivebet.errors import DataError
+from drivebet.planner import Plan
 
 
 class ConstantVelocityPlanner:
@@ -48,23 +42,3 @@ class ConstantVelocityPlanner:
         traj = np.zeros((len(speed), num_samples, self.num_waypoints, 3), dtype=np.float32)
         traj[..., 0] = (speed[:, None] * t[None, :])[:, None, :]
         return Plan(trajectories=traj, codes=None, probs=None)
-
-
-def load_planner(kind: str, run: str | Path | None = None,
-                 features: dict[str, list[dict[str, str]]] | None = None,
-                 num_waypoints: int = 12, dt: float = 0.5, device: str = "cpu") -> Any:
-    """A planner by kind: "cv" (needs ``features`` to find the speed column; no run) or a trained
-    "vqbet" / "mlp" run folder loaded through ``Planner.load`` on ``device`` (cpu, cuda or auto;
-    the run must hold that kind)."""
-    if kind not in PLANNER_KINDS:
-        raise ConfigError(f"planner kind {kind!r} is not one of {list(PLANNER_KINDS)}")
-    if kind == "cv":
-        if features is None:
-            return ConstantVelocityPlanner(num_waypoints=num_waypoints, dt=dt)
-        return ConstantVelocityPlanner.from_features(features, num_waypoints, dt)
-    if run is None:
-        raise ConfigError(f"planner {kind!r} needs a run folder (--run RUN)")
-    planner = Planner.load(run, device=device)
-    if planner.name != kind:
-        raise ConfigError(f"run {run} holds a {planner.name!r} model, not {kind!r}")
-    return planner

@@ -1,6 +1,6 @@
 """``drivebet eval probes``: scripted situations with physically stated pass criteria.
 
-Example: ``drivebet eval probes --run runs/vqbet --run runs/mlp --out reports/probes``.
+Example: ``drivebet eval probes --planner runs/vqbet --planner mlp=runs/mlp --out reports/probes``.
 
 Every situation is a world-frame ``WorldSnapshot`` on a straight highway road (configs/probes.yaml:
 3 lanes 4 m wide, as highway-fast-v0; lane 0 leftmost, lane i centred at y = -4 i, travel +x),
@@ -53,6 +53,7 @@ from drivebet.io import atomic_path, write_json, write_text
 from drivebet.observation import ObservationConfig, WorldSnapshot, build_observation, observation_features
 from drivebet.road import RoadGeometry, wrap_angle
 from drivebet.scenelog import Lane, Road
+from eval.planner_spec import add_runtime_argument, check_labels, parse_planner_spec, spec_help
 
 FORMAT = "drivebet-probes"
 LANE_POLICIES = ("command", "mobil")
@@ -440,44 +441,28 @@ class ProbePlanner:
         return {"kind": self.kind, "run": self.run, **({"params": to_dict(self.planner)} if self.kind == "expert" else {})}
 
 
-def load_probe_planners(runs: list[str], compare: list[str], data: str | None, with_cv: bool,
-                        expert: ExpertProbeConfig | None = None) -> list[ProbePlanner]:
-    """``--run`` folders (kind from their config.json), ``--compare NAME=KIND:RUN`` ones, then the expert
-    reference (unless ``expert`` is None) and the CV one."""
-    from drivebet.planner import Planner
+def load_probe_planners(planners: list[str], data: str | None, with_cv: bool,
+                        expert: ExpertProbeConfig | None = None, runtime: str = "torch") -> list[ProbePlanner]:
+    """The ``--planner`` specs (cv and expert allowed), then the expert reference (unless ``expert`` is None or
+    an expert spec is given) and the CV one (unless ``with_cv`` is false or a cv spec is given)."""
     from eval.closed_loop.evaluate import observation_config
-    from eval.open_loop import parse_planner_specs
-    from eval.planners import ConstantVelocityPlanner
 
-    specs: list[tuple[str, str, str | None]] = []
-    loaded: dict[str, Any] = {}
-    for run in runs:
-        planner = Planner.load(run)  # a damaged run folder fails here, naming the file
-        name = planner.name if planner.name not in [s[0] for s in specs] else f"{planner.name}:{Path(run).name}"
-        specs.append((name, planner.name, run))
-        loaded[name] = planner
-    if compare:
-        specs += parse_planner_specs(None, None, compare)
-    if expert is not None:
-        specs.append(("expert", "expert", None))
-    if with_cv and "cv" not in [s[1] for s in specs]:
-        specs.append(("cv", "cv", None))
-    names = [s[0] for s in specs]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"planner names repeat: {names}; name them with --compare NAME=KIND:RUN")
+    specs = [parse_planner_spec(t, expert=True) for t in planners]
+    kinds = {s.kind for s in specs}
+    specs += [parse_planner_spec(k, expert=True) for k, on in (("expert", expert is not None), ("cv", with_cv))
+              if on and k not in kinds]
+    check_labels(specs)
     out = []
-    for name, kind, run in specs:
-        obs_cfg = observation_config(run, data)[0] if run is not None else ObservationConfig()
-        if kind == "expert":
+    for spec in specs:
+        obs_cfg = observation_config(spec.run, data)[0] if spec.run is not None else ObservationConfig()
+        if spec.kind == "expert":
+            if expert is None:
+                raise ConfigError(f"--planner {spec.text!r}: the expert reference is turned off (--no-expert)")
             planner = expert
-        elif kind == "cv":
-            planner = ConstantVelocityPlanner.from_features(observation_features(obs_cfg), obs_cfg.future_steps,
-                                                            1.0 / obs_cfg.future_hz)
         else:
-            planner = loaded.get(name) or Planner.load(run)
-            if planner.name != kind:
-                raise ConfigError(f"--compare {name}={kind}:{run}: the run holds a {planner.name!r} model")
-        out.append(ProbePlanner(name, kind, run, planner, obs_cfg))
+            planner = spec.build(runtime=runtime, features=observation_features(obs_cfg),
+                                 num_waypoints=obs_cfg.future_steps, dt=1.0 / obs_cfg.future_hz)
+        out.append(ProbePlanner(spec.label, spec.kind, spec.run, planner, obs_cfg))
     return out
 
 
@@ -649,10 +634,9 @@ def write_probe_report(out: str | Path, metrics: dict[str, Any], drawings: dict[
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", action="append", default=[],
-                        help="trained run folder (any model kind, read from its config.json); repeatable")
-    parser.add_argument("--compare", action="append", default=[], metavar="NAME=KIND:RUN",
-                        help="add a named planner, e.g. vq2=vqbet:runs/vq2; repeatable")
+    parser.add_argument("--planner", action="append", default=[], metavar="SPEC",
+                        help=spec_help(expert=True) + " (the cv and expert references join unless given or "
+                             "left out with --no-cv / --no-expert)")
     parser.add_argument("--out", required=True, help="report folder to write (metrics.json, report.md, plots/)")
     parser.add_argument("--data", default=None,
                         help="samples folder the runs were trained on (only for runs whose config.json holds no "
@@ -666,6 +650,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="leave out the IDM/MOBIL expert reference (each case re-enacted in highway-env)")
     add_set_argument(parser, "speeds=[25.0]")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_runtime_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -673,10 +658,10 @@ def run(args: argparse.Namespace) -> int:
     overrides += [f"num_samples={args.samples}"] if args.samples is not None else []
     overrides += [f"seed={args.seed}"] if args.seed is not None else []
     cfg = load_config(args.config, ProbesConfig, overrides)
-    if not args.run and not args.compare and args.no_cv and args.no_expert:
-        raise ConfigError("nothing to probe: give --run RUN or --compare NAME=KIND:RUN (or drop --no-cv / --no-expert)")
-    planners = load_probe_planners(args.run, args.compare, args.data, not args.no_cv,
-                                   None if args.no_expert else cfg.expert)
+    if not args.planner and args.no_cv and args.no_expert:
+        raise ConfigError("nothing to probe: give --planner SPEC (or drop --no-cv / --no-expert)")
+    planners = load_probe_planners(args.planner, args.data, not args.no_cv, None if args.no_expert else cfg.expert,
+                                   args.runtime)
     import torch
 
     threads = torch.get_num_threads()

@@ -56,7 +56,7 @@ def commands() -> list[Drill]:
                         "{ref}/record-sumo", "--out", "{out}", "--no-progress"], "samples"),
         Drill("train", ["train", "--config", str(TINY / "vqbet.yaml"), "--data", "{ref}/build", "--out", "{out}"],
               "run", ["--resume"]),
-        Drill("closed-loop", ["eval", "closed-loop", "--driver", "expert", "vqbet", "--run", "{ref}/train",
+        Drill("closed-loop", ["eval", "closed-loop", "--planner", "expert", "--planner", "vqbet={ref}/train",
                               "--env", "highway-fast-v0", "--episodes", "2", "--seed", "1000", "--config",
                               str(TINY / "closed_loop.yaml"), "--out", "{out}"], "report"),
     ]

@@ -44,7 +44,7 @@ def job_args(job: str, out: Path, episodes: int, run: str | None, logs: list[str
                 "--seed", "0"]
     if job == "build":
         return ["data", "build", "--logs", *(logs or [str(out / "record-local-1")]), "--no-progress"]
-    drivers = ["--driver", "mlp", "--run", run] if run else ["--driver", "expert"]
+    drivers = ["--planner", f"mlp={run}"] if run else ["--planner", "expert"]
     return ["eval", "closed-loop", *drivers, "--episodes", str(episodes), "--seed", "0"]
 
 

@@ -18,3 +18,9 @@ def known_log(tmp_path_factory):
 @pytest.fixture()
 def tiny_build_config() -> BuildConfig:
     return load_config(default_config_path("tiny/samples.yaml"), BuildConfig)
+
+
+@pytest.fixture()
+def kernels_on(monkeypatch):
+    """The C kernels are opt-in (DRIVEBET_KERNELS=1): on for the test and the processes it starts."""
+    monkeypatch.setenv("DRIVEBET_KERNELS", "1")

@@ -12,7 +12,7 @@ TINY = str(default_config_path("tiny/closed_loop.yaml"))
 
 def test_cli_writes_metrics_report_plots_and_video(tmp_path, capsys):
     out = tmp_path / "report"
-    rc = main(["eval", "closed-loop", "--driver", "cv", "--episodes", "2", "--seed", "4", "--config", TINY,
+    rc = main(["eval", "closed-loop", "--planner", "cv", "--episodes", "2", "--seed", "4", "--config", TINY,
                "--set", "duration_s=3.0", "--out", str(out), "--video", "--set", "video.every=3"])
     assert rc == 0
     names = sorted(p.name for p in out.iterdir())
@@ -30,12 +30,12 @@ def test_cli_writes_metrics_report_plots_and_video(tmp_path, capsys):
     assert not list(tmp_path.glob(".report*"))  # no temporary folder left behind
 
 
-def test_cli_rejects_learned_driver_without_run_and_select_without_sampler(tmp_path, capsys):
+def test_cli_rejects_a_kind_for_a_run_and_select_on_a_reference(tmp_path, capsys):
     out = tmp_path / "r"
-    assert main(["eval", "closed-loop", "--driver", "vqbet", "--config", TINY, "--out", str(out)]) == 2
-    assert "no --run folder holds a vqbet model" in capsys.readouterr().err
-    assert main(["eval", "closed-loop", "--driver", "cv", "--select", "4", "--config", TINY, "--out", str(out)]) == 2
-    assert "--select: needs a sampling driver" in capsys.readouterr().err
+    assert main(["eval", "closed-loop", "--planner", "vqbet", "--config", TINY, "--out", str(out)]) == 2
+    assert "--planner 'vqbet': vqbet is neither a run folder nor one of ['cv', 'expert']" in capsys.readouterr().err
+    assert main(["eval", "closed-loop", "--planner", "cv+select4=cv", "--config", TINY, "--out", str(out)]) == 2
+    assert "--planner 'cv+select4=cv': +select4 needs a planner that samples" in capsys.readouterr().err
     assert main(["eval", "closed-loop", "--config", TINY, "--set", "replan_hz=3", "--out", str(out)]) == 2
     assert "replan_hz" in capsys.readouterr().err
     assert main(["eval", "closed-loop", "--config", TINY, "--set", "env.common.lanes_cnt=2", "--out", str(out)]) == 2
@@ -44,5 +44,6 @@ def test_cli_rejects_learned_driver_without_run_and_select_without_sampler(tmp_p
 
 
 def test_reference_drivers_are_not_driven_twice_when_samples_are_given():
-    specs = driver_specs(["expert", "cv"], [], "some/samples", None)
+    specs = driver_specs(["expert", "cv"], "some/samples")
     assert specs == [DriverSpec("expert"), DriverSpec("cv")]
+    assert driver_specs(None, "some/samples") == specs   # the default drivers

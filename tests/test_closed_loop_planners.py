@@ -25,9 +25,9 @@ def trained(tmp_path_factory):
 
 
 def _drive(samples, mlp, vqbet, out, extra=()):
-    return main(["eval", "closed-loop", "--driver", "mlp", "vqbet", "--run", str(vqbet), str(mlp), "--data",
-                 str(samples), "--episodes", "2", "--seed", "1", "--config", TINY, "--set", "duration_s=3.0",
-                 "--select", "4", "--out", str(out), *extra])
+    return main(["eval", "closed-loop", "--planner", str(mlp), "--planner", str(vqbet), "--planner",
+                 f"vqbet+select4={vqbet}", "--data", str(samples), "--episodes", "2", "--seed", "1", "--config", TINY,
+                 "--set", "duration_s=3.0", "--out", str(out), *extra])
 
 
 def test_mlp_vqbet_and_select_drive_and_repeat_exactly(trained, tmp_path):
@@ -50,7 +50,7 @@ def test_run_carries_its_observation_config_so_no_samples_are_needed(trained, tm
     header = json.loads((mlp / "config.json").read_text())
     manifest = json.loads((samples / "manifest.json").read_text())
     assert header["observation"] == manifest["config"]["observation"]
-    rc = main(["eval", "closed-loop", "--driver", "mlp", "--run", str(mlp), "--config", TINY,
+    rc = main(["eval", "closed-loop", "--planner", str(mlp), "--config", TINY,
                "--set", "duration_s=2.0", "--episodes", "1", "--out", str(tmp_path / "ok")])
     assert rc == 0 and (tmp_path / "ok" / "metrics.json").is_file()
 
@@ -63,7 +63,7 @@ def test_run_without_observation_config_needs_the_samples(trained, tmp_path, cap
     del header["observation"]  # a run folder written before runs carried their observation config
     (old / "config.json").write_text(json.dumps(header))
     (old / "files.json").unlink()  # nor a file list
-    rc = main(["eval", "closed-loop", "--driver", "mlp", "--run", str(old), "--config", TINY,
+    rc = main(["eval", "closed-loop", "--planner", f"mlp={old}", "--config", TINY,
                "--episodes", "1", "--out", str(tmp_path / "r")])
     assert rc == 2
     assert "holds no observation config: pass --data SAMPLES" in capsys.readouterr().err
@@ -73,7 +73,7 @@ def test_executing_a_second_of_each_plan_equals_replanning_at_1_hz(trained, tmp_
     samples, _, vqbet = trained
 
     def drive(out, *extra):
-        assert main(["eval", "closed-loop", "--driver", "vqbet", "--run", str(vqbet), "--data", str(samples),
+        assert main(["eval", "closed-loop", "--planner", str(vqbet), "--data", str(samples),
                      "--episodes", "2", "--seed", "1", "--config", TINY, "--set", "duration_s=3.0",
                      "--set", "planner.ensemble=0.5", "--out", str(tmp_path / out), *extra]) == 0
         return json.loads((tmp_path / out / "metrics.json").read_text())["drivers"]["vqbet"]["episodes"]

@@ -27,15 +27,17 @@ def trained(tmp_path_factory):
     return root / "samples", runs
 
 
-def _run_args(runs):
-    return [a for kind in KINDS for a in ("--run", f"{kind}={runs[kind]}")]
+def _planner_args(runs, steps):
+    """--planner NAME=RUN for every kind, the ditflow run once per Euler step count (ditflow@STEPS=RUN)."""
+    names = ["vqbet", *(f"ditflow@{n}" for n in steps), "bet", "arbet"]
+    return [a for name in names for a in ("--planner", f"{name}={runs[name.split('@')[0]]}")]
 
 
 def test_bench_planners_times_every_planner_against_vqbet(trained, tmp_path, capsys):
     samples, runs = trained
     out = tmp_path / "bench.json"
-    assert main(["bench", "planners", *_run_args(runs), "--data", str(samples), "--repeats", "2",
-                 "--batch-repeats", "1", "--ditflow-steps", "10", "100", "--out", str(out)]) == 0
+    assert main(["bench", "planners", *_planner_args(runs, (10, 100)), "--data", str(samples), "--repeats", "2",
+                 "--batch-repeats", "1", "--out", str(out)]) == 0
     table = capsys.readouterr().out
     result = json.loads(out.read_text())
     names = [r["name"] for r in result["rows"]]
@@ -53,10 +55,10 @@ def test_bench_planners_times_every_planner_against_vqbet(trained, tmp_path, cap
     assert "| ditflow@100 | ditflow |" in table and "x vqbet)" in table
 
 
-def test_bench_planners_rejects_a_malformed_run_spec(trained, capsys):
+def test_bench_planners_rejects_steps_on_a_kind_without_them(trained, capsys):
     samples, runs = trained
-    assert main(["bench", "planners", "--run", str(runs["vqbet"]), "--data", str(samples)]) == 2
-    assert "expected NAME=RUN" in capsys.readouterr().err
+    assert main(["bench", "planners", "--planner", f"v@10={runs['vqbet']}", "--data", str(samples)]) == 2
+    assert f"--planner 'v@10={runs['vqbet']}': @10 sets integration steps" in capsys.readouterr().err
 
 
 def test_compare_writes_one_report_from_open_loop_closed_loop_and_bench(trained, tmp_path):
@@ -65,21 +67,23 @@ def test_compare_writes_one_report_from_open_loop_closed_loop_and_bench(trained,
     cfg = yaml.safe_load(default_config_path("tiny/closed_loop.yaml").read_text())
     cl.write_text(yaml.safe_dump({**cfg, "duration_s": 3.0}))
     out = tmp_path / "report"
-    assert main(["eval", "compare", *_run_args(runs), "--data", str(samples), "--out", str(out),
+    assert main(["eval", "compare", *_planner_args(runs, (2, 4)), "--data", str(samples), "--out", str(out),
                  "--eval-config", str(default_config_path("tiny/eval.yaml")), "--closed-loop-config", str(cl),
-                 "--episodes", "1", "--select", "2", "--ditflow-steps", "2", "4", "--repeats", "2",
+                 "--episodes", "1", "--select", "2", "--repeats", "2",
                  "--batch-repeats", "1", "--skip", "ditflow@4+select2", "--no-progress"]) == 0
     names = ["vqbet", "ditflow@2", "ditflow@4", "bet", "arbet"]
     assert sorted(p.name for p in out.iterdir()) == ["closed_loop", "latency.png", "metrics.json", "open_loop",
-                                                     "report.md", "variants"]
+                                                     "report.md"]   # no copied run folders
     metrics = json.loads((out / "metrics.json").read_text())
     assert [r["name"] for r in metrics["rows"]] == names
     drivers = metrics["closed_loop"]["drivers"]
     assert sorted(drivers) == sorted(["expert", *names, *(f"{n}+select2" for n in names if n != "ditflow@4")])
     assert "closed_select" not in metrics["rows"][2] and "closed_select" in metrics["rows"][1]
-    variant = json.loads((out / "variants" / "ditflow_4" / "config.json").read_text())
-    assert variant["run"]["ditflow"]["steps"] == 4 and Planner.load(out / "variants" / "ditflow_4").model.steps == 4
+    driven = json.loads((out / "closed_loop" / "metrics.json").read_text())["drivers"]["ditflow@4"]["spec"]
+    assert driven["run"] == str(runs["ditflow"]) and driven["kind"] == "ditflow"
     ol = json.loads((out / "open_loop" / "metrics.json").read_text())["planners"]
+    assert ol["ditflow@4"]["steps"] == 4 and ol["ditflow@4"]["run"] == str(runs["ditflow"])
+    assert ol["ditflow@2"]["l2_m"] != ol["ditflow@4"]["l2_m"]
     for r in metrics["rows"]:
         assert r["min_ade_m"] == ol[r["name"]]["multimodal"]["min_ade_m"] and r["K"] == 6
         assert r["l2_avg_up_to_t_avg_m"] == ol[r["name"]]["l2_m"]["avg_up_to_t"]["Avg"]
@@ -98,7 +102,7 @@ def test_compare_writes_one_report_from_open_loop_closed_loop_and_bench(trained,
     common = ["--data", str(samples), "--eval-config", str(default_config_path("tiny/eval.yaml")),
               "--closed-loop-config", str(cl), "--select", "2", "--repeats", "2", "--batch-repeats", "1",
               "--no-progress"]
-    pair = ["--run", f"vqbet={runs['vqbet']}", "--run", f"bet={runs['bet']}"]
+    pair = ["--planner", f"vqbet={runs['vqbet']}", "--planner", str(runs["bet"])]
     assert main(["eval", "compare", *pair, "--out", str(again), "--episodes", "1", "--closed-loop-from", str(out),
                  *common]) == 0
     m2 = json.loads((again / "metrics.json").read_text())
@@ -117,16 +121,16 @@ def test_compare_refuses_closed_loop_drivers_from_other_episodes_or_runs(trained
               "--closed-loop-config", str(cl), "--select", "2", "--repeats", "1", "--batch-repeats", "1",
               "--limit", "8", "--no-progress"]
     first = tmp_path / "first"
-    assert main(["eval", "compare", "--run", f"bet={runs['bet']}", "--out", str(first), "--episodes", "1",
+    assert main(["eval", "compare", "--planner", f"bet={runs['bet']}", "--out", str(first), "--episodes", "1",
                  *common]) == 0
     capsys.readouterr()
     metrics = first / "closed_loop" / "metrics.json"
-    assert main(["eval", "compare", "--run", f"bet={runs['bet']}", "--out", str(tmp_path / "x"), "--episodes", "2",
+    assert main(["eval", "compare", "--planner", f"bet={runs['bet']}", "--out", str(tmp_path / "x"), "--episodes", "2",
                  "--closed-loop-from", str(first), *common]) == 2
     err = capsys.readouterr().err
     assert str(metrics) in err and "episodes is 1" in err
     # the same label, another run: refused, naming the driver
-    assert main(["eval", "compare", "--run", f"bet={runs['vqbet']}", "--out", str(tmp_path / "y"), "--episodes", "1",
+    assert main(["eval", "compare", "--planner", f"bet={runs['vqbet']}", "--out", str(tmp_path / "y"), "--episodes", "1",
                  "--closed-loop-from", str(first), *common]) == 2
     assert "driver 'bet'" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -1,5 +1,9 @@
 """Thread policy, precision choice and the speed paths of training (same maths, cheaper ops)."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import torch
 
@@ -10,7 +14,7 @@ from drivebet.model.dropout import dropout, keep_mask
 from drivebet.model.gpt import MiniGPT
 from drivebet.model.registry import build_model
 from drivebet.train import policy_targets
-from drivebet.train_config import RunConfig
+from drivebet.train_config import RunConfig, TrainConfig
 
 DIMS = {"history": 4, "history_features": 4, "ego_features": 10, "objects": 16, "object_features": 10, "horizon": 12}
 
@@ -234,3 +238,32 @@ def test_bench_contention_runs_each_case_and_auto_gives_a_core_to_a_busy_neighbo
     light = next(line for line in lines if line.startswith("one process busy 30 % of each 100 ms (250 steps)"))
     assert "1 thread pinned: " in light
     assert all(float(line.split(" ms/step")[0].split()[-1]) > 0 for line in lines[1:])
+
+
+def _fresh_process(code: str, drop: tuple[str, ...]) -> subprocess.CompletedProcess:
+    """``code`` run by a new interpreter whose environment lacks the variables ``drop``."""
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_the_defaults_are_a_fixed_thread_count_and_torch_ops_so_bits_follow_seed_and_config():
+    # the load-following governor and the C kernels change a run's last bits: both are opt-in
+    assert TrainConfig().threads == 1
+    for name in ("vqbet.yaml", "mlp.yaml", "ditflow.yaml", "bet.yaml", "arbet.yaml"):
+        assert load_config(default_config_path(name), RunConfig).train.threads == 1, name
+    done = _fresh_process("from drivebet.model import kernels, attention, dropout; "
+                          "print(kernels.enabled(), attention.fused_available(), dropout._kernel() is None); "
+                          "print(kernels.describe())", drop=("DRIVEBET_KERNELS",))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["False False True", "C kernels off (opt-in: DRIVEBET_KERNELS=1): torch ops"]
+
+
+def test_a_rendered_frame_is_drawn_and_sdl_prints_no_error_without_a_runtime_folder():
+    code = ("import numpy as np; from data_tools.highway.env import make_env; "
+            "env = make_env('highway-fast-v0', {}, 0, render=True); f = env.render(); env.close(); "
+            "print(f.shape, len(np.unique(f.reshape(-1, 3), axis=0)), int(f.min()), int(f.max()))")
+    done = _fresh_process(code, drop=("XDG_RUNTIME_DIR", "SDL_VIDEODRIVER", "SDL_AUDIODRIVER"))
+    assert done.returncode == 0, done.stderr
+    assert "error" not in done.stderr.lower(), done.stderr
+    shape, colours, low, high = done.stdout.strip().rsplit(" ", 3)
+    assert shape == "(150, 600, 3)" and int(colours) >= 4 and (int(low), int(high)) != (0, 0)   # road, lanes, cars

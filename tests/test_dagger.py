@@ -28,7 +28,7 @@ def mlp_run(tmp_path_factory):
 
 def test_dagger_labels_the_planners_states_with_the_expert_and_build_takes_one_sample_per_branch(mlp_run, tmp_path):
     out = tmp_path / "dagger"
-    assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(out), *DRIVE]) == 0
+    assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(out), *DRIVE]) == 0
     metas, tables = read_scene_log(out)
     # 4 s driven; a branch every 1 s once 2 s of track (21 frames) are behind the ego: steps 30 and 40
     assert [m.scene_id for m in metas] == ["dagger-highway-fast-v0-5-0000-0030", "dagger-highway-fast-v0-5-0000-0040"]
@@ -57,7 +57,7 @@ def test_dagger_labels_the_planners_states_with_the_expert_and_build_takes_one_s
     # only the anchor at the branch (2.0 s): earlier anchors' futures hold the planner's frames
     assert sorted(a["anchor_t"].round(6).tolist()) == [2.0] * sum(not m.crashed for m in metas)
     again = tmp_path / "again"
-    assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(again), *DRIVE]) == 0
+    assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(again), *DRIVE]) == 0
     files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
     assert all((again / p).read_bytes() == (out / p).read_bytes() for p in files)
 
@@ -73,7 +73,7 @@ def test_the_labelling_experts_lane_change_timer_reads_the_planners_last_change(
 
 
 def test_dagger_rejects_a_label_interval_off_the_simulation_step(mlp_run, tmp_path, capsys):
-    rc = main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(tmp_path / "x"), "--label-every-s",
+    rc = main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(tmp_path / "x"), "--label-every-s",
                "0.25", *DRIVE])
     assert rc == 2 and "--label-every-s" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
@@ -82,10 +82,10 @@ def test_dagger_rejects_a_label_interval_off_the_simulation_step(mlp_run, tmp_pa
 def test_dagger_labelling_expert_takes_config_overrides(mlp_run, tmp_path):
     # the demo labels with no random lane-change wishes (configs/demo.yaml dagger.label_overrides)
     out = tmp_path / "dagger"
-    assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(out), *DRIVE,
+    assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(out), *DRIVE,
                  "--set", "expert.discretionary_rate=[0.0, 0.0]"]) == 0
     metas, _ = read_scene_log(out)
     assert len(metas) == 2 and all(m.extra["expert"]["discretionary_rate"] == 0.0 for m in metas)
-    assert main(["data", "dagger", "--run", str(mlp_run / "mlp"), "--out", str(tmp_path / "default"), *DRIVE]) == 0
+    assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(tmp_path / "default"), *DRIVE]) == 0
     default, _ = read_scene_log(tmp_path / "default")
     assert all(0.05 <= m.extra["expert"]["discretionary_rate"] <= 0.15 for m in default)

@@ -7,8 +7,11 @@ import torch
 from drivebet.model import dropout as D
 from drivebet.model import kernels
 
-pytestmark = pytest.mark.skipif(D._kernel() is None, reason=f"no dropout kernel here: "
-                                f"{kernels.unavailable_reason.get('dropout', 'kernels off')}")
+with kernels.only(kernels.names()):     # opt-in: built here whatever the environment says
+    HAVE_KERNEL = D._kernel() is not None
+pytestmark = [pytest.mark.skipif(not HAVE_KERNEL, reason=f"no dropout kernel here: "
+                                 f"{kernels.unavailable_reason.get('dropout', 'kernels off')}"),
+              pytest.mark.usefixtures("kernels_on")]
 
 
 def test_kernel_dropout_keeps_one_minus_p_independently_and_scales_exactly():

@@ -324,7 +324,7 @@ def test_imported_logs_build_train_and_evaluate_open_loop_on_a_held_out_recordin
     assert held["test"]["scenes"] == ["highd-04-000"] and held["test"]["n"] == manifest["splits"]["train"]["n"]
     report = tmp_path / "report"
     assert main(["eval", "open-loop", "--data", str(tmp_path / "held_out"), "--split", "test", "--out", str(report),
-                 "--config", str(TINY / "eval.yaml"), "--compare", f"mlp=mlp:{run}", "--compare", "cv=cv"]) == 0
+                 "--config", str(TINY / "eval.yaml"), "--planner", f"mlp={run}", "--planner", "cv"]) == 0
     metrics = json.loads((report / "metrics.json").read_text())
     assert metrics["n_samples"] == held["test"]["n"] and (report / "report.md").is_file()
     assert 0 < metrics["planners"]["mlp"]["l2_m"]["at_t"]["6s"] < 10

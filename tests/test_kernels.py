@@ -14,8 +14,11 @@ from drivebet.model.config import GPTConfig
 from drivebet.model.dropout import fast_keep_mask
 from drivebet.model.gpt import MiniGPT
 
-needs_kernel = pytest.mark.skipif(not A.fused_available(), reason=f"no attention kernel here: "
+with kernels.only(kernels.names()):     # opt-in: built here whatever the environment says
+    HAVE_KERNEL = A.fused_available()
+needs_kernel = pytest.mark.skipif(not HAVE_KERNEL, reason=f"no attention kernel here: "
                                   f"{kernels.unavailable_reason.get('attention', 'kernels off')}")
+pytestmark = pytest.mark.usefixtures("kernels_on")
 
 
 def _case(b: int, n: int, h: int, e: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -79,7 +79,7 @@ def test_pooled_object_encoder_equals_masked_amax_in_value_and_gradient():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_pooled_max_kernel_equals_the_torch_pool_in_value_and_gradient(dtype):
+def test_pooled_max_kernel_equals_the_torch_pool_in_value_and_gradient(dtype, kernels_on):
     """The C masked max (drivebet/model/pool.py) against the torch code it replaces on the CPU, on
     distinct values (exact in bf16: no ties), with absent objects and an empty scene."""
     from drivebet.model import kernels, pool

@@ -8,12 +8,13 @@ import pytest
 
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
-from drivebet.errors import ConfigError, DataError
+from drivebet.errors import DataError
 from drivebet.planner import Plan
 from drivebet.samples import load_samples, write_samples
 from drivebet.scenelog import Lane, Road, SceneMeta, write_scenes_index
-from eval.open_loop import EvalConfig, evaluate_open_loop, parse_planner_specs, write_open_loop_report
-from eval.planners import ConstantVelocityPlanner, load_planner
+from eval.open_loop import EvalConfig, evaluate_open_loop, write_open_loop_report
+from eval.planner_spec import parse_planner_spec
+from eval.planners import ConstantVelocityPlanner
 
 EGO_STATE = ["speed", "accel", "yaw_rate", "length", "width"]
 N, T, A = 8, 12, 2
@@ -93,19 +94,15 @@ def test_cv_planner_keeps_speed_straight_ahead():
     assert not plan.trajectories[..., 1:].any()
 
 
-def test_load_planner_checks_kind_and_run():
-    assert isinstance(load_planner("cv"), ConstantVelocityPlanner)
-    with pytest.raises(ConfigError, match="needs a run"):
-        load_planner("vqbet")
-    with pytest.raises(ConfigError, match="not one of"):
-        load_planner("lstm", "runs/x")
+def test_cv_spec_builds_the_baseline_and_finds_its_speed_column():
+    assert isinstance(parse_planner_spec("cv").build(), ConstantVelocityPlanner)
     with pytest.raises(DataError, match="no 'speed' column"):
-        load_planner("cv", None, {"ego_state": [{"name": "v"}]})
+        parse_planner_spec("cv").build(features={"ego_state": [{"name": "v"}]})
 
 
 def test_every_figure_of_the_cv_planner_by_hand(tmp_path, cfg):
     data = write_eval_samples(tmp_path)
-    planners = {"cv": load_planner("cv", None, {"ego_state": [{"name": n} for n in EGO_STATE]})}
+    planners = {"cv": parse_planner_spec("cv").build(features={"ego_state": [{"name": n} for n in EGO_STATE]})}
     m = evaluate_open_loop(planners, data, "test", cfg, progress=False).metrics
     cv = m["planners"]["cv"]
     # L2: sample 0 is 4 m off, samples 4-7 1 m: 8 / 8 samples, 8 / 7 once sample 2 is invalid
@@ -212,19 +209,6 @@ def test_truncated_samples_file_is_a_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "gt_table.npy" in err and "truncated" in err
     assert not (tmp_path / "r").exists()
-
-
-def test_planner_specs_pair_runs_with_learned_planners():
-    assert parse_planner_specs(["vqbet", "cv", "mlp"], ["r1", "r2"], None) == [
-        ("vqbet", "vqbet", "r1"), ("cv", "cv", None), ("mlp", "mlp", "r2")]
-    assert parse_planner_specs(None, ["runs/a"], ["base=cv", "m=mlp:runs/m"]) == [
-        ("vqbet", "vqbet", "runs/a"), ("base", "cv", None), ("m", "mlp", "runs/m")]
-    assert parse_planner_specs(["vqbet", "vqbet"], ["x/a", "x/b"], None) == [
-        ("vqbet:a", "vqbet", "x/a"), ("vqbet:b", "vqbet", "x/b")]
-    for planners, runs, compare in ((["mlp"], None, None), (["cv"], ["r"], None), (None, None, ["m=mlp"]),
-                                    (None, None, None), (None, None, ["x=bogus:r"])):
-        with pytest.raises(ConfigError):
-            parse_planner_specs(planners, runs, compare)
 
 
 def test_same_inputs_give_the_same_metrics_and_report_bytes(tmp_path, cfg):

@@ -76,7 +76,7 @@ def test_data_build_on_ray_and_in_local_workers_writes_the_in_process_bytes(logs
 
 
 def test_closed_loop_on_ray_gives_the_local_figures(tmp_path):
-    args = ["eval", "closed-loop", "--driver", "cv", "--episodes", "2", "--seed", "4", "--config", TINY_CL,
+    args = ["eval", "closed-loop", "--planner", "cv", "--episodes", "2", "--seed", "4", "--config", TINY_CL,
             "--set", "duration_s=3.0"]
     assert main([*args, "--out", str(tmp_path / "local")]) == 0
     assert main([*args, "--out", str(tmp_path / "ray"), *RAY]) == 0

@@ -196,7 +196,7 @@ def tiny_run(tmp_path_factory, known_log):
 
 
 def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path, capsys):
-    argv = ["eval", "probes", "--run", str(tiny_run), "--compare", f"again=vqbet:{tiny_run}", "--config",
+    argv = ["eval", "probes", "--planner", str(tiny_run), "--planner", f"again={tiny_run}", "--config",
             str(default_config_path("tiny/probes.yaml")), "--no-progress"]
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0
     assert "| vqbet |" in capsys.readouterr().out
@@ -225,10 +225,12 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
 
     bad = tmp_path / "notarun"
     bad.mkdir()
-    assert main(["eval", "probes", "--run", str(bad), "--out", str(tmp_path / "c")]) == 2
+    assert main(["eval", "probes", "--planner", str(bad), "--out", str(tmp_path / "c")]) == 2
     assert "config.json" in capsys.readouterr().err and not (tmp_path / "c").exists()
-    assert main(["eval", "probes", "--compare", "x=nope:r", "--out", str(tmp_path / "c")]) == 2
-    assert "--compare" in capsys.readouterr().err
+    assert main(["eval", "probes", "--planner", "x=nope/r", "--out", str(tmp_path / "c")]) == 2
+    assert "--planner 'x=nope/r': nope/r is neither a run folder" in capsys.readouterr().err
+    assert main(["eval", "probes", "--planner", "expert", "--no-expert", "--out", str(tmp_path / "c")]) == 2
+    assert "the expert reference is turned off" in capsys.readouterr().err
     assert main(["eval", "probes", "--no-cv", "--no-expert", "--out", str(tmp_path / "c")]) == 2
     assert "nothing to probe" in capsys.readouterr().err and not (tmp_path / "c").exists()
     assert main([*argv, "--no-expert", "--no-cv", "--out", str(tmp_path / "d")]) == 0

@@ -11,7 +11,10 @@ time on small roads).
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from typing import Any
 
@@ -63,17 +66,37 @@ def make_env(env_id: str, env_config: dict[str, Any], seed: int, render: bool = 
 
     ``env_config`` overrides the env's own defaults (e.g. ``lanes_count``, ``vehicles_count``,
     ``vehicles_density``, ``duration``); ``simulation_frequency``/``policy_frequency`` are fixed
-    at 10. ``render=True`` gives ``render_mode="rgb_array"``. Unknown ids or keys -> ConfigError.
+    at 10. ``render=True`` gives ``render_mode="rgb_array"`` (and SDL a runtime folder: ``sdl_runtime_dir``).
+    Unknown ids or keys -> ConfigError.
     The env is reset with ``seed``, so its traffic is a deterministic function of
     (env_id, env_config, seed).
     """
     check_env_id(env_id)
     check_env_config(env_id, env_config)
     config = {**env_config, **_FIXED}
+    if render:
+        sdl_runtime_dir()
     # The passive checker would validate the first step's observation, which the recorder never computes.
     env = gym.make(env_id, config=config, render_mode="rgb_array" if render else None, disable_env_checker=True)
     env.reset(seed=seed)
     return env
+
+
+def sdl_runtime_dir() -> str:
+    """Make ``XDG_RUNTIME_DIR`` a usable folder before SDL's video starts; return it.
+
+    highway-env's viewer starts pygame's display, whose Wayland probe prints "error: XDG_RUNTIME_DIR is
+    invalid or not set in the environment." where the variable is unset or names no folder (a machine
+    without a user session): then it is pointed at a private temporary folder (mode 0700, removed at
+    exit), where SDL finds no compositor and goes on quietly. SDL_VIDEODRIVER stays as it is: the dummy
+    video driver makes highway-env skip drawing, and every frame comes out black."""
+    current = os.environ.get("XDG_RUNTIME_DIR", "")
+    if current and os.path.isabs(current) and os.path.isdir(current):
+        return current
+    folder = tempfile.mkdtemp(prefix="drivebet-sdl-")
+    atexit.register(shutil.rmtree, folder, True)
+    os.environ["XDG_RUNTIME_DIR"] = folder
+    return folder
 
 
 def step_simulation(env: gym.Env, before_move: Callable[[], None] | None = None) -> bool:

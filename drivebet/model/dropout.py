@@ -13,7 +13,7 @@ all attention maths. Two cheaper ones:
   state and resumes work as with ``keep_mask``.
 
 The two give different masks for one seed (the same distribution): a run's bits depend on
-whether the kernels were used (``DRIVEBET_KERNELS=0`` turns them off).
+whether the kernels were used (opt-in: ``DRIVEBET_KERNELS=1``).
 """
 
 from __future__ import annotations

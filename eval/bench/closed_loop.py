@@ -1,10 +1,10 @@
 """``drivebet bench closed-loop``: closed-loop simulation steps/s and the planner's share of the time.
 
-Drives a few seeded episodes in this process (one worker) for the driver asked for,
-without and (for vqbet, with ``--select K``) with sample-and-select, and prints per
-variant: simulation steps per wall-clock second (logging and metrics' per-step work
-included), the share of the time spent deciding (observation building, the planner's
-forward pass, proposal scoring) and the milliseconds per replanning call.
+Drives a few seeded episodes in this process (one worker) for each ``--planner`` spec
+(``vqbet+select8=RUN`` for sample-and-select over 8 plans), and prints per driver: simulation
+steps per wall-clock second (logging and metrics' per-step work included), the share of the
+time spent deciding (observation building, the planner's forward pass, proposal scoring) and
+the milliseconds per replanning call.
 """
 
 from __future__ import annotations
@@ -16,20 +16,18 @@ from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config
 from eval.closed_loop.cli import driver_specs
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.drivers import DRIVERS
 from eval.closed_loop.evaluate import evaluate
+from eval.planner_spec import spec_help
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's options."""
-    parser.add_argument("--driver", choices=DRIVERS, default="cv", help="driver to time (default cv)")
-    parser.add_argument("--run", nargs="*", default=[], help="run folder for mlp / vqbet")
+    parser.add_argument("--planner", action="append", metavar="SPEC",
+                        help="a driver to time (default cv): " + spec_help(expert=True, select=True))
     parser.add_argument("--data", default=None,
                         help="samples folder giving the observation config when the run folder holds none")
-    parser.add_argument("--select", type=positive_int, default=None, metavar="K",
-                        help="also time sample-and-select with K plans (vqbet)")
     parser.add_argument("--env", default="highway-fast-v0", choices=SUPPORTED_ENVS, help="highway-env id")
-    parser.add_argument("--episodes", type=positive_int, default=3, help="episodes per variant (default 3)")
+    parser.add_argument("--episodes", type=positive_int, default=3, help="episodes per driver (default 3)")
     parser.add_argument("--seed", type=seed_arg, default=0, help="run seed (default 0)")
     parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
                         help="closed-loop config YAML (default configs/closed_loop.yaml)")
@@ -37,11 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Time the variants and print one line of figures per variant."""
+    """Time every driver and print one line of figures per driver."""
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
-    specs = driver_specs([args.driver], args.run, args.data, args.select)
+    specs = driver_specs(args.planner or ["cv"], args.data)
     result = evaluate(specs, args.env, args.episodes, args.seed, cfg, workers=1, reference=False)
-    print(f"closed loop {args.env}, {args.episodes} episodes per variant, simulation 10 Hz, "
+    print(f"closed loop {args.env}, {args.episodes} episodes per driver, simulation 10 Hz, "
           f"replanning {cfg.replan_hz} Hz, torch threads {cfg.torch_threads}")
     print(f"{'driver':<18} {'steps':>7} {'steps/s':>9} {'planner share':>14} {'ms/replan':>10} {'collisions':>11}")
     for label, d in result["drivers"].items():

@@ -229,9 +229,11 @@ def contention_benchmark(cfg: RunConfig, data: str | None, steps: int) -> list[s
 def kernels_benchmark(cfg: RunConfig, data: str | None, steps: int, rounds: int) -> list[str]:
     """Stage-2 ms/step of ``cfg`` with no C kernel, then with each kernel added in turn (see
     ``drivebet.model.kernels``), the variants alternating in one process; median of ``rounds``."""
-    built = [n for n in kernels.names() if kernels.library(n) is not None]
+    with kernels.only(kernels.names()):           # opt-in elsewhere: this benchmark times every one that builds
+        built = [n for n in kernels.names() if kernels.library(n) is not None]
+        described = kernels.describe()
     lines = [f"model {cfg.model}, batch {cfg.train.batch_size}, train.threads: {cfg.train.threads}, {steps} stage-2 "
-             f"steps per figure, {rounds} rounds; {kernels.describe()}"]
+             f"steps per figure, {rounds} rounds; {described}"]
     variants = [built[:i] for i in range(len(built) + 1)]
     figures: dict[int, list[float]] = {i: [] for i in range(len(variants))}
     with tempfile.TemporaryDirectory(prefix="drivebet-bench-") as tmp:

@@ -27,12 +27,12 @@ from eval.open_loop import (
     EvalConfig,
     SampleSpec,
     aggregate,
+    build_planners,
     evaluate_open_loop,
     ground_truth_records,
-    parse_planner_specs,
     plan_records,
 )
-from eval.planners import load_planner
+from eval.planner_spec import parse_planner_specs, spec_help
 
 LANE_WIDTH = 3.5
 N_LANES = 4
@@ -172,10 +172,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", help="samples folder: also time a full open-loop evaluation of --split")
     parser.add_argument("--split", default="test", help="split for the end-to-end timing (default test)")
     parser.add_argument("--limit", type=int, help="end-to-end: only the first N samples")
-    parser.add_argument("--run", action="append", help="end-to-end: run folder(s), as for eval open-loop")
-    parser.add_argument("--planner", action="append", choices=("vqbet", "mlp", "cv"),
-                        help="end-to-end: planner kind(s), as for eval open-loop (default cv without --run)")
-    parser.add_argument("--compare", action="append", metavar="NAME=KIND:RUN", help="end-to-end: named planner(s)")
+    parser.add_argument("--planner", action="append", metavar="SPEC",
+                        help="end-to-end: the planners, as for eval open-loop (default cv): " + spec_help())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,14 +184,8 @@ def run(args: argparse.Namespace) -> int:
     for what, sec in metric_throughput(args.n, args.agents, args.samples, cfg, args.seed):
         print(f"  {what:<52} {sec:8.3f} {args.n / sec:11,.0f}")
     if args.data:
-        from drivebet.samples import load_samples, read_manifest
-
-        planner_kinds = args.planner or (None if (args.run or args.compare) else ["cv"])
-        specs = parse_planner_specs(planner_kinds, args.run, args.compare)
-        manifest = read_manifest(args.data)
-        t = load_samples(args.data, args.split, keys=("target",), mmap=True)["target"].shape[1]
-        planners = {name: _TimedPlanner(load_planner(kind, r, manifest["features"], t, cfg.waypoint_dt))
-                    for name, kind, r in specs}
+        specs = parse_planner_specs(args.planner or ["cv"])
+        planners = {label: _TimedPlanner(p) for label, p in build_planners(specs, args.data, args.split, cfg).items()}
         start = time.perf_counter()
         result = evaluate_open_loop(planners, args.data, args.split, cfg, limit=args.limit)
         total = time.perf_counter() - start

@@ -1,12 +1,12 @@
 """``drivebet bench planners``: every planner's speed and size, side by side, in one process.
 
-For each ``--run NAME=RUN`` (any model kind; a ``ditflow`` run once per ``--ditflow-steps``
-value, named ``NAME@STEPS``): median latency of ``Planner.plan`` at batch 1 for one plan
-(greedy) and for K sampled plans (one batched call), throughput at batch 256 (one greedy
-plan per observation), parameter count, and from the run's ``best.json`` the training wall
-time and step of the best validation checkpoint. Timings go round-robin over the planners
-(repeat r of every planner before repeat r + 1), so a change in machine load hits them alike.
-Ratios are to the reference planner (``--reference``, default the first vqbet run).
+For each ``--planner SPEC`` (any model kind, or ``cv``; ``NAME@STEPS=RUN`` times a DiTFlow run at
+STEPS Euler steps): median latency of ``plan`` at batch 1 for one plan (greedy) and for K
+sampled plans (one batched call), throughput at batch 256 (one greedy plan per observation),
+parameter count, and from the run's ``best.json`` the training wall time and step of the best
+validation checkpoint (None for cv). Timings go round-robin over the planners (repeat r of every
+planner before repeat r + 1), so a change in machine load hits them alike. Ratios are to the
+reference planner (``--reference``, default the first vqbet run).
 """
 
 from __future__ import annotations
@@ -25,52 +25,36 @@ from tqdm import tqdm
 from drivebet.cliargs import positive_int
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json
-from drivebet.planner import Planner
 from drivebet.samples import OBS_KEYS, load_samples, observation_arrays
-
-DITFLOW_STEPS = (10, 100)
+from eval.open_loop import EvalConfig, build_planners
+from eval.planner_spec import PlannerSpec, add_runtime_argument, parse_planner_specs, spec_help
 
 
 @dataclass
 class Entry:
-    """One planner to compare: its report name, kind, run folder, loaded Planner, Euler steps (ditflow)."""
+    """One planner to compare: its spec and the loaded planner object."""
 
-    name: str
-    kind: str
-    run: str
-    planner: Planner
-    steps: int | None = None
+    spec: PlannerSpec
+    planner: Any
 
+    @property
+    def name(self) -> str:
+        return self.spec.label
 
-def parse_runs(items: list[str]) -> list[tuple[str, str]]:
-    """``NAME=RUN`` strings -> (name, run) pairs; names must be unique."""
-    pairs = []
-    for item in items:
-        name, sep, run = item.partition("=")
-        if not sep or not name or not run:
-            raise ConfigError(f"--run {item!r}: expected NAME=RUN")
-        pairs.append((name, run))
-    names = [n for n, _ in pairs]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"--run: names repeat in {names}")
-    if not pairs:
-        raise ConfigError("--run: give at least one NAME=RUN")
-    return pairs
+    @property
+    def kind(self) -> str:
+        return self.spec.kind
+
+    @property
+    def run(self) -> str | None:
+        return self.spec.run
 
 
-def load_entries(pairs: list[tuple[str, str]], ditflow_steps: tuple[int, ...] = DITFLOW_STEPS) -> list[Entry]:
-    """Load every run; a ditflow run gives one entry per Euler step count (``NAME@STEPS``)."""
-    entries = []
-    for name, run in pairs:
-        planner = Planner.load(run)
-        if planner.name != "ditflow":
-            entries.append(Entry(name, planner.name, run, planner))
-            continue
-        for i, steps in enumerate(ditflow_steps):
-            p = planner if i == 0 else Planner.load(run)
-            p.model.steps = int(steps)
-            entries.append(Entry(f"{name}@{steps}", "ditflow", run, p, int(steps)))
-    return entries
+def load_entries(specs: list[PlannerSpec], data: str | Path, split: str, cfg: EvalConfig | None = None,
+                 runtime: str = "torch") -> list[Entry]:
+    """Every spec with its planner object, for the samples ``data/split`` (``eval.open_loop.build_planners``)."""
+    planners = build_planners(specs, data, split, cfg or EvalConfig(), runtime=runtime)
+    return [Entry(s, planners[s.label]) for s in specs]
 
 
 def reference_entry(entries: list[Entry], name: str | None) -> Entry | None:
@@ -83,8 +67,16 @@ def reference_entry(entries: list[Entry], name: str | None) -> Entry | None:
     return next((e for e in entries if e.kind == "vqbet"), None)
 
 
-def training_figures(run: str | Path) -> dict[str, Any]:
-    """From ``RUN/best.json``: the best checkpoint's step, its training wall time (s) and val L2 avg (m)."""
+def parameter_count(spec: PlannerSpec) -> int:
+    """The trainable parameters of a spec's network (its torch model, whichever runtime times it); 0 for cv."""
+    return 0 if spec.is_reference else sum(p.numel() for p in spec.build().model.parameters())
+
+
+def training_figures(run: str | Path | None) -> dict[str, Any]:
+    """From ``RUN/best.json``: the best checkpoint's step, its training wall time (s) and val L2 avg (m);
+    all None for a planner without a run (cv)."""
+    if run is None:
+        return {"best_step": None, "train_wall_s_to_best": None, "val_l2_avg_m": None}
     path = Path(run) / "best.json"
     if not path.is_file():
         raise DataError(f"{path}: missing (the run has no validated model)")
@@ -125,7 +117,7 @@ def time_planners(entries: list[Entry], obs: dict[str, np.ndarray], k: int, repe
                    "throughput_per_s": batch / float(np.median(t["big"]))} for name, t in times.items()}
 
 
-def _timed(planner: Planner, obs: dict[str, np.ndarray], kwargs: dict[str, Any]) -> float:
+def _timed(planner: Any, obs: dict[str, np.ndarray], kwargs: dict[str, Any]) -> float:
     t0 = time.perf_counter()
     planner.plan(obs, **kwargs)
     return time.perf_counter() - t0
@@ -139,8 +131,8 @@ def benchmark(entries: list[Entry], obs: dict[str, np.ndarray], k: int = 8, repe
     timing = time_planners(entries, obs, k, repeats, batch, batch_repeats, progress)
     rows = []
     for e in entries:
-        row: dict[str, Any] = {"name": e.name, "kind": e.kind, "run": e.run, "steps": e.steps,
-                               "parameters": sum(p.numel() for p in e.planner.model.parameters()),
+        row: dict[str, Any] = {"name": e.name, "kind": e.kind, "run": e.run, "steps": e.spec.steps,
+                               "parameters": parameter_count(e.spec),
                                **timing[e.name], **training_figures(e.run)}
         if ref is not None:
             r = timing[ref.name]
@@ -172,23 +164,21 @@ def format_table(result: dict[str, Any]) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", action="append", default=[], metavar="NAME=RUN", required=True,
-                        help="a trained run folder under a report name; repeat for every planner")
+    parser.add_argument("--planner", action="append", required=True, metavar="SPEC", help=spec_help())
     parser.add_argument("--data", required=True, help="samples folder the runs were trained on (observations)")
     parser.add_argument("--split", default="test", help="split the observations come from (default test)")
     parser.add_argument("--samples", type=positive_int, default=8, help="K for the sampled-plan latency (default 8)")
     parser.add_argument("--repeats", type=positive_int, default=30, help="timed batch-1 calls per planner")
     parser.add_argument("--batch-repeats", type=positive_int, default=3, help="timed batch-256 calls per planner")
-    parser.add_argument("--ditflow-steps", type=positive_int, nargs="+", default=list(DITFLOW_STEPS),
-                        help="Euler step counts to time each ditflow run at (default 10 100)")
     parser.add_argument("--reference", default=None, help="planner name ratios are taken to (default: first vqbet)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1, as closed loop)")
     parser.add_argument("--out", default=None, help="also write the figures as JSON to this file")
+    add_runtime_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
-    entries = load_entries(parse_runs(args.run), tuple(args.ditflow_steps))
+    entries = load_entries(parse_planner_specs(args.planner), args.data, args.split, runtime=args.runtime)
     obs = load_samples(args.data, args.split, limit=256, keys=OBS_KEYS)
     result = benchmark(entries, obs, args.samples, args.repeats, 256, args.batch_repeats, args.reference)
     for line in format_table(result):

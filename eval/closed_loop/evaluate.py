@@ -1,6 +1,6 @@
 """Run every (driver, episode) of a closed-loop evaluation: in-process, in 'spawn' workers or on Ray.
 
-Drivers are described by ``DriverSpec`` (kind, run folder, ``--select`` K) and built in
+Drivers are described by ``DriverSpec`` (a ``--planner`` spec and its samples folder) and built in
 the process that drives them, so a worker loads a planner once and reuses it. Every
 episode is a deterministic function of (driver, env, run seed, episode index), so the
 figures do not depend on the number of workers; wall-clock timings are kept apart from
@@ -16,46 +16,64 @@ from typing import Any
 
 from drivebet.config import from_dict, to_dict
 from drivebet.errors import ConfigError, DataError
+from drivebet.io import read_json_object
 from drivebet.observation import ObservationConfig, observation_features
 from drivebet.parallel import Backend, Task, raise_failures, run_tasks
 from drivebet.samples import read_manifest
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.drivers import DRIVERS, ConstantVelocityDriver, ExpertDriver, PlannerDriver
+from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.metrics import aggregate, episode_metrics
+from eval.planner_spec import RUNTIMES, PlannerSpec
 
 TIMING_KEYS = ("plan_s", "sim_s", "wall_s")  # wall-clock, kept out of the (reproducible) episode figures
 
 
 @dataclass(frozen=True)
 class DriverSpec:
-    """What to drive: ``kind`` in DRIVERS, the run folder for mlp/vqbet, the samples folder
-    holding the run's observation config when the run folder lacks it, and ``select_k``
-    (sample-and-select with K plans; 0 = off); ``name`` replaces the kind in the label (two runs
-    of one kind in one report)."""
+    """What to drive: a ``--planner`` spec's ``kind`` (expert, cv or a model kind), ``run`` folder,
+    ``select_k`` (sample-and-select with K plans; 0 = off), ``steps`` (integration steps; None = the
+    run's own) and ``name`` (the label's base, default the kind), plus the samples folder ``data`` that
+    holds the run's observation config when the run folder lacks it, and the ``runtime`` running the
+    network (``Planner.load``'s backend). ``DriverSpec.of`` makes one from a parsed ``PlannerSpec``."""
 
     kind: str
     run: str | None = None
     data: str | None = None
     select_k: int = 0
     name: str = ""
+    steps: int | None = None
+    runtime: str = "torch"
 
     def __post_init__(self) -> None:
-        if self.kind not in DRIVERS:
-            raise ConfigError(f"--driver: unknown driver {self.kind!r} (known: {', '.join(DRIVERS)})")
-        learned = self.kind not in ("expert", "cv")
-        if learned and not self.run:
-            raise ConfigError(f"--driver {self.kind}: needs --run RUN (a trained run folder)")
-        if self.select_k and not learned:
-            raise ConfigError(f"--select: needs a learned planner, not {self.kind!r}")
-        if self.select_k < 0:
-            raise ConfigError(f"--select: must be >= 1, got {self.select_k}")
+        if self.runtime not in RUNTIMES:
+            raise ConfigError(f"--runtime: {self.runtime!r} is not one of {list(RUNTIMES)}")
+        self.planner.label  # noqa: B018  (building the PlannerSpec checks kind, run, steps and select_k)
+
+    @classmethod
+    def of(cls, planner: PlannerSpec, data: str | None = None, runtime: str = "torch") -> DriverSpec:
+        """The driver of a parsed ``--planner`` spec; ``data`` and ``runtime`` only matter to a run's (a
+        reference's spec stays ``DriverSpec(kind)``, the one ``evaluate`` adds as the score's reference)."""
+        if planner.is_reference:
+            return cls(planner.kind, name="" if planner.name == planner.kind else planner.name)
+        return cls(planner.kind, planner.run, data, planner.select_k, planner.name, planner.steps, runtime)
+
+    @property
+    def planner(self) -> PlannerSpec:
+        """The planner spec this driver drives."""
+        return PlannerSpec(self.name or self.kind, self.kind, self.run, self.steps, self.select_k)
 
     @property
     def label(self) -> str:
-        """The driver's name in reports: name (default the kind), plus ``+selectK``."""
-        base = self.name or self.kind
-        return base if not self.select_k else f"{base}+select{self.select_k}"
+        """The driver's name in reports: ``NAME[@STEPS][+selectK]`` (NAME default the kind)."""
+        return self.planner.label
+
+    def check(self) -> None:
+        """Load a learned planner and its observation config once, so that a damaged run folder (or one
+        without its observation config) fails here, naming the file, before any episode is driven."""
+        if self.run is not None:
+            self.planner.build(runtime=self.runtime)
+            observation_config(self.run, self.data)
 
 
 def observation_config(run: str | Path, data: str | Path | None) -> tuple[ObservationConfig, str]:
@@ -68,7 +86,7 @@ def observation_config(run: str | Path, data: str | Path | None) -> tuple[Observ
     cpath = Path(run) / "config.json"
     if not cpath.is_file():
         raise DataError(f"{cpath}: missing (not a drivebet run folder)")
-    header = json.loads(cpath.read_text())
+    header = read_json_object(cpath)
     if "observation" in header:
         cfg, source = from_dict(ObservationConfig, header["observation"], "observation."), str(cpath)
     elif data is not None:
@@ -90,19 +108,17 @@ def observation_config(run: str | Path, data: str | Path | None) -> tuple[Observ
 
 
 def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
-    """Build the driver a spec names (loads the planner for mlp/vqbet)."""
+    """Build the driver a spec names (loads a learned kind's planner, with the spec's steps and runtime)."""
     if spec.kind == "expert":
         return ExpertDriver(cfg.expert, ObservationConfig())
     if spec.kind == "cv":
         return ConstantVelocityDriver(ObservationConfig())
     import torch
 
-    from drivebet.planner import Planner
-
     torch.set_num_threads(cfg.torch_threads)
-    planner = Planner.load(spec.run)
+    planner = spec.planner.build(runtime=spec.runtime)
     if planner.name != spec.kind:
-        raise ConfigError(f"--driver {spec.kind}: run {spec.run} holds a {planner.name!r} model")
+        raise ConfigError(f"--planner {spec.label}: run {spec.run} holds a {planner.name!r} model, not {spec.kind!r}")
     obs_cfg, _ = observation_config(spec.run, spec.data)
     return PlannerDriver(planner, obs_cfg, cfg.planner, cfg.select, spec.select_k)
 

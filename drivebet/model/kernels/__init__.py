@@ -4,10 +4,15 @@
 (``$DRIVEBET_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/drivebet/kernels``, else
 ``~/.cache/drivebet/kernels``), keyed by the source and the headers beside it, the flags, the
 compiler's version and the CPU's instruction-set flags (the code is built for this CPU), and loads it with ctypes. It
-returns None where the kernel is off (``DRIVEBET_KERNELS=0`` turns all off; a comma-separated list
-of names, e.g. ``attention,pool``, keeps only those), where no compiler is found or where
-compiling fails (the reason is kept in ``unavailable_reason``): callers then use their
-plain torch version, which computes the same function. ``for_tensors`` is the check every caller
+returns None where the kernel is off, where no compiler is found or where compiling fails (the
+reason is kept in ``unavailable_reason``): callers then use their plain torch version, which
+computes the same function.
+
+The kernels are opt-in: ``DRIVEBET_KERNELS=1`` turns all on, a comma-separated list of names
+(e.g. ``attention,pool``) only those; unset or 0, every caller runs torch ops. They make a CPU
+training step faster, but their dropout masks differ from the torch path's and their sums are
+ordered differently, so a run's bits depend on whether they ran (and on this machine's compiler
+and CPU): the default keeps a run's bits a function of its seed and config. ``for_tensors`` is the check every caller
 makes: the kernel, where all the given tensors are CPU float32 / bfloat16 ones.
 
 No torch headers are needed: the kernels take raw pointers to contiguous float32 / bfloat16 /
@@ -50,12 +55,12 @@ DTYPES = (torch.float32, torch.bfloat16)   # what the kernels read and write
 
 
 def enabled(name: str | None = None) -> bool:
-    """Whether kernel ``name`` (any kernel, when None) may be used: ``DRIVEBET_KERNELS`` unset, 1, on,
-    true, yes or all -> every kernel; 0, off, false, no or empty -> none; else a comma-separated
+    """Whether kernel ``name`` (any kernel, when None) may be used: ``DRIVEBET_KERNELS`` 1, on, true,
+    yes or all -> every kernel; unset, 0, off, false, no or empty -> none; else a comma-separated
     list of the kernels to use (the others run as torch ops)."""
     if _only is not None:
         return bool(_only) if name is None else name in _only
-    setting = os.environ.get("DRIVEBET_KERNELS", "1").strip().lower()
+    setting = os.environ.get("DRIVEBET_KERNELS", "0").strip().lower()
     if setting in ("1", "on", "true", "yes", "all"):
         return True
     if setting in ("0", "off", "false", "no", ""):
@@ -194,7 +199,7 @@ def names() -> list[str]:
 def describe() -> str:
     """One line for benchmarks: which kernels this process uses, or why none."""
     if not enabled():
-        return "C kernels off (DRIVEBET_KERNELS=0): torch ops"
+        return "C kernels off (opt-in: DRIVEBET_KERNELS=1): torch ops"
     every = names()
     built = [n for n in every if library(n) is not None]
     missing = [f"{n} ({unavailable_reason.get(n, 'off by DRIVEBET_KERNELS')})" for n in every if n not in built]

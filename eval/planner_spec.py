@@ -1,0 +1,199 @@
+"""One way to name a planner on every command: the ``--planner SPEC`` grammar.
+
+A spec is one of
+
+- ``NAME=RUN``: the trained run folder RUN under the report label NAME; the model kind is read from
+  ``RUN/config.json`` (field ``model``);
+- ``RUN``: a run folder under its folder name;
+- a reference: ``cv`` (constant velocity) or ``expert`` (the highway-env IDM/MOBIL expert, only
+  where a command drives highway-env); ``NAME=cv`` / ``NAME=expert`` name one.
+
+``cv`` and ``expert`` are references unless they hold a ``/`` or name a folder with a ``config.json``
+(``./cv`` always means the folder). The name part takes options, in any order:
+``NAME@STEPS`` sets the integration steps of a kind whose run config has a ``<kind>.steps`` setting
+(DiTFlow's Euler steps: ``ditflow@10=runs/ditflow``), ``NAME+selectK`` drives closed-loop
+sample-and-select over K plans (kinds that sample: ``MODEL_KINDS[kind].samples``;
+``vqbet+select8=runs/vqbet``). The label is ``NAME[@STEPS][+selectK]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drivebet.checkpoint import CONFIG_FILE
+from drivebet.errors import ConfigError, DataError
+from drivebet.io import read_json_object
+from drivebet.model.registry import MODEL_KINDS
+from drivebet.train_config import RunConfig
+
+REFERENCES = ("cv", "expert")
+RUNTIMES = ("torch", "onnx")         # --runtime: Planner.load's backend
+SPEC_HELP = ("NAME=RUN (kind from RUN/config.json), RUN (named after its folder), or a reference: cv"
+             "{expert}; options on the name: NAME@STEPS (DiTFlow integration steps){select}; repeatable")
+_NAME = re.compile(r"[A-Za-z0-9_.:-]+")
+_OPTION = re.compile(r"@(?P<steps>\d+)|\+select(?P<select>\d+)")
+
+
+def spec_help(expert: bool = False, select: bool = False) -> str:
+    """The ``--planner`` help text of a command that drives the expert / takes ``+selectK``, or not."""
+    return SPEC_HELP.format(expert=", expert" if expert else "",
+                            select=", NAME+selectK (closed-loop sample-and-select over K plans)" if select else "")
+
+
+def add_runtime_argument(parser: argparse.ArgumentParser) -> None:
+    """``--runtime torch|onnx``: what runs the learned planners' networks (``Planner.load(backend=...)``)."""
+    parser.add_argument("--runtime", choices=RUNTIMES, default="torch",
+                        help="what runs the learned planners' networks (default torch)")
+
+
+def takes_steps(kind: str) -> bool:
+    """Whether runs of ``kind`` have a ``<kind>.steps`` setting (integration steps, an inference setting)."""
+    section = getattr(RunConfig(), kind, None)
+    return dataclasses.is_dataclass(section) and any(f.name == "steps" for f in dataclasses.fields(section))
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """A planner as a command names it: ``name`` (the label's base), ``kind`` (a ``MODEL_KINDS`` kind, ``cv``
+    or ``expert``), ``run`` (the run folder of a learned kind, else None), ``steps`` (integration steps, or
+    None for the run's own) and ``select_k`` (closed-loop sample-and-select plans; 0 = off). ``text`` is the
+    spec as written, for error messages."""
+
+    name: str
+    kind: str
+    run: str | None = None
+    steps: int | None = None
+    select_k: int = 0
+    text: str = ""
+
+    def __post_init__(self) -> None:
+        where = f"--planner {self.text or self.label!r}"
+        if self.kind not in REFERENCES and self.kind not in MODEL_KINDS:
+            raise ConfigError(f"{where}: kind {self.kind!r} is not one of {[*REFERENCES, *MODEL_KINDS]}")
+        if (self.run is None) != self.is_reference:
+            raise ConfigError(f"{where}: {'a reference takes no' if self.is_reference else 'needs a'} run folder")
+        if self.steps is not None and (self.is_reference or not takes_steps(self.kind) or self.steps < 1):
+            raise ConfigError(f"{where}: @{self.steps} sets integration steps (>= 1), which a {self.kind} "
+                              f"planner does not take (kinds that do: "
+                              f"{[k for k in MODEL_KINDS if takes_steps(k)]})")
+        if self.select_k and (self.is_reference or not MODEL_KINDS[self.kind].samples or self.select_k < 1):
+            raise ConfigError(f"{where}: +select{self.select_k} needs a planner that samples K >= 1 different "
+                              f"plans, not {self.kind} (kinds that do: "
+                              f"{[k for k, v in MODEL_KINDS.items() if v.samples]})")
+
+    @property
+    def is_reference(self) -> bool:
+        """cv or expert: no trained run."""
+        return self.kind in REFERENCES
+
+    @property
+    def label(self) -> str:
+        """The planner's name in reports: ``NAME[@STEPS][+selectK]``."""
+        return (self.name + ("" if self.steps is None else f"@{self.steps}")
+                + (f"+select{self.select_k}" if self.select_k else ""))
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        """The run-config settings this spec changes at load (``Planner.load(overrides=...)``)."""
+        return {} if self.steps is None else {f"{self.kind}.steps": self.steps}
+
+    def build(self, device: str = "cpu", runtime: str = "torch",
+              features: dict[str, list[dict[str, str]]] | None = None,
+              num_waypoints: int = 12, dt: float = 0.5) -> Any:
+        """The planner object (``plan(obs, num_samples, greedy, temperature, top_k, seed) -> Plan``): a run's
+        ``drivebet.planner.Planner`` on ``device`` with ``runtime`` as its backend, or for ``cv`` an
+        ``eval.planners.ConstantVelocityPlanner`` of ``num_waypoints`` waypoints ``dt`` s apart (its speed
+        column found by name in ``features``, the manifest's; column 0 without them). ``expert`` has no
+        planner object: a ConfigError."""
+        if self.kind == "expert":
+            raise ConfigError(f"--planner {self.text or self.label!r}: the expert drives only inside highway-env "
+                              f"(eval closed-loop, bench closed-loop, eval probes); it cannot plan here")
+        if self.kind == "cv":
+            from eval.planners import ConstantVelocityPlanner
+
+            if features is None:
+                return ConstantVelocityPlanner(num_waypoints=num_waypoints, dt=dt)
+            return ConstantVelocityPlanner.from_features(features, num_waypoints, dt)
+        from drivebet.planner import Planner
+
+        return Planner.load(self.run, device=device, backend=runtime, overrides=self.overrides)
+
+
+def run_kind(run: str | Path) -> str:
+    """The model kind of a run folder: ``config.json``'s field ``model``; a DataError naming the file when
+    it is missing, corrupt or names no known kind."""
+    path = Path(run) / CONFIG_FILE
+    kind = read_json_object(path).get("model")
+    if kind not in MODEL_KINDS:
+        raise DataError(f"{path}: field 'model' is {kind!r}, expected one of {list(MODEL_KINDS)}")
+    return kind
+
+
+def _is_run(text: str) -> bool:
+    return "/" in text or (Path(text) / CONFIG_FILE).is_file() or text not in REFERENCES
+
+
+def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False) -> PlannerSpec:
+    """One ``--planner`` value -> its PlannerSpec (the module docstring has the grammar); a run's kind is read
+    from its config.json now.
+
+    ``expert``: the command can drive the highway-env expert; ``select``: it drives closed loop, where
+    ``+selectK`` means something. Otherwise those are a ConfigError naming the spec, as are a malformed name,
+    an option the kind cannot take and a run folder that does not exist."""
+    where = f"--planner {text!r}"
+    head, sep, target = text.partition("=")
+    if not sep or "/" in head:
+        head, target = "", text
+    if not target or (sep and not head):
+        raise ConfigError(f"{where}: expected NAME=RUN, RUN, or one of {list(REFERENCES)}")
+    name, options = re.match(r"([^@+]*)(.*)", head).groups()
+    steps, select_k = None, 0
+    for part in re.finditer(r"[@+][^@+]*", options):
+        m = _OPTION.fullmatch(part.group())
+        if m is None:
+            raise ConfigError(f"{where}: option {part.group()!r} is neither @STEPS nor +selectK")
+        if m["steps"] is not None:
+            steps = int(m["steps"])
+        else:
+            select_k = int(m["select"])
+    if select_k and not select:
+        raise ConfigError(f"{where}: +select{select_k} is a closed-loop option (eval closed-loop, "
+                          f"bench closed-loop, data dagger); this command does not drive")
+    if _is_run(target):
+        if not Path(target).is_dir():
+            raise ConfigError(f"{where}: {target} is neither a run folder nor one of {list(REFERENCES)}")
+        kind, run = run_kind(target), target
+        name = name if head else Path(os.path.abspath(target)).name
+    else:
+        kind, run = target, None
+        name = name if head else target
+    if kind == "expert" and not expert:
+        raise ConfigError(f"{where}: this command cannot drive the highway-env expert (only eval closed-loop, "
+                          f"bench closed-loop and eval probes do)")
+    if head and not _NAME.fullmatch(name):
+        raise ConfigError(f"{where}: name {name!r} must be letters, digits and _ . : - only")
+    return PlannerSpec(name, kind, run, steps, select_k, text)
+
+
+def parse_planner_specs(texts: list[str] | None, *, expert: bool = False, select: bool = False) -> list[PlannerSpec]:
+    """Every ``--planner`` value, in order (``parse_planner_spec``); at least one, and no two with one label."""
+    specs = [parse_planner_spec(t, expert=expert, select=select) for t in texts or []]
+    if not specs:
+        raise ConfigError("--planner: give at least one planner (NAME=RUN, RUN, or cv)")
+    check_labels(specs)
+    return specs
+
+
+def check_labels(specs: list[PlannerSpec]) -> None:
+    """A ConfigError naming the first spec whose label another spec has too."""
+    labels = [s.label for s in specs]
+    for spec in specs:
+        if labels.count(spec.label) > 1:
+            raise ConfigError(f"--planner {spec.text or spec.label!r}: label {spec.label!r} is given twice in "
+                              f"{labels}; name them apart with NAME=RUN")
