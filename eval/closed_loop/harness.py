@@ -44,7 +44,9 @@ class EpisodeLog:
     ego's lane (inf when none or not closing); crashed / crash_time (s, NaN if none);
     replans and fallbacks counted; plan_s / sim_s / wall_s wall-clock seconds spent deciding
     (observation, planner, selection), simulating the world, and in the whole loop (logging
-    included); end: "duration" | "crash" | "terminated"; env_id: the world source's name.
+    included); end: "duration" | "crash" | "terminated"; env_id: the world source's name;
+    partner: (7,) box (x, y, yaw, vx, vy, length, width) of the agent hit, None without a crash;
+    events: what the world's scripted events did; ego_length: m, of the ego box.
     """
 
     driver: str
@@ -63,6 +65,9 @@ class EpisodeLog:
     wall_s: float
     end: str
     road: Road | None = field(repr=False, default=None)
+    partner: np.ndarray | None = None
+    events: list[dict] = field(default_factory=list)
+    ego_length: float = 5.0
 
 
 def is_usable(plan: np.ndarray | None) -> bool:
@@ -113,6 +118,9 @@ def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, 
     times = np.arange(1, obs_cfg.future_steps + 1) / obs_cfg.future_hz
     n_steps = round(episode_duration(world, cfg) * SIM_HZ)
 
+    past = world.history((obs_cfg.track_len - 1) * log_stride)      # a replay's logged past, oldest first
+    for past_state in past[::-1][log_stride - 1::log_stride][::-1]:
+        track.push(past_state)
     state = world.ego_state()
     track.push(state)
     states, ttcs = [state], [world.leader_ttc()]
@@ -152,9 +160,11 @@ def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, 
             end = "terminated"
             break
     wall_s = time.perf_counter() - start
+    partner, events = world.crash_partner(), world.events_log()
     world.close()
     states_arr = np.array(states)
     return EpisodeLog(driver=driver.name, env_id=source.name, episode=episode, env_seed=env_seed,
                       t=np.round(np.arange(len(states_arr)) * SIM_DT, 6), state=states_arr, ttc=np.array(ttcs),
                       crashed=world.crashed, crash_time=crash_time, replans=replans, fallbacks=fallbacks,
-                      plan_s=plan_s, sim_s=sim_s, wall_s=wall_s, end=end, road=world.road)
+                      plan_s=plan_s, sim_s=sim_s, wall_s=wall_s, end=end, road=world.road,
+                      partner=partner, events=events, ego_length=float(world.ego_size()[0]))

@@ -120,6 +120,27 @@ def count_lane_changes(events: np.ndarray, hold_steps: int) -> int:
     return int(np.abs(np.diff(level[starts][keep])).sum())
 
 
+def collision_at_fault(state: np.ndarray, length: float, lane_heading: float, partner: np.ndarray | None,
+                       cfg: MetricsConfig) -> bool:
+    """Whether a collision is the ego's fault (nuPlan's at-fault rule in a highway's terms).
+
+    ``state`` (4,) the ego's world x, y, yaw, speed at the collision, ``length`` its box length (m),
+    ``lane_heading`` the direction of its lane there (rad), ``partner`` the (7,) box it hit. Not at
+    fault: an ego (nearly) stopped (speed < ``at_fault_min_speed``), or one keeping its lane (speed
+    across the lane <= ``at_fault_lane_keep_mps``) hit from behind or from the side (the partner's
+    centre not ahead of the ego's front bumper). At fault: every front hit, and every hit while
+    changing lanes. Without a known partner the collision counts as at fault.
+    """
+    x, y, yaw, speed = (float(v) for v in state)
+    if speed < cfg.at_fault_min_speed:
+        return False
+    if partner is None:
+        return True
+    rel_x = np.cos(yaw) * (partner[0] - x) + np.sin(yaw) * (partner[1] - y)     # m ahead of the ego's centre
+    keeps_lane = abs(speed * np.sin(yaw - lane_heading)) <= cfg.at_fault_lane_keep_mps
+    return bool(rel_x > 0.5 * length or not keeps_lane)
+
+
 def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry | None = None) -> dict[str, Any]:
     """Per-episode figures of METRICS.md from an EpisodeLog (JSON-ready; TTC None when never defined)."""
     geometry = geometry or RoadGeometry(log.road)
@@ -132,6 +153,8 @@ def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry 
     progress = float((np.diff(xy, axis=0) * direction).sum())
     events = lane_changes(geometry, xy[:, None], yaw[:, None], np.ones((len(xy), 1), dtype=bool))[:, 0]
     min_ttc = float(np.min(log.ttc))
+    at_fault = log.crashed and collision_at_fault(log.state[-1], log.ego_length, float(lane["heading"][-1]),
+                                                  log.partner, cfg)
     return {
         "driver": log.driver,
         "env_id": log.env_id,
@@ -141,6 +164,8 @@ def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry 
         "duration_s": float(log.t[-1]),
         "collided": log.crashed,
         "collision_time_s": None if not log.crashed else round(float(log.crash_time), 6),
+        "at_fault": at_fault,
+        "events": log.events,
         "off_road": bool((~on_road).any()),
         "off_road_s": float((~on_road).sum() * dt),
         "progress_m": progress,
@@ -194,6 +219,8 @@ def aggregate(episodes: list[dict[str, Any]], expert_progress: dict[int, float] 
         "collisions": collisions,
         "collision_rate": collisions / n if n else 0.0,
         "collision_rate_ci95": [lo, hi],
+        "at_fault_collisions": sum(m["at_fault"] for m in episodes),
+        "at_fault_rate": sum(m["at_fault"] for m in episodes) / n if n else 0.0,
         "mean_speed": float(np.mean([m["mean_speed"] for m in episodes])),
         "mean_progress_m": float(np.mean([m["progress_m"] for m in episodes])),
         "off_road_rate": float(np.mean([m["off_road"] for m in episodes])),

@@ -23,25 +23,28 @@ FORMAT = "drivebet-closed-loop"
 
 
 def markdown(result: dict[str, Any]) -> str:
-    """The report's markdown: settings, the side-by-side table, timings and conventions."""
+    """The report's markdown: settings (``result["description"]`` where a world source words them), the
+    side-by-side table, timings and conventions."""
     lines = [
         f"# Closed loop: {result['env_id']}",
         "",
-        f"{result['episodes']} episodes per driver, run seed {result['seed']} (episode i starts from the traffic "
-        f"of `record-highway --seed {result['seed']}` scene i); simulation at 10 Hz, replanning at "
-        f"{result['config']['replan_hz']} Hz. The score's progress ratio is against the `{result['reference']}` "
-        "on the same seeds.",
+        result.get("description") or (
+            f"{result['episodes']} episodes per driver, run seed {result['seed']} (episode i starts from the traffic "
+            f"of `record-highway --seed {result['seed']}` scene i); simulation at 10 Hz, replanning at "
+            f"{result['config']['replan_hz']} Hz. The score's progress ratio is against the `{result['reference']}` "
+            "on the same seeds."),
         "",
-        "| driver | collision rate [95% Wilson] | mean speed (m/s) | mean progress (m) | progress ratio "
+        "| driver | collision rate [95% Wilson] | at fault | mean speed (m/s) | mean progress (m) | progress ratio "
         "| off-road rate | comfort rate | TTC >= 0.95 s | lane changes / ep | fallbacks | score |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, d in result["drivers"].items():
         a = d["aggregate"]
         lo, hi = a["collision_rate_ci95"]
         name = label if d["requested"] else f"{label} (reference)"
         lines.append(
-            f"| {name} | {100 * a['collision_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] | {a['mean_speed']:.2f} "
+            f"| {name} | {100 * a['collision_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] "
+            f"| {100 * a['at_fault_rate']:.1f}% | {a['mean_speed']:.2f} "
             f"| {a['mean_progress_m']:.1f} | {a['mean_progress_ratio']:.3f} | {100 * a['off_road_rate']:.1f}% "
             f"| {100 * a['comfort_rate']:.1f}% | {100 * a['ttc_ok_rate']:.1f}% | {a['mean_lane_changes']:.2f} "
             f"| {a['fallbacks']} ({100 * a['fallback_rate']:.1f}% of replans) | {a['score']:.3f} |")
@@ -56,7 +59,9 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "## Conventions (METRICS.md, closed loop)",
         "",
-        "- Collision: highway-env's own box collision of the ego; rate over episodes, 95% Wilson score interval.",
+        "- Collision: the world's box collision of the ego (highway-env's own); rate over episodes, 95% Wilson "
+        "score interval. At fault: every front hit and every hit while changing lanes; not being hit from behind "
+        "or the side while keeping lane, nor any hit while (nearly) stopped (nuPlan's rule).",
         "- Progress: distance travelled along the lane direction; off-road: the ego centre outside the union of "
         "lane polygons at any step.",
         "- Comfort (nuPlan bounds, Savitzky-Golay derivatives of the 10 Hz track): longitudinal acceleration in "

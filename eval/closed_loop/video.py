@@ -14,10 +14,11 @@ import imageio.v3 as iio
 import numpy as np
 
 from drivebet.io import atomic_path
-from eval.closed_loop.config import ClosedLoopConfig, EnvConfig
+from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import Decision
 from eval.closed_loop.frames import ego_to_world
-from eval.closed_loop.harness import EpisodeLog, run_episode
+from eval.closed_loop.harness import EpisodeLog, run_episode, source_of
+from eval.closed_loop.world import HighwaySource
 
 PLAN_COLOUR = np.array([230, 30, 30], dtype=np.uint8)
 PROPOSAL_COLOUR = np.array([90, 170, 255], dtype=np.uint8)
@@ -78,14 +79,16 @@ class FrameRecorder:
         self.frames.append(image)
 
 
-def record_video(driver, env_id: str, run_seed: int, cfg: ClosedLoopConfig, out: str | Path) -> EpisodeLog:
-    """Drive episode ``cfg.video.episode`` with rendering on and write it as a GIF at ``out``."""
+def record_video(driver, source: str | HighwaySource, run_seed: int, cfg: ClosedLoopConfig,
+                 out: str | Path) -> EpisodeLog:
+    """Drive episode ``cfg.video.episode`` of ``source`` (a highway-env id or a HighwaySource, e.g. a
+    scenario's) with rendering on and write it as a GIF at ``out``."""
     v = cfg.video
     screen = {"screen_width": v.screen_width, "screen_height": v.screen_height}
-    render_cfg = dataclasses.replace(cfg, env=EnvConfig(common={**cfg.env.common, **screen},
-                                                        per_env=cfg.env.per_env))
+    source = source_of(source, cfg)
+    source = dataclasses.replace(source, env_config={**source.env_config, **screen})
     recorder = FrameRecorder(v.every)
-    log = run_episode(driver, env_id, run_seed, v.episode, render_cfg, render=True, on_step=recorder)
+    log = run_episode(driver, source, run_seed, v.episode, cfg, render=True, on_step=recorder)
     with atomic_path(out) as tmp:
         iio.imwrite(tmp, np.stack(recorder.frames), extension=".gif", duration=1000.0 / v.fps, loop=0)
     return log

@@ -86,6 +86,10 @@ class World(Protocol):
     def ego_size(self) -> np.ndarray:
         """(2,) length, width of the ego box, m."""
 
+    def history(self, n: int) -> np.ndarray:
+        """(k, 4) world x, y, yaw, speed of the ego at the k <= n simulation steps before the episode
+        began, oldest first (a replay's logged past; (0, 4) where the ego has none)."""
+
     def agents(self) -> tuple[np.ndarray, np.ndarray]:
         """Other agents: ((N, 7) x, y, yaw, vx, vy, length, width, (N,) int8 agent type)."""
 
@@ -109,6 +113,12 @@ class World(Protocol):
 
     def leader_ttc(self) -> float:
         """Time-to-collision, s, to the agent ahead in the ego's lane at constant speeds (inf if none)."""
+
+    def crash_partner(self) -> np.ndarray | None:
+        """(7,) box (as ``agents`` rows) of the agent the ego collided with, None before any collision."""
+
+    def events_log(self) -> list[dict[str, Any]]:
+        """What the episode's scripted events did (JSON-ready; [] without events)."""
 
     def close(self) -> None:
         """Release the simulator."""
@@ -140,6 +150,8 @@ def snapshot(world: World, track: EgoTrack) -> WorldSnapshot:
 # An event inside a highway-env episode (a scenario's scripted hazard): ``start(world, rng)`` once the
 # ego is installed, then ``before_move(world)`` every step after all vehicles chose their controls.
 class Event(Protocol):
+    log: dict[str, Any]     # what the event did (kind, when, who), JSON-ready
+
     def start(self, world: HighwayWorld, rng: np.random.Generator) -> None: ...
 
     def before_move(self, world: HighwayWorld) -> None: ...
@@ -190,6 +202,10 @@ class HighwayWorld:
     def ego_size(self) -> np.ndarray:
         """(2,) the ego's highway-env LENGTH and WIDTH, m."""
         return np.array([self.ego.LENGTH, self.ego.WIDTH], dtype=np.float64)
+
+    def history(self, n: int) -> np.ndarray:
+        """A highway-env episode starts at reset: no past, (0, 4)."""
+        return np.zeros((0, 4))
 
     def agents(self) -> tuple[np.ndarray, np.ndarray]:
         """Other vehicles: ((N, 7) x, y, yaw, vx, vy, length, width world frame, (N,) int8 type)."""
@@ -247,6 +263,22 @@ class HighwayWorld:
         closing = (ego.speed * np.cos(ego.heading - lane.heading_at(s_ego))
                    - leader.speed * np.cos(leader.heading - lane.heading_at(s_lead)))
         return float(gap / closing) if closing > 0.0 else float("inf")
+
+    def crash_partner(self) -> np.ndarray | None:
+        """(7,) box of the crashed vehicle nearest to the ego once the ego crashed (highway-env marks both)."""
+        if not self.crashed:
+            return None
+        hit = [v for v in self.others() if v.crashed]
+        if not hit:
+            return None
+        r = vehicle_rows(hit, self.lane_id_of)
+        boxes = np.stack([r[k] for k in AGENT_COLUMNS], axis=1)
+        ego = self.ego_state()
+        return boxes[int(np.argmin(np.hypot(boxes[:, 0] - ego[0], boxes[:, 1] - ego[1])))]
+
+    def events_log(self) -> list[dict[str, Any]]:
+        """Each event's ``log`` dict, in order."""
+        return [dict(event.log) for event in self.events]
 
     def close(self) -> None:
         """Close the env."""

@@ -1,0 +1,1 @@
+"""The closed-loop scenario suite: scripted hazards inside highway-env traffic, one report per suite."""

@@ -1,0 +1,105 @@
+"""The scenario suite's report folder: ``metrics.json``, ``report.md`` and ``suite.png``, written atomically.
+
+``report.md``: two overview tables (one row per planner, one column per scenario: collision rate with
+its 95% Wilson interval, and the score), the keep rule per scenario, then one table per scenario with
+collisions, at-fault collisions, off-road, progress, comfort, TTC and the score. ``suite.png``: the
+collision rates and scores as two heat maps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drivebet.io import write_json, write_text  # noqa: E402
+from eval.scenarios.suite import CV_MIN, EXPERT_MAX  # noqa: E402
+
+FORMAT = "drivebet-scenario-suite"
+
+
+def _rate(a: dict[str, Any]) -> str:
+    lo, hi = a["collision_rate_ci95"]
+    return f"{100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _cell(result: dict[str, Any], label: str, key: str) -> str:
+    d = result["drivers"].get(label)
+    if d is None:
+        return "-"
+    a = d["aggregate"]
+    return _rate(a) if key == "collisions" else f"{a['score']:.3f}"
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The report's markdown (see the module docstring)."""
+    names, labels = result["order"], result["drivers"]
+    sc = result["scenarios"]
+    head = "| planner | " + " | ".join(names) + " |"
+    rule = "| --- " * (len(names) + 1) + "|"
+    lines = [f"# Scenario suite: {result['suite']}", "",
+             f"{result['episodes']} episodes per scenario and planner, run seed {result['seed']}; simulation at "
+             "10 Hz, replanning at 2 Hz; the expert (IDM/MOBIL, driving itself) is the score's progress reference.",
+             "", "## Collision rate [95% Wilson]", "", head, rule]
+    lines += [f"| {lab} | " + " | ".join(_cell(sc[n], lab, "collisions") for n in names) + " |" for lab in labels]
+    lines += ["", "## Score", "", head, rule]
+    lines += [f"| {lab} | " + " | ".join(_cell(sc[n], lab, "score") for n in names) + " |" for lab in labels]
+    lines += ["", f"## Keep rule: expert <= {100 * EXPERT_MAX:.0f}% and cv >= {100 * CV_MIN:.0f}% collisions", "",
+              "| scenario | expert | cv | discriminates | hazard fired in | description |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for n in names:
+        k = sc[n]["keep"]
+        lines.append(f"| {n} | {100 * k['expert_collision_rate']:.0f}% | {100 * k['cv_collision_rate']:.0f}% "
+                     f"| {'yes' if k['discriminates'] else 'no'} | {100 * sc[n]['hazards_fired']:.0f}% of episodes "
+                     f"| {sc[n]['description']} |")
+    for n in names:
+        lines += ["", f"## {n}", "", sc[n]["description"], "",
+                  "| planner | collisions [95% Wilson] | at fault | off-road | progress (m) | progress ratio "
+                  "| comfort | TTC >= 0.95 s | lane changes / ep | score |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for lab, d in sc[n]["drivers"].items():
+            a = d["aggregate"]
+            lines.append(f"| {lab} | {_rate(a)} | {100 * a['at_fault_rate']:.0f}% | {100 * a['off_road_rate']:.0f}% "
+                         f"| {a['mean_progress_m']:.0f} | {a['mean_progress_ratio']:.3f} "
+                         f"| {100 * a['comfort_rate']:.0f}% | {100 * a['ttc_ok_rate']:.0f}% "
+                         f"| {a['mean_lane_changes']:.2f} | {a['score']:.3f} |")
+    lines += ["", "At fault: every front hit and every hit while changing lanes; not being hit from behind or the "
+              "side while keeping lane, nor any hit while (nearly) stopped. Score: METRICS.md's nuPlan-style "
+              "closed-loop score against the expert's progress on the same episode.",
+              "", "Files: `metrics.json` (every episode's figures and hazard log), `suite.png`"
+              + (", videos: " + ", ".join(f"`{v}`" for v in result["videos"]) if result.get("videos") else "")
+              + ".", ""]
+    return "\n".join(lines)
+
+
+def plot_suite(result: dict[str, Any], path: Path) -> None:
+    """Two heat maps, planners x scenarios: collision rate and score."""
+    names, labels = result["order"], result["drivers"]
+    sc = result["scenarios"]
+    grids = {key: np.array([[sc[n]["drivers"][lab]["aggregate"][key] if lab in sc[n]["drivers"] else np.nan
+                             for n in names] for lab in labels]) for key in ("collision_rate", "score")}
+    fig, axes = plt.subplots(1, 2, figsize=(2.0 + 1.3 * len(names), 1.2 + 0.5 * len(labels)), squeeze=False)
+    for ax, (key, grid), cmap in zip(axes[0], grids.items(), ("Reds", "Greens"), strict=True):
+        ax.imshow(grid, cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
+        ax.set_xticks(range(len(names)), names, rotation=35, ha="right")
+        ax.set_yticks(range(len(labels)), labels)
+        ax.set_title(key.replace("_", " "))
+        for (i, j), v in np.ndenumerate(grid):
+            ax.text(j, i, "-" if np.isnan(v) else (f"{100 * v:.0f}%" if key == "collision_rate" else f"{v:.2f}"),
+                    ha="center", va="center", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(result: dict[str, Any], folder: Path) -> Path:
+    """Write metrics.json, report.md and suite.png into the (temporary) report folder; the path of report.md."""
+    write_json(folder / "metrics.json", {"format": FORMAT, **result})
+    write_text(folder / "report.md", markdown(result))
+    plot_suite(result, folder / "suite.png")
+    return folder / "report.md"

@@ -1,0 +1,181 @@
+"""The scenario suite: every shipped scenario's hazard happens, episodes repeat, the at-fault rule, the CLI."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from drivebet.cli import main
+from drivebet.config import default_config_path, load_config
+from drivebet.observation import ObservationConfig
+from eval.closed_loop.config import ClosedLoopConfig, MetricsConfig
+from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver
+from eval.closed_loop.harness import run_episode
+from eval.closed_loop.metrics import collision_at_fault, episode_metrics
+from eval.scenarios.config import load_scenario, load_suite
+from eval.scenarios.hazards import TruckVehicle
+
+CFG = load_config(default_config_path("closed_loop.yaml"), ClosedLoopConfig)
+SEED = 6000
+
+
+def drive(name: str, driver=None, duration_s: float | None = None, episode: int = 0, on_step=None):
+    """One episode of shipped scenario ``name`` (constant velocity unless told), its log."""
+    scenario = load_scenario(name)
+    cfg = scenario.closed_loop_config(CFG)
+    if duration_s is not None:
+        cfg = dataclasses.replace(cfg, duration_s=duration_s)
+    driver = driver or ConstantVelocityDriver(ObservationConfig())
+    return run_episode(driver, scenario.source(CFG), SEED, episode, cfg, on_step=on_step)
+
+
+def test_the_hard_suite_lists_every_shipped_scenario_and_each_loads():
+    suite, scenarios = load_suite("hard")
+    shipped = sorted(p.stem for p in default_config_path("scenarios").glob("*.yaml"))
+    assert suite == "hard" and sorted(s.name for s in scenarios) == shipped
+    assert len(shipped) == 8
+
+
+def test_cut_in_car_enters_the_ego_lane_at_the_drawn_time_gap_and_cv_hits_it():
+    seen = []
+
+    def watch(world, decision, anchor, plan):
+        car = world.events[0].car
+        seen.append((world.time, car.lane_index == world.ego.lane_index, float(car.speed)))
+
+    log = drive("cut-in", on_step=watch)
+    event = log.events[0]
+    assert event["kind"] == "cut_in" and event["fired"]
+    assert 0.5 - 0.05 <= event["fired_time_gap_s"] <= 1.2 + 0.05
+    assert event["start_s"] <= event["fired_at_s"] <= event["start_s"] + 0.2  # it held its gap until then
+    entered = [t for t, same, _ in seen if same]
+    assert entered and entered[0] > event["fired_at_s"]                       # it crossed into the ego's lane
+    assert log.crashed and log.crash_time > entered[0]                        # and the unreacting ego hit it
+    m = episode_metrics(log, CFG.metrics)
+    assert m["at_fault"]                                                       # a front hit
+
+
+def test_hard_brake_leader_brakes_at_the_drawn_rate_to_the_drawn_speed():
+    speeds = []
+    log = drive("hard-brake", driver=ExpertDriver(CFG.expert, ObservationConfig()),
+                on_step=lambda world, *_: speeds.append(float(world.events[0].leader.speed)))
+    event = log.events[0]
+    assert event["fired"] and 6.0 <= event["decel_mps2"] <= 8.0 and event["final_fraction"] in (0.0, 0.3)
+    v = np.array(speeds)
+    decel = -np.diff(v) / 0.1
+    assert decel.max() == pytest.approx(event["decel_mps2"], abs=5e-4)   # the log rounds to 3 decimals
+    final = event["final_fraction"] * event["speed_mps"]
+    reached = int(np.flatnonzero(v <= final + 5e-4)[0])
+    assert v[reached] == pytest.approx(final, abs=5e-4)        # braked exactly down to it
+    assert (v[reached:] <= v[reached] + 1e-9).all()            # and never faster again (slower only for its IDM)
+    assert not log.crashed          # the expert brakes in time
+
+
+def test_stopped_car_stands_beyond_the_perception_range_and_cv_runs_into_it():
+    first = {}
+
+    def watch(world, *_):
+        if not first:
+            ego = world.ego_state()
+            agents, _ = world.agents()
+            stopped = agents[np.hypot(agents[:, 3], agents[:, 4]) == 0.0]
+            first["dist"] = np.hypot(stopped[:, 0] - ego[0], stopped[:, 1] - ego[1])
+            first["xy"] = stopped[:, :2]
+
+    log = drive("stopped-car", on_step=watch)
+    assert len(first["dist"]) == 1 and first["dist"][0] > ObservationConfig().perception_range
+    assert 130.0 <= log.events[0]["ahead_m"] <= 200.0
+    # what it hit stands at the broken-down car: that car, or one queued behind it
+    assert log.crashed and np.hypot(*(log.partner[:2] - first["xy"][0])) < 30.0 and np.hypot(*log.partner[3:5]) < 2.0
+
+
+def test_trucks_are_long_slow_and_in_the_two_right_lanes():
+    scenario = load_scenario("trucks")
+    world, _, _ = scenario.source(CFG).make(SEED, 0)
+    world.install_tracker(CFG.tracker)
+    world.start()
+    trucks = [v for v in world.others() if isinstance(v, TruckVehicle)]
+    n = len(world.others())
+    assert world.events_log()[0]["trucks"] == len(trucks) and round(0.10 * n) <= len(trucks) <= round(0.15 * n)
+    assert all(16.0 <= v.speed <= 20.0 and v.lane_index[2] >= 1 for v in trucks)   # lanes 1, 2 of 0..2
+    agents, types = world.agents()
+    long = agents[:, 5] == 12.0
+    assert long.sum() == len(trucks) and (types[long] == types.max()).all() and types.max() > types.min()
+    world.close()
+
+
+def test_fast_traffic_and_the_ego_start_at_25_to_35_mps():
+    world, _, _ = load_scenario("fast").source(CFG).make(SEED, 0)
+    world.install_tracker(CFG.tracker)
+    world.start()
+    speeds = np.array([v.speed for v in world.env.road.vehicles])
+    assert ((speeds >= 25.0) & (speeds <= 35.0)).all() and speeds.std() > 1.0
+    world.close()
+
+
+@pytest.mark.parametrize("name, lanes, vehicles, density, env_id",
+                         [("dense", 3, 20, 2.0, "highway-fast-v0"), ("highway-v0", 4, 50, 1.0, "highway-v0")])
+def test_traffic_scenarios_set_highway_envs_road_and_traffic(name, lanes, vehicles, density, env_id):
+    world, _, _ = load_scenario(name).source(CFG).make(SEED, 0)
+    c = world.env.config
+    assert (world.env.spec.id, c["lanes_count"], c["vehicles_count"], c["vehicles_density"]) == (
+        env_id, lanes, vehicles, density)
+    assert len(world.others()) == vehicles
+    world.close()
+
+
+def test_merge_scenario_is_merge_v0_with_its_ramp():
+    world, _, _ = load_scenario("merge").source(CFG).make(SEED, 0)
+    assert world.env.spec.id == "merge-v0" and len(world.road.lanes) > 2
+    world.close()
+
+
+def test_a_scenario_episode_repeats_exactly_and_another_episode_differs():
+    a = episode_metrics(drive("cut-in", duration_s=6.0, episode=1), CFG.metrics)
+    b = episode_metrics(drive("cut-in", duration_s=6.0, episode=1), CFG.metrics)
+    c = episode_metrics(drive("cut-in", duration_s=6.0, episode=2), CFG.metrics)
+    for m in (a, b, c):
+        for k in ("plan_s", "sim_s", "wall_s"):
+            m.pop(k)
+    assert a == b and a["events"] != c["events"]
+
+
+def test_at_fault_rule_front_hits_and_lane_changes_count_rear_and_stopped_do_not():
+    cfg = MetricsConfig()
+    ego = np.array([0.0, 0.0, 0.0, 20.0])
+    behind = np.array([-4.0, 0.0, 0.0, 25.0, 0.0, 5.0, 2.0])
+    ahead = np.array([4.5, 0.0, 0.0, 15.0, 0.0, 5.0, 2.0])
+    beside = np.array([1.0, 1.8, 0.0, 20.0, 0.0, 5.0, 2.0])
+    assert not collision_at_fault(ego, 5.0, 0.0, behind, cfg)           # rear-ended keeping its lane
+    assert collision_at_fault(ego, 5.0, 0.0, ahead, cfg)                # ran into the car ahead
+    assert not collision_at_fault(ego, 5.0, 0.0, beside, cfg)           # side-swiped keeping its lane
+    turning = np.array([0.0, 0.0, 0.05, 20.0])                          # 1 m/s across its lane
+    assert collision_at_fault(turning, 5.0, 0.0, beside, cfg)
+    assert collision_at_fault(turning, 5.0, 0.0, behind, cfg)           # cut in front of a follower
+    assert not collision_at_fault(np.array([0.0, 0.0, 0.0, 0.2]), 5.0, 0.0, behind, cfg)   # stopped
+    assert collision_at_fault(ego, 5.0, 0.0, None, cfg)
+
+
+def test_cli_writes_one_report_with_a_keep_rule_row_per_scenario(tmp_path, capsys):
+    out = tmp_path / "suite"
+    rc = main(["eval", "scenarios", "--scenario", "hard-brake", "--scenario", "stopped-car", "--episodes", "1",
+               "--seed", str(SEED), "--set", "duration_s=8.0", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "report.md", "suite.png"]
+    result = json.loads((out / "metrics.json").read_text())
+    assert result["format"] == "drivebet-scenario-suite" and result["order"] == ["hard-brake", "stopped-car"]
+    assert result["drivers"] == ["expert", "cv"]
+    for name in result["order"]:
+        sc = result["scenarios"][name]
+        assert sc["hazards_fired"] == 1.0 and set(sc["drivers"]) == {"expert", "cv"}
+    report = (out / "report.md").read_text()
+    assert "| hard-brake |" in report and "## stopped-car" in report and "| cv |" in report
+
+
+def test_cli_refuses_an_unknown_scenario_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "suite"
+    assert main(["eval", "scenarios", "--scenario", "icy-road", "--episodes", "1", "--out", str(out)]) == 2
+    assert "icy-road" in capsys.readouterr().err and not out.exists()
+    assert main(["eval", "scenarios", "--suite", "nope", "--episodes", "1", "--out", str(out)]) == 2
+    assert "nope" in capsys.readouterr().err and not out.exists()
