@@ -13,7 +13,6 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.connection
 import os
-import socket
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -175,19 +174,17 @@ def rank_threads(setting: int | str, local_world: int) -> int:
     return max(1, min(MAX_AUTO_THREADS, usable_cores() // local_world))
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (for the group's rendezvous)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def launch(n: int, target: Callable[..., Any], *args: Any) -> int:
     """Run ``target(*args)`` in ``n`` new local processes forming one group (what torchrun would
     set up on one node), and wait for them. Returns 0 when all succeed, else the exit status of
     the process that failed first (2 for a DrivebetError, whose message is printed once; 130 for
     an interrupt; 128 + N for a kill by signal N), after stopping the others: a process whose peer
-    died either fails on the closed connection or would wait for it forever."""
+    died either fails on the closed connection or would wait for it forever.
+
+    This process hosts the group's rendezvous store (as torchrun's agent does), listening on a port the
+    system picks, from before the ranks start until every one has ended: no port is looked up free and
+    bound later by a rank (another job could take it between the two), and no rank loses the store
+    because rank 0 ended first."""
     if n < 1:
         raise ConfigError(f"--ddp: must be >= 1, got {n}")
     if env_ranks()[1] > 1:
@@ -195,8 +192,8 @@ def launch(n: int, target: Callable[..., Any], *args: Any) -> int:
                           f"{os.environ['WORLD_SIZE']} (torchrun); use torchrun or --ddp, not both")
     ctx = multiprocessing.get_context("spawn")
     failures = ctx.SimpleQueue()
-    port = free_port()
-    procs = [ctx.Process(target=_rank_main, args=(rank, n, port, failures, target, args), name=f"rank{rank}")
+    store = dist.TCPStore("127.0.0.1", 0, n, is_master=True, wait_for_workers=False)
+    procs = [ctx.Process(target=_rank_main, args=(rank, n, store.port, failures, target, args), name=f"rank{rank}")
              for rank in range(n)]
     for p in procs:
         p.start()
@@ -219,6 +216,7 @@ def launch(n: int, target: Callable[..., Any], *args: Any) -> int:
                 p.terminate()
         for p in procs:
             p.join()
+        del store                                            # closes the listening socket
     reports = []
     while not failures.empty():
         reports.append(failures.get())                      # (monotonic time, rank, exit status, message)
@@ -235,8 +233,9 @@ def launch(n: int, target: Callable[..., Any], *args: Any) -> int:
 
 
 def _rank_main(rank: int, n: int, port: int, failures: Any, target: Callable[..., Any], args: tuple) -> None:
+    # TORCHELASTIC_USE_AGENT_STORE: every rank is a client of the launcher's store (torch's env:// rendezvous)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(n),
-                      LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(n))
+                      LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(n), TORCHELASTIC_USE_AGENT_STORE="True")
     try:
         target(*args)
     except DrivebetError as e:

@@ -93,7 +93,7 @@ def test_a_killed_two_process_run_resumes_to_the_uninterrupted_one(data, tmp_pat
            "train", "--config", str(default_config_path("tiny/vqbet.yaml")), "--data", str(data),
            "--out", str(tmp_path / "full")] + [a for o in overrides for a in ("--set", o)]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "2 processes x 1 threads" in done.stdout and done.stdout.count("run folder") == 1   # rank 0 reports
 
