@@ -44,6 +44,38 @@ def rebuilt(model: nn.Module, cfg: RunConfig, dims: dict[str, int], where: str) 
     return fresh.eval()
 
 
+def check_sampling(num_samples: int, temperature: float, top_k: int | None) -> None:
+    """ConfigError naming the first of ``plan``'s sampling arguments out of range."""
+    if num_samples < 1:
+        raise ConfigError(f"num_samples: must be >= 1, got {num_samples}")
+    if not temperature > 0.0:
+        raise ConfigError(f"temperature: must be > 0, got {temperature}")
+    if top_k is not None and top_k < 1:
+        raise ConfigError(f"top_k: must be >= 1 or None, got {top_k}")
+
+
+def checked_observation(obs: dict[str, np.ndarray], dims: dict[str, int]) -> dict[str, np.ndarray]:
+    """The observation arrays of ``obs`` (extra keys dropped), checked against a model's feature ``dims``:
+    a missing array, a feature size other than the model's or a batch size differing between arrays is a
+    DataError naming it."""
+    missing = [k for k in REQUIRED_OBS_KEYS if k not in obs]
+    if missing:
+        raise DataError(f"observation: missing array '{missing[0]}' (need {list(REQUIRED_OBS_KEYS)})")
+    have = feature_dims(obs)
+    for key, want in dims.items():
+        if key != "horizon" and key not in have:
+            raise DataError(f"observation: no array gives '{key}' (the model was trained with {want}; build "
+                            f"the observation with the run's observation config, e.g. lanes_ahead / neighbours)")
+        if key != "horizon" and have[key] != want:
+            raise DataError(f"observation: '{key}' is {have[key]} but the model was trained with {want}")
+    obs = observation_arrays(obs)
+    b = obs["ego_state"].shape[0]
+    for key in obs:
+        if obs[key].shape[0] != b:
+            raise DataError(f"observation: array '{key}' has {obs[key].shape[0]} rows, 'ego_state' has {b}")
+    return obs
+
+
 class Planner:
     """A trained model with its normalisation; ``name`` is ``"vqbet"`` or ``"mlp"``."""
 
@@ -63,35 +95,33 @@ class Planner:
 
         ``device``: ``cpu`` (the default: fastest at batch 1), ``cuda``, ``auto`` (CUDA when torch
         sees a GPU) or a torch.device. Inputs are normalised on the CPU and moved there; plans come
-        back as numpy arrays either way. ``backend``: what runs the network (``torch``).
+        back as numpy arrays either way. ``backend``: what runs the network: ``torch``, or ``onnx``
+        (``drivebet.onnx_planner.OnnxPlanner``, the same ``plan``: a run folder is exported in memory, an
+        export folder - ``drivebet export`` - is read as it is, and always runs on onnxruntime).
         ``overrides``: dotted RunConfig keys set before the model is built, for settings that keep the
         trained weights, e.g. ``{"ditflow.steps": 3}`` (an unknown key, a bad value or one that changes
         the tensors is a ConfigError naming it); the run folder is not touched."""
-        if backend != "torch":
-            raise ConfigError(f"backend {backend!r}: only 'torch' runs a planner here")
+        if backend not in ("torch", "onnx"):
+            raise ConfigError(f"backend {backend!r}: expected 'torch' or 'onnx'")
+        from drivebet.export import is_export
+        if is_export(run_dir):
+            from drivebet.onnx_planner import OnnxPlanner
+            if overrides:
+                raise ConfigError(f"{run_dir}: overrides {sorted(overrides)}: an export's graph is fixed; "
+                                  "export the run again with them")
+            return OnnxPlanner.load(run_dir, str(device))
         model, header, cfg, stats = load_model(run_dir)
         if overrides:
             cfg = with_overrides(cfg, overrides, f"{run_dir}: overrides")
             model = rebuilt(model, cfg, header["dims"], f"{run_dir}: overrides {sorted(overrides)}")
+        if backend == "onnx":
+            from drivebet.onnx_planner import OnnxPlanner
+            return OnnxPlanner.from_model(model, header, cfg, stats, str(run_dir), str(device))
         return cls(model, cfg, header["dims"], stats, device, header.get("observation"))
 
     def observation_tensors(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """Check shapes against the model's feature layout; numpy -> normalised torch tensors."""
-        missing = [k for k in REQUIRED_OBS_KEYS if k not in obs]
-        if missing:
-            raise DataError(f"observation: missing array '{missing[0]}' (need {list(REQUIRED_OBS_KEYS)})")
-        have = feature_dims(obs)
-        for key, want in self.dims.items():
-            if key != "horizon" and key not in have:
-                raise DataError(f"observation: no array gives '{key}' (the model was trained with {want}; build "
-                                f"the observation with the run's observation config, e.g. lanes_ahead / neighbours)")
-            if key != "horizon" and have[key] != want:
-                raise DataError(f"observation: '{key}' is {have[key]} but the model was trained with {want}")
-        obs = observation_arrays(obs)
-        b = obs["ego_state"].shape[0]
-        for key in obs:
-            if obs[key].shape[0] != b:
-                raise DataError(f"observation: array '{key}' has {obs[key].shape[0]} rows, 'ego_state' has {b}")
+        obs = checked_observation(obs, self.dims)
         raw = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
         raw = {k: v.float() if v.is_floating_point() else v for k, v in raw.items()}
         return {k: v.to(self.device) for k, v in self.normalizer.observation(raw).items()}
@@ -108,12 +138,7 @@ class Planner:
         primary_bias (B, K): log-odds added to the primary code's logits before choosing (VQ-BeT
         only; the closed-loop driver's hysteresis towards the code it chose last time).
         """
-        if num_samples < 1:
-            raise ConfigError(f"num_samples: must be >= 1, got {num_samples}")
-        if not temperature > 0.0:
-            raise ConfigError(f"temperature: must be > 0, got {temperature}")
-        if top_k is not None and top_k < 1:
-            raise ConfigError(f"top_k: must be >= 1 or None, got {top_k}")
+        check_sampling(num_samples, temperature, top_k)
         generator = torch.Generator(self.device).manual_seed(seed) if seed is not None else None
         with torch.inference_mode():
             x = self.observation_tensors(obs)

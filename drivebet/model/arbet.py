@@ -24,8 +24,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from drivebet.model.adaln import AdaLNTransformer, ObservationVector
-from drivebet.model.bet import sample_logits
 from drivebet.model.config import CHANNELS
+from drivebet.model.heads import sample_logits
 from drivebet.model.tokenizer import BASE_VOCAB, BOS, EOS, PAD, StepTokenizer, headings
 
 if TYPE_CHECKING:
@@ -34,6 +34,12 @@ if TYPE_CHECKING:
 
 class ARBeT(nn.Module):
     """Token embedding + learned positions -> causal adaLN transformer -> next-token logits."""
+
+    # why ``drivebet export`` refuses this kind (``drivebet.export``)
+    export_unsupported = ("its plan is a data-dependent loop: one transformer pass per token with a growing "
+                          "key/value cache until every string holds T waypoint marks, then the BPE tokenizer "
+                          "(numpy) decodes the tokens to waypoints; a one-token step graph with the cache as "
+                          "inputs and outputs and that loop outside it are not written")
 
     def __init__(self, cfg: RunConfig, dims: dict[str, int]):
         super().__init__()

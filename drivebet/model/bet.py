@@ -19,7 +19,7 @@ from torch import nn
 from drivebet.model.config import CHANNELS
 from drivebet.model.encoders import ObservationEncoder, mlp
 from drivebet.model.gpt import MiniGPT
-from drivebet.model.heads import focal_loss
+from drivebet.model.heads import draw_with_uniforms, focal_loss, sample_logits
 from drivebet.model.rvq import masked_mean
 from drivebet.model.vqbet import VQBeT
 
@@ -50,19 +50,6 @@ def kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> t
         counts = torch.bincount(assign, minlength=k).type_as(x)
         centres = torch.where(counts[:, None] > 0, sums / counts.clamp_min(1.0)[:, None], centres)
     return centres
-
-
-def sample_logits(logits: torch.Tensor, greedy: bool, temperature: float, top_k: int | None,
-                  generator: torch.Generator | None) -> torch.Tensor:
-    """logits (N, K) -> one index per row (N,): the argmax, or a draw from softmax(logits /
-    temperature) restricted to the top_k entries."""
-    if greedy:
-        return logits.argmax(-1)
-    scaled = logits / temperature
-    if top_k is not None and top_k < logits.shape[-1]:
-        kth = scaled.topk(top_k, dim=-1).values[:, -1:]
-        scaled = scaled.masked_fill(scaled < kth, float("-inf"))
-    return torch.multinomial(scaled.softmax(-1), 1, generator=generator)[:, 0]
 
 
 class BeT(nn.Module):
@@ -132,3 +119,20 @@ class BeT(nn.Module):
         prob = logits.softmax(-1).gather(1, bins[:, None])[:, 0]
         chunk = self._chunks(h.repeat_interleave(num_samples, 0), bins)
         return chunk.view(b, num_samples, self.horizon, CHANNELS), bins.view(b, num_samples, 1), prob.view(b, num_samples)
+
+    def export_controls(self) -> dict[str, tuple[int, ...]]:
+        """The inputs besides the observation ``traced_plan`` takes (see ``VQBeT.export_controls``)."""
+        return {"uniform": (1,), "temperature": (), "top_k": (), "greedy": ()}
+
+    def traced_plan(self, obs: dict[str, torch.Tensor], uniform: torch.Tensor, temperature: torch.Tensor,
+                    top_k: torch.Tensor, greedy: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``plan`` with its randomness given (uniform (B, S, 1) in [0, 1); see ``VQBeT.traced_plan``) ->
+        chunks (B, S, T, 3) normalised, codes (B, S, 1) the bins, probs (B, S), code_logits (B, S, 1, K)."""
+        h = self.query_features(obs)                                           # (B, D)
+        b, s, _ = uniform.shape
+        hs = h[:, None].expand(-1, s, -1).reshape(b * s, -1)                   # (B*S, D)
+        logits = self.bin_head(h)[:, None].expand(-1, s, -1).reshape(b * s, -1)  # (B*S, K)
+        bins = draw_with_uniforms(logits, uniform.reshape(b * s), temperature, top_k, greedy)
+        prob = logits.softmax(-1).gather(1, bins[:, None])[:, 0]
+        return {"chunks": self._chunks(hs, bins).view(b, s, self.horizon, CHANNELS), "codes": bins.view(b, s, 1),
+                "probs": prob.view(b, s), "code_logits": logits.view(b, s, 1, self.k)}

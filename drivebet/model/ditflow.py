@@ -83,8 +83,24 @@ class DiTFlow(nn.Module):
             x = torch.zeros(shape, device=cond.device)
         else:
             x = torch.randn(shape, generator=generator, device=cond.device) * temperature
+        return self.integrate(x, cond).view(b, num_samples, self.horizon, CHANNELS), None, None
+
+    def integrate(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Euler integration from t = 0 to 1 in ``self.steps`` steps: x0 (N, T, 3), cond (N, D) -> x1 (N, T, 3)."""
         dt = 1.0 / self.steps
         for i in range(self.steps):
-            t = torch.full((shape[0],), i * dt, device=cond.device)
-            x = x + dt * self.velocity(x, t, cond)
-        return x.view(b, num_samples, self.horizon, CHANNELS), None, None
+            x = x + dt * self.velocity(x, torch.full_like(x[:, 0, 0], i * dt), cond)
+        return x
+
+    def export_controls(self) -> dict[str, tuple[int, ...]]:
+        """The input besides the observation ``traced_plan`` takes: the start noise (B, S, T, 3)."""
+        return {"noise": (self.horizon, CHANNELS)}
+
+    def traced_plan(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``plan`` from the given x0 = noise (B, S, T, 3): N(0, temperature^2) draws, or zeros for greedy;
+        the ``self.steps`` Euler steps unrolled -> chunks (B, S, T, 3) normalised."""
+        cond = self.obs(obs)                                                   # (B, D)
+        b, s = noise.shape[:2]
+        cond = cond[:, None].expand(-1, s, -1).reshape(b * s, -1)              # (B*S, D)
+        x = self.integrate(noise.reshape(b * s, self.horizon, CHANNELS), cond)
+        return {"chunks": x.view(b, s, self.horizon, CHANNELS)}

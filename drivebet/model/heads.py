@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -74,21 +76,51 @@ class CodeHeads(nn.Module):
         reported probability): a closed-loop caller's hysteresis towards its previous code.
         """
         hs = h.repeat_interleave(num_samples, dim=0)                           # (B*S, D)
+        bias = None if primary_bias is None else primary_bias.repeat_interleave(num_samples, dim=0)
+        codes, prob, _ = self.select(
+            hs, lambda choice, _: sample_logits(choice, greedy, temperature, top_k, generator), bias)
+        return codes, prob
+
+    def select(self, hs: torch.Tensor, choose: Callable[[torch.Tensor, int], torch.Tensor],
+               primary_bias: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """hs (N, D) -> codes (N, Nq), their probability (N,) and each layer's logits (N, Nq, K), given
+        the codes of the layers before it. ``choose(logits (N, K), layer) -> (N,)`` picks a layer's
+        codes from its logits plus ``primary_bias`` (N, K) at layer 0; ``sample`` draws with torch's
+        generator, the exported graph (``drivebet.export``) with ``draw_with_uniforms``."""
         codes = torch.zeros(hs.shape[0], self.nq, dtype=torch.long, device=hs.device)
         prob = torch.ones(hs.shape[0], device=hs.device)
+        layers = []
         for i in range(self.nq):
-            logits = self.code_logits(hs, i, codes)                            # (B*S, K)
-            choice = logits
-            if i == 0 and primary_bias is not None:
-                choice = logits + primary_bias.repeat_interleave(num_samples, dim=0)
-            if greedy:
-                pick = choice.argmax(dim=-1)
-            else:
-                scaled = choice / temperature
-                if top_k is not None and top_k < self.k:
-                    kth = scaled.topk(top_k, dim=-1).values[:, -1:]
-                    scaled = scaled.masked_fill(scaled < kth, float("-inf"))
-                pick = torch.multinomial(scaled.softmax(dim=-1), 1, generator=generator)[:, 0]
+            logits = self.code_logits(hs, i, codes)                            # (N, K)
+            pick = choose(logits if i > 0 or primary_bias is None else logits + primary_bias, i)
             codes[:, i] = pick
             prob = prob * logits.softmax(dim=-1).gather(1, pick[:, None])[:, 0]
-        return codes, prob
+            layers.append(logits)
+        return codes, prob, torch.stack(layers, dim=1)
+
+
+def sample_logits(logits: torch.Tensor, greedy: bool, temperature: float, top_k: int | None,
+                  generator: torch.Generator | None) -> torch.Tensor:
+    """logits (N, K) -> one index per row (N,): the argmax, or a draw from softmax(logits /
+    temperature) restricted to the top_k entries."""
+    if greedy:
+        return logits.argmax(-1)
+    scaled = logits / temperature
+    if top_k is not None and top_k < logits.shape[-1]:
+        kth = scaled.topk(top_k, dim=-1).values[:, -1:]
+        scaled = scaled.masked_fill(scaled < kth, float("-inf"))
+    return torch.multinomial(scaled.softmax(-1), 1, generator=generator)[:, 0]
+
+
+def draw_with_uniforms(logits: torch.Tensor, uniform: torch.Tensor, temperature: torch.Tensor,
+                       top_k: torch.Tensor, greedy: torch.Tensor) -> torch.Tensor:
+    """``sample_logits`` with the randomness given, in operators ONNX has (no Multinomial, whose sample
+    count cannot be dynamic): logits (N, K), uniform (N,) in [0, 1), temperature () float, top_k ()
+    int64 in 1..K, greedy () bool -> (N,) int64. A draw is the first code whose cumulative probability
+    exceeds ``uniform`` (inverse CDF), so codes outside the top_k are never drawn."""
+    scaled = logits / temperature
+    kth = scaled.sort(dim=-1, descending=True).values.gather(1, (top_k - 1).reshape(1, 1).expand(logits.shape[0], 1))
+    p = scaled.masked_fill(scaled < kth, float("-inf")).softmax(dim=-1)      # (N, K)
+    cdf = p.cumsum(dim=-1)
+    drawn = (cdf < uniform[:, None] * cdf[:, -1:]).sum(dim=-1).clamp_max(logits.shape[-1] - 1)
+    return torch.where(greedy, logits.argmax(dim=-1), drawn)

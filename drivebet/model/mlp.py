@@ -44,3 +44,11 @@ class MLPPlanner(nn.Module):
         """-> the one prediction repeated S times (B, S, T, 3); a regressor has no codes to sample."""
         chunk = self.predict(obs)
         return chunk[:, None].expand(-1, num_samples, -1, -1), None, None
+
+    def export_controls(self) -> dict[str, tuple[int, ...]]:
+        """No inputs besides the observation: a regressor has nothing to draw."""
+        return {}
+
+    def traced_plan(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """-> chunks (B, 1, T, 3) normalised: the one prediction (the caller repeats it S times)."""
+        return {"chunks": self.predict(obs)[:, None]}

@@ -13,7 +13,7 @@ from torch import nn
 from drivebet.model.config import CHANNELS
 from drivebet.model.encoders import ObservationEncoder
 from drivebet.model.gpt import MiniGPT
-from drivebet.model.heads import CodeHeads
+from drivebet.model.heads import CodeHeads, draw_with_uniforms
 from drivebet.model.rvq import RVQVAE
 from drivebet.train_config import RunConfig
 
@@ -87,3 +87,29 @@ class VQBeT(nn.Module):
         codes, prob = self.heads.sample(h, num_samples, greedy, temperature, top_k, generator, primary_bias)
         chunk = self.rvq.decode_codes(codes) + self.heads.offsets(h.repeat_interleave(num_samples, 0), codes)
         return chunk.view(b, num_samples, *chunk.shape[1:]), codes.view(b, num_samples, -1), prob.view(b, num_samples)
+
+    def export_controls(self) -> dict[str, tuple[int, ...]]:
+        """The inputs besides the observation ``traced_plan`` takes, each with its trailing shape (after
+        (B, S) for ``uniform``, (B,) for ``primary_bias``; scalars: ())."""
+        k, nq = self.heads.k, self.heads.nq
+        return {"uniform": (nq,), "temperature": (), "top_k": (), "greedy": (), "primary_bias": (k,)}
+
+    def traced_plan(self, obs: dict[str, torch.Tensor], uniform: torch.Tensor, temperature: torch.Tensor,
+                    top_k: torch.Tensor, greedy: torch.Tensor, primary_bias: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``plan`` with its randomness given, in operators an ONNX graph has (``drivebet.export``): uniform
+        (B, S, Nq) in [0, 1) draws the S samples' codes (``draw_with_uniforms``), temperature () float,
+        top_k () int64 in 1..K, greedy () bool, primary_bias (B, K). -> chunks (B, S, T, 3) normalised,
+        codes (B, S, Nq), probs (B, S), code_logits (B, S, Nq, K) (each layer's, given the codes before it)
+        and offsets (B, S, T, 3), the offset head's part of the chunks."""
+        h = self.query_features(obs)                                           # (B, D)
+        b, s, nq = uniform.shape
+        hs = h[:, None].expand(-1, s, -1).reshape(b * s, -1)                   # (B*S, D)
+        u = uniform.reshape(b * s, nq)
+        bias = primary_bias[:, None].expand(-1, s, -1).reshape(b * s, -1)      # (B*S, K)
+        codes, prob, logits = self.heads.select(
+            hs, lambda choice, i: draw_with_uniforms(choice, u[:, i], temperature, top_k, greedy), bias)
+        offsets = self.heads.offsets(hs, codes)                                # (B*S, T, 3)
+        chunk = self.rvq.decode_codes(codes) + offsets
+        return {"chunks": chunk.view(b, s, *chunk.shape[1:]), "codes": codes.view(b, s, nq),
+                "probs": prob.view(b, s), "code_logits": logits.view(b, s, nq, -1),
+                "offsets": offsets.view(b, s, *offsets.shape[1:])}

@@ -1,0 +1,216 @@
+"""drivebet export and the onnxruntime planner on tiny trained runs: equal greedy plans, seeded sampling,
+the kinds that cannot export, bad run folders and mismatched export configs, the README's snippet."""
+
+import ast
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tiny_pipeline import record_and_build
+
+from drivebet import Planner, load_samples
+from drivebet.cli import main
+from drivebet.config import default_config_path, load_config
+from drivebet.errors import DataError
+from drivebet.model.heads import draw_with_uniforms
+from drivebet.onnx_planner import OnnxPlanner
+from drivebet.samples import OBS_KEYS
+from drivebet.train import train
+from drivebet.train_config import RunConfig
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+KINDS = {"vqbet": ["rvq.residual=cv", "rvq.frame=lane", "encoder.objects=pooled"], "mlp": [], "bet": [],
+         "ditflow": ["ditflow.steps=4"], "arbet": []}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Tiny runs of every kind on recorded highway-env samples (with lane points and neighbours)."""
+    root = tmp_path_factory.mktemp("export")
+    data = record_and_build(root, 4, "{train: 0.5, val: 0.25, test: 0.25}")
+    out = {"data": data}
+    for kind, sets in KINDS.items():
+        cfg = load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig,
+                          ["train.steps=60", "train.rvq_steps=60", *sets])
+        train(cfg, data, root / kind)
+        out[kind] = root / kind
+    return out
+
+
+@pytest.fixture(scope="module")
+def exports(runs, tmp_path_factory):
+    root = tmp_path_factory.mktemp("exported")
+    for kind in ("vqbet", "mlp", "bet", "ditflow"):
+        assert main(["export", "--run", str(runs[kind]), "--out", str(root / kind)]) == 0
+    return root
+
+
+def test_exported_vqbet_gives_the_torch_planners_greedy_plans(runs, exports):
+    obs = load_samples(runs["data"], "test", keys=OBS_KEYS)
+    torch_planner, onnx_planner = Planner.load(runs["vqbet"]), Planner.load(exports / "vqbet")
+    assert isinstance(onnx_planner, OnnxPlanner)
+    assert (onnx_planner.name, onnx_planner.dims) == ("vqbet", torch_planner.dims)
+    assert onnx_planner.cfg == torch_planner.cfg
+    assert set(json.loads((exports / "vqbet" / "config.json").read_text())["graph"]["inputs"]) >= {
+        "lanes_ahead", "lanes_ahead_mask", "neighbours", "neighbours_mask"}
+    for s in (1, 3):
+        a, b = torch_planner.plan(obs, num_samples=s, greedy=True), onnx_planner.plan(obs, num_samples=s, greedy=True)
+        assert b.trajectories.shape == (len(obs["ego_state"]), s, 12, 3) and b.trajectories.dtype == np.float32
+        assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4
+        assert np.array_equal(a.codes, b.codes) and b.codes.dtype == np.int64
+        assert np.abs(a.probs - b.probs).max() <= 1e-5
+    one = {k: v[:1] for k, v in obs.items()}                     # batch 1 runs in its own fixed-shape session
+    assert np.abs(torch_planner.plan(one, greedy=True).trajectories
+                  - onnx_planner.plan(one, greedy=True).trajectories).max() <= 1e-4
+    bias = np.zeros((len(obs["ego_state"]), torch_planner.cfg.rvq.codebook_size), np.float32)
+    bias[:, 3] = 50.0                                            # hysteresis strong enough to force code 3
+    a, b = torch_planner.plan(obs, greedy=True, primary_bias=bias), onnx_planner.plan(obs, greedy=True,
+                                                                                       primary_bias=bias)
+    assert (b.codes[..., 0] == 3).all() and np.array_equal(a.codes, b.codes)
+    assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4
+
+
+def test_backend_onnx_on_a_run_folder_plans_as_its_export(runs, exports):
+    obs = load_samples(runs["data"], "test", limit=16, keys=OBS_KEYS)
+    in_memory = Planner.load(runs["vqbet"], backend="onnx")
+    assert isinstance(in_memory, OnnxPlanner)
+    assert np.array_equal(in_memory.plan(obs, greedy=True).trajectories,
+                          Planner.load(exports / "vqbet").plan(obs, greedy=True).trajectories)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "bet", "ditflow"])
+def test_other_kinds_export_with_equal_greedy_plans(runs, exports, kind):
+    obs = load_samples(runs["data"], "test", keys=OBS_KEYS)
+    a = Planner.load(runs[kind]).plan(obs, num_samples=2, greedy=True)
+    b = Planner.load(exports / kind).plan(obs, num_samples=2, greedy=True)
+    assert b.trajectories.shape == a.trajectories.shape
+    assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4
+    if kind == "bet":
+        assert np.array_equal(a.codes, b.codes) and np.abs(a.probs - b.probs).max() <= 1e-5
+    else:
+        assert a.codes is None and b.codes is None and b.probs is None
+
+
+def test_sampled_plans_are_seeded_and_decode_the_drawn_codes_as_torch_does(runs, exports):
+    obs = load_samples(runs["data"], "test", limit=12, keys=OBS_KEYS)
+    planner, torch_planner = Planner.load(exports / "vqbet"), Planner.load(runs["vqbet"])
+    s1 = planner.plan(obs, num_samples=8, temperature=2.0, seed=5)
+    s2 = planner.plan(obs, num_samples=8, temperature=2.0, seed=5)
+    s3 = planner.plan(obs, num_samples=8, temperature=2.0, seed=6)
+    assert np.array_equal(s1.trajectories, s2.trajectories) and np.array_equal(s1.codes, s2.codes)
+    assert not np.array_equal(s1.codes, s3.codes)
+    assert len(np.unique(s1.codes.reshape(-1, 2), axis=0)) > 1
+    # the drawn codes decoded by the torch model: the same trajectories and probabilities
+    model, nq = torch_planner.model, torch_planner.cfg.rvq.num_quantizers
+    with torch.no_grad():
+        h = model.query_features(torch_planner.observation_tensors(obs)).repeat_interleave(8, 0)
+        codes = torch.from_numpy(s1.codes.reshape(-1, nq))
+        chunk = model.rvq.decode_codes(codes) + model.heads.offsets(h, codes)
+        traj = torch_planner.normalizer.untarget(chunk.view(12, 8, 12, 3), torch.from_numpy(obs["ego_state"]))
+        _, prob, _ = model.heads.select(h, lambda logits, i: codes[:, i])
+    assert np.abs(traj.numpy() - s1.trajectories).max() <= 1e-4
+    assert np.abs(prob.numpy().reshape(12, 8) - s1.probs).max() <= 1e-5
+    # top_k = 1 leaves one code to draw: the greedy one
+    top1 = planner.plan(obs, num_samples=4, top_k=1, seed=0)
+    assert np.array_equal(top1.codes, planner.plan(obs, num_samples=4, greedy=True).codes)
+    d1 = Planner.load(exports / "ditflow").plan(obs, num_samples=3, seed=1)
+    assert np.array_equal(d1.trajectories, Planner.load(exports / "ditflow").plan(obs, num_samples=3, seed=1).trajectories)
+    assert not np.array_equal(d1.trajectories[:, 0], d1.trajectories[:, 1])
+
+
+def test_draws_from_uniforms_follow_softmax_within_the_top_k():
+    logits = torch.tensor([[2.0, 1.0, 0.0, -1.0]]).expand(40000, 4)
+    u = torch.from_numpy(np.random.default_rng(0).random(40000, dtype=np.float32))
+    t, greedy = torch.tensor(1.0), torch.tensor(False)
+    draws = draw_with_uniforms(logits, u, t, torch.tensor(4), greedy)
+    freq = np.bincount(draws.numpy(), minlength=4) / 40000
+    assert np.abs(freq - torch.softmax(logits[0], 0).numpy()).max() < 0.01
+    top2 = np.bincount(draw_with_uniforms(logits, u, t, torch.tensor(2), greedy).numpy(), minlength=4) / 40000
+    assert top2[2:].sum() == 0 and abs(top2[0] - 1 / (1 + np.exp(-1.0))) < 0.01
+    hot = np.bincount(draw_with_uniforms(logits, u, torch.tensor(0.5), torch.tensor(4), greedy).numpy(), minlength=4)
+    assert hot[0] / 40000 == pytest.approx(float(torch.softmax(logits[0] / 0.5, 0)[0]), abs=0.01)
+    assert (draw_with_uniforms(logits, u, t, torch.tensor(4), torch.tensor(True)) == 0).all()
+
+
+def test_export_repeats_the_same_bytes(runs, exports, tmp_path):
+    assert main(["export", "--run", str(runs["vqbet"]), "--out", str(tmp_path / "again")]) == 0
+    for name in ("model.onnx", "config.json"):
+        assert (tmp_path / "again" / name).read_bytes() == (exports / "vqbet" / name).read_bytes()
+
+
+def test_arbet_does_not_export_and_says_why(runs, tmp_path, capsys):
+    assert main(["export", "--run", str(runs["arbet"]), "--out", str(tmp_path / "ar")]) == 2
+    err = capsys.readouterr().err
+    assert "config.json" in err and "'arbet' cannot be exported" in err and "key/value cache" in err
+    assert not (tmp_path / "ar").exists() and not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("missing", ["model.safetensors", "stats.json", "config.json"])
+def test_an_incomplete_run_folder_exits_2_naming_the_file(runs, tmp_path, capsys, missing):
+    run = tmp_path / "run"
+    shutil.copytree(runs["mlp"], run)
+    (run / missing).unlink()
+    assert main(["export", "--run", str(run), "--out", str(tmp_path / "out")]) == 2
+    assert str(run / missing) in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_kind_exits_2_naming_the_config(runs, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(runs["mlp"], run)
+    header = json.loads((run / "config.json").read_text())
+    header["model"] = header["run"]["model"] = "transformer9000"
+    (run / "config.json").write_text(json.dumps(header))
+    assert main(["export", "--run", str(run), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(run / "config.json") in err and "transformer9000" in err
+
+
+@pytest.mark.parametrize(("field", "edit"), [
+    ("dims.objects", lambda c: c["dims"].update(objects=c["dims"]["objects"] - 1)),
+    ("dims.lane_points", lambda c: c["dims"].update(lane_points=3)),
+    ("features.ego_state", lambda c: c["features"]["ego_state"].pop()),
+    ("graph.inputs.command", lambda c: c["graph"]["inputs"].update(command={"dtype": "int64", "shape": ["batch"]})),
+])
+def test_an_export_whose_config_does_not_match_its_graph_is_refused_naming_the_field(exports, tmp_path, field, edit):
+    folder = tmp_path / "export"
+    shutil.copytree(exports / "vqbet", folder)
+    config = json.loads((folder / "config.json").read_text())
+    edit(config)
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(DataError, match=re.escape(f"'{field}'")):
+        Planner.load(folder)
+    with pytest.raises(DataError, match=re.escape(f"'{field}'")):
+        Planner.load(folder, backend="onnx")
+
+
+def test_an_observation_of_another_layout_is_refused_naming_the_field(runs, exports):
+    obs = load_samples(runs["data"], "test", limit=4, keys=OBS_KEYS)
+    planner = Planner.load(exports / "vqbet")
+    with pytest.raises(DataError, match="'object_features' is 9"):
+        planner.plan(dict(obs, objects=obs["objects"][..., :-1]))
+    with pytest.raises(DataError, match="'lane_points'"):
+        planner.plan({k: v for k, v in obs.items() if not k.startswith("lanes_ahead")})
+
+
+def test_readme_snippet_plans_with_numpy_and_onnxruntime_alone(runs, exports, tmp_path):
+    text = README.read_text()
+    section = text[text.index("## Export and run outside this repository"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    imported = {a.name.split(".")[0] for n in ast.walk(ast.parse(code)) if isinstance(n, ast.Import | ast.ImportFrom)
+                for a in (n.names if isinstance(n, ast.Import) else [ast.alias(n.module or "")])}
+    assert imported == {"json", "numpy", "onnxruntime"}
+    assert len(code.strip().splitlines()) <= 14
+    obs = load_samples(runs["data"], "test", limit=5, keys=OBS_KEYS)
+    np.savez(tmp_path / "observation.npz", **obs)
+    shutil.copytree(exports / "vqbet", tmp_path / "export")
+    subprocess.run([sys.executable, "-c", code + "\nnp.save('plan.npy', plan)\n"], cwd=tmp_path, check=True)
+    plan = np.load(tmp_path / "plan.npy")
+    assert plan.shape == (5, 1, 12, 3)
+    assert np.abs(plan - Planner.load(runs["vqbet"]).plan(obs, greedy=True).trajectories).max() <= 1e-4
