@@ -12,8 +12,8 @@ A training checkpoint adds ``training_state.pt``: optimiser, scheduler, RNG stat
 stage and the best validation figure so far, enough to resume to identical results.
 
 Both hold ``files.json``, every file's size and sha256 (``drivebet.integrity``): a checkpoint's is
-written with it; a run folder's rewritten by the trainer whenever its files change
-(``write_best``). ``read_header``, ``load_model`` and ``load_training_state`` check the sizes of
+written with it; a run folder's is rewritten by the trainer whenever its files change
+(``write_run_list``: at the start, with each new best model, at the end). ``read_header``, ``load_model`` and ``load_training_state`` check the sizes of
 the files they read against it (sha256 too with ``DRIVEBET_VERIFY=1``).
 """
 

@@ -4,24 +4,11 @@ import shutil
 
 import numpy as np
 import pytest
-from synthetic import write_known_log
 
 from drivebet.cli import main
 from drivebet.config import default_config_path
 
 TINY = default_config_path("tiny")
-
-
-@pytest.fixture(scope="module")
-def pipeline(tmp_path_factory):
-    """A scene log, its samples and a trained tiny MLP run (read-only for the tests)."""
-    root = tmp_path_factory.mktemp("pipeline")
-    logs = write_known_log(root / "logs", n_scenes=4)
-    assert main(["data", "build", "--config", str(TINY / "samples.yaml"), "--logs", str(logs), "--out",
-                 str(root / "samples"), "--no-progress"]) == 0
-    assert main(["train", "--config", str(TINY / "mlp.yaml"), "--data", str(root / "samples"), "--out",
-                 str(root / "run"), "--set", "train.steps=20", "--set", "train.checkpoint_every=10"]) == 0
-    return root
 
 
 def _damage(path, how, rng):

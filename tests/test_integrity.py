@@ -1,5 +1,6 @@
 """File lists: a flipped byte in any samples, scene-log or run file is reported by ``data verify`` naming it,
-a truncated one fails its loader naming it, and record-sumo leaves nothing finished when interrupted."""
+a truncated one fails its loader naming it, and record-sumo leaves nothing finished when interrupted
+(``pipeline``: tests/conftest.py; tests damage copies)."""
 
 import json
 import re
@@ -7,7 +8,7 @@ import shutil
 
 import pyarrow.parquet as pq
 import pytest
-from synthetic import known_scene, write_known_log
+from synthetic import known_scene
 
 from drivebet.checkpoint import load_model
 from drivebet.cli import main
@@ -18,18 +19,6 @@ from drivebet.samples import load_samples, read_manifest
 from drivebet.scenelog import read_scene_log
 
 TINY = default_config_path("tiny")
-
-
-@pytest.fixture(scope="module")
-def pipeline(tmp_path_factory):
-    """A scene log, its samples and a tiny trained MLP run (read-only: tests damage copies)."""
-    root = tmp_path_factory.mktemp("integrity")
-    logs = write_known_log(root / "logs", n_scenes=4)
-    assert main(["data", "build", "--config", str(TINY / "samples.yaml"), "--logs", str(logs), "--out",
-                 str(root / "samples"), "--no-progress"]) == 0
-    assert main(["train", "--config", str(TINY / "mlp.yaml"), "--data", str(root / "samples"), "--out",
-                 str(root / "run"), "--set", "train.steps=20", "--set", "train.checkpoint_every=10"]) == 0
-    return root
 
 
 def _copy(pipeline, tmp_path, name):
