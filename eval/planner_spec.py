@@ -5,8 +5,10 @@ A spec is one of
 - ``NAME=RUN``: the trained run folder RUN under the report label NAME; the model kind is read from
   ``RUN/config.json`` (field ``model``);
 - ``RUN``: a run folder under its folder name;
-- a reference: ``cv`` (constant velocity) or ``expert`` (the highway-env IDM/MOBIL expert, only
-  where a command drives highway-env); ``NAME=cv`` / ``NAME=expert`` name one.
+- a reference: ``cv`` (constant velocity), ``expert`` (the highway-env IDM/MOBIL expert driving
+  itself) or ``expert-tracked`` (the same expert's own 6 s rollout at every replan, executed through
+  the tracker like every planner), the experts only where a command drives highway-env;
+  ``NAME=cv`` / ``NAME=expert`` name one.
 
 ``cv`` and ``expert`` are references unless they hold a ``/`` or name a folder with a ``config.json``
 (``./cv`` always means the folder). The name part takes options, in any order:
@@ -32,7 +34,8 @@ from drivebet.io import read_json_object
 from drivebet.model.registry import MODEL_KINDS
 from drivebet.train_config import RunConfig
 
-REFERENCES = ("cv", "expert")
+REFERENCES = ("cv", "expert", "expert-tracked")
+EXPERTS = ("expert", "expert-tracked")   # references that only a command driving highway-env can run
 RUNTIMES = ("torch", "onnx")         # --runtime: Planner.load's backend
 SPEC_HELP = ("NAME=RUN (kind from RUN/config.json), RUN (named after its folder), or a reference: cv"
              "{expert}; options on the name: NAME@STEPS (DiTFlow integration steps){select}; repeatable")
@@ -42,7 +45,7 @@ _OPTION = re.compile(r"@(?P<steps>\d+)|\+select(?P<select>\d+)")
 
 def spec_help(expert: bool = False, select: bool = False) -> str:
     """The ``--planner`` help text of a command that drives the expert / takes ``+selectK``, or not."""
-    return SPEC_HELP.format(expert=", expert" if expert else "",
+    return SPEC_HELP.format(expert=", expert, expert-tracked" if expert else "",
                             select=", NAME+selectK (closed-loop sample-and-select over K plans)" if select else "")
 
 
@@ -111,9 +114,10 @@ class PlannerSpec:
         ``eval.planners.ConstantVelocityPlanner`` of ``num_waypoints`` waypoints ``dt`` s apart (its speed
         column found by name in ``features``, the manifest's; column 0 without them). ``expert`` has no
         planner object: a ConfigError."""
-        if self.kind == "expert":
-            raise ConfigError(f"--planner {self.text or self.label!r}: the expert drives only inside highway-env "
-                              f"(eval closed-loop, bench closed-loop, eval probes); it cannot plan here")
+        if self.kind in EXPERTS:
+            raise ConfigError(f"--planner {self.text or self.label!r}: {self.kind} drives only inside highway-env "
+                              f"(eval closed-loop, eval scenarios, bench closed-loop; the expert also in eval "
+                              f"probes); it cannot plan here")
         if self.kind == "cv":
             from eval.planners import ConstantVelocityPlanner
 
@@ -173,7 +177,7 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
     else:
         kind, run = target, None
         name = name if head else target
-    if kind == "expert" and not expert:
+    if kind in EXPERTS and not expert:
         raise ConfigError(f"{where}: this command cannot drive the highway-env expert (only eval closed-loop, "
                           f"bench closed-loop and eval probes do)")
     if head and not _NAME.fullmatch(name):

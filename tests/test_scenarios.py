@@ -10,7 +10,7 @@ from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
 from drivebet.observation import ObservationConfig
 from eval.closed_loop.config import ClosedLoopConfig, MetricsConfig
-from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver
+from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.metrics import collision_at_fault, episode_metrics
 from eval.scenarios.config import load_scenario, load_suite
@@ -165,10 +165,10 @@ def test_cli_writes_one_report_with_a_keep_rule_row_per_scenario(tmp_path, capsy
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "report.md", "suite.png"]
     result = json.loads((out / "metrics.json").read_text())
     assert result["format"] == "drivebet-scenario-suite" and result["order"] == ["hard-brake", "stopped-car"]
-    assert result["drivers"] == ["expert", "cv"]
+    assert result["drivers"] == ["expert", "expert-tracked", "cv"]
     for name in result["order"]:
         sc = result["scenarios"][name]
-        assert sc["hazards_fired"] == 1.0 and set(sc["drivers"]) == {"expert", "cv"}
+        assert sc["hazards_fired"] == 1.0 and set(sc["drivers"]) == {"expert", "expert-tracked", "cv"}
     report = (out / "report.md").read_text()
     assert "| hard-brake |" in report and "## stopped-car" in report and "| cv |" in report
 
@@ -179,3 +179,15 @@ def test_cli_refuses_an_unknown_scenario_and_writes_nothing(tmp_path, capsys):
     assert "icy-road" in capsys.readouterr().err and not out.exists()
     assert main(["eval", "scenarios", "--suite", "nope", "--episodes", "1", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err and not out.exists()
+
+
+def test_tracked_expert_on_an_empty_road_drives_the_experts_own_track():
+    cfg = dataclasses.replace(CFG, duration_s=12.0)
+    cfg.env = dataclasses.replace(cfg.env, common={"vehicles_count": 0})
+    own = run_episode(ExpertDriver(cfg.expert, ObservationConfig()), "highway-fast-v0", SEED, 0, cfg)
+    tracked = run_episode(TrackedExpertDriver(cfg.expert, ObservationConfig()), "highway-fast-v0", SEED, 0, cfg)
+    assert tracked.driver == "expert-tracked" and not tracked.crashed and tracked.replans == 24
+    # along the road it drives the expert's own speed profile (its discretionary lane changes are random
+    # wishes of its own generator, drawn afresh at each replan, so the lanes may differ)
+    assert np.abs(tracked.state[:, 0] - own.state[:, 0]).max() < 0.5
+    assert np.abs(tracked.state[:, 3] - own.state[:, 3]).max() < 0.1

@@ -99,6 +99,38 @@ class ConstantVelocityDriver(TrackingDriver):
         return Decision(trajectory=world.lane_plan(distances_at(self.times, world.ego_state()[3])))
 
 
+class TrackedExpertDriver(TrackingDriver):
+    """The expert driven through the tracker, as every planner is: at each replan its plan is its own
+    rollout (``World.expert_rollout``: the recorder's expert, parameters from the episode's expert seed,
+    driving a copy of the world for the plan's horizon), so its comfort and progress compare with the
+    planners' on equal terms. Lane changes of the ego (by ``RoadGeometry``) restart the expert's
+    minimum interval between changes."""
+
+    name = "expert-tracked"
+
+    def __init__(self, cfg: ExpertConfig, obs_cfg: ObservationConfig) -> None:
+        super().__init__(obs_cfg)
+        self.cfg = cfg
+
+    def install(self, world: World, tracker: TrackerConfig, expert_seed: int) -> None:
+        """A plan-tracking ego; the expert's parameters come from ``expert_seed`` at every replan."""
+        super().install(world, tracker, expert_seed)
+        self.expert_seed = expert_seed
+        self._lane: int | None = None
+        self._changed_at = -np.inf
+
+    def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
+        """The expert's rollout from now, in the ego frame."""
+        state = world.ego_state()
+        lane = int(world.geometry.project(state[None, :2], state[None, 2])["lane_id"][0])
+        if self._lane is not None and lane != self._lane:
+            self._changed_at = world.time
+        self._lane = lane
+        since = min(world.time - self._changed_at, self.cfg.min_interval_s)
+        poses = world.expert_rollout(self.cfg, self.expert_seed, since, self.times)
+        return Decision(trajectory=world_to_ego(poses, state[:3]))
+
+
 class PlannerDriver(TrackingDriver):
     """A learned planner (``Planner.load(run).plan``) on observations from the shared builder.
 

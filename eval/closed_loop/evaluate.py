@@ -21,9 +21,10 @@ from drivebet.observation import ObservationConfig, observation_features
 from drivebet.parallel import Backend, Task, raise_failures, run_tasks
 from drivebet.samples import read_manifest
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver
+from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.metrics import aggregate, episode_metrics
+from eval.closed_loop.world import WorldSource
 from eval.planner_spec import RUNTIMES, PlannerSpec
 
 TIMING_KEYS = ("plan_s", "sim_s", "wall_s")  # wall-clock, kept out of the (reproducible) episode figures
@@ -111,6 +112,8 @@ def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
     """Build the driver a spec names (loads a learned kind's planner, with the spec's steps and runtime)."""
     if spec.kind == "expert":
         return ExpertDriver(cfg.expert, ObservationConfig())
+    if spec.kind == "expert-tracked":
+        return TrackedExpertDriver(cfg.expert, ObservationConfig())
     if spec.kind == "cv":
         return ConstantVelocityDriver(ObservationConfig())
     import torch
@@ -136,15 +139,30 @@ def cached_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
     return _DRIVERS[key]
 
 
-def run_job(spec: DriverSpec, env_id: str, seed: int, episode: int, cfg: ClosedLoopConfig) -> dict[str, Any]:
-    """Drive one episode and return its metrics (one task of ``evaluate``)."""
-    return episode_metrics(run_episode(cached_driver(spec, cfg), env_id, seed, episode, cfg), cfg.metrics)
+def run_job(spec: DriverSpec, source: str | WorldSource, seed: int, episode: int,
+            cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Drive one episode of ``source`` (a WorldSource or a highway-env id) and return its metrics
+    (one task of ``evaluate``)."""
+    return episode_metrics(run_episode(cached_driver(spec, cfg), source, seed, episode, cfg), cfg.metrics)
 
 
-def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg: ClosedLoopConfig,
+def episode_timing(eps: list[dict[str, Any]]) -> dict[str, float]:
+    """One driver's wall-clock totals, moved out of its episodes' metrics (``TIMING_KEYS``, popped), with
+    steps, replans, simulation steps per second, the planner's share of the time and ms per replan."""
+    timing = {k: sum(m.pop(k) for m in eps) for k in TIMING_KEYS}
+    timing["steps"] = sum(m["steps"] for m in eps)
+    timing["replans"] = sum(m["replans"] for m in eps)
+    timing["steps_per_s"] = timing["steps"] / max(timing["wall_s"], 1e-9)
+    timing["planner_share"] = timing["plan_s"] / max(timing["wall_s"], 1e-9)
+    timing["ms_per_replan"] = 1000.0 * timing["plan_s"] / max(timing["replans"], 1)
+    return timing
+
+
+def evaluate(specs: list[DriverSpec], source: str | WorldSource, episodes: int, seed: int, cfg: ClosedLoopConfig,
              workers: int = 1, progress: bool = True, reference: bool = True,
              backend: Backend | None = None) -> dict[str, Any]:
-    """Drive ``episodes`` seeded episodes per driver; return per-driver episodes, aggregates and timing.
+    """Drive ``episodes`` seeded episodes of ``source`` (a WorldSource, or a highway-env id for its stock
+    traffic) per driver; return per-driver episodes, aggregates and timing.
 
     One task per (driver, episode) on ``backend`` (default: ``workers`` local processes). An
     episode that fails twice fails the evaluation (``drivebet.parallel.TasksFailed`` names every
@@ -158,13 +176,14 @@ def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg
     specs = list(dict.fromkeys(specs))
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
-        raise ConfigError(f"--driver: two drivers would share a label in {labels}")
+        raise ConfigError(f"--planner: two drivers would share a label in {labels}")
     expert = next((s for s in specs if s.kind == "expert"), DriverSpec("expert"))
     drive = specs if expert in specs or not reference else [expert, *specs]
-    tasks = [Task(f"{spec.label}/{ep}", run_job, (spec, env_id, seed, ep, cfg)) for spec in drive for ep in range(episodes)]
+    name = source if isinstance(source, str) else source.name
+    tasks = [Task(f"{spec.label}/{ep}", run_job, (spec, source, seed, ep, cfg)) for spec in drive for ep in range(episodes)]
     results: dict[DriverSpec, dict[int, dict[str, Any]]] = {s: {} for s in drive}
     failures = []
-    for done, task in zip(run_tasks(tasks, backend or Backend("local", workers), f"closed-loop {env_id}", "episode",
+    for done, task in zip(run_tasks(tasks, backend or Backend("local", workers), f"closed-loop {name}", "episode",
                                     progress), tasks, strict=True):
         if done.failed:
             failures.append(done)
@@ -175,12 +194,7 @@ def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg
     drivers: dict[str, Any] = {}
     for spec in drive:
         eps = [results[spec][ep] for ep in range(episodes)]
-        timing = {k: sum(m.pop(k) for m in eps) for k in TIMING_KEYS}
-        timing["steps"] = sum(m["steps"] for m in eps)
-        timing["replans"] = sum(m["replans"] for m in eps)
-        timing["steps_per_s"] = timing["steps"] / max(timing["wall_s"], 1e-9)
-        timing["planner_share"] = timing["plan_s"] / max(timing["wall_s"], 1e-9)
-        timing["ms_per_replan"] = 1000.0 * timing["plan_s"] / max(timing["replans"], 1)
+        timing = episode_timing(eps)
         drivers[spec.label] = {
             "spec": {"kind": spec.kind, "run": spec.run, "data": spec.data, "select_k": spec.select_k},
             "requested": spec in specs,
@@ -189,5 +203,5 @@ def evaluate(specs: list[DriverSpec], env_id: str, episodes: int, seed: int, cfg
             "timing": timing,
         }
     # ``order``: the drivers in report order (JSON objects are written with sorted keys)
-    return {"env_id": env_id, "episodes": episodes, "seed": seed,
+    return {"env_id": name, "episodes": episodes, "seed": seed,
             "reference": expert.label if expert in results else None, "order": list(drivers), "drivers": drivers}

@@ -21,6 +21,7 @@ would hold and ``build_observation`` sees the same numbers online and offline.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -28,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
-from data_tools.highway.env import make_env, step_simulation
+from data_tools.highway.env import SIM_HZ, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds
 from drivebet.observation import WorldSnapshot
@@ -101,6 +102,11 @@ class World(Protocol):
 
     def install_expert(self, cfg: ExpertConfig, rng: np.random.Generator) -> None:
         """Let the world's rule-based expert drive the ego (ConfigError where there is none)."""
+
+    def expert_rollout(self, cfg: ExpertConfig, seed: int, since_change_s: float, times: np.ndarray) -> np.ndarray:
+        """(T, 3) world x, y, yaw of the world's expert driving on from the ego's state now for ``times`` (T,)
+        s, in a copy of the world (ConfigError where there is no expert); ``since_change_s`` s since the
+        ego's last lane change (the expert's minimum interval between changes counts from it)."""
 
     def start(self) -> None:
         """Begin the episode once the driver installed its ego (a scenario's scripted events start here)."""
@@ -226,6 +232,33 @@ class HighwayWorld:
     def install_expert(self, cfg: ExpertConfig, rng: np.random.Generator) -> None:
         """Replace the ego by the recorder's IDM/MOBIL expert with parameters drawn from ``rng``."""
         install_expert(self.env, rng, cfg)
+
+    def expert_rollout(self, cfg: ExpertConfig, seed: int, since_change_s: float, times: np.ndarray,
+                       reach_m: float = 150.0) -> np.ndarray:
+        """The recorder's expert (parameters from ``seed``) in place of the ego in a deep copy of the env
+        holding the vehicles within ``reach_m`` of the ego, simulated to the last of ``times`` (multiples of
+        SIM_DT); its world poses at ``times``. The copy's traffic drives on by its own rules (scripted events
+        do not act in it); this env is untouched."""
+        road = self.env.road
+        everyone = road.vehicles
+        ego = np.asarray(self.ego.position)
+        # only the vehicles that can matter within the horizon are copied and simulated
+        road.vehicles = [v for v in everyone if v is self.ego or np.hypot(*(v.position - ego)) <= reach_m]
+        try:
+            sim = copy.deepcopy(self.env)
+        finally:
+            road.vehicles = everyone
+        expert = install_expert(sim, np.random.default_rng(seed), cfg)
+        expert.since_change = since_change_s
+        steps = np.round(np.asarray(times) * SIM_HZ).astype(int)
+        poses = np.zeros((len(steps), 3))
+        for k in range(1, int(steps[-1]) + 1):
+            step_simulation(sim)
+            for i in np.flatnonzero(steps == k):
+                r = vehicle_rows([expert], self.lane_id_of)
+                poses[i] = (r["x"][0], r["y"][0], r["yaw"][0])
+        sim.close()
+        return poses
 
     def start(self) -> None:
         """Start the episode's events (after the ego is installed), each with its own seeded generator."""

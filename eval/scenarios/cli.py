@@ -2,7 +2,8 @@
 
 Example: ``drivebet eval scenarios --suite hard --planner mlp=runs/mlp --planner runs/vqbet
 --planner vqbet+select8=runs/vqbet --data out/samples --episodes 100 --seed 7000 --out out/suite``.
-The expert and constant velocity are always driven too (the score's reference and the keep rule's).
+The expert, the tracked expert and constant velocity are always driven too (the score's reference,
+the like-for-like one and the keep rule's).
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="'spawn' worker processes (or local Ray CPUs); figures are identical for any value")
     add_backend_arguments(parser, "episode")
+    parser.add_argument("--no-tracked-expert", action="store_true",
+                        help="leave out expert-tracked (the expert's own plans through the tracker; ~3x the expert's "
+                             "cost per episode)")
     parser.add_argument("--video", action="store_true",
                         help="also write a GIF of episode video.episode per scenario and driver, the plan drawn on it")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
@@ -56,14 +60,15 @@ def run(args: argparse.Namespace) -> int:
     suite, scenarios = load_suite(args.suite, args.scenario)
     specs = driver_specs(args.planner, args.data, args.runtime) if args.planner else []
     result = run_suite(suite, scenarios, specs, args.episodes, args.seed, cfg, backend_from_args(args),
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, tracked_expert=not args.no_tracked_expert)
     result["config"] = to_dict(cfg)
     result["config_path"] = args.config
     out = Path(args.out)
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         if args.video:
-            result["videos"] = write_videos(scenarios, with_references(specs), args.seed, cfg, tmp)
+            result["videos"] = write_videos(scenarios, with_references(specs, not args.no_tracked_expert), args.seed,
+                                            cfg, tmp)
         report = write_report(result, tmp)
         print(report.read_text())
     print(f"wrote {out / 'report.md'}, metrics.json and suite.png")

@@ -1,8 +1,8 @@
 """Run a scenario suite: every planner on every scenario, one report.
 
 Each scenario is one closed-loop evaluation (``eval.closed_loop.evaluate.evaluate``) of its world
-source with the expert (the score's progress reference) and constant velocity always driven beside
-the asked planners. A scenario discriminates when the expert collides in at most ``EXPERT_MAX`` and
+source with the expert (the score's progress reference), the expert driven through the tracker (the
+like-for-like reference of comfort and score) and constant velocity driven beside the asked planners. A scenario discriminates when the expert collides in at most ``EXPERT_MAX`` and
 constant velocity in at least ``CV_MIN`` of its episodes (the suite's keep rule).
 """
 
@@ -19,11 +19,12 @@ EXPERT_MAX = 0.01   # collision rate the expert may have on a kept scenario
 CV_MIN = 0.20       # collision rate constant velocity must reach on a kept scenario
 
 
-def with_references(specs: list[DriverSpec]) -> list[DriverSpec]:
-    """``specs`` with the expert and constant velocity first, where not asked for already."""
+def with_references(specs: list[DriverSpec], tracked_expert: bool = True) -> list[DriverSpec]:
+    """``specs`` with the expert, the tracked expert (``tracked_expert``) and constant velocity first, where
+    not asked for already."""
     kinds = {s.kind for s in specs if not s.run}
-    refs = [DriverSpec(k) for k in ("expert", "cv") if k not in kinds]
-    return refs + list(specs)
+    wanted = ("expert", "expert-tracked", "cv") if tracked_expert else ("expert", "cv")
+    return [DriverSpec(k) for k in wanted if k not in kinds] + list(specs)
 
 
 def discriminates(result: dict[str, Any]) -> dict[str, Any]:
@@ -42,9 +43,10 @@ def hazard_rate(result: dict[str, Any]) -> float:
 
 
 def run_suite(suite: str, scenarios: list[Scenario], specs: list[DriverSpec], episodes: int, seed: int,
-              cfg: ClosedLoopConfig, backend: Backend | None = None, progress: bool = True) -> dict[str, Any]:
+              cfg: ClosedLoopConfig, backend: Backend | None = None, progress: bool = True,
+              tracked_expert: bool = True) -> dict[str, Any]:
     """Evaluate ``specs`` (plus the references) on every scenario; the suite result (JSON-ready)."""
-    drive = with_references(specs)
+    drive = with_references(specs, tracked_expert)
     out: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "scenarios": {},
                            "order": [s.name for s in scenarios], "drivers": [s.label for s in drive]}
     for scenario in scenarios:
