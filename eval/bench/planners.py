@@ -26,6 +26,7 @@ from drivebet.cliargs import positive_int
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json
 from drivebet.samples import OBS_KEYS, load_samples, observation_arrays
+from eval.bench.latency import latency_report
 from eval.open_loop import EvalConfig, build_planners
 from eval.planner_spec import PlannerSpec, add_runtime_argument, parse_planner_specs, spec_help
 
@@ -173,6 +174,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default=None, help="planner name ratios are taken to (default: first vqbet)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1, as closed loop)")
     parser.add_argument("--out", default=None, help="also write the figures as JSON to this file")
+    parser.add_argument("--latency", type=positive_int, default=0, metavar="CALLS",
+                        help="also time every learned planner on torch and onnx side by side, p50/p90/p99 over "
+                             "CALLS batch-1 calls, and the closed-loop decision's budget (eval.bench.latency)")
     add_runtime_argument(parser)
 
 
@@ -183,6 +187,10 @@ def run(args: argparse.Namespace) -> int:
     result = benchmark(entries, obs, args.samples, args.repeats, 256, args.batch_repeats, args.reference)
     for line in format_table(result):
         print(line)
+    if args.latency:
+        result["latency"], lines = latency_report(parse_planner_specs(args.planner), args.data, args.samples,
+                                                  args.latency)
+        print("\n".join(lines))
     if args.out:
         write_json(Path(args.out), result)
     return 0
