@@ -1,0 +1,17 @@
+# Log-replay closed loop (drivebet eval replay): which episodes a scene log gives, how its agents react.
+# The tracker, metrics and planner settings come from configs/closed_loop.yaml (--config).
+horizon_s: 15.0           # s driven from each anchor (--horizon-s; less where the log ends sooner)
+history_s: 2.0            # s of logged ego track before an anchor (raised to a planner's observation history)
+anchor_stride_s: 15.0     # s between two anchors of one ego
+min_duration_s: 5.0       # s of logged ego track an anchor needs after it
+egos: recorded            # recorded: the recorder's ego (every ego candidate where a scene has none); candidates: all
+idm:                      # reactive agents (--mode reactive): IDM along their logged paths
+  max_accel: 1.5          # m/s^2
+  comfort_decel: 3.0      # m/s^2
+  max_decel: 8.0          # m/s^2, the hardest braking
+  headway_s: 1.0          # s (SUMO drivers keep ~1 s; with 1.5 s agents fall back behind their logged gaps)
+  min_gap: 2.0            # m, bumper to bumper when standing
+  delta: 4.0
+  min_desired_speed: 1.0  # m/s, floor of the desired speed (the logged speed at the agent's point of its path)
+  lookahead_m: 120.0      # m of path searched for a leader
+  step_m: 2.0             # m between the path points searched

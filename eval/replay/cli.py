@@ -1,0 +1,98 @@
+"""``drivebet eval replay``: drive planners through log-replay episodes of any scene log; one report.
+
+Example: ``drivebet eval replay --logs out/sumo_logs --planner cv --planner vqbet=runs/vqbet --mode reactive
+--horizon-s 15 --episodes 20 --seed 0 --out out/replay``. Rows: every ``--planner``, then the
+references ``log-tracked`` (the logged future through the tracker) and ``log`` (the logged driver,
+the score's progress reference). The report folder (metrics.json, report.md, PNG plots) is written
+under a temporary name and renamed when complete; bad input (a scene not in the logs, a planner
+whose observation the logs cannot feed, an unknown mode) stops before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from drivebet.cliargs import add_set_argument, positive_int, seed_arg
+from drivebet.config import default_config_path, load_config, to_dict
+from drivebet.errors import ConfigError
+from drivebet.io import atomic_path
+from drivebet.parallel import add_backend_arguments, backend_from_args
+from eval.closed_loop.config import ClosedLoopConfig
+from eval.closed_loop.evaluate import DriverSpec
+from eval.closed_loop.report import write_report
+from eval.planner_spec import add_runtime_argument, parse_planner_specs, spec_help
+from eval.replay.evaluate import check_feeds, evaluate_replay, history_s, observation_configs
+from eval.replay.world import MODES, ReplayConfig, ReplaySource, check_mode, replay_episodes
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The subcommand's options (see the module docstring for an example)."""
+    parser.add_argument("--logs", nargs="+", required=True, help="scene-log folder(s) (record-highway, record-sumo, "
+                                                                 "import-highd, dagger output)")
+    parser.add_argument("--scenes", nargs="+", default=None, metavar="ID", help="only these scene ids (default: all)")
+    parser.add_argument("--planner", action="append", default=[], metavar="SPEC", help=spec_help(select=True))
+    parser.add_argument("--data", default=None,
+                        help="samples folder the runs were trained on, for runs without an observation config")
+    parser.add_argument("--mode", default="non-reactive",
+                        help=f"what the other agents do: {' | '.join(MODES)} (default non-reactive)")
+    parser.add_argument("--horizon-s", type=float, default=None,
+                        help="s driven from each anchor (default: the replay config's, 15)")
+    parser.add_argument("--episodes", type=positive_int, default=None,
+                        help="the first N (scene, ego, anchor) episodes of the selection (default: all)")
+    parser.add_argument("--seed", type=seed_arg, default=0, help="run seed: seeds the planners' sampling (default 0)")
+    parser.add_argument("--out", default="out/replay", help="report folder (default out/replay)")
+    parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
+                        help="closed-loop config YAML: tracker, planner, metrics (default configs/closed_loop.yaml)")
+    parser.add_argument("--replay-config", default=str(default_config_path("replay.yaml")),
+                        help="replay config YAML: anchors, egos, IDM (default configs/replay.yaml)")
+    add_set_argument(parser, "tracker.lookahead_min=4.0")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="'spawn' worker processes (or local Ray CPUs); figures are identical for any value")
+    add_backend_arguments(parser, "episode")
+    add_runtime_argument(parser)
+
+
+def driver_specs(planners: list[str], data: str | None, runtime: str) -> list[DriverSpec]:
+    """The DriverSpecs of ``--planner`` values (``eval.planner_spec``: no expert here, a log has none)."""
+    return [DriverSpec.of(p, data, runtime) for p in parse_planner_specs(planners, select=True)]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Check the input, drive every planner and reference through the replay episodes, then write the
+    report folder atomically; 0 on success."""
+    mode = check_mode(args.mode)
+    cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
+    rcfg = load_config(args.replay_config, ReplayConfig)
+    specs = driver_specs(args.planner, args.data, args.runtime)
+    obs = observation_configs(specs)
+    rcfg = dataclasses.replace(rcfg, history_s=max(rcfg.history_s, history_s(obs)),
+                               **({} if args.horizon_s is None else {"horizon_s": args.horizon_s}))
+    episodes = replay_episodes([str(p) for p in args.logs], args.scenes, rcfg)
+    n = len(episodes) if args.episodes is None else args.episodes
+    if n > len(episodes):
+        raise ConfigError(f"--episodes: {n} asked, the selection holds {len(episodes)} replay episode(s)")
+    check_feeds(obs, episodes[:n])
+    for spec in specs:
+        spec.check()           # a damaged run folder fails here, before any episode is driven
+    source = ReplaySource(tuple(episodes), mode, rcfg, name=f"replay {mode}: {', '.join(args.logs)}")
+    result = evaluate_replay(specs, source, n, args.seed, cfg, backend=backend_from_args(args))
+    result["config"] = to_dict(cfg)
+    result["replay_config"] = to_dict(rcfg)
+    result["config_path"] = args.config
+    result["description"] = (
+        f"{n} log-replay episodes per driver ({mode}: "
+        + ("the other agents replay their logged boxes exactly" if mode == "non-reactive" else
+           "the other agents follow their logged paths with IDM that sees the ego")
+        + f"); each starts at a logged vehicle's state at an anchor of {', '.join(args.logs)} and lasts up to "
+        f"{rcfg.horizon_s:g} s; simulation at 10 Hz, replanning at {cfg.replan_hz} Hz; run seed {args.seed}. "
+        "The score's progress ratio is against the logged driver (`log`) on the same episode; `log-tracked` "
+        "hands the logged future to the same tracker.")
+    out = Path(args.out)
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        report = write_report(result, tmp)
+        print(report.read_text())
+    print(f"wrote {out / 'report.md'}, metrics.json and plots")
+    return 0

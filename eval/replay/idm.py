@@ -1,0 +1,199 @@
+"""Reactive agents for log replay: each follows its logged path with IDM that sees the ego (nuPlan's IDMAgents).
+
+An agent's path is the polyline of its logged box centres, one point per frame of the scene
+(frames before it appears / after it leaves repeat its first / last point, so point f is where
+the log had it at frame f and the arc length at a frame is a table look-up). Along that path the
+agent keeps only an arc length ``s`` and a speed ``v``; its box is placed at ``s`` with the logged
+yaw interpolated there, so an agent that is never held up drives its logged path, lane changes
+included.
+
+Longitudinally it follows the Intelligent Driver Model,
+
+    a = a_max [1 - (v / v0)^delta - (s* / gap)^2],   s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a_max b)))
+
+with ``v0`` the speed the log had at the agent's current point of its path (so free driving
+reproduces the logged speed profile, braking included) and the leader the nearest object (the
+ego or another agent) whose centre lies on the path ahead: within ``step_m``/2 along and half
+the two widths across of one of the path points sampled every ``step_m`` up to ``lookahead_m``
+(nothing is seen past the path's end). ``gap`` is bumper to bumper along the path, ``v_lead``
+the leader's speed along it. Objects behind are not seen (an agent hit from behind does not
+react). The acceleration is clipped to [-max_decel, a_max] and the speed to >= 0.
+
+An agent enters at its first logged frame at its logged state and leaves once its log ended and
+it reached its path's end (an agent held up drives on past its logged end time until then; one
+at its path's end before that stands still there).
+
+Everything is vectorised over agents and objects: the (agent, object) pairs close enough to meet
+are tested against the agent's K path samples in (pairs, K) arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivebet.config import require
+from drivebet.road import run_starts
+
+_SPAN = 1e7   # m: longer than any path, so (agent, arc) search keys of different agents never mix
+
+
+@dataclass
+class IDMConfig:
+    """IDM parameters of the reactive agents (``replay.idm``)."""
+
+    max_accel: float = 1.5          # m/s^2, a_max
+    comfort_decel: float = 3.0      # m/s^2, b
+    max_decel: float = 8.0          # m/s^2, the hardest braking an agent can do
+    headway_s: float = 1.0          # s, T (SUMO's drivers keep ~1 s: 1.5 s makes agents drop back from their logs)
+    min_gap: float = 2.0            # m, s0 (bumper to bumper, standing)
+    delta: float = 4.0              # free-road exponent
+    min_desired_speed: float = 1.0  # m/s, floor of v0 where the log stood still
+    lookahead_m: float = 120.0      # m of path searched for a leader
+    step_m: float = 2.0             # m between the path points searched
+
+    def __post_init__(self) -> None:
+        for name in ("max_accel", "comfort_decel", "max_decel", "headway_s", "delta", "min_desired_speed",
+                     "lookahead_m", "step_m"):
+            require(getattr(self, name) > 0, f"replay.idm.{name}", "must be > 0")
+        require(self.min_gap >= 0, "replay.idm.min_gap", "must be >= 0")
+        require(self.step_m <= self.lookahead_m, "replay.idm.step_m", "must be <= lookahead_m")
+
+
+def _filled(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(F, N, ...) values with each column's invalid frames replaced by its nearest valid frame
+    (the last one before, else the first one after); columns never valid become zeros."""
+    F = len(valid)
+    idx = np.where(valid, np.arange(F)[:, None], -1)
+    before = np.maximum.accumulate(idx, axis=0)
+    after = np.flip(np.minimum.accumulate(np.flip(np.where(valid, np.arange(F)[:, None], F), 0), axis=0), 0)
+    src = np.where(before >= 0, before, np.minimum(after, F - 1))
+    return np.take_along_axis(values, src.reshape(src.shape + (1,) * (values.ndim - 2)), axis=0) * \
+        valid.any(axis=0).reshape((1, -1) + (1,) * (values.ndim - 2))
+
+
+class IDMAgents:
+    """The reactive agents of one replayed scene.
+
+    state (F, N, 8) the scene's dense logged states (``data_tools.build.STATE_COLUMNS``: x, y,
+    yaw, speed, vx, vy, length, width), valid (F, N) presence, ``frame`` the anchor frame;
+    ``exclude`` (N,) bool: columns that never take part (the replayed ego's own).
+    """
+
+    def __init__(self, state: np.ndarray, valid: np.ndarray, frame: int, cfg: IDMConfig,
+                 exclude: np.ndarray) -> None:
+        F, N = valid.shape
+        self.cfg = cfg
+        filled = _filled(state[..., [0, 1, 3, 6, 7]], valid)                      # x, y, speed, length, width
+        yaw = np.unwrap(_filled(state[..., 2:3], valid)[..., 0], axis=0)
+        xy = filled[..., :2]
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=2)                         # (F-1, N)
+        arc = np.concatenate([np.zeros((1, N)), np.cumsum(seg, axis=0)])          # (F, N) arc length at each frame
+        self.arc = arc
+        # flat path tables, agent-major: point p of agent n at n * F + p
+        self._xy = xy.transpose(1, 0, 2).reshape(-1, 2)
+        self._yaw = yaw.T.reshape(-1)
+        self._speed = filled[..., 2].T.reshape(-1)
+        self._key = (np.arange(N)[:, None] * _SPAN + arc.T).reshape(-1)
+        self._F = F
+        self.length = arc[-1]                                                       # (N,) path lengths
+        self.size = filled[frame, :, 3:5].copy()                                    # (N, 2) length, width (nearest logged)
+        present = valid & ~exclude[None, :]
+        self.first = np.where(present.any(axis=0), np.argmax(present, axis=0), F)   # (N,) first frame (F: never)
+        self.last = np.where(present.any(axis=0), F - 1 - np.argmax(present[::-1], axis=0), -1)
+        self.s = arc[frame].copy()
+        self.v = np.where(valid[frame], state[frame, :, 3], 0.0)
+        self.frame = frame
+        self.active = self._active()
+
+    def _active(self) -> np.ndarray:
+        """(N,) bool: the agents on the road at ``frame``."""
+        return ((self.frame >= self.first) & ((self.frame <= self.last) | (self.s < self.length - 1e-6)))
+
+    def _at(self, agent: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points at arc lengths ``s`` of the paths of ``agent`` (same shape): xy (..., 2), yaw, logged
+        speed there, and whether ``s`` lies on the path (not past its end)."""
+        shape = s.shape
+        agent, s = agent.reshape(-1), s.reshape(-1)
+        lo = agent * self._F
+        j = np.clip(np.searchsorted(self._key, agent * _SPAN + s, side="right") - 1, lo, lo + self._F - 2)
+        seg = self._key[j + 1] - self._key[j]
+        frac = np.where(seg > 0, (agent * _SPAN + s - self._key[j]) / np.where(seg > 0, seg, 1.0), 0.0)
+        frac = np.clip(frac, 0.0, 1.0)
+        xy = self._xy[j] + frac[:, None] * (self._xy[j + 1] - self._xy[j])
+        yaw = self._yaw[j] + frac * (self._yaw[j + 1] - self._yaw[j])
+        speed = self._speed[j] + frac * (self._speed[j + 1] - self._speed[j])
+        on = s <= self.length[agent] + 1e-6
+        return xy.reshape(shape + (2,)), yaw.reshape(shape), speed.reshape(shape), on.reshape(shape)
+
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every agent's box now: ((N, 7) x, y, yaw, vx, vy, length, width, (N,) active)."""
+        n = np.arange(len(self.s))
+        xy, yaw, _, _ = self._at(n, self.s)
+        out = np.column_stack([xy, yaw, self.v * np.cos(yaw), self.v * np.sin(yaw), self.size])
+        return out, self.active.copy()
+
+    def accelerations(self, extra: np.ndarray, extra_speed: np.ndarray) -> np.ndarray:
+        """(N,) IDM acceleration of every agent, m/s^2 (0 for those not on the road), each seeing the other
+        agents on the road and the ``extra`` (E, 7) boxes (as ``boxes``: the ego) moving at ``extra_speed``
+        (E,) m/s.
+
+        Only (agent, object) pairs whose centres lie within ``lookahead_m`` (plus half their lengths) are
+        tested against the agent's path samples: (pairs, K) arrays.
+        """
+        cfg = self.cfg
+        accel = np.zeros(len(self.s))
+        act = np.flatnonzero(self.active)
+        if not len(act):
+            return accel
+        boxes, _ = self.boxes()
+        objects = np.vstack([boxes[act], extra])                                            # (M, 7)
+        speeds = np.concatenate([self.v[act], extra_speed])
+        owner = np.concatenate([act, np.full(len(extra), -1)])                              # agent of each object
+        size = self.size[act]                                                               # (n, 2)
+        d = np.hypot(objects[None, :, 0] - boxes[act, None, 0], objects[None, :, 1] - boxes[act, None, 1])
+        reach = cfg.lookahead_m + 0.5 * (size[:, 0:1] + objects[None, :, 5])
+        a, o = np.nonzero((d <= reach) & (owner[None, :] != act[:, None]))                 # (P,) candidate pairs
+        offsets = (np.arange(round(cfg.lookahead_m / cfg.step_m)) + 0.5) * cfg.step_m       # (K,)
+        p, h, _, on = self._at(np.repeat(act[:, None], len(offsets), axis=1),
+                               self.s[act, None] + offsets[None, :])                        # (n, K, 2), (n, K)
+        c, sn = np.cos(h[a]), np.sin(h[a])                                                  # (P, K)
+        dx = objects[o, 0, None] - p[a, :, 0]
+        dy = objects[o, 1, None] - p[a, :, 1]
+        u = c * dx + sn * dy                                                                # along the path there
+        w = -sn * dx + c * dy                                                               # across it
+        seen = (np.abs(u) <= 0.5 * cfg.step_m) & (np.abs(w) <= 0.5 * (size[a, 1] + objects[o, 6])[:, None]) & on[a]
+        along = np.where(seen, offsets[None, :] + u, np.inf)
+        k = np.argmin(along, axis=1)                                                        # nearest path sample hit
+        pair = np.arange(len(a))
+        gap_p = along[pair, k] - 0.5 * (size[a, 0] + objects[o, 5])                         # inf where unseen
+        v_lead_p = speeds[o] * np.cos(objects[o, 2] - h[a, k])
+        order = np.lexsort((gap_p, a))
+        first = order[run_starts(a[order])]                                                 # each agent's leader
+        gap = np.full(len(act), np.inf)
+        v_lead = np.zeros(len(act))
+        gap[a[first]], v_lead[a[first]] = gap_p[first], v_lead_p[first]
+        has = np.isfinite(gap)
+        _, _, logged, _ = self._at(act, self.s[act])
+        v0 = np.maximum(logged, cfg.min_desired_speed)
+        v = self.v[act]
+        s_star = cfg.min_gap + np.maximum(0.0, v * cfg.headway_s
+                                          + v * (v - v_lead) / (2.0 * np.sqrt(cfg.max_accel * cfg.comfort_decel)))
+        interaction = np.where(has, (s_star / np.maximum(np.where(has, gap, 1.0), 0.1)) ** 2, 0.0)
+        accel[act] = np.clip(cfg.max_accel * (1.0 - (v / v0) ** cfg.delta - interaction), -cfg.max_decel, cfg.max_accel)
+        return accel
+
+    def step(self, accel: np.ndarray, dt: float) -> None:
+        """Move every active agent ``dt`` s along its path with ``accel`` (N,), then let agents enter / leave."""
+        move = self.active
+        self.s = np.where(move, np.minimum(self.s + self.v * dt, self.length), self.s)
+        self.v = np.where(move, np.maximum(self.v + accel * dt, 0.0), self.v)
+        self.v = np.where(self.s >= self.length - 1e-6, 0.0, self.v)
+        self.frame += 1
+        entering = self.frame == self.first
+        if entering.any():
+            f = min(self.frame, self._F - 1)
+            self.s = np.where(entering, self.arc[f], self.s)
+            self.v = np.where(entering, self._speed.reshape(-1, self._F)[:, f], self.v)
+        self.active = self._active()
