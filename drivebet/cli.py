@@ -27,7 +27,6 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval", "open-loop"): ("eval.open_loop", "nuScenes-style open-loop L2 / collision / multimodality report"),
     ("eval", "closed-loop"): ("eval.closed_loop.cli", "drive highway-env episodes with a planner or reference driver"),
     ("eval", "replay"): ("eval.replay.cli", "log-replay closed loop on any scene log, agents non-reactive or reactive (IDM)"),
-    ("eval", "scenarios"): ("eval.scenarios.cli", "closed-loop scenario suite: hazards and hard traffic, one report"),
     ("eval", "probes"): ("eval.probes", "behaviour probes: scripted lane-keeping, leader, cut-in and lane-change cases"),
     ("eval", "compare"): ("eval.compare", "planners head to head: open loop, closed loop, latency, one report"),
     ("bench", "data"): ("eval.bench.data", "benchmark: SUMO states/s, highway-env steps/s, samples built/s"),

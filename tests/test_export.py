@@ -23,6 +23,8 @@ from drivebet.onnx_planner import OnnxPlanner
 from drivebet.samples import OBS_KEYS
 from drivebet.train import train
 from drivebet.train_config import RunConfig
+from eval.bench.latency import latency_report
+from eval.planner_spec import parse_planner_specs
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 KINDS = {"vqbet": ["rvq.residual=cv", "rvq.frame=lane", "encoder.objects=pooled"], "mlp": [], "bet": [],
@@ -214,3 +216,23 @@ def test_readme_snippet_plans_with_numpy_and_onnxruntime_alone(runs, exports, tm
     plan = np.load(tmp_path / "plan.npy")
     assert plan.shape == (5, 1, 12, 3)
     assert np.abs(plan - Planner.load(runs["vqbet"]).plan(obs, greedy=True).trajectories).max() <= 1e-4
+
+
+def test_latency_report_times_both_runtimes_and_the_decision_in_its_parts(runs):
+    specs = parse_planner_specs([f"vq={runs['vqbet']}", "cv"])
+    result, lines = latency_report(specs, runs["data"], k=4, calls=3, batch_calls=2)
+    names = ["vq torch", "vq onnx"]
+    assert list(result["plans"]) == names and result["reference"] == "vq onnx"
+    for name in names:
+        per = result["plans"][name]
+        assert list(per) == ["greedy_b1", "k4_b1", "greedy_b256"]
+        assert [per[c]["calls"] for c in per] == [3, 3, 2]
+        assert all(0 < per[c]["p50_ms"] <= per[c]["p90_ms"] <= per[c]["p99_ms"] for c in per)
+        assert per["greedy_b256"]["throughput_per_s"] == pytest.approx(256e3 / per["greedy_b256"]["p50_ms"])
+        parts = result["decision"][name]
+        assert set(parts) == {"observation", "plan", "reference", "total"}
+        # up to 50 live states (fewer when the constant-velocity ego crashes first), one call each at calls=3
+        assert len({parts[p]["calls"] for p in parts} | {result["decision"]["vq torch"]["plan"]["calls"]}) == 1
+        assert 5 <= parts["plan"]["calls"] <= 50
+    assert result["p50_x_ref"]["vq onnx"] == {"greedy_b1": 1.0, "k4_b1": 1.0, "greedy_b256": 1.0}
+    assert any("closed-loop decision" in line for line in lines) and lines[0].startswith("planner")
