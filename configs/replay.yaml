@@ -6,6 +6,7 @@ anchor_stride_s: 15.0     # s between two anchors of one ego
 min_duration_s: 5.0       # s of logged ego track an anchor needs after it
 egos: recorded            # recorded: the recorder's ego (every ego candidate where a scene has none); candidates: all
 idm:                      # reactive agents (--mode reactive): IDM along their logged paths
+  model: idm+             # idm+ (keeps the desired speed behind a leader beyond the desired gap) or idm
   max_accel: 1.5          # m/s^2
   comfort_decel: 3.0      # m/s^2
   max_decel: 8.0          # m/s^2, the hardest braking

@@ -222,3 +222,15 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, highway_log, capsys)
         assert main(["eval", "replay", *args, "--out", str(out)]) == 2
         assert named in capsys.readouterr().err
         assert not out.exists() and not list(tmp_path.glob(".out*"))
+
+
+def test_a_learned_planner_drives_replay_through_the_cli(tmp_path, pipeline):
+    out = tmp_path / "report"
+    rc = main(["eval", "replay", "--logs", str(pipeline / "logs"), "--scenes", "known-000", "--planner",
+               f"mlp={pipeline / 'run'}", "--mode", "reactive", "--episodes", "1", "--out", str(out)])
+    assert rc == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["order"] == ["mlp", "log-tracked", "log"]
+    (ep,) = metrics["drivers"]["mlp"]["episodes"]
+    assert ep["replans"] == 30 and ep["fallbacks"] == 0 and ep["duration_s"] == 15.0   # 15 s at 2 Hz, usable plans
+    assert metrics["episode_keys"] == [{"log": str(pipeline / "logs"), "scene_id": "known-000", "ego": 0, "frame": 20}]

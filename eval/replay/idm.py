@@ -7,12 +7,16 @@ agent keeps only an arc length ``s`` and a speed ``v``; its box is placed at ``s
 yaw interpolated there, so an agent that is never held up drives its logged path, lane changes
 included.
 
-Longitudinally it follows the Intelligent Driver Model,
+Longitudinally it follows the Intelligent Driver Model, by default in its IDM+ form (Schakel et al. 2010),
 
-    a = a_max [1 - (v / v0)^delta - (s* / gap)^2],   s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a_max b)))
+    IDM:  a = a_max [1 - (v / v0)^delta - (s* / gap)^2]
+    IDM+: a = a_max min(1 - (v / v0)^delta, 1 - (s* / gap)^2),   s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a_max b)))
 
-with ``v0`` the speed the log had at the agent's current point of its path (so free driving
-reproduces the logged speed profile, braking included) and the leader the nearest object (the
+IDM+ keeps ``v0`` behind a leader farther than ``s*``; plain IDM settles below it behind any leader
+(at twice ``s*``, 7 % below), so a platoon of IDM agents drops back from its log and a logged ego
+behind it rear-ends it (the README's log-replay figures). ``v0`` is the speed the log had at the
+agent's current point of its path (so free driving reproduces the logged speed profile, braking
+included) and the leader the nearest object (the
 ego or another agent) whose centre lies on the path ahead: within ``step_m``/2 along and half
 the two widths across of one of the path points sampled every ``step_m`` up to ``lookahead_m``
 (nothing is seen past the path's end). ``gap`` is bumper to bumper along the path, ``v_lead``
@@ -34,8 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivebet.config import require
-from drivebet.road import run_starts
+from drivebet.road_search import run_starts
 
+IDM_MODELS = ("idm", "idm+")
 _SPAN = 1e7   # m: longer than any path, so (agent, arc) search keys of different agents never mix
 
 
@@ -43,6 +48,7 @@ _SPAN = 1e7   # m: longer than any path, so (agent, arc) search keys of differen
 class IDMConfig:
     """IDM parameters of the reactive agents (``replay.idm``)."""
 
+    model: str = "idm+"             # "idm": a_max [1 - (v/v0)^delta - (s*/gap)^2]; "idm+": a_max min(1 - (v/v0)^delta, 1 - (s*/gap)^2)
     max_accel: float = 1.5          # m/s^2, a_max
     comfort_decel: float = 3.0      # m/s^2, b
     max_decel: float = 8.0          # m/s^2, the hardest braking an agent can do
@@ -57,6 +63,7 @@ class IDMConfig:
         for name in ("max_accel", "comfort_decel", "max_decel", "headway_s", "delta", "min_desired_speed",
                      "lookahead_m", "step_m"):
             require(getattr(self, name) > 0, f"replay.idm.{name}", "must be > 0")
+        require(self.model in IDM_MODELS, "replay.idm.model", f"must be one of {list(IDM_MODELS)}")
         require(self.min_gap >= 0, "replay.idm.min_gap", "must be >= 0")
         require(self.step_m <= self.lookahead_m, "replay.idm.step_m", "must be <= lookahead_m")
 
@@ -76,7 +83,7 @@ def _filled(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
 class IDMAgents:
     """The reactive agents of one replayed scene.
 
-    state (F, N, 8) the scene's dense logged states (``data_tools.build.STATE_COLUMNS``: x, y,
+    state (F, N, 8) the scene's dense logged states (``data_tools.build.scene.STATE_COLUMNS``: x, y,
     yaw, speed, vx, vy, length, width), valid (F, N) presence, ``frame`` the anchor frame;
     ``exclude`` (N,) bool: columns that never take part (the replayed ego's own).
     """
@@ -181,7 +188,9 @@ class IDMAgents:
         s_star = cfg.min_gap + np.maximum(0.0, v * cfg.headway_s
                                           + v * (v - v_lead) / (2.0 * np.sqrt(cfg.max_accel * cfg.comfort_decel)))
         interaction = np.where(has, (s_star / np.maximum(np.where(has, gap, 1.0), 0.1)) ** 2, 0.0)
-        accel[act] = np.clip(cfg.max_accel * (1.0 - (v / v0) ** cfg.delta - interaction), -cfg.max_decel, cfg.max_accel)
+        free = 1.0 - (v / v0) ** cfg.delta
+        raw = np.minimum(free, 1.0 - interaction) if cfg.model == "idm+" else free - interaction
+        accel[act] = np.clip(cfg.max_accel * raw, -cfg.max_decel, cfg.max_accel)
         return accel
 
     def step(self, accel: np.ndarray, dt: float) -> None:
