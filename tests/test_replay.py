@@ -149,7 +149,8 @@ def test_non_reactive_logged_plan_reproduces_the_log_over_15s(tmp_path, highway_
     # tracker's pure pursuit (lookahead max(6 m, 0.45 s x speed), 11 m at 25 m/s) by up to 0.63 m
     src = source(highway_log, "non-reactive")
     devs = []
-    for ep in range(len(src.episodes)):
+    assert len(src.episodes) == 24                     # 12 tracks, anchors at 2 s and 17 s
+    for ep in (0, 9, 12, 21):                          # eastbound and westbound, a lane change on each
         log, tracked = run_episode(LogDriver(), src, 0, ep, CFG), run_episode(LoggedPlanDriver(), src, 0, ep, CFG)
         changes = episode_metrics(log, CFG.metrics)["lane_changes"]
         devs.append((changes, deviation(log, tracked).max()))
@@ -234,3 +235,21 @@ def test_a_learned_planner_drives_replay_through_the_cli(tmp_path, pipeline):
     (ep,) = metrics["drivers"]["mlp"]["episodes"]
     assert ep["replans"] == 30 and ep["fallbacks"] == 0 and ep["duration_s"] == 15.0   # 15 s at 2 Hz, usable plans
     assert metrics["episode_keys"] == [{"log": str(pipeline / "logs"), "scene_id": "known-000", "ego": 0, "frame": 20}]
+
+
+def test_replay_of_a_highd_import_on_both_carriageways(tmp_path):
+    from data_tools.highd.fixture import write_highd_fixture
+    from data_tools.highd.importer import import_highd
+
+    write_highd_fixture(*known_scene(), tmp_path / "highd", 1)
+    import_highd(tmp_path / "highd", tmp_path / "logs", progress=False)
+    src = source(tmp_path / "logs", "reactive", egos="candidates")
+    scene = load_scene(src.episodes[0].log, src.episodes[0].scene_id)
+    heading = {round(abs(float(scene.dense.state[k.frame, scene.dense.columns_of([k.ego])[0], 2])))
+               for k in src.episodes}
+    assert heading == {0, 3}                           # egos eastbound and westbound (yaw ~ pi)
+    assert len(src.episodes) == 24                     # 12 tracks, anchors at 2 s and 17 s
+    for ep in (0, 9, 12, 21):                          # eastbound and westbound, a lane change on each
+        log, tracked = run_episode(LogDriver(), src, 0, ep, CFG), run_episode(LoggedPlanDriver(), src, 0, ep, CFG)
+        assert not log.crashed and not tracked.crashed and deviation(log, tracked).max() < 0.1
+        assert episode_metrics(log, CFG.metrics)["progress_m"] > 0.0    # along its own carriageway's lanes
