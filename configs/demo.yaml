@@ -17,7 +17,7 @@ highway_fast:               # faster traffic: other vehicles and the expert at 2
   workers: 2
   seed: 4000
   overrides: ["traffic_speed=[25.0, 30.0]", "expert.desired_speed=[25.0, 30.0]", "anticipate_s=1.5"]
-highway_events:             # scripted close cut-ins and sudden slowdowns (data_tools/highway/record.py CutInEvents) in
+highway_events:             # scripted close cut-ins and sudden slowdowns (data_tools/highway/cut_ins.py CutInEvents) in
   config: highway-fast.yaml #   the same fast traffic: the followers' hard braking that no other recording shows (the
   count: 120                #   probes' closing-leader and cut-in cases). Training data only: data build keeps these
   workers: 2                #   scenes out of val/test, so the open-loop test split is the natural driving it was

@@ -1,4 +1,4 @@
-# drivebet data build: scene logs -> samples (see data_tools/build.py for every key).
+# drivebet data build: scene logs -> samples (see data_tools/build/config.py for every key).
 observation:
   dt: 0.1                  # scene-log step, s
   history_s: 2.0           # ego history: 4 poses at t = -2.0, -1.5, -1.0, -0.5 s

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from data_tools.build import DenseScene, dense_scene
+from data_tools.build.scene import DenseScene, dense_scene
 from drivebet.errors import DataError
 from drivebet.road import RoadGeometry, lane_changes
 from drivebet.samples import COMMANDS, SPLITS, load_samples, read_manifest

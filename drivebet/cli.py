@@ -18,7 +18,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "record-highway"): ("data_tools.highway.record", "record highway-env episodes with the IDM/MOBIL expert"),
     ("data", "record-sumo"): ("data_tools.sumo.record", "generate SUMO highway scenes and record them with libsumo"),
     ("data", "import-highd"): ("data_tools.highd.importer", "convert highD recordings (NN_*.csv, 25 Hz) into 10 Hz scene logs"),
-    ("data", "build"): ("data_tools.build", "scene logs -> ego-frame samples split by scene"),
+    ("data", "build"): ("data_tools.build.cli", "scene logs -> ego-frame samples split by scene"),
     ("data", "inspect"): ("data_tools.inspect", "summarise (and plot) a scene-log or samples folder"),
     ("data", "verify"): ("data_tools.verify", "check a samples, scene-log or run folder's files against files.json"),
     ("data", "dagger"): ("eval.dagger", "DAgger: expert labels at the states a learned planner visits, as scene logs"),
@@ -27,14 +27,14 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval", "open-loop"): ("eval.open_loop", "nuScenes-style open-loop L2 / collision / multimodality report"),
     ("eval", "closed-loop"): ("eval.closed_loop.cli", "drive highway-env episodes with a planner or reference driver"),
     ("eval", "replay"): ("eval.replay.cli", "log-replay closed loop on any scene log, agents non-reactive or reactive (IDM)"),
-    ("eval", "probes"): ("eval.probes", "behaviour probes: scripted lane-keeping, leader, cut-in and lane-change cases"),
+    ("eval", "probes"): ("eval.probes.cli", "behaviour probes: scripted lane-keeping, leader, cut-in and lane-change cases"),
     ("eval", "compare"): ("eval.compare", "planners head to head: open loop, closed loop, latency, one report"),
     ("bench", "data"): ("eval.bench.data", "benchmark: SUMO states/s, highway-env steps/s, samples built/s"),
     ("bench", "model"): ("eval.bench.model", "benchmark: training samples/s, planning latency and throughput"),
     ("bench", "open-loop"): ("eval.bench.open_loop", "benchmark: metric throughput and open-loop evaluation time"),
     ("bench", "closed-loop"): ("eval.bench.closed_loop", "benchmark: closed-loop steps/s and planner share"),
     ("bench", "planners"): ("eval.bench.planners", "benchmark: latency, throughput, size and training time of planners"),
-    ("demo",): ("eval.demo", "the whole pipeline end to end: data, training, open- and closed-loop report"),
+    ("demo",): ("eval.demo.cli", "the whole pipeline end to end: data, training, open- and closed-loop report"),
 }
 
 

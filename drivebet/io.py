@@ -44,7 +44,7 @@ STALE_KINDS = ("tmp", "old", "scratch")
 
 def remove_stale(parent: str | os.PathLike, stem: str) -> None:
     """Remove the ``parent/<stem><kind>-<pid>[-...]`` copies (kind: tmp, old, scratch; as ``atomic_path``,
-    ``make_temp_dir`` and ``drivebet.samples.commit_samples`` name them) whose process no longer runs:
+    ``make_temp_dir`` and ``drivebet.sample_writer.commit_samples`` name them) whose process no longer runs:
     what a job killed mid-write (kill -9, power loss) leaves beside its output."""
     for p in Path(parent).glob(glob.escape(stem) + "*"):
         tag = p.name[len(stem):].split("-")

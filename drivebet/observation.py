@@ -24,7 +24,8 @@ import numpy as np
 
 from drivebet.config import require
 from drivebet.errors import DataError
-from drivebet.road import RoadGeometry, run_starts, wrap_angle
+from drivebet.road import RoadGeometry, wrap_angle
+from drivebet.road_search import run_starts
 from drivebet.scenelog import Road
 
 _OCCLUSION_CHUNK = 1024  # samples per block of the (B, C, C) ray-box test

@@ -28,12 +28,11 @@ Definitions used by every caller (sample builder, open-loop metrics, closed-loop
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import shapely
 
 from drivebet.errors import DataError
+from drivebet.road_search import Buckets, Near, run_argmin, run_starts
 from drivebet.scenelog import Road
 
 _PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
@@ -53,118 +52,6 @@ def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarra
     lx = np.array([0.5, -0.5, -0.5, 0.5]) * np.asarray(length)[..., None]
     ly = np.array([0.5, 0.5, -0.5, -0.5]) * np.asarray(width)[..., None]
     return np.stack([np.asarray(x)[..., None] + c * lx - s * ly, np.asarray(y)[..., None] + s * lx + c * ly], axis=-1)
-
-
-def run_argmin(v: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """Index into ``v`` (G,) of the first minimum of each run ``v[starts[k]:starts[k + 1]]`` (the last
-    run ends at G); ``starts`` (R,) ascending, runs non-empty. What ``np.argmin`` gives row by row."""
-    if len(starts) == len(v):  # runs of one
-        return starts
-    low = np.repeat(np.minimum.reduceat(v, starts), np.diff(np.append(starts, len(v))))
-    hit = np.flatnonzero(v == low)
-    return hit[np.searchsorted(hit, starts)]
-
-
-def run_starts(key: np.ndarray) -> np.ndarray:
-    """(R,) first index of each run of equal consecutive values of ``key`` (G,)."""
-    if not len(key):
-        return np.zeros(0, np.int64)
-    return np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
-
-
-@dataclass
-class _Buckets:
-    """Segment ids (the road's flat segment table) bucketed on a square grid, or one bucket of every
-    segment (``index`` None). Bucket c holds ``seg[ptr[c]:ptr[c + 1]]``, ascending: by lane, then
-    along it. ``index`` (nx, ny) bucket of each cell (-1: no segment passes), cells of ``size`` m
-    from cell ``origin`` (2,)."""
-
-    ptr: np.ndarray
-    seg: np.ndarray
-    origin: np.ndarray | None = None
-    index: np.ndarray | None = None
-    size: float = 0.0
-
-    @classmethod
-    def every(cls, n_seg: int) -> _Buckets:
-        return cls(np.array([0, n_seg], np.int64), np.arange(n_seg, dtype=np.int64))
-
-    @classmethod
-    def grid(cls, lo: np.ndarray, hi: np.ndarray, size: float, reach: float) -> _Buckets:
-        """Every segment in each cell its bounding box (S, 2) ``lo`` .. ``hi`` comes within ``reach`` m of."""
-        c0 = np.floor((lo - reach) / size).astype(np.int64)
-        c1 = np.floor((hi + reach) / size).astype(np.int64)
-        ny = c1[:, 1] - c0[:, 1] + 1
-        n = (c1[:, 0] - c0[:, 0] + 1) * ny
-        seg = np.repeat(np.arange(len(lo)), n)
-        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        cx, cy = c0[seg, 0] + k // ny[seg], c0[seg, 1] + k % ny[seg]
-        origin = np.array([cx.min(), cy.min()])
-        shape = (int(cx.max() - origin[0]) + 1, int(cy.max() - origin[1]) + 1)
-        key = (cx - origin[0]) * shape[1] + (cy - origin[1])
-        order = np.lexsort((seg, key))
-        key, seg = key[order], seg[order]
-        first = run_starts(key)
-        index = np.full(shape[0] * shape[1], -1, np.int64)
-        index[key[first]] = np.arange(len(first))
-        return cls(np.append(first, len(key)), seg, origin, index.reshape(shape), float(size))
-
-    def cell_centres(self) -> np.ndarray:
-        """(E, 2) world centre of the cell of each entry of ``seg`` (grid buckets)."""
-        cells = np.zeros(len(self.ptr) - 1, np.int64)
-        cells[self.index[self.index >= 0]] = np.flatnonzero(self.index >= 0)
-        cell = np.repeat(cells, np.diff(self.ptr))
-        cx, cy = np.divmod(cell, self.index.shape[1])
-        return (np.stack([cx, cy], -1) + self.origin + 0.5) * self.size
-
-    def keep(self, entry: np.ndarray) -> _Buckets:
-        """The buckets with only the entries (E,) bool of ``seg`` where ``entry`` (every cell keeps its number)."""
-        counts = np.add.reduceat(entry.astype(np.int64), self.ptr[:-1])    # buckets of a grid are never empty
-        return _Buckets(np.concatenate([[0], np.cumsum(counts)]), self.seg[entry], self.origin, self.index, self.size)
-
-    def of(self, xy: np.ndarray) -> np.ndarray:
-        """(M,) bucket of each world point (M, 2), -1 outside every cell."""
-        if self.index is None:
-            return np.zeros(len(xy), np.int64)
-        nx, ny = self.index.shape
-        cx = np.floor(xy[:, 0] / self.size).astype(np.int64) - self.origin[0]
-        cy = np.floor(xy[:, 1] / self.size).astype(np.int64) - self.origin[1]
-        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
-        return np.where(inside, self.index.ravel()[np.where(inside, cx * ny + cy, 0)], -1)
-
-    def count(self, bucket: np.ndarray) -> np.ndarray:
-        """(M,) segments in each bucket (0 for -1)."""
-        return np.where(bucket >= 0, self.ptr[bucket + 1] - self.ptr[bucket], 0)
-
-    def pairs(self, bucket: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(point, segment) pairs (P,) of points in ``bucket`` (M,) holding ``n`` (M,) segments,
-        ascending by point, then segment."""
-        point = np.repeat(np.arange(len(bucket)), n)
-        pos = np.arange(len(point)) + np.repeat(self.ptr[np.maximum(bucket, 0)] - (np.cumsum(n) - n), n)
-        return point, self.seg[pos]
-
-
-@dataclass
-class _Near:
-    """The nearest segment of candidate lanes of points: one entry per (point, lane), the entries of a
-    point together and by ascending lane. point, lane (G,) int64; dist (m), lateral (m, left of the
-    lane positive), s (m along the lane, unclamped: tells lane ends apart), heading (rad) (G,)."""
-
-    point: np.ndarray
-    lane: np.ndarray
-    dist: np.ndarray
-    lateral: np.ndarray
-    s: np.ndarray
-    heading: np.ndarray
-
-    @classmethod
-    def concat(cls, parts: list[_Near]) -> _Near:
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                     ("point", "lane", "dist", "lateral", "s", "heading")))
-
-    def take(self, idx: np.ndarray) -> _Near:
-        return _Near(self.point[idx], self.lane[idx], self.dist[idx], self.lateral[idx], self.s[idx],
-                     self.heading[idx])
 
 
 class RoadGeometry:
@@ -218,13 +105,13 @@ class RoadGeometry:
         # a pair farther than half its lane's width from a point cannot make the point lie inside that lane
         self._half2 = (0.5 * self.widths[self._lane]) ** 2 * (1.0 + 1e-9)
         self._reach2 = np.full(len(self._len), self.reach ** 2 * (1.0 + 1e-9))
-        self._every = _Buckets.every(len(self._len))
+        self._every = Buckets.every(len(self._len))
         end = start + unit * self._len[:, None]
         self._box = np.minimum(start, end), np.maximum(start, end)   # (S, 2) each: segment bounding boxes
-        self._grid: _Buckets | None = None
+        self._grid: Buckets | None = None
         if cell is not None and len(self._len) > self._FULL_LIMIT:
-            self._grid = self._prune(_Buckets.grid(*self._box, cell, reach))
-        self._near: _Buckets | None = None     # built on first use by ``abreast``
+            self._grid = self._prune(Buckets.grid(*self._box, cell, reach))
+        self._near: Buckets | None = None     # built on first use by ``abreast``
         self._area = None
         self.successor, self.predecessor = _links(a, u, length, self.align_cos, float(link_tol))
 
@@ -243,7 +130,7 @@ class RoadGeometry:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         return shapely.contains_xy(self.drivable_area, xy[:, 0], xy[:, 1])
 
-    def _prune(self, buckets: _Buckets) -> _Buckets:
+    def _prune(self, buckets: Buckets) -> Buckets:
         """Leave out of each grid cell the segments that cannot be the nearest of their lane to any point
         of the cell: with c the cell centre and h its half diagonal, segment g is at least d(c, g) - h
         and another segment g' of its lane at most d(c, g') + h from every point of the cell."""
@@ -258,7 +145,7 @@ class RoadGeometry:
         nearest = np.repeat(np.minimum.reduceat(d, runs), np.diff(np.append(runs, len(d)))) if len(d) else d
         return buckets.keep(d - h <= nearest + h)
 
-    def _nearest(self, xy: np.ndarray, buckets: _Buckets, within: np.ndarray | None = None) -> _Near:
+    def _nearest(self, xy: np.ndarray, buckets: Buckets, within: np.ndarray | None = None) -> Near:
         """The nearest segment of every lane in each point's bucket (points (M, 2) world m).
 
         ``within`` (S,): only pairs with squared distance <= within[segment] count, so lanes with
@@ -275,11 +162,11 @@ class RoadGeometry:
                 parts.append(self._nearest_pairs(xy[lo:hi], point, seg, within, lo))
         if not parts:
             e = np.zeros(0)
-            return _Near(np.zeros(0, np.int64), np.zeros(0, np.int64), e, e, e, e)
-        return _Near.concat(parts)
+            return Near(np.zeros(0, np.int64), np.zeros(0, np.int64), e, e, e, e)
+        return Near.concat(parts)
 
     def _nearest_pairs(self, xy: np.ndarray, point: np.ndarray, seg: np.ndarray, within: np.ndarray | None,
-                       offset: int) -> _Near:
+                       offset: int) -> Near:
         """``_nearest`` on (point, segment) pairs (P,) ascending by point then segment; point ids + offset."""
         rx = xy[:, 0][point] - self._ax[seg]                                # a column, then its take: ~3x faster
         ry = xy[:, 1][point] - self._ay[seg]                                # than indexing (point, 0)
@@ -294,10 +181,10 @@ class RoadGeometry:
         lane = self._lane[seg]
         b = run_argmin(d2, run_starts(point * len(self.lane_ids) + lane))  # nearest pair of each (point, lane)
         g, k = seg[b], (b if within is None else keep[b])                # k: into the pairs before ``within``
-        return _Near(point[b] + offset, lane[b], np.sqrt(d2[b]), ux[k] * ry[k] - uy[k] * rx[k], self._s0[g] + t[k],
+        return Near(point[b] + offset, lane[b], np.sqrt(d2[b]), ux[k] * ry[k] - uy[k] * rx[k], self._s0[g] + t[k],
                      self._heading[g])
 
-    def _nearest_lanes(self, xy: np.ndarray) -> _Near:
+    def _nearest_lanes(self, xy: np.ndarray) -> Near:
         """``_nearest`` for lane assignment: the lanes within ``reach`` of the point in its bucket (the
         others cannot be assigned, be carriageway candidates or set the direction while one is that
         close), or every lane for a point with no lane within ``reach`` (far off the road)."""
@@ -311,9 +198,9 @@ class RoadGeometry:
             return near
         far = self._nearest(xy[lost], self._every)
         far.point = lost[far.point]
-        return _Near.concat([near.take(np.flatnonzero(close[near.point])), far])
+        return Near.concat([near.take(np.flatnonzero(close[near.point])), far])
 
-    def _assign(self, near: _Near, yaw: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def _assign(self, near: Near, yaw: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """The lane of each point (see the module docstring): per run of ``near`` (one per point, any
         point order) the index of its assigned entry (R,), and per entry (G,): overlapping, and
         overlapping and aligned (a carriageway candidate)."""
@@ -339,7 +226,7 @@ class RoadGeometry:
         ``lane``, ``lane_id``, ``lateral``, ``s``, ``heading``, ``width`` and ``overlaps`` (M,)."""
         return self._assigned(xy, yaw)[0]
 
-    def _assigned(self, xy: np.ndarray, yaw: np.ndarray | None) -> tuple[dict[str, np.ndarray], _Near, np.ndarray]:
+    def _assigned(self, xy: np.ndarray, yaw: np.ndarray | None) -> tuple[dict[str, np.ndarray], Near, np.ndarray]:
         """``lane_of``'s arrays, the nearest entries of the points and which are carriageway candidates."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         M = len(xy)
@@ -368,7 +255,7 @@ class RoadGeometry:
         out, near, cand = self._assigned(xy, yaw)
         return {**out, **self._carriageway(near, cand, out["lane"])}
 
-    def _carriageway(self, near: _Near, cand: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+    def _carriageway(self, near: Near, cand: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
         """Lane index, lane count and edge distances (M,) of points assigned to lanes ``a`` (M,): the
         carriageway grouping on the sorted lateral offsets of the candidate (overlapping aligned) lanes."""
         M, L = len(a), len(self.lane_ids)
@@ -442,7 +329,7 @@ class RoadGeometry:
         heading = np.asarray(heading, dtype=np.float64).reshape(-1)
         q = xy + np.asarray(offset, dtype=np.float64).reshape(-1, 1) * np.stack([-np.sin(heading), np.cos(heading)], -1)
         if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
-            self._near = self._prune(_Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
+            self._near = self._prune(Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
         near = self._nearest(q, self._near, within=self._half2)
         inside = np.flatnonzero((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
                                 & (near.s <= self.lane_len[near.lane] + 1e-6)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from synthetic import write_known_log
 
-from data_tools.build import BuildConfig
+from data_tools.build.config import BuildConfig
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
 

@@ -8,7 +8,9 @@ import pyarrow.parquet as pq
 import pytest
 from synthetic import known_scene, write_known_log, write_log
 
-from data_tools.build import BuildConfig, SplitConfig, build_samples, split_scenes
+from data_tools.build.config import BuildConfig, SplitConfig
+from data_tools.build.pipeline import build_samples
+from data_tools.build.split import split_scenes, train_only
 from drivebet.cli import main
 from drivebet.config import default_config_path
 from drivebet.errors import DataError
@@ -237,24 +239,27 @@ def test_split_build_of_too_short_logs_says_no_samples(tmp_path, capsys):
 
 
 def test_gathering_only_agents_within_reach_changes_no_sample(monkeypatch):
-    import data_tools.build as build
+    from data_tools.build import sample
     from data_tools.synthetic import random_scene
+    from drivebet.observation import ObservationConfig
 
     meta, df = random_scene("far-000", n_agents=60, n_frames=300, seed=3)   # a 2 km road: many agents out of range
-    cfg = BuildConfig(max_anchors_per_ego=20, observation=build.ObservationConfig(occlusion=True))
-    near = build.scene_samples(meta, df, 0, cfg, "far")
-    dropped = build._near_agents(*_first_batch_inputs(build, meta, df, cfg), 150.0)[0]
+    cfg = BuildConfig(max_anchors_per_ego=20, observation=ObservationConfig(occlusion=True))
+    near = sample.scene_samples(meta, df, 0, cfg, "far")
+    dropped = sample._near_agents(*_first_batch_inputs(meta, df, cfg), 150.0)[0]
     assert (dropped >= 0).sum(axis=1).max() < 59                              # some agents really are left out
-    real = build._near_agents
-    monkeypatch.setattr(build, "_near_agents", lambda *a: real(*a[:-1], np.inf))
-    every = build.scene_samples(meta, df, 0, cfg, "far")
+    real = sample._near_agents
+    monkeypatch.setattr(sample, "_near_agents", lambda *a: real(*a[:-1], np.inf))
+    every = sample.scene_samples(meta, df, 0, cfg, "far")
     assert len(near["command"]) > 100
     for key in near:
         assert near[key].tobytes() == every[key].tobytes(), key
 
 
-def _first_batch_inputs(build, meta, df, cfg):
-    dense, _, (frame, ego, _, _) = build._scene_anchors(meta, df, cfg, "far/agents/far-000.parquet")
+def _first_batch_inputs(meta, df, cfg):
+    from data_tools.build.anchors import scene_anchors
+
+    dense, _, (frame, ego, _, _) = scene_anchors(meta, df, cfg, "far/agents/far-000.parquet")
     pose = dense.state[frame, ego, 0:3]
     return dense, dense.alive_columns(), frame, ego, pose
 
@@ -271,7 +276,6 @@ def test_dagger_scenes_go_to_train_and_leave_every_other_split_unchanged():
 
 
 def test_dagger_branches_and_scripted_event_episodes_are_train_only():
-    from data_tools.build import train_only
     from drivebet.scenelog import Road, SceneMeta
 
     def meta(source, generator):

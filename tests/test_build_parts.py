@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from synthetic import known_scene
 
-from data_tools.build import _unique_ids
+from data_tools.build.scene import _unique_ids
 from drivebet.errors import DataError
 from drivebet.scenelog import validate_agents
 
@@ -51,36 +51,38 @@ def test_a_repeated_key_is_named_in_sorted_and_shuffled_tables():
 
 
 def test_block_statistics_have_the_bits_of_whole_array_numpy():
-    from data_tools import build
+    from data_tools.build import stats
 
     rng = np.random.default_rng(5)
-    n = 3 * build.STATS_ROWS + 17
+    n = 3 * stats.STATS_ROWS + 17
     for shape in ((n, 4), (n, 16, 10), (n, 12, 3), (n, 3, 20, 2), (n, 6, 2)):
         x = (rng.normal(size=shape) * 10.0 ** rng.uniform(-4, 4, size=shape)).astype(np.float32)
         x[rng.random(shape) < 0.1] = -0.0
         mask = rng.random(shape[:-1]) < 0.7
         v = x[mask].astype(np.float64)
-        got = build._stats(x, mask)
+        got = stats._stats(x, mask)
         assert got["mean"] == v.mean(axis=0).tolist()
         assert got["std"] == np.maximum(v.std(axis=0), 1e-3).tolist()
         m, w = mask[..., None], x.astype(np.float64)
         count = np.maximum(m.sum(axis=0), 1)
         mean = (w * m).sum(axis=0) / count
-        got = build._position_stats(x, mask, 0.1)
+        got = stats._position_stats(x, mask, 0.1)
         assert got["mean"] == mean.tolist()
         assert got["std"] == np.maximum(np.sqrt((((w - mean) ** 2) * m).sum(axis=0) / count), 0.1).tolist()
 
 
 def test_near_agents_keep_the_alive_order_of_a_loop():
-    from data_tools import build
+    from data_tools.build import sample
+    from data_tools.build.anchors import scene_anchors
+    from data_tools.build.config import BuildConfig
     from data_tools.synthetic import random_scene
 
     meta, df = random_scene("near-000", n_agents=60, n_frames=200, seed=4)
-    cfg = build.BuildConfig(max_anchors_per_ego=5)
-    dense, _, (frame, ego, _, _) = build._scene_anchors(meta, df, cfg, "near/agents/near-000.parquet")
+    cfg = BuildConfig(max_anchors_per_ego=5)
+    dense, _, (frame, ego, _, _) = scene_anchors(meta, df, cfg, "near/agents/near-000.parquet")
     pose = dense.state[frame, ego, 0:3]
     alive = dense.alive_columns()
-    cols, rel = build._near_agents(dense, alive, frame, ego, pose, 150.0)
+    cols, rel = sample._near_agents(dense, alive, frame, ego, pose, 150.0)
     assert (cols >= 0).sum(axis=1).max() < (alive[frame] >= 0).sum(axis=1).max()   # some are far
     for i in range(len(frame)):
         ref = []
@@ -167,19 +169,19 @@ def test_gt_index_check_names_the_first_sample_a_slot_by_slot_check_finds():
 
 
 def test_scenes_on_an_identical_road_share_one_geometry():
-    from data_tools import build
+    from data_tools.build.scene import road_geometry
     from drivebet.scenelog import Lane, Road
 
     def road(y: float) -> Road:
         return Road([Lane(i, np.array([[0.0, y + 4.0 * i], [300.0, y + 4.0 * i]]), 4.0) for i in range(2)])
 
-    a, b, c = build._road_geometry(road(0.0)), build._road_geometry(road(0.0)), build._road_geometry(road(1e-9))
+    a, b, c = road_geometry(road(0.0)), road_geometry(road(0.0)), road_geometry(road(1e-9))
     assert a is b and c is not a
     assert c.project(np.array([[10.0, 1e-9]]))["lateral"][0] == 0.0
 
 
 def test_split_writer_files_hold_what_assignment_into_arrays_gives(tmp_path):
-    from drivebet.samples import SplitWriter
+    from drivebet.sample_writer import SplitWriter
 
     shapes = {"ego_history": (4, 4), "command": (), "gt_agents": (3,), "gt_step": (), "lanes_ahead": (3, 2, 2)}
     n, rng = 11, np.random.default_rng(5)
@@ -211,7 +213,7 @@ def test_split_writer_files_hold_what_assignment_into_arrays_gives(tmp_path):
 
 
 def test_dense_scene_rows_and_positions_are_numpy_indexing():
-    from data_tools.build import DenseScene
+    from data_tools.build.scene import DenseScene
 
     rng = np.random.default_rng(9)
     F, N = 40, 13

@@ -4,7 +4,8 @@ import dataclasses
 
 import numpy as np
 
-from data_tools.build import BuildConfig, SplitConfig, build_samples
+from data_tools.build.config import BuildConfig, SplitConfig
+from data_tools.build.pipeline import build_samples
 from data_tools.highway.record import HighwayRecordConfig, record_highway
 from drivebet.config import default_config_path, load_config
 from drivebet.observation import ObservationConfig, build_observation

@@ -17,7 +17,8 @@ from drivebet import distributed
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
-from drivebet.samples import load_samples, read_manifest, write_samples
+from drivebet.sample_writer import write_samples
+from drivebet.samples import load_samples, read_manifest
 from drivebet.train import train, train_and_report
 from drivebet.train_config import RunConfig
 from eval.bench.model import synthetic_samples

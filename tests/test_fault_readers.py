@@ -9,7 +9,9 @@ import pyarrow.parquet as pq
 import pytest
 from synthetic import known_scene, write_log
 
-from data_tools.build import BuildConfig, build_samples, scene_samples
+from data_tools.build.config import BuildConfig
+from data_tools.build.pipeline import build_samples
+from data_tools.build.sample import scene_samples
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import DataError
 from drivebet.samples import ARRAYS, load_samples, read_manifest

@@ -8,7 +8,7 @@ import pytest
 from synthetic import known_scene, write_log
 
 import data_tools.highway.record as record
-from data_tools.build import build_samples
+from data_tools.build.pipeline import build_samples
 from data_tools.highway.env import SIM_DT, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.noise import BurstInjector, NoiseConfig

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
+import data_tools.highway.cut_ins as cut_ins
 import data_tools.highway.record as record
 from data_tools.highway.expert import ExpertVehicle
 from drivebet.cli import main
@@ -197,13 +198,13 @@ def test_a_cutting_in_vehicle_takes_a_gap_that_highway_envs_mobil_refuses():
     imposed = me.acceleration(ego_vehicle=follower, front_vehicle=me)
     assert -6.0 < imposed < -2.0  # the follower would have to brake 2-6 m/s^2
     assert not me.mobil(target)  # highway-env's default: at most 2 m/s^2 imposed
-    cfg = record.CutInConfig(fraction=1.0)
-    assert record.make_cutting_in([me], cfg, np.random.default_rng(0)) == [me]
+    cfg = cut_ins.CutInConfig(fraction=1.0)
+    assert cut_ins.make_cutting_in([me], cfg, np.random.default_rng(0)) == [me]
     assert me.mobil(target)
     assert IDMVehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED == 2.0  # class constant untouched: other vehicles keep it
     other, _, _ = scene()
     assert not other.mobil(target)
-    drawn = record.make_cutting_in([other, follower], record.CutInConfig(fraction=0.0), np.random.default_rng(0))
+    drawn = cut_ins.make_cutting_in([other, follower], cut_ins.CutInConfig(fraction=0.0), np.random.default_rng(0))
     assert drawn == [] and not other.mobil(target)
 
 
@@ -240,8 +241,8 @@ def _events_scene(gap: float):
 
 def test_a_forced_cut_in_crosses_in_front_of_the_follower_which_brakes_hard():
     road, cutter, follower = _events_scene(gap=12.0)
-    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_gap_m=(8.0, 30.0), forced_slower_mps=(4.0, 4.0))
-    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    cfg = cut_ins.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_gap_m=(8.0, 30.0), forced_slower_mps=(4.0, 4.0))
+    ev = cut_ins.CutInEvents(cfg, [cutter], np.random.default_rng(0))
     fired = 0
     while not ev.log:  # 600 / min at 10 Hz: p = 1 per step
         ev.step(road, 1, {id(cutter): 0, id(follower): 1})
@@ -265,9 +266,9 @@ def test_a_forced_cut_in_crosses_in_front_of_the_follower_which_brakes_hard():
 
 def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_says():
     road, cutter, follower = _events_scene(gap=20.0)
-    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_slower_mps=(4.0, 4.0),
+    cfg = cut_ins.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_slower_mps=(4.0, 4.0),
                              forced_lateral_tau_s=(3.0, 3.0 + 1e-9))
-    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    ev = cut_ins.CutInEvents(cfg, [cutter], np.random.default_rng(0))
     ev.step(road, 1, {id(cutter): 0, id(follower): 1})
     (e,) = ev.log
     assert e["lateral_tau_s"] == 3.0 and cutter.KP_LATERAL == pytest.approx(1.0 / 3.0)
@@ -287,7 +288,7 @@ def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_sa
     assert abs(ys[-1] - 4.0) < 0.5 and not follower.crashed and not cutter.crashed
     # equal ends draw nothing: the event stream and the cutter's gain stay those of before the key
     road2, cutter2, follower2 = _events_scene(gap=20.0)
-    ev2 = record.CutInEvents(record.CutInConfig(fraction=1.0, forced_per_min=600.0), [cutter2], np.random.default_rng(0))
+    ev2 = cut_ins.CutInEvents(cut_ins.CutInConfig(fraction=1.0, forced_per_min=600.0), [cutter2], np.random.default_rng(0))
     ev2.step(road2, 1, {id(cutter2): 0, id(follower2): 1})
     assert "lateral_tau_s" not in ev2.log[0] and "KP_LATERAL" not in vars(cutter2)
     t_default = None
@@ -298,7 +299,7 @@ def test_a_slow_forced_cut_in_moves_across_as_the_drawn_lateral_time_constant_sa
             t_default = (k + 1) * 0.1
     assert t_default is not None and t_default < 1.5     # highway-env's own 0.6 s crosses in under 1.5 s
     with pytest.raises(ConfigError, match="forced_lateral_tau_s"):
-        record.CutInConfig(fraction=1.0, forced_lateral_tau_s=(0.0, 1.0))
+        cut_ins.CutInConfig(fraction=1.0, forced_lateral_tau_s=(0.0, 1.0))
 
 
 def test_with_anticipate_s_followers_brake_for_a_cut_in_before_it_crosses():
@@ -310,7 +311,7 @@ def test_with_anticipate_s_followers_brake_for_a_cut_in_before_it_crosses():
     for horizon in (0.0, 1.5):
         road, cutter, follower = _events_scene(gap=20.0)
         if horizon:
-            record.anticipate_cut_ins(road, horizon)
+            cut_ins.anticipate_cut_ins(road, horizon)
         assert road.neighbour_vehicles(follower) == (None, None)   # keeping its lane, the cutter is nobody's leader
         cutter.target_lane_index, cutter.target_speed, cutter.KP_LATERAL = follower.lane_index, 21.0, 1.0 / 3.0
         v, lead = [], []
@@ -331,7 +332,7 @@ def test_anticipate_s_counts_what_an_observer_sees_a_drift_towards_the_lane_but_
     from highway_env.vehicle.kinematics import Vehicle
 
     road, cutter, follower = _events_scene(gap=20.0)
-    record.anticipate_cut_ins(road, 1.5)
+    cut_ins.anticipate_cut_ins(road, 1.5)
     drifter = Vehicle(road, np.array([140.0, 0.5]), heading=float(np.arcsin(1.2 / 25.0)), speed=25.0)
     road.vehicles.append(drifter)              # 3.5 m from the follower's lane centre, 1.2 m/s across towards it
     assert road.neighbour_vehicles(follower)[0] is drifter                     # 3.5 - 1.5 x 1.2 = 1.7 <= 2
@@ -345,22 +346,22 @@ def test_anticipate_s_counts_what_an_observer_sees_a_drift_towards_the_lane_but_
 
 def test_forced_cut_ins_can_be_limited_to_followers_closing_in():
     road, cutter, follower = _events_scene(gap=20.0)          # both at 25 m/s: closing 0
-    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_closing_mps=(1.0, 6.0))
-    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    cfg = cut_ins.CutInConfig(fraction=1.0, forced_per_min=600.0, forced_closing_mps=(1.0, 6.0))
+    ev = cut_ins.CutInEvents(cfg, [cutter], np.random.default_rng(0))
     ev.step(road, 1, {id(cutter): 0, id(follower): 1})
     assert ev.log == [] and cutter.target_lane_index == cutter.lane_index
     cutter.speed = 21.0                                         # now 4 m/s slower than its follower
     ev.step(road, 2, {id(cutter): 0, id(follower): 1})
     assert [e["kind"] for e in ev.log] == ["cut_in"] and cutter.target_lane_index == follower.lane_index
     with pytest.raises(ConfigError, match="forced_closing_mps"):
-        record.CutInConfig(fraction=1.0, forced_closing_mps=(3.0, 1.0))
+        cut_ins.CutInConfig(fraction=1.0, forced_closing_mps=(3.0, 1.0))
 
 
 def test_events_pick_only_gaps_in_range_and_slowdowns_lower_the_target_speed():
     road, cutter, follower = _events_scene(gap=40.0)
-    cfg = record.CutInConfig(fraction=1.0, forced_per_min=600.0, brake_per_min=600.0, brake_gap_m=(5.0, 10.0),
+    cfg = cut_ins.CutInConfig(fraction=1.0, forced_per_min=600.0, brake_per_min=600.0, brake_gap_m=(5.0, 10.0),
                              brake_drop_mps=(6.0, 6.0))
-    ev = record.CutInEvents(cfg, [cutter], np.random.default_rng(0))
+    ev = cut_ins.CutInEvents(cfg, [cutter], np.random.default_rng(0))
     ev.step(road, 3, {id(cutter): 0, id(follower): 1})
     assert ev.log == [] and cutter.target_lane_index == cutter.lane_index  # 40 m: beyond forced_gap_m's 30 m
     road2, cutter2, follower2 = _events_scene(gap=20.0)
@@ -368,12 +369,12 @@ def test_events_pick_only_gaps_in_range_and_slowdowns_lower_the_target_speed():
     from highway_env.vehicle.behavior import IDMVehicle
     rear = IDMVehicle(road2, road2.network.lanes_list()[0].position(100.0 + 20.0 + 5.0 - 12.0, 0.0), speed=25.0)
     road2.vehicles.append(rear)
-    ev2 = record.CutInEvents(cfg, [cutter2], np.random.default_rng(0))
+    ev2 = cut_ins.CutInEvents(cfg, [cutter2], np.random.default_rng(0))
     ev2.step(road2, 3, {id(cutter2): 0, id(rear): 1})
     assert [e["kind"] for e in ev2.log] == ["slowdown"] and ev2.log[0]["gap_m"] == 7.0
     assert cutter2.target_speed == 19.0 and cutter2.target_lane_index == cutter2.lane_index
     # a follower that is itself a cutting-in vehicle is never used
-    assert record.CutInEvents(cfg, [cutter2, rear], np.random.default_rng(0))._options(road2, False, (5.0, 10.0)) == []
+    assert cut_ins.CutInEvents(cfg, [cutter2, rear], np.random.default_rng(0))._options(road2, False, (5.0, 10.0)) == []
 
 
 def test_scripted_events_are_recorded_seeded_and_need_cut_in_vehicles(tmp_path):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from synthetic import known_scene, straight_road
 
-from data_tools.build import scene_samples
+from data_tools.build.sample import scene_samples
 from drivebet.errors import ConfigError, DataError
 from drivebet.observation import (
     EGO_STATE_FEATURES,
@@ -50,7 +50,7 @@ def test_ego_frame_round_trip_and_hand_values():
 
 @pytest.fixture(scope="module")
 def known_samples():
-    from data_tools.build import BuildConfig
+    from data_tools.build.config import BuildConfig
 
     meta, df = known_scene()
     return scene_samples(meta, df, 0, BuildConfig(), "known")
@@ -113,7 +113,7 @@ def test_known_scene_commands_follow_the_lane_changes(known_samples):
 
 
 def test_occlusion_hides_the_car_behind_the_nearer_one(known_samples):
-    from data_tools.build import BuildConfig
+    from data_tools.build.config import BuildConfig
 
     meta, df = known_scene()
     cfg = BuildConfig(observation=ObservationConfig(occlusion=True))

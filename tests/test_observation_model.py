@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from data_tools.build import _position_stats
+from data_tools.build.stats import _position_stats
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import DataError
 from drivebet.model.registry import MODEL_KINDS, build_model
@@ -103,7 +103,8 @@ def _split(extra: bool) -> dict[str, np.ndarray]:
 
 
 def test_optional_arrays_round_trip_and_bad_ones_are_refused_by_name(tmp_path):
-    from drivebet.samples import load_samples, write_samples
+    from drivebet.sample_writer import write_samples
+    from drivebet.samples import load_samples
 
     features = {"lanes_ahead": [{"name": "x", "unit": "m"}, {"name": "y", "unit": "m"}],
                 "lanes_ahead_mask": [{"name": "valid", "unit": "bool"}],

@@ -10,7 +10,8 @@ from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import DataError
 from drivebet.planner import Plan
-from drivebet.samples import load_samples, write_samples
+from drivebet.sample_writer import write_samples
+from drivebet.samples import load_samples
 from drivebet.scenelog import Lane, Road, SceneMeta, write_scenes_index
 from eval.open_loop import EvalConfig, evaluate_open_loop, write_open_loop_report
 from eval.planner_spec import parse_planner_spec

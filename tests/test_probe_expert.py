@@ -14,8 +14,10 @@ from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig
 from drivebet.road import RoadGeometry
 from eval.closed_loop.frames import ego_to_world
-from eval.probe_expert import ScriptedVehicle, env_road, expert_plans, to_env
-from eval.probes import ExpertProbeConfig, ProbesConfig, build_cases, judge, probe_road
+from eval.probes.cases import build_cases, probe_road
+from eval.probes.config import ExpertProbeConfig, ProbesConfig
+from eval.probes.expert import ScriptedVehicle, env_road, expert_plans, to_env
+from eval.probes.judge import judge
 
 OBS = ObservationConfig()
 

@@ -14,9 +14,11 @@ from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig, build_observation, observation_features
 from drivebet.planner import Plan
 from drivebet.road import RoadGeometry
-from eval import probes
 from eval.planners import ConstantVelocityPlanner
-from eval.probes import ProbesConfig, build_cases, judge, plan_cases, probe_road
+from eval.probes.cases import build_cases, probe_road
+from eval.probes.config import FAMILIES, ProbesConfig
+from eval.probes.judge import judge, plan_cases, summarise
+from eval.probes.report import speed_table
 
 OBS = ObservationConfig()
 TIMES = np.arange(1, 13) * 0.5  # s, the plans' waypoint times
@@ -201,7 +203,7 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0
     assert "| vqbet |" in capsys.readouterr().out
     m = json.loads((tmp_path / "a" / "metrics.json").read_text())
-    assert set(m["planners"]) == {"vqbet", "again", "expert", "cv"} and set(m["families"]) == set(probes.FAMILIES)
+    assert set(m["planners"]) == {"vqbet", "again", "expert", "cv"} and set(m["families"]) == set(FAMILIES)
     assert m["planners"]["expert"]["params"] == {"lane_policy": "command", "time_headway_s": 1.5, "politeness": 0.25}
     for fam in m["families"].values():  # the teacher passes every tiny case, deterministically, without crashing
         e = fam["planners"]["expert"]
@@ -215,7 +217,7 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
         assert m["families"][family]["planners"]["expert"]["greedy_pass_in_lane_rate"] == 1.0
     assert m["families"]["lane_change_free"]["planners"]["expert"]["greedy_pass_in_lane_rate"] == 0.0
     assert "Greedy pass rate without a lane change" in (tmp_path / "a" / "report.md").read_text()
-    for family in probes.FAMILIES:
+    for family in FAMILIES:
         assert (tmp_path / "a" / "plots" / f"{family}.png").is_file()
     report = (tmp_path / "a" / "report.md").read_text()
     assert "| again |" in report and "| expert | 100% / 100% |" in report and "`expert`: the IDM/MOBIL expert" in report
@@ -244,7 +246,7 @@ def test_speed_table_pools_every_family_case_at_each_speed():
                            "q": {"per_case": [case(20.0, True), case(30.0, True)]}}},
         "b": {"planners": {"p": {"per_case": [case(20.0, False), case(20.0, True), case(30.0, False)]},
                            "q": {"per_case": [case(20.0, False), case(20.0, False), case(30.0, True)]}}}}}
-    assert probes.speed_table(metrics) == ["| planner | 20 m/s | 30 m/s |", "|---|---|---|",
+    assert speed_table(metrics) == ["| planner | 20 m/s | 30 m/s |", "|---|---|---|",
                                            "| p | 67% | 0% |", "| q | 33% | 100% |"]
 
 
@@ -279,7 +281,7 @@ def test_summary_counts_a_pass_by_lane_change_apart(setup):
     passed[:, 1:] = True
     verdict = {"passed": passed, "lane_change": lane_change, "end_offset": np.zeros((B, 3))}
     plans = np.zeros((B, 3, 12, 3))
-    out = probes.summarise(c, plans, verdict)
+    out = summarise(c, plans, verdict)
     assert out["greedy_pass_rate"] == round(4 / B, 4)
     assert out["greedy_pass_in_lane_rate"] == round(3 / B, 4)
     assert out["greedy_lane_change_rate"] == round(2 / B, 4) and out["sampled_pass_rate"] == 1.0

@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from drivebet.road import RoadGeometry, _Buckets, run_argmin, run_starts
+from drivebet.road import RoadGeometry
+from drivebet.road_search import Buckets, run_argmin, run_starts
 from drivebet.scenelog import Lane, Road
 
 
@@ -43,7 +44,7 @@ def test_buckets_hold_the_cells_each_segment_box_reaches():
     end = np.stack([g._ax + g._ux * g._len, g._ay + g._uy * g._len], -1)
     start = np.stack([g._ax, g._ay], -1)
     lo, hi = np.minimum(start, end), np.maximum(start, end)
-    b = _Buckets.grid(lo, hi, size, reach)
+    b = Buckets.grid(lo, hi, size, reach)
     ref: dict[tuple[int, int], list[int]] = {}
     for k in range(len(lo)):
         c0, c1 = np.floor((lo[k] - reach) / size).astype(int), np.floor((hi[k] + reach) / size).astype(int)
@@ -140,7 +141,7 @@ def test_pruned_cells_keep_the_nearest_segment_of_each_lane_they_hold():
     g = RoadGeometry(road)
     end = np.stack([g._ax + g._ux * g._len, g._ay + g._uy * g._len], -1)
     start = np.stack([g._ax, g._ay], -1)
-    full = _Buckets.grid(np.minimum(start, end), np.maximum(start, end), 10.0, 30.0)
+    full = Buckets.grid(np.minimum(start, end), np.maximum(start, end), 10.0, 30.0)
     assert len(g._grid.seg) < 0.8 * len(full.seg)                       # pruning leaves out many segments
     xy = _points(road, 300, 6.0, seed=6)
     bucket, cell = g._grid.of(xy), full.of(xy)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from drivebet.errors import DataError
-from drivebet.samples import ARRAYS, GT_INDEX, STORED, dense_gt, load_samples, read_manifest, write_samples
+from drivebet.sample_writer import write_samples
+from drivebet.samples import ARRAYS, GT_INDEX, STORED, dense_gt, load_samples, read_manifest
 
 
 def _arrays(n, rng):

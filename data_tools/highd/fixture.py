@@ -201,6 +201,30 @@ def write_highd_fixture(meta: SceneMeta, agents: pd.DataFrame, root: str | Path,
 
 def _write_files(fx: HighDFixture, r: dict[str, np.ndarray], x_span: float, recording: int,
                  location_id: int) -> None:
+    """Write the recording's three CSV files from the per-row columns ``r`` of every track."""
+    r, tracks, has = _tracks_table(r, x_span)
+    meta = _tracks_meta_table(r, tracks, has)
+    ids, counts = np.unique(r["id"], return_counts=True)
+    frame, dt = r["frame"], 1.0 / FRAME_RATE
+    trucks = int((meta["class"] == "Truck").sum())
+    recording_meta = pd.DataFrame([{
+        "id": recording, "frameRate": FRAME_RATE, "locationId": location_id, "speedLimit": -1.0,
+        "month": "01.2026", "weekDay": "Mon", "startTime": "12:00", "duration": float(frame.max()) * dt,
+        "totalDrivenDistance": float(meta["traveledDistance"].sum()), "totalDrivenTime": float(counts.sum() * dt),
+        "numVehicles": len(ids), "numCars": len(ids) - trucks, "numTrucks": trucks,
+        "upperLaneMarkings": ";".join(f"{v:.3f}" for v in fx.upper_markings),
+        "lowerLaneMarkings": ";".join(f"{v:.3f}" for v in fx.lower_markings)}])
+    Path(fx.paths["tracks"]).parent.mkdir(parents=True, exist_ok=True)
+    recording_meta.to_csv(fx.paths["recording_meta"], index=False, float_format="%.3f")
+    meta.to_csv(fx.paths["tracks_meta"], index=False, float_format="%.3f")
+    tracks.to_csv(fx.paths["tracks"], index=False, float_format="%.3f")
+
+
+def _tracks_table(r: dict[str, np.ndarray], x_span: float
+                  ) -> tuple[dict[str, np.ndarray], pd.DataFrame, np.ndarray]:
+    """The columns ``r`` sorted by track, then frame, ``NN_tracks.csv``'s table of them (accelerations by
+    central differences, the preceding vehicle's gaps, the neighbours' ids) and per row whether a vehicle
+    precedes."""
     order = np.lexsort((r["frame"], r["id"]))
     r = {k: v[order] for k, v in r.items()}
     tid, frame, upper = r["id"], r["frame"], r["direction"] == DIRECTION_UPPER
@@ -232,6 +256,15 @@ def _write_files(fx: HighDFixture, r: dict[str, np.ndarray], x_span: float, reco
         "precedingXVelocity": np.where(has, r["xVelocity"][p], 0.0),
         **{c: sur[c] for c in NEIGHBOUR_COLUMNS}, "laneId": r["laneId"]})[TRACKS_COLUMNS]
 
+    return r, tracks, has
+
+
+def _tracks_meta_table(r: dict[str, np.ndarray], tracks: pd.DataFrame, has: np.ndarray) -> pd.DataFrame:
+    """``NN_tracksMeta.csv``'s table of the tracks in ``r`` (sorted by track, then frame), their ``tracks`` rows
+    and per row whether a vehicle precedes (``has``)."""
+    tid, frame, s = r["id"], r["frame"], r["s"]
+    same = np.concatenate([[False], tid[1:] == tid[:-1]])
+    dhw = tracks["dhw"].to_numpy()
     ids, first, counts = np.unique(tid, return_index=True, return_counts=True)
     last = first + counts - 1
     grp = np.repeat(np.arange(len(ids)), counts)
@@ -242,7 +275,7 @@ def _write_files(fx: HighDFixture, r: dict[str, np.ndarray], x_span: float, reco
         np.minimum.at(out, grp[valid], v[valid])
         return np.where(np.isfinite(out), out, -1.0)
 
-    meta = pd.DataFrame({
+    return pd.DataFrame({
         "id": ids, "width": r["width"][first], "height": r["height"][first], "initialFrame": frame[first],
         "finalFrame": frame[last], "numFrames": counts,
         "class": np.where(r["truck"][first], "Truck", "Car"), "drivingDirection": r["direction"][first],
@@ -254,15 +287,3 @@ def _write_files(fx: HighDFixture, r: dict[str, np.ndarray], x_span: float, reco
         "minTTC": per_track_min(tracks["ttc"].to_numpy(), tracks["ttc"].to_numpy() > 0),
         "numLaneChanges": np.bincount(grp, weights=same & (np.diff(r["laneId"], prepend=0) != 0)).astype(int),
     })[TRACKS_META_COLUMNS]
-    trucks = int((meta["class"] == "Truck").sum())
-    recording_meta = pd.DataFrame([{
-        "id": recording, "frameRate": FRAME_RATE, "locationId": location_id, "speedLimit": -1.0,
-        "month": "01.2026", "weekDay": "Mon", "startTime": "12:00", "duration": float(frame.max()) * dt,
-        "totalDrivenDistance": float(meta["traveledDistance"].sum()), "totalDrivenTime": float(counts.sum() * dt),
-        "numVehicles": len(ids), "numCars": len(ids) - trucks, "numTrucks": trucks,
-        "upperLaneMarkings": ";".join(f"{v:.3f}" for v in fx.upper_markings),
-        "lowerLaneMarkings": ";".join(f"{v:.3f}" for v in fx.lower_markings)}])
-    Path(fx.paths["tracks"]).parent.mkdir(parents=True, exist_ok=True)
-    recording_meta.to_csv(fx.paths["recording_meta"], index=False, float_format="%.3f")
-    meta.to_csv(fx.paths["tracks_meta"], index=False, float_format="%.3f")
-    tracks.to_csv(fx.paths["tracks"], index=False, float_format="%.3f")

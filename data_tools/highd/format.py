@@ -178,6 +178,19 @@ def read_recording(root: str | Path, recording: int) -> Recording:
     """Read and validate recording ``recording`` from folder ``root`` (see the module docstring)."""
     paths = recording_paths(root, recording)
     rpath, mpath, tpath = paths["recording_meta"], paths["tracks_meta"], paths["tracks"]
+    rate, upper, lower, extra = _read_recording_meta(rpath, recording)
+    tmeta = _read_tracks_meta(mpath)
+    tracks, track_meta = _read_tracks(tpath, mpath, tmeta)
+    _check_against_tracks(tracks, tmeta, track_meta, tpath, mpath, len(upper), len(lower))
+    return Recording(number=recording, frame_rate=rate, upper_markings=upper, lower_markings=lower,
+                     tracks_meta=tmeta.drop(columns="row"), tracks=tracks.drop(columns="row"),
+                     location_id=int(extra["locationId"][0]) if "locationId" in extra else -1,
+                     speed_limit=float(extra["speedLimit"][0]) if "speedLimit" in extra else -1.0)
+
+
+def _read_recording_meta(rpath: Path, recording: int) -> tuple[int, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """``NN_recordingMeta.csv``: (frame rate, upper and lower lane markings y (m), the optional locationId /
+    speedLimit columns)."""
     rmeta = _read_csv(rpath)
     r = _numeric(rmeta, rpath, _RECORDING_NEEDS)
     if int(r["id"][0]) != recording:
@@ -190,7 +203,11 @@ def read_recording(root: str | Path, recording: int) -> Recording:
         raise DataError(f"{_where(rpath, 0, 'lowerLaneMarkings')}: starts at y = {lower[0]}, above the last upper "
                         f"marking (y = {upper[-1]}); the upper carriageway must lie above the lower")
     extra = _numeric(rmeta, rpath, {c: False for c in ("locationId", "speedLimit") if c in rmeta.columns})
+    return rate, upper, lower, extra
 
+
+def _read_tracks_meta(mpath: Path) -> pd.DataFrame:
+    """``NN_tracksMeta.csv`` validated, by ascending id, with each track's ``row`` in the file."""
     tmeta_raw = _read_csv(mpath)
     m = _numeric(tmeta_raw, mpath, _TRACKS_META_NEEDS)
     if "class" not in tmeta_raw.columns:
@@ -203,8 +220,12 @@ def read_recording(root: str | Path, recording: int) -> Recording:
         _first_bad(mpath, m[col] <= 0, col, m[col], "must be > 0")
     _first_bad(mpath, pd.Series(m["id"]).duplicated().to_numpy(), "id", m["id"], "appears twice")
     tmeta = pd.DataFrame({**m, "class": cls, "row": np.arange(len(cls))}).sort_values("id", kind="stable")
-    tmeta = tmeta.reset_index(drop=True)
+    return tmeta.reset_index(drop=True)
 
+
+def _read_tracks(tpath: Path, mpath: Path, tmeta: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``NN_tracks.csv`` validated (known ids, contiguous frames, sizes as in the tracks meta), by id then frame,
+    with each row's ``row`` in the file; and the tracks-meta row of each of its rows."""
     tracks_raw = _read_csv(tpath)
     t = _numeric(tracks_raw, tpath, _TRACKS_NEEDS)
     _first_bad(tpath, t["frame"] < FIRST_FRAME, "frame", t["frame"], f"is below {FIRST_FRAME} (highD's first frame)")
@@ -225,6 +246,16 @@ def read_recording(root: str | Path, recording: int) -> Recording:
     for col in ("width", "height"):
         _first_bad(tpath, np.abs(tracks[col].to_numpy() - track_meta[col].to_numpy()) > SIZE_TOLERANCE, col,
                    tracks[col].to_numpy(), f"differs from the track's {col} in {mpath.name}", rows)
+    return tracks, track_meta
+
+
+def _check_against_tracks(tracks: pd.DataFrame, tmeta: pd.DataFrame, track_meta: pd.DataFrame, tpath: Path,
+                          mpath: Path, nu: int, nl: int) -> None:
+    """DataError unless the tracks meta agrees with the tracks (rows, first / last frame and count, driving
+    direction against the mean xVelocity) and every lane id lies on the track's carriageway (``nu`` upper and
+    ``nl`` lower lane markings)."""
+    tid, frame = tracks["id"].to_numpy(), tracks["frame"].to_numpy()
+    rows = tracks["row"].to_numpy()
     first, counts = np.unique(tid, return_index=True, return_counts=True)[1:]
     have = np.isin(tmeta["id"].to_numpy(), tid)
     _first_bad(mpath, ~have, "id", tmeta["id"].to_numpy(), f"has no rows in {tpath.name}", tmeta["row"].to_numpy())
@@ -243,12 +274,6 @@ def read_recording(root: str | Path, recording: int) -> Recording:
                f"towards +x)", tmeta["row"].to_numpy())
     direction = track_meta["drivingDirection"].to_numpy()
     lane = tracks["laneId"].to_numpy()
-    nu, nl = len(upper), len(lower)
     lane_ok = np.where(direction == DIRECTION_UPPER, (lane >= 2) & (lane <= nu), (lane >= nu + 2) & (lane <= nu + nl))
     _first_bad(tpath, ~lane_ok, "laneId", lane, f"is no lane of the track's carriageway (upper: 2..{nu}, lower: "
                f"{nu + 2}..{nu + nl})", rows)
-
-    return Recording(number=recording, frame_rate=rate, upper_markings=upper, lower_markings=lower,
-                     tracks_meta=tmeta.drop(columns="row"), tracks=tracks.drop(columns="row"),
-                     location_id=int(extra["locationId"][0]) if "locationId" in extra else -1,
-                     speed_limit=float(extra["speedLimit"][0]) if "speedLimit" in extra else -1.0)

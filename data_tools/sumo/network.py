@@ -131,6 +131,18 @@ def _shape(pts: np.ndarray) -> str:
 def network_xml(p: NetworkParams) -> tuple[str, str, str, dict[str, tuple[str, ...]], dict[str, int]]:
     """Plain-XML (nodes, edges, connections) of the network, its routes, and every edge's lane
     count (main edges first, in travel order)."""
+    cuts, nodes, edges, connections, main_edges, lanes_of = _main_road(p)
+    routes = {"main": tuple(main_edges)}
+    lanes = dict(zip(main_edges, lanes_of, strict=True))
+    _add_ramps(p, cuts, main_edges, nodes, edges, connections, routes, lanes)
+    wrap = '<?xml version="1.0" encoding="UTF-8"?>\n<{0}>\n{1}\n</{0}>\n'
+    return (wrap.format("nodes", "\n".join(nodes)), wrap.format("edges", "\n".join(edges)),
+            wrap.format("connections", "\n".join(connections)), routes, lanes)
+
+
+def _main_road(p: NetworkParams) -> tuple[list[float], list[str], list[str], list[str], list[str], list[int]]:
+    """The main road cut into edges where ramps meet it: (cut arc lengths, node / edge / connection XML lines,
+    edge ids in travel order, their lane counts)."""
     # main-road nodes: (arc length, lanes of the edge that starts there)
     cuts = {0.0, p.length}
     if p.on_ramp:
@@ -165,8 +177,12 @@ def network_xml(p: NetworkParams) -> tuple[str, str, str, dict[str, tuple[str, .
             if 0 <= j + shift < n_to:
                 connections.append(f'    <connection from="{main_edges[i]}" to="{main_edges[i + 1]}" '
                                    f'fromLane="{j}" toLane="{j + shift}"/>')
-    routes = {"main": tuple(main_edges)}
-    lanes = dict(zip(main_edges, lanes_of, strict=True))
+    return cuts, nodes, edges, connections, main_edges, lanes_of
+
+
+def _add_ramps(p: NetworkParams, cuts: list[float], main_edges: list[str], nodes: list[str], edges: list[str],
+               connections: list[str], routes: dict[str, tuple[str, ...]], lanes: dict[str, int]) -> None:
+    """Append the on- and off-ramp (when the network has them) to the XML lines, routes and lane counts."""
     merge_i = cuts.index(p.merge_s) if p.on_ramp else None
     diverge_i = cuts.index(p.diverge_s) if p.off_ramp else None
     if p.on_ramp:
@@ -191,9 +207,6 @@ def network_xml(p: NetworkParams) -> tuple[str, str, str, dict[str, tuple[str, .
         lanes["off_ramp"] = 1
         if p.on_ramp:
             routes["ramp_exit"] = ("on_ramp", *main_edges[merge_i:diverge_i], "off_ramp")
-    wrap = '<?xml version="1.0" encoding="UTF-8"?>\n<{0}>\n{1}\n</{0}>\n'
-    return (wrap.format("nodes", "\n".join(nodes)), wrap.format("edges", "\n".join(edges)),
-            wrap.format("connections", "\n".join(connections)), routes, lanes)
 
 
 def build_network(p: NetworkParams, folder: str | Path) -> Network:

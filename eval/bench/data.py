@@ -16,7 +16,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from data_tools.build import BuildConfig, build_samples, scene_batches
+from data_tools.build.config import BuildConfig
+from data_tools.build.pipeline import build_samples
+from data_tools.build.sample import scene_batches
 from data_tools.synthetic import random_scene, write_log
 from drivebet.config import default_config_path, load_config
 from drivebet.scenelog import read_scene_agents, read_scenes_index

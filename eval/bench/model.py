@@ -25,7 +25,8 @@ from drivebet.cpu import cores_busy_elsewhere, usable_cores
 from drivebet.model import kernels
 from drivebet.model.registry import stage1_steps
 from drivebet.planner import Planner
-from drivebet.samples import OBS_KEYS, load_samples, write_samples
+from drivebet.sample_writer import write_samples
+from drivebet.samples import OBS_KEYS, load_samples
 from drivebet.train import threads_text, train
 from drivebet.train_config import RunConfig
 

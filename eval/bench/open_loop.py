@@ -22,16 +22,8 @@ from drivebet.config import default_config_path, load_config
 from drivebet.road import RoadGeometry
 from drivebet.scenelog import Lane, Road
 from eval.metrics import ade_fde, average_up_to, displacement, endpoint_diversity, l2_at_t
-from eval.open_loop import (
-    MODES,
-    EvalConfig,
-    SampleSpec,
-    aggregate,
-    build_planners,
-    evaluate_open_loop,
-    ground_truth_records,
-    plan_records,
-)
+from eval.open_loop import EvalConfig, build_planners, evaluate_open_loop
+from eval.open_loop_scores import MODES, SampleSpec, aggregate, ground_truth_records, plan_records
 from eval.planner_spec import parse_planner_specs, spec_help
 
 LANE_WIDTH = 3.5

@@ -252,26 +252,8 @@ def collisions_stp3(ego_xy: np.ndarray, boxes: np.ndarray, boxes_mask: np.ndarra
     out = np.zeros((n, t), dtype=bool)
     if boxes.shape[1] == 0:
         return out
-    # cheap cuts on box centres: a filled cell lies within the corners' reach plus one cell
-    reach = 0.5 * np.hypot(boxes[..., 3].max(initial=0.0), boxes[..., 4].max(initial=0.0)) + grid.cell
     foot_cells = np.stack([r_lo, r_hi, c_lo, c_hi], axis=-1).reshape(n * t, 4)     # per waypoint
-    mid = np.stack([grid.x_min + 0.5 * (r_lo + r_hi + 1) * grid.cell,
-                    grid.y_min + 0.5 * (c_lo + c_hi + 1) * grid.cell], axis=-1).reshape(n * t, 2)
-    half = 0.5 * grid.cell * np.stack([r_hi - r_lo + 1, c_hi - c_lo + 1], axis=-1).reshape(n * t, 2)
-    dx = boxes[..., 0] - mid[:, 0].reshape(n, 1, t).astype(boxes.dtype)
-    np.abs(dx, out=dx)
-    cand = dx <= (half[:, 0] + reach).reshape(n, 1, t).astype(boxes.dtype)
-    cand &= boxes_mask
-    if valid is not None:
-        cand &= valid[:, None, :]
-    flat = np.flatnonzero(cand)
-    a_t = boxes.shape[1] * t
-    wp = flat // a_t * t + flat % t                                                # (M,) waypoint b * T + k
-    box = boxes.reshape(-1, 5)[flat]                                               # (M, 5)
-    own = 0.5 * np.hypot(box[:, 3], box[:, 4]) + grid.cell                         # this box's reach
-    near = np.abs(box[:, :2] - mid[wp]) <= half[wp] + own[:, None]
-    keep = near[:, 0] & near[:, 1]
-    wp, box = wp[keep], box[keep]
+    wp, box = _boxes_near_footprints(boxes, boxes_mask, valid, grid, foot_cells)
     corners = stp3_corner_cells(box, grid)                                         # (M, 4, 2) col, row
     r0, r1, c0, c1 = foot_cells[wp].T
     # the fill lies inside the corners' bounding box
@@ -289,6 +271,33 @@ def collisions_stp3(ego_xy: np.ndarray, boxes: np.ndarray, boxes_mask: np.ndarra
         hit[rest] = rows_hit(corners[rest], rows, c0[rest], c1[rest], w, h).any(axis=1)
     out.ravel()[wp[hit]] = True
     return out
+
+
+def _boxes_near_footprints(boxes: np.ndarray, boxes_mask: np.ndarray, valid: np.ndarray | None, grid: Grid,
+                           foot_cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cheap cuts on box centres before any cell is filled: the (M,) waypoints b * T + k and (M, 5) boxes of the
+    present (and ``valid``) agent boxes (B, A, T, 5) whose centre lies within the box's corner reach plus one cell
+    of the footprint cells ``foot_cells`` (B * T, 4) row lo, row hi, col lo, col hi."""
+    n, t = boxes.shape[0], boxes.shape[2]
+    r_lo, r_hi, c_lo, c_hi = foot_cells.T
+    reach = 0.5 * np.hypot(boxes[..., 3].max(initial=0.0), boxes[..., 4].max(initial=0.0)) + grid.cell
+    mid = np.stack([grid.x_min + 0.5 * (r_lo + r_hi + 1) * grid.cell,
+                    grid.y_min + 0.5 * (c_lo + c_hi + 1) * grid.cell], axis=-1)
+    half = 0.5 * grid.cell * np.stack([r_hi - r_lo + 1, c_hi - c_lo + 1], axis=-1)
+    dx = boxes[..., 0] - mid[:, 0].reshape(n, 1, t).astype(boxes.dtype)
+    np.abs(dx, out=dx)
+    cand = dx <= (half[:, 0] + reach).reshape(n, 1, t).astype(boxes.dtype)
+    cand &= boxes_mask
+    if valid is not None:
+        cand &= valid[:, None, :]
+    flat = np.flatnonzero(cand)
+    a_t = boxes.shape[1] * t
+    wp = flat // a_t * t + flat % t                                                # (M,) waypoint b * T + k
+    box = boxes.reshape(-1, 5)[flat]                                               # (M, 5)
+    own = 0.5 * np.hypot(box[:, 3], box[:, 4]) + grid.cell                         # this box's reach
+    near = np.abs(box[:, :2] - mid[wp]) <= half[wp] + own[:, None]
+    keep = near[:, 0] & near[:, 1]
+    return wp[keep], box[keep]
 
 
 def collision_rate(collide: np.ndarray, gt_collide: np.ndarray, valid: np.ndarray) -> np.ndarray:

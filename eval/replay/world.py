@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from data_tools.build import DenseScene, dense_scene
+from data_tools.build.scene import DenseScene, dense_scene
 from data_tools.highway.env import SIM_DT
 from data_tools.highway.expert import ExpertConfig
 from data_tools.highway.record import episode_seeds

@@ -2,7 +2,7 @@
 
 The learned planners imitate ``data_tools.highway.expert.ExpertVehicle``; this module asks the
 teacher the probes' questions, so that a criterion the expert itself fails is not asked of its
-students. For each case of an ``eval.probes.ProbeCases`` family:
+students. For each case of an ``eval.probes.cases.ProbeCases`` family:
 
 - the probe road becomes a highway-env road of straight lanes, lane i centred at env
   y = +i * lane_width from x = 0 to road_length (the probe frame has lane i at y = -i * lane_width:
@@ -12,10 +12,10 @@ students. For each case of an ``eval.probes.ProbeCases`` family:
 - the ego is an ``ExpertVehicle`` in the state the case's ego track ends in (position, heading,
   speed; its history was driven straight at constant speed, and the expert's controls have no
   memory beyond that state), with fixed parameters: desired speed = its speed now (a free lane
-  means "keep going"), IDM time headway and MOBIL politeness from ``eval.probes.ExpertProbeConfig``
+  means "keep going"), IDM time headway and MOBIL politeness from ``eval.probes.config.ExpertProbeConfig``
   (the middles of the recorder's ranges), no random lane-change wishes;
 - every other car is scripted: at each 0.1 s step it is put where the probe's judge predicts it
-  (``eval.probes.hazard_boxes``' rule: constant velocity, or, for ``lane_aware`` families' hazards,
+  (``eval.probes.cases.hazard_boxes``' rule: constant velocity, or, for ``lane_aware`` families' hazards,
   finishing its lane change), with the speed it moved at over that step, so the expert's IDM reads
   the same closing speeds as the judge assumes;
 - the simulation runs the observation's ``future_s`` at its ``dt`` (10 Hz, the recorder's rate) and
@@ -48,7 +48,8 @@ from eval.closed_loop.frames import world_to_ego
 from eval.closed_loop.select import rollout_constant_velocity, rollout_lane_aware
 
 if TYPE_CHECKING:
-    from eval.probes import ExpertProbeConfig, ProbeCases, ProbesConfig
+    from eval.probes.cases import ProbeCases
+    from eval.probes.config import ExpertProbeConfig, ProbesConfig
 
 
 def to_env(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

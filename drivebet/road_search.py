@@ -1,0 +1,121 @@
+"""The search structures of ``drivebet.road.RoadGeometry``: runs of grouped arrays (``run_starts``,
+``run_argmin``), the road's segments bucketed on a grid (``Buckets``) and the nearest segment of each
+(point, lane) pair (``Near``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def run_argmin(v: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Index into ``v`` (G,) of the first minimum of each run ``v[starts[k]:starts[k + 1]]`` (the last
+    run ends at G); ``starts`` (R,) ascending, runs non-empty. What ``np.argmin`` gives row by row."""
+    if len(starts) == len(v):  # runs of one
+        return starts
+    low = np.repeat(np.minimum.reduceat(v, starts), np.diff(np.append(starts, len(v))))
+    hit = np.flatnonzero(v == low)
+    return hit[np.searchsorted(hit, starts)]
+
+
+def run_starts(key: np.ndarray) -> np.ndarray:
+    """(R,) first index of each run of equal consecutive values of ``key`` (G,)."""
+    if not len(key):
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+
+
+@dataclass
+class Buckets:
+    """Segment ids (the road's flat segment table) bucketed on a square grid, or one bucket of every
+    segment (``index`` None). Bucket c holds ``seg[ptr[c]:ptr[c + 1]]``, ascending: by lane, then
+    along it. ``index`` (nx, ny) bucket of each cell (-1: no segment passes), cells of ``size`` m
+    from cell ``origin`` (2,)."""
+
+    ptr: np.ndarray
+    seg: np.ndarray
+    origin: np.ndarray | None = None
+    index: np.ndarray | None = None
+    size: float = 0.0
+
+    @classmethod
+    def every(cls, n_seg: int) -> Buckets:
+        return cls(np.array([0, n_seg], np.int64), np.arange(n_seg, dtype=np.int64))
+
+    @classmethod
+    def grid(cls, lo: np.ndarray, hi: np.ndarray, size: float, reach: float) -> Buckets:
+        """Every segment in each cell its bounding box (S, 2) ``lo`` .. ``hi`` comes within ``reach`` m of."""
+        c0 = np.floor((lo - reach) / size).astype(np.int64)
+        c1 = np.floor((hi + reach) / size).astype(np.int64)
+        ny = c1[:, 1] - c0[:, 1] + 1
+        n = (c1[:, 0] - c0[:, 0] + 1) * ny
+        seg = np.repeat(np.arange(len(lo)), n)
+        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        cx, cy = c0[seg, 0] + k // ny[seg], c0[seg, 1] + k % ny[seg]
+        origin = np.array([cx.min(), cy.min()])
+        shape = (int(cx.max() - origin[0]) + 1, int(cy.max() - origin[1]) + 1)
+        key = (cx - origin[0]) * shape[1] + (cy - origin[1])
+        order = np.lexsort((seg, key))
+        key, seg = key[order], seg[order]
+        first = run_starts(key)
+        index = np.full(shape[0] * shape[1], -1, np.int64)
+        index[key[first]] = np.arange(len(first))
+        return cls(np.append(first, len(key)), seg, origin, index.reshape(shape), float(size))
+
+    def cell_centres(self) -> np.ndarray:
+        """(E, 2) world centre of the cell of each entry of ``seg`` (grid buckets)."""
+        cells = np.zeros(len(self.ptr) - 1, np.int64)
+        cells[self.index[self.index >= 0]] = np.flatnonzero(self.index >= 0)
+        cell = np.repeat(cells, np.diff(self.ptr))
+        cx, cy = np.divmod(cell, self.index.shape[1])
+        return (np.stack([cx, cy], -1) + self.origin + 0.5) * self.size
+
+    def keep(self, entry: np.ndarray) -> Buckets:
+        """The buckets with only the entries (E,) bool of ``seg`` where ``entry`` (every cell keeps its number)."""
+        counts = np.add.reduceat(entry.astype(np.int64), self.ptr[:-1])    # buckets of a grid are never empty
+        return Buckets(np.concatenate([[0], np.cumsum(counts)]), self.seg[entry], self.origin, self.index, self.size)
+
+    def of(self, xy: np.ndarray) -> np.ndarray:
+        """(M,) bucket of each world point (M, 2), -1 outside every cell."""
+        if self.index is None:
+            return np.zeros(len(xy), np.int64)
+        nx, ny = self.index.shape
+        cx = np.floor(xy[:, 0] / self.size).astype(np.int64) - self.origin[0]
+        cy = np.floor(xy[:, 1] / self.size).astype(np.int64) - self.origin[1]
+        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        return np.where(inside, self.index.ravel()[np.where(inside, cx * ny + cy, 0)], -1)
+
+    def count(self, bucket: np.ndarray) -> np.ndarray:
+        """(M,) segments in each bucket (0 for -1)."""
+        return np.where(bucket >= 0, self.ptr[bucket + 1] - self.ptr[bucket], 0)
+
+    def pairs(self, bucket: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(point, segment) pairs (P,) of points in ``bucket`` (M,) holding ``n`` (M,) segments,
+        ascending by point, then segment."""
+        point = np.repeat(np.arange(len(bucket)), n)
+        pos = np.arange(len(point)) + np.repeat(self.ptr[np.maximum(bucket, 0)] - (np.cumsum(n) - n), n)
+        return point, self.seg[pos]
+
+
+@dataclass
+class Near:
+    """The nearest segment of candidate lanes of points: one entry per (point, lane), the entries of a
+    point together and by ascending lane. point, lane (G,) int64; dist (m), lateral (m, left of the
+    lane positive), s (m along the lane, unclamped: tells lane ends apart), heading (rad) (G,)."""
+
+    point: np.ndarray
+    lane: np.ndarray
+    dist: np.ndarray
+    lateral: np.ndarray
+    s: np.ndarray
+    heading: np.ndarray
+
+    @classmethod
+    def concat(cls, parts: list[Near]) -> Near:
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                     ("point", "lane", "dist", "lateral", "s", "heading")))
+
+    def take(self, idx: np.ndarray) -> Near:
+        return Near(self.point[idx], self.lane[idx], self.dist[idx], self.lateral[idx], self.s[idx],
+                     self.heading[idx])
