@@ -149,8 +149,7 @@ def test_non_reactive_logged_plan_reproduces_the_log_over_15s(tmp_path, highway_
     # tracker's pure pursuit (lookahead max(6 m, 0.45 s x speed), 11 m at 25 m/s) by up to 0.63 m
     src = source(highway_log, "non-reactive")
     devs = []
-    assert len(src.episodes) == 24                     # 12 tracks, anchors at 2 s and 17 s
-    for ep in (0, 9, 12, 21):                          # eastbound and westbound, a lane change on each
+    for ep in range(len(src.episodes)):
         log, tracked = run_episode(LogDriver(), src, 0, ep, CFG), run_episode(LoggedPlanDriver(), src, 0, ep, CFG)
         changes = episode_metrics(log, CFG.metrics)["lane_changes"]
         devs.append((changes, deviation(log, tracked).max()))

@@ -16,7 +16,6 @@ from pathlib import Path
 
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, to_dict
-from drivebet.errors import ConfigError
 from drivebet.io import atomic_path
 from drivebet.parallel import add_backend_arguments, backend_from_args
 from eval.closed_loop.config import ClosedLoopConfig
@@ -71,8 +70,6 @@ def run(args: argparse.Namespace) -> int:
                                **({} if args.horizon_s is None else {"horizon_s": args.horizon_s}))
     episodes = replay_episodes([str(p) for p in args.logs], args.scenes, rcfg)
     n = len(episodes) if args.episodes is None else args.episodes
-    if n > len(episodes):
-        raise ConfigError(f"--episodes: {n} asked, the selection holds {len(episodes)} replay episode(s)")
     check_feeds(obs, episodes[:n])
     for spec in specs:
         spec.check()           # a damaged run folder fails here, before any episode is driven

@@ -69,15 +69,14 @@ class IDMConfig:
 
 
 def _filled(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(F, N, ...) values with each column's invalid frames replaced by its nearest valid frame
+    """(F, N, C) values with each column's invalid frames replaced by its nearest valid frame
     (the last one before, else the first one after); columns never valid become zeros."""
     F = len(valid)
-    idx = np.where(valid, np.arange(F)[:, None], -1)
-    before = np.maximum.accumulate(idx, axis=0)
-    after = np.flip(np.minimum.accumulate(np.flip(np.where(valid, np.arange(F)[:, None], F), 0), axis=0), 0)
-    src = np.where(before >= 0, before, np.minimum(after, F - 1))
-    return np.take_along_axis(values, src.reshape(src.shape + (1,) * (values.ndim - 2)), axis=0) * \
-        valid.any(axis=0).reshape((1, -1) + (1,) * (values.ndim - 2))
+    frames = np.arange(F)[:, None]
+    before = np.maximum.accumulate(np.where(valid, frames, -1), axis=0)
+    after = np.minimum.accumulate(np.where(valid, frames, F)[::-1], axis=0)[::-1]
+    src = np.where(before >= 0, before, np.minimum(after, F - 1))                  # (F, N)
+    return np.take_along_axis(values, src[..., None], axis=0) * valid.any(axis=0)[None, :, None]
 
 
 class IDMAgents:
@@ -92,8 +91,8 @@ class IDMAgents:
                  exclude: np.ndarray) -> None:
         F, N = valid.shape
         self.cfg = cfg
-        filled = _filled(state[..., [0, 1, 3, 6, 7]], valid)                      # x, y, speed, length, width
-        yaw = np.unwrap(_filled(state[..., 2:3], valid)[..., 0], axis=0)
+        filled = _filled(state[..., [0, 1, 2, 3, 6, 7]], valid)                   # x, y, yaw, speed, length, width
+        yaw = np.unwrap(filled[..., 2], axis=0)
         xy = filled[..., :2]
         seg = np.linalg.norm(np.diff(xy, axis=0), axis=2)                         # (F-1, N)
         arc = np.concatenate([np.zeros((1, N)), np.cumsum(seg, axis=0)])          # (F, N) arc length at each frame
@@ -101,11 +100,11 @@ class IDMAgents:
         # flat path tables, agent-major: point p of agent n at n * F + p
         self._xy = xy.transpose(1, 0, 2).reshape(-1, 2)
         self._yaw = yaw.T.reshape(-1)
-        self._speed = filled[..., 2].T.reshape(-1)
+        self._speed = filled[..., 3].T.reshape(-1)
         self._key = (np.arange(N)[:, None] * _SPAN + arc.T).reshape(-1)
         self._F = F
         self.length = arc[-1]                                                       # (N,) path lengths
-        self.size = filled[frame, :, 3:5].copy()                                    # (N, 2) length, width (nearest logged)
+        self.size = filled[frame, :, 4:6].copy()                                    # (N, 2) length, width (nearest logged)
         present = valid & ~exclude[None, :]
         self.first = np.where(present.any(axis=0), np.argmax(present, axis=0), F)   # (N,) first frame (F: never)
         self.last = np.where(present.any(axis=0), F - 1 - np.argmax(present[::-1], axis=0), -1)
@@ -113,6 +112,7 @@ class IDMAgents:
         self.v = np.where(valid[frame], state[frame, :, 3], 0.0)
         self.frame = frame
         self.active = self._active()
+        self._boxes: np.ndarray | None = None
 
     def _active(self) -> np.ndarray:
         """(N,) bool: the agents on the road at ``frame``."""
@@ -135,11 +135,11 @@ class IDMAgents:
         return xy.reshape(shape + (2,)), yaw.reshape(shape), speed.reshape(shape), on.reshape(shape)
 
     def boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every agent's box now: ((N, 7) x, y, yaw, vx, vy, length, width, (N,) active)."""
-        n = np.arange(len(self.s))
-        xy, yaw, _, _ = self._at(n, self.s)
-        out = np.column_stack([xy, yaw, self.v * np.cos(yaw), self.v * np.sin(yaw), self.size])
-        return out, self.active.copy()
+        """Every agent's box now: ((N, 7) x, y, yaw, vx, vy, length, width, (N,) active); placed once per step."""
+        if self._boxes is None:
+            xy, yaw, _, _ = self._at(np.arange(len(self.s)), self.s)
+            self._boxes = np.column_stack([xy, yaw, self.v * np.cos(yaw), self.v * np.sin(yaw), self.size])
+        return self._boxes.copy(), self.active.copy()
 
     def accelerations(self, extra: np.ndarray, extra_speed: np.ndarray) -> np.ndarray:
         """(N,) IDM acceleration of every agent, m/s^2 (0 for those not on the road), each seeing the other
@@ -200,6 +200,7 @@ class IDMAgents:
         self.v = np.where(move, np.maximum(self.v + accel * dt, 0.0), self.v)
         self.v = np.where(self.s >= self.length - 1e-6, 0.0, self.v)
         self.frame += 1
+        self._boxes = None
         entering = self.frame == self.first
         if entering.any():
             f = min(self.frame, self._F - 1)

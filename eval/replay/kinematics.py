@@ -20,9 +20,10 @@ plan-tracking ego of the highway-env closed loop does.
 from __future__ import annotations
 
 import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
 
-MAX_SPEED = 40.0    # m/s, highway-env's Vehicle.MAX_SPEED
-MIN_SPEED = -40.0   # m/s, highway-env's Vehicle.MIN_SPEED
+MAX_SPEED = Vehicle.MAX_SPEED   # m/s (40)
+MIN_SPEED = Vehicle.MIN_SPEED   # m/s (-40)
 
 
 def limited_accel(speed: float, accel: float, max_speed: float = MAX_SPEED, min_speed: float = MIN_SPEED) -> float:
