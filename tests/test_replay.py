@@ -18,9 +18,10 @@ from eval.closed_loop.harness import run_episode
 from eval.closed_loop.lane_plan import distances_at
 from eval.closed_loop.metrics import aggregate, episode_metrics
 from eval.replay.drivers import LogDriver, LoggedPlanDriver
+from eval.replay.episodes import ReplayConfig, load_scene, replay_episodes
 from eval.replay.evaluate import evaluate_replay
 from eval.replay.kinematics import bicycle_step
-from eval.replay.world import ReplayConfig, ReplaySource, load_scene, replay_episodes
+from eval.replay.world import ReplaySource
 
 CFG = ClosedLoopConfig()
 EGO_X0 = 50.0

@@ -146,6 +146,22 @@ def run_job(spec: DriverSpec, source: str | WorldSource, seed: int, episode: int
     return episode_metrics(run_episode(cached_driver(spec, cfg), source, seed, episode, cfg), cfg.metrics)
 
 
+def episode_results(tasks: list[Task], backend: Backend, desc: str, progress: bool = True
+                    ) -> dict[Any, dict[int, dict[str, Any]]]:
+    """Run episode tasks (args: driver, source, run seed, episode, config) on ``backend``; their values by
+    driver, then episode. An episode that fails twice fails the lot (``drivebet.parallel.TasksFailed`` names
+    every such episode, after the others ran)."""
+    results: dict[Any, dict[int, dict[str, Any]]] = {task.args[0]: {} for task in tasks}
+    failures = []
+    for done, task in zip(run_tasks(tasks, backend, desc, "episode", progress), tasks, strict=True):
+        if done.failed:
+            failures.append(done)
+        else:
+            results[task.args[0]][task.args[3]] = done.value
+    raise_failures("episode(s)", failures)
+    return results
+
+
 def episode_timing(eps: list[dict[str, Any]]) -> dict[str, float]:
     """One driver's wall-clock totals, moved out of its episodes' metrics (``TIMING_KEYS``, popped), with
     steps, replans, simulation steps per second, the planner's share of the time and ms per replan."""
@@ -181,15 +197,7 @@ def evaluate(specs: list[DriverSpec], source: str | WorldSource, episodes: int, 
     drive = specs if expert in specs or not reference else [expert, *specs]
     name = source if isinstance(source, str) else source.name
     tasks = [Task(f"{spec.label}/{ep}", run_job, (spec, source, seed, ep, cfg)) for spec in drive for ep in range(episodes)]
-    results: dict[DriverSpec, dict[int, dict[str, Any]]] = {s: {} for s in drive}
-    failures = []
-    for done, task in zip(run_tasks(tasks, backend or Backend("local", workers), f"closed-loop {name}", "episode",
-                                    progress), tasks, strict=True):
-        if done.failed:
-            failures.append(done)
-        else:
-            results[task.args[0]][task.args[3]] = done.value
-    raise_failures("episode(s)", failures)
+    results = episode_results(tasks, backend or Backend("local", workers), f"closed-loop {name}", progress)
     expert_progress = {ep: m["progress_m"] for ep, m in results[expert].items()} if expert in results else None
     drivers: dict[str, Any] = {}
     for spec in drive:

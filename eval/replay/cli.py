@@ -22,8 +22,9 @@ from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec
 from eval.closed_loop.report import write_report
 from eval.planner_spec import add_runtime_argument, parse_planner_specs, spec_help
+from eval.replay.episodes import MODES, ReplayConfig, check_mode, replay_episodes
 from eval.replay.evaluate import check_feeds, evaluate_replay, history_s, observation_configs
-from eval.replay.world import MODES, ReplayConfig, ReplaySource, check_mode, replay_episodes
+from eval.replay.world import ReplaySource
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

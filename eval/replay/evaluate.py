@@ -18,13 +18,20 @@ from typing import Any
 from data_tools.highway.env import SIM_DT
 from drivebet.errors import ConfigError, DataError
 from drivebet.observation import ObservationConfig
-from drivebet.parallel import Backend, Task, raise_failures, run_tasks
+from drivebet.parallel import Backend, Task
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.evaluate import DriverSpec, cached_driver, episode_timing, observation_config
+from eval.closed_loop.evaluate import (
+    DriverSpec,
+    cached_driver,
+    episode_results,
+    episode_timing,
+    observation_config,
+)
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.metrics import aggregate, episode_metrics
 from eval.replay.drivers import LOG, LOG_TRACKED, LogDriver, LoggedPlanDriver
-from eval.replay.world import EpisodeKey, ReplaySource, load_scene
+from eval.replay.episodes import EpisodeKey, load_scene
+from eval.replay.world import ReplaySource
 
 REFERENCES = {LOG_TRACKED: LoggedPlanDriver, LOG: LogDriver}
 
@@ -87,15 +94,7 @@ def evaluate_replay(specs: list[DriverSpec], source: ReplaySource, episodes: int
     label_of = {row: row if isinstance(row, str) else row.label for row in rows}
     tasks = [Task(f"{label_of[row]}/{ep}", run_replay_job, (row, source, seed, ep, cfg))
              for row in rows for ep in range(episodes)]
-    results: dict[DriverSpec | str, dict[int, dict[str, Any]]] = {row: {} for row in rows}
-    failures = []
-    for done, task in zip(run_tasks(tasks, backend or Backend("local", 1), f"replay {source.mode}", "episode",
-                                    progress), tasks, strict=True):
-        if done.failed:
-            failures.append(done)
-        else:
-            results[task.args[0]][task.args[3]] = done.value
-    raise_failures("episode(s)", failures)
+    results = episode_results(tasks, backend or Backend("local", 1), f"replay {source.mode}", progress)
     reference = {ep: m["progress_m"] for ep, m in results[LOG].items()}
     drivers: dict[str, Any] = {}
     for row in rows:
