@@ -211,10 +211,14 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, highway_log, capsys)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"model": "mlp", "observation": {"lanes_ahead": True}}))
+    slow = tmp_path / "slow"
+    slow.mkdir()
+    (slow / "config.json").write_text(json.dumps({"model": "mlp", "observation": {"dt": 0.25}}))
     cases = [
         (["--logs", str(highway_log), "--scenes", "nope", "--planner", "cv"], "nope"),
         (["--logs", str(highway_log), "--planner", "cv", "--mode", "sideways"], "sideways"),
         (["--logs", str(off_road), "--planner", f"mlp={run}"], "lane geometry"),
+        (["--logs", str(highway_log), "--planner", f"mlp={slow}"], "observation.dt is 0.25 s"),
         (["--logs", str(highway_log), "--planner", "expert"], "expert"),
         (["--logs", str(highway_log), "--planner", "cv", "--episodes", "9"], "9 asked"),
     ]
