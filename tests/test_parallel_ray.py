@@ -59,7 +59,7 @@ def logs(tmp_path_factory):
 def test_record_highway_on_ray_writes_the_local_bytes(logs):
     local, remote = _files(logs / "local"), _files(logs / "ray")
     assert sorted(local) == ["agents/hw-highway-fast-v0-3-0000.parquet", "agents/hw-highway-fast-v0-3-0001.parquet",
-                             "scenes.json"]
+                             "files.json", "scenes.json"]
     assert local == remote
 
 
@@ -108,7 +108,8 @@ def test_import_highd_on_ray_writes_the_local_bytes(tmp_path):
     assert main([*args, "--out", str(tmp_path / "local")]) == 0
     assert main([*args, "--out", str(tmp_path / "ray"), *RAY]) == 0
     local = _files(tmp_path / "local")
-    assert sorted(local) == ["agents/highd-01-000.parquet", "agents/highd-02-000.parquet", "scenes.json"]
+    assert sorted(local) == ["agents/highd-01-000.parquet", "agents/highd-02-000.parquet", "files.json",
+                             "scenes.json"]
     assert local == _files(tmp_path / "ray")
 
 
