@@ -60,3 +60,14 @@ closed_loop:
   workers: 2
   video: true
   overrides: []
+scenarios:                  # a slice of the hard scenario suite (eval scenarios): scripted hazards in highway-env
+  suite: hard               #   traffic, the learned planners beside expert, expert-tracked and cv
+  scenarios: [cut-in, hard-brake, stopped-car]
+  episodes: 10
+  seed: 7000                # neither the recordings' nor the closed loop's seeds
+  workers: 2
+replay:                     # log replay (eval replay) of every recorded test scene: the ego starts at the logged
+  enabled: true             #   driver's state, the other agents follow their logged paths with IDM
+  mode: reactive
+  horizon_s: 15.0
+  workers: 2

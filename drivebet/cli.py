@@ -26,6 +26,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("export",): ("drivebet.export", "a trained run -> one ONNX graph + the config.json that plans with it alone"),
     ("eval", "open-loop"): ("eval.open_loop", "nuScenes-style open-loop L2 / collision / multimodality report"),
     ("eval", "closed-loop"): ("eval.closed_loop.cli", "drive highway-env episodes with a planner or reference driver"),
+    ("eval", "scenarios"): ("eval.scenarios.cli", "closed-loop scenario suite: hazards and hard traffic, one report"),
     ("eval", "replay"): ("eval.replay.cli", "log-replay closed loop on any scene log, agents non-reactive or reactive (IDM)"),
     ("eval", "probes"): ("eval.probes.cli", "behaviour probes: scripted lane-keeping, leader, cut-in and lane-change cases"),
     ("eval", "compare"): ("eval.compare", "planners head to head: open loop, closed loop, latency, one report"),

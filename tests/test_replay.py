@@ -257,3 +257,19 @@ def test_replay_of_a_highd_import_on_both_carriageways(tmp_path):
         log, tracked = run_episode(LogDriver(), src, 0, ep, CFG), run_episode(LoggedPlanDriver(), src, 0, ep, CFG)
         assert not log.crashed and not tracked.crashed and deviation(log, tracked).max() < 0.1
         assert episode_metrics(log, CFG.metrics)["progress_m"] > 0.0    # along its own carriageway's lanes
+
+
+def test_split_replays_only_the_scenes_of_that_split_of_the_samples(tmp_path, pipeline, capsys):
+    splits = json.loads((pipeline / "samples" / "manifest.json").read_text())["splits"]
+    out = tmp_path / "report"
+    rc = main(["eval", "replay", "--logs", str(pipeline / "logs"), "--data", str(pipeline / "samples"), "--split",
+               "test", "--planner", "cv", "--out", str(out)])
+    assert rc == 0
+    keys = json.loads((out / "metrics.json").read_text())["episode_keys"]
+    assert keys and {k["scene_id"] for k in keys} == set(splits["test"]["scenes"])
+    assert main(["eval", "replay", "--logs", str(pipeline / "logs"), "--split", "test", "--planner", "cv",
+                 "--out", str(tmp_path / "no")]) == 2
+    assert "--data" in capsys.readouterr().err and not (tmp_path / "no").exists()
+    assert main(["eval", "replay", "--logs", str(pipeline / "logs"), "--data", str(pipeline / "samples"),
+                 "--split", "holdout", "--planner", "cv", "--out", str(tmp_path / "no")]) == 2
+    assert "holdout" in capsys.readouterr().err and not (tmp_path / "no").exists()

@@ -44,3 +44,14 @@ closed_loop:
   select: 4
   workers: 1
   video: true
+scenarios:
+  suite: hard
+  scenarios: [hard-brake]
+  episodes: 1
+  seed: 7000
+  workers: 1
+replay:
+  enabled: true
+  mode: reactive
+  horizon_s: 5.0
+  workers: 1

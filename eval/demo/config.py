@@ -66,6 +66,28 @@ class ClosedLoopStage:
 
 
 @dataclass
+class ScenariosStage:
+    """A slice of a scenario suite (``eval scenarios``): the learned planners beside the expert, the tracked
+    expert and constant velocity on scripted hazards; seeds neither the recordings nor the closed loop use."""
+
+    suite: str = "hard"
+    scenarios: list[str] = field(default_factory=lambda: ["cut-in", "hard-brake", "stopped-car"])  # []: none
+    episodes: int = 10
+    seed: int = 7000
+    workers: int = 2
+
+
+@dataclass
+class ReplayStage:
+    """One log replay (``eval replay``): every episode of the test split's scenes of the demo's recordings."""
+
+    enabled: bool = True
+    mode: str = "reactive"
+    horizon_s: float = 15.0
+    workers: int = 2
+
+
+@dataclass
 class DemoConfig:
     seed: int = 0
     highway: SourceStage = field(default_factory=lambda: SourceStage("highway.yaml", 24))
@@ -82,6 +104,8 @@ class DemoConfig:
     open_loop: OpenLoopStage = field(default_factory=OpenLoopStage)
     probes: ProbesStage = field(default_factory=ProbesStage)
     closed_loop: ClosedLoopStage = field(default_factory=ClosedLoopStage)
+    scenarios: ScenariosStage = field(default_factory=ScenariosStage)
+    replay: ReplayStage = field(default_factory=ReplayStage)
 
     def __post_init__(self):
         require(self.highway.count >= 1, "highway.count", "need at least one episode")
@@ -100,3 +124,5 @@ class DemoConfig:
         require(self.dagger.episodes >= 0, "dagger.episodes", "must be >= 0")
         require(self.dagger.repeat >= 1, "dagger.repeat", "must be >= 1")
         require(self.dagger.label_every_s > 0, "dagger.label_every_s", "must be > 0")
+        require(self.scenarios.episodes >= 1, "scenarios.episodes", "must be >= 1")
+        require(self.replay.mode in ("reactive", "non-reactive"), "replay.mode", "expected reactive or non-reactive")

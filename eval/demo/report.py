@@ -63,7 +63,29 @@ def summary_table(out: Path) -> str:
         lines.append(f"| {label} | {a['episodes']} | {100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | "
                      f"{_fmt(a['mean_speed'], 1)} | {_fmt(a['mean_progress_m'], 0)} | {_fmt(a.get('score'))} | "
                      f"{100 * a['comfort_rate']:.0f}% | {_fmt(a['mean_lane_changes'], 1)} | {a['fallbacks']} |")
-    return "\n".join(lines)
+    return "\n".join(lines + _hard_closed_loop_summary(out))
+
+
+def _hard_closed_loop_summary(out: Path) -> list[str]:
+    """The scenario slice (collision rate and score per scenario) and the replay rows, where they ran."""
+    lines = []
+    if (out / "scenarios" / "metrics.json").is_file():
+        from eval.scenarios.report import overview
+
+        lines += ["", "Scenario suite slice ([scenarios/report.md](scenarios/report.md)):", "",
+                  *overview(_read(out / "scenarios" / "metrics.json"), heading="")]
+    if (out / "replay" / "metrics.json").is_file():
+        replay = _read(out / "replay" / "metrics.json")
+        lines += ["", f"Log replay ([replay/report.md](replay/report.md)): {replay.get('description', '')}", "",
+                  "| driver | episodes | collision rate [95% Wilson] | at fault | progress ratio | score |",
+                  "|---|---|---|---|---|---|"]
+        for label, d in replay["drivers"].items():
+            a = d["aggregate"]
+            lo, hi = a["collision_rate_ci95"]
+            lines.append(f"| {label} | {a['episodes']} | {100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, "
+                         f"{100 * hi:.0f}] | {100 * a['at_fault_rate']:.0f}% | {_fmt(a.get('mean_progress_ratio'))} "
+                         f"| {_fmt(a.get('score'))} |")
+    return lines
 
 
 def render_report(out: Path, cfg: DemoConfig, stage_names: list[str], runner: StageRunner, summary: str) -> str:
@@ -88,6 +110,10 @@ def render_report(out: Path, cfg: DemoConfig, stage_names: list[str], runner: St
         "- [behaviour probes](probes/report.md) (scripted lane-keeping, leader, cut-in and lane-change cases; "
         "one BEV plot per family) — [metrics.json](probes/metrics.json)",
         "- [closed-loop report](closed_loop/report.md) — [metrics.json](closed_loop/metrics.json)",
+        *(["- [scenario suite slice](scenarios/report.md) (scripted hazards: cut-in, hard braking, a stopped car)"]
+          if (out / "scenarios").is_dir() else []),
+        *(["- [log replay](replay/report.md) (the recorded test scenes, the other agents reacting)"]
+          if (out / "replay").is_dir() else []),
         "- training logs: [VQ-BeT](runs/vqbet/log.jsonl), [MLP](runs/mlp/log.jsonl)"
         + (", [VQ-BeT DAgger round 1](runs/vqbet_dagger1/log.jsonl); DAgger round 1 closed loop: "
            "[report](closed_loop_dagger1/report.md)" if (out / "runs" / "vqbet_dagger1").is_dir() else ""), "",

@@ -50,7 +50,7 @@ def demo_stages(cfg: DemoConfig, out: Path, base: Path) -> list[Stage]:
     if cfg.dagger.episodes:
         runs["vqbet_dagger1"] = out / "runs" / "vqbet_dagger1"
         stages += _dagger_stages(cfg, out, base, logs, runs)
-    stages += _evaluation_stages(cfg, out, base, samples, runs)
+    stages += _evaluation_stages(cfg, out, base, samples, runs, logs)
     return stages
 
 
@@ -88,7 +88,8 @@ def _dagger_stages(cfg: DemoConfig, out: Path, base: Path, logs: tuple[Path, ...
             train]
 
 
-def _evaluation_stages(cfg: DemoConfig, out: Path, base: Path, samples: Path, runs: dict[str, Path]) -> list[Stage]:
+def _evaluation_stages(cfg: DemoConfig, out: Path, base: Path, samples: Path, runs: dict[str, Path],
+                       logs: tuple[Path, ...]) -> list[Stage]:
     """Behaviour probes, the open-loop report on the test split and closed-loop driving (and the DAgger round's)."""
     learned = {"vqbet": runs["vqbet"], "mlp": runs["mlp"]}
     probes = ["eval", "probes", *_planners(learned), "--out", str(out / "probes"),
@@ -106,11 +107,37 @@ def _evaluation_stages(cfg: DemoConfig, out: Path, base: Path, samples: Path, ru
                         _closed_loop_command(cfg, base, [*references, *_vqbet_drivers(c.select, runs["vqbet"])],
                                              samples, out / "closed_loop"),
                         out / "closed_loop", "metrics.json", (samples, runs["mlp"], runs["vqbet"])))
+    stages += _hard_closed_loop_stages(cfg, out, base, samples, runs, logs)
     if "vqbet_dagger1" in runs:
         stages.append(Stage("closed-loop driving (DAgger round 1)",
                             _closed_loop_command(cfg, base, _vqbet_drivers(c.select, runs["vqbet_dagger1"]), samples,
                                                  out / "closed_loop_dagger1"),
                             out / "closed_loop_dagger1", "metrics.json", (samples, runs["vqbet_dagger1"])))
+    return stages
+
+
+def _hard_closed_loop_stages(cfg: DemoConfig, out: Path, base: Path, samples: Path, runs: dict[str, Path],
+                             logs: tuple[Path, ...]) -> list[Stage]:
+    """A slice of the scenario suite and one log replay of the recordings' test scenes, with the MLP and
+    VQ-BeT (greedy, and with sample-and-select) beside the references."""
+    learned = [*_planners({"mlp": runs["mlp"]}), *_vqbet_drivers(cfg.closed_loop.select, runs["vqbet"])]
+    reads = (samples, runs["mlp"], runs["vqbet"])
+    stages = []
+    s = cfg.scenarios
+    if s.scenarios:
+        command = ["eval", "scenarios", "--suite", s.suite, *[a for n in s.scenarios for a in ("--scenario", n)],
+                   *learned, "--data", str(samples), "--episodes", str(s.episodes), "--seed", str(s.seed),
+                   "--out", str(out / "scenarios"), "--config", _resolve(cfg.closed_loop.config, base),
+                   "--workers", str(s.workers), "--no-progress"]
+        stages.append(Stage("scenario suite (slice)", command, out / "scenarios", "metrics.json", reads))
+    r = cfg.replay
+    if r.enabled:
+        command = ["eval", "replay", "--logs", *map(str, logs), "--data", str(samples), "--split", "test", *learned,
+                   "--mode", r.mode, "--horizon-s", str(r.horizon_s),
+                   "--out", str(out / "replay"), "--config", _resolve(cfg.closed_loop.config, base),
+                   "--workers", str(r.workers)]
+        stages.append(Stage(f"log replay ({r.mode}, test scenes)", command, out / "replay", "metrics.json",
+                            (*reads, *logs)))
     return stages
 
 

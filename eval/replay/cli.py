@@ -16,8 +16,11 @@ from pathlib import Path
 
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, to_dict
+from drivebet.errors import ConfigError
 from drivebet.io import atomic_path
 from drivebet.parallel import add_backend_arguments, backend_from_args
+from drivebet.samples import read_manifest
+from drivebet.scenelog import read_scenes_index
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec
 from eval.closed_loop.report import write_report
@@ -32,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs", nargs="+", required=True, help="scene-log folder(s) (record-highway, record-sumo, "
                                                                  "import-highd, dagger output)")
     parser.add_argument("--scenes", nargs="+", default=None, metavar="ID", help="only these scene ids (default: all)")
+    parser.add_argument("--split", default=None, metavar="NAME",
+                        help="only the scenes of this split (train / val / test) of the samples folder --data: "
+                             "replay the scenes a run was never trained on")
     parser.add_argument("--planner", action="append", default=[], metavar="SPEC", help=spec_help(select=True))
     parser.add_argument("--data", default=None,
                         help="samples folder the runs were trained on, for runs without an observation config")
@@ -59,6 +65,24 @@ def driver_specs(planners: list[str], data: str | None, runtime: str) -> list[Dr
     return [DriverSpec.of(p, data, runtime) for p in parse_planner_specs(planners, select=True)]
 
 
+def split_scenes(logs: list[str], scenes: list[str] | None, split: str | None, data: str | None) -> list[str] | None:
+    """The scene ids to replay: ``--scenes``, or those of ``--split`` in the samples manifest of ``--data``
+    that ``logs`` hold (both given: the ids in both)."""
+    if split is None:
+        return scenes
+    if data is None:
+        raise ConfigError(f"--split {split}: needs --data SAMPLES (the samples folder whose split it names)")
+    splits = read_manifest(data)["splits"]
+    if split not in splits:
+        raise ConfigError(f"--split {split}: {Path(data) / 'manifest.json'} has splits {sorted(splits)}")
+    held = {m.scene_id for log in logs for m in read_scenes_index(log)}
+    ids = [i for i in splits[split]["scenes"] if i in held and (scenes is None or i in scenes)]
+    if not ids:
+        raise ConfigError(f"--split {split}: none of its scenes in {Path(data) / 'manifest.json'} is in "
+                          f"{', '.join(logs)}" + ("" if scenes is None else " among --scenes"))
+    return ids
+
+
 def run(args: argparse.Namespace) -> int:
     """Check the input, drive every planner and reference through the replay episodes, then write the
     report folder atomically; 0 on success."""
@@ -69,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     obs = observation_configs(specs)
     rcfg = dataclasses.replace(rcfg, history_s=max(rcfg.history_s, history_s(obs)),
                                **({} if args.horizon_s is None else {"horizon_s": args.horizon_s}))
-    episodes = replay_episodes([str(p) for p in args.logs], args.scenes, rcfg)
+    logs = [str(p) for p in args.logs]
+    episodes = replay_episodes(logs, split_scenes(logs, args.scenes, args.split, args.data), rcfg)
     n = len(episodes) if args.episodes is None else args.episodes
     check_feeds(obs, episodes[:n])
     for spec in specs:

@@ -134,6 +134,11 @@ class ReplayWorld:
         raise ConfigError("replay: a scene log has no rule-based expert to drive the ego; the logged driver "
                           "(the 'log' row) is the reference")
 
+    def expert_rollout(self, cfg: ExpertConfig, seed: int, since_change_s: float, times: np.ndarray) -> np.ndarray:
+        """No rule-based expert in a log: ConfigError (``log-tracked`` hands the tracker the logged future)."""
+        raise ConfigError("replay: a scene log has no rule-based expert for expert-tracked; the 'log-tracked' row "
+                          "is the logged driver through the tracker")
+
     def replay_log(self) -> None:
         """The ego replays its own logged track exactly (the ``log`` reference)."""
         self._driving = "log"

@@ -37,7 +37,7 @@ class ScenarioConfig:
     description: str = ""
     env_id: str = "highway-fast-v0"
     env: dict[str, Any] = field(default_factory=dict)
-    duration_s: float | None = None     # None: the closed-loop config's (else the env's own)
+    duration_s: float | None = None     # s; the closed-loop config's duration_s wins; None: the env's own
     traffic_speed: TrafficSpeedHazard | None = None
     trucks: TrucksHazard | None = None
     stopped_car: StoppedCarHazard | None = None
@@ -90,8 +90,9 @@ class Scenario:
                              closed_loop.default_duration_s)
 
     def closed_loop_config(self, closed_loop: ClosedLoopConfig) -> ClosedLoopConfig:
-        """``closed_loop`` with the scenario's episode length, where it sets one."""
-        if self.cfg.duration_s is None:
+        """``closed_loop`` with the scenario's episode length, where the scenario sets one and the closed-loop
+        config does not (a ``duration_s`` there, e.g. ``--set duration_s=8``, wins)."""
+        if self.cfg.duration_s is None or closed_loop.duration_s is not None:
             return closed_loop
         return dataclasses.replace(closed_loop, duration_s=self.cfg.duration_s)
 

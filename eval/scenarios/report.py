@@ -36,19 +36,27 @@ def _cell(result: dict[str, Any], label: str, key: str) -> str:
     return _rate(a) if key == "collisions" else f"{a['score']:.3f}"
 
 
-def markdown(result: dict[str, Any]) -> str:
-    """The report's markdown (see the module docstring)."""
+def overview(result: dict[str, Any], heading: str = "## ") -> list[str]:
+    """The two overview tables (planner rows, scenario columns): collision rate [95% Wilson] and score."""
     names, labels = result["order"], result["drivers"]
     sc = result["scenarios"]
     head = "| planner | " + " | ".join(names) + " |"
     rule = "| --- " * (len(names) + 1) + "|"
+    lines = [f"{heading}Collision rate [95% Wilson]", "", head, rule]
+    lines += [f"| {lab} | " + " | ".join(_cell(sc[n], lab, "collisions") for n in names) + " |" for lab in labels]
+    lines += ["", f"{heading}Score", "", head, rule]
+    lines += [f"| {lab} | " + " | ".join(_cell(sc[n], lab, "score") for n in names) + " |" for lab in labels]
+    return lines
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The report's markdown (see the module docstring)."""
+    names = result["order"]
+    sc = result["scenarios"]
     lines = [f"# Scenario suite: {result['suite']}", "",
              f"{result['episodes']} episodes per scenario and planner, run seed {result['seed']}; simulation at "
              "10 Hz, replanning at 2 Hz; the expert (IDM/MOBIL, driving itself) is the score's progress reference.",
-             "", "## Collision rate [95% Wilson]", "", head, rule]
-    lines += [f"| {lab} | " + " | ".join(_cell(sc[n], lab, "collisions") for n in names) + " |" for lab in labels]
-    lines += ["", "## Score", "", head, rule]
-    lines += [f"| {lab} | " + " | ".join(_cell(sc[n], lab, "score") for n in names) + " |" for lab in labels]
+             "", *overview(result)]
     lines += ["", f"## Keep rule: expert <= {100 * EXPERT_MAX:.0f}% and cv >= {100 * CV_MIN:.0f}% collisions", "",
               "| scenario | expert | cv | discriminates | hazard fired in | description |",
               "| --- | --- | --- | --- | --- | --- |"]
