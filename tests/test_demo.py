@@ -35,6 +35,15 @@ def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp
                 "stage_logs/train_mlp.log", "stage_logs/DAgger_round_1_train.log"]:
         assert (out / rel).is_file(), rel
     assert list((out / "closed_loop").rglob("*.gif")), "no episode GIF"
+    # the scenario slice and the log replay of the test scenes, with the learned planners beside the references
+    suite = json.loads((out / "scenarios" / "metrics.json").read_text())
+    assert suite["order"] == ["hard-brake"] and suite["scenarios"]["hard-brake"]["hazards_fired"] == 1.0
+    assert suite["drivers"] == ["expert", "expert-tracked", "cv", "mlp", "vqbet", "vqbet+select4"]
+    replay = json.loads((out / "replay" / "metrics.json").read_text())
+    tested = set(json.loads((out / "samples" / "manifest.json").read_text())["splits"]["test"]["scenes"])
+    assert replay["episode_keys"] and {k["scene_id"] for k in replay["episode_keys"]} <= tested
+    assert {"mlp", "vqbet", "vqbet+select4", "log", "log-tracked"} <= set(replay["drivers"])
+    assert "Scenario suite slice" in printed and "Log replay" in printed
 
     # the fast-traffic episode is among the samples' scenes, with its own seed in the scene id
     built = json.loads((out / "samples" / "manifest.json").read_text())["scenes"]
