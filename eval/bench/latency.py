@@ -1,14 +1,16 @@
 """Planner latency where it counts: the calls a control loop makes, as percentiles over many calls.
 
-``plan_latency``: one planner's batch-1 greedy plan, batch-1 K sampled plans (one call) and
+``compare_backends``: each planner's batch-1 greedy plan, batch-1 K sampled plans (one call) and
 batch-256 greedy plans (throughput), each p50 / p90 / p99 over its calls. ``decision_budget``:
 the closed-loop decision as the harness makes it (``eval.closed_loop.harness``), split into its
 parts - the observation (``snapshot`` + ``build_observation`` of the live highway-env scene,
 B = 1), the plan (greedy) and the tracking reference (``ego_to_world`` + ``reference_from_plan``)
 - over live states of one episode driven at constant velocity, several calls per state.
-``compare_backends`` times planners round-robin (call r of each before call r + 1), so a change in
-the machine's load hits all alike. Every figure is wall time of this process at the torch /
-onnxruntime thread count set by the caller.
+Planners take turns in blocks of consecutive calls (``BLOCK`` plans, or one live state's decisions),
+so a change in the machine's load hits all alike while no planner's call follows another planner's:
+interleaved call by call, each call would find the other planner's weights in the caches (on the
+2-core test machine that doubled onnxruntime's batch-1 VQ-BeT p50). Every figure is wall time of
+this process at the torch / onnxruntime thread count set by the caller.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from eval.closed_loop.world import EgoTrack, HighwaySource, snapshot
 from eval.planner_spec import RUNTIMES
 
 PARTS = ("observation", "plan", "reference")
+BLOCK = 50     # consecutive batch-1 calls of one planner before the next planner's turn
 
 
 def percentiles(seconds: list[float] | np.ndarray) -> dict[str, float]:
@@ -58,8 +61,9 @@ def plan_calls(obs: dict[str, np.ndarray], k: int, batch_size: int) -> dict[str,
 def compare_backends(planners: dict[str, Any], obs: dict[str, np.ndarray], k: int = 8, calls: int = 1000,
                      batch_size: int = 256, batch_calls: int = 20, warmup: int = 20,
                      progress: Callable[[], None] | None = None) -> dict[str, dict[str, Any]]:
-    """Time every planner (name -> object with ``plan``) on the calls of ``plan_calls``, round-robin:
-    ``calls`` batch-1 calls and ``batch_calls`` batch-``batch_size`` calls each, after ``warmup`` untimed ones.
+    """Time every planner (name -> object with ``plan``) on the calls of ``plan_calls``, taking turns in blocks
+    of ``BLOCK`` calls: ``calls`` batch-1 calls and ``batch_calls`` batch-``batch_size`` calls each, after
+    ``warmup`` untimed ones.
     -> name -> call name -> ``percentiles``; the batch call adds ``throughput_per_s`` (plans/s at its p50)."""
     todo = plan_calls(obs, k, batch_size)
     big = f"greedy_b{batch_size}"
@@ -68,14 +72,14 @@ def compare_backends(planners: dict[str, Any], obs: dict[str, np.ndarray], k: in
             for _ in range(min(warmup, 3) if o is todo[big][0] else warmup):
                 p.plan(o, **kw)
     times: dict[str, dict[str, list[float]]] = {n: {c: [] for c in todo} for n in planners}
-    for r in range(calls):
+    for start in range(0, calls, BLOCK):
         for name, p in planners.items():
             for call, (o, kw) in todo.items():
-                if call == big and r >= batch_calls:
-                    continue
-                t0 = time.perf_counter()
-                p.plan(o, **kw)
-                times[name][call].append(time.perf_counter() - t0)
+                n = min(BLOCK, calls - start) if call != big else min(BLOCK, batch_calls - start)
+                for _ in range(max(n, 0)):
+                    t0 = time.perf_counter()
+                    p.plan(o, **kw)
+                    times[name][call].append(time.perf_counter() - t0)
         if progress is not None:
             progress()
     out: dict[str, dict[str, Any]] = {}
@@ -118,14 +122,14 @@ def live_states(obs_cfg: ObservationConfig, env_id: str = "highway-fast-v0", see
 def decision_budget(planners: dict[str, Any], obs_cfg: ObservationConfig, env_id: str = "highway-fast-v0",
                     seed: int = 0, states: int = 50, calls_per_state: int = 20) -> dict[str, dict[str, Any]]:
     """The closed-loop decision of each planner (name -> planner, all of one observation config), split into
-    ``PARTS`` and their sum ``total``, each ``percentiles`` over ``states * calls_per_state`` decisions (round-robin
-    over the planners at each live state). Also the observation's share of the p50 total."""
+    ``PARTS`` and their sum ``total``, each ``percentiles`` over ``states * calls_per_state`` decisions (at each
+    live state the planners take turns, ``calls_per_state`` decisions each)."""
     times = {n: {p: [] for p in (*PARTS, "total")} for n in planners}
     future_dt = 1.0 / obs_cfg.future_hz
     for world, track in live_states(obs_cfg, env_id, seed, states):
         state = world.ego_state()
-        for _ in range(calls_per_state):
-            for name, planner in planners.items():
+        for name, planner in planners.items():
+            for _ in range(calls_per_state):
                 t0 = time.perf_counter()
                 obs = build_observation(snapshot(world, track), world.geometry, obs_cfg)
                 t1 = time.perf_counter()
