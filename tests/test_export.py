@@ -111,7 +111,7 @@ def test_sampled_plans_are_seeded_and_decode_the_drawn_codes_as_torch_does(runs,
     # the drawn codes decoded by the torch model: the same trajectories and probabilities
     model, nq = torch_planner.model, torch_planner.cfg.rvq.num_quantizers
     with torch.no_grad():
-        h = model.query_features(torch_planner.observation_tensors(obs)).repeat_interleave(8, 0)
+        h = model.encode(torch_planner.observation_tensors(obs)).repeat_interleave(8, 0)
         codes = torch.from_numpy(s1.codes.reshape(-1, nq))
         chunk = model.rvq.decode_codes(codes) + model.heads.offsets(h, codes)
         traj = torch_planner.normalizer.untarget(chunk.view(12, 8, 12, 3), torch.from_numpy(obs["ego_state"]))
@@ -236,3 +236,22 @@ def test_latency_report_times_both_runtimes_and_the_decision_in_its_parts(runs):
         assert 5 <= parts["plan"]["calls"] <= 50
     assert result["p50_x_ref"]["vq onnx"] == {"greedy_b1": 1.0, "k4_b1": 1.0, "greedy_b256": 1.0}
     assert any("closed-loop decision" in line for line in lines) and lines[0].startswith("planner")
+
+
+def test_an_export_plans_in_eval_open_loop_and_a_mismatched_one_exits_2_naming_the_field(runs, exports, tmp_path,
+                                                                                         capsys):
+    assert main(["eval", "open-loop", "--planner", f"onnx={exports / 'vqbet'}", "--planner", f"torch={runs['vqbet']}",
+                 "--data", str(runs["data"]), "--out", str(tmp_path / "ol")]) == 0
+    rows = [line.split("|")[2:] for line in (tmp_path / "ol" / "report.md").read_text().splitlines()
+            if line.startswith(("| onnx |", "| torch |"))]
+    # the four greedy L2 / collision tables: the same figures, row for row (sampled metrics draw differently)
+    assert len(rows) > 8 and rows[0:8:2] == rows[1:8:2]
+    folder = tmp_path / "bad"
+    shutil.copytree(exports / "vqbet", folder)
+    config = json.loads((folder / "config.json").read_text())
+    config["dims"]["objects"] = 8
+    (folder / "config.json").write_text(json.dumps(config))
+    capsys.readouterr()
+    assert main(["eval", "open-loop", "--planner", f"bad={folder}", "--data", str(runs["data"]),
+                 "--out", str(tmp_path / "ol_bad")]) == 2
+    assert "'dims.objects' is 8" in capsys.readouterr().err and not (tmp_path / "ol_bad").exists()
