@@ -4,7 +4,8 @@ A model folder (the run folder itself, holding the best model by validation L2, 
 ``checkpoint/`` sub-folder, holding the latest training state) is self-contained:
 
 - ``config.json``: ``{"format", "version", "model", "run": <RunConfig>, "dims": {...},
-  "features": {array key: [feature name, ...]}}``
+  "features": {array key: [feature name, ...]}}``; ``version`` is the format of ``run``
+  (``drivebet.train_config.RUN_VERSION``): ``read_header`` migrates an older one on load
 - ``stats.json``: the train split's normalisation statistics the model was trained with
 - ``model.safetensors``: every parameter and buffer (RVQ codebooks and EMA statistics included)
 
@@ -28,16 +29,16 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from drivebet.config import from_dict, to_dict
+from drivebet.config import to_dict
 from drivebet.device import to_cpu
 from drivebet.errors import ConfigError, DataError
 from drivebet.integrity import checked_read, write_file_list
 from drivebet.io import atomic_path, read_json_object, write_json
 from drivebet.model.registry import build_model
-from drivebet.train_config import RunConfig
+from drivebet.train_config import RUN_VERSION, RunConfig, run_config
 
 FORMAT = "drivebet-run"
-VERSION = 1
+VERSION = RUN_VERSION
 CONFIG_FILE, STATS_FILE, WEIGHTS_FILE, STATE_FILE = "config.json", "stats.json", "model.safetensors", "training_state.pt"
 BEST_FILE, LOG_FILE, CHECKPOINT_DIR = "best.json", "log.jsonl", "checkpoint"
 
@@ -102,7 +103,8 @@ def has_header(folder: str | Path) -> bool:
 
 
 def read_header(folder: str | Path) -> tuple[dict[str, Any], RunConfig, dict[str, Any]]:
-    """-> (config.json content, its RunConfig, stats) of a run or checkpoint folder."""
+    """-> (config.json content, its RunConfig, stats) of a run or checkpoint folder; a header of an older
+    ``version`` (none: 1) comes back migrated to ``VERSION``, its ``run`` entry that of the RunConfig."""
     folder = Path(folder)
     cpath, spath = folder / CONFIG_FILE, folder / STATS_FILE
     for p in (cpath, spath):
@@ -120,10 +122,10 @@ def _read_header(cpath: Path, spath: Path) -> tuple[dict[str, Any], RunConfig, d
         if key not in header:
             raise DataError(f"{cpath}: missing field '{key}'")
     try:
-        cfg = from_dict(RunConfig, header["run"], "run.")
+        cfg = run_config(header["run"], header.get("version", 1))
     except ConfigError as e:
         raise DataError(f"{cpath}: {e}") from None
-    return header, cfg, stats
+    return {**header, "version": VERSION, "run": to_dict(cfg)}, cfg, stats
 
 
 def load_model(folder: str | Path) -> tuple[nn.Module, dict[str, Any], RunConfig, dict[str, Any]]:

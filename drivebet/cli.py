@@ -22,7 +22,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "inspect"): ("data_tools.inspect", "summarise (and plot) a scene-log or samples folder"),
     ("data", "verify"): ("data_tools.verify", "check a samples, scene-log or run folder's files against files.json"),
     ("data", "dagger"): ("eval.dagger", "DAgger: expert labels at the states a learned planner visits, as scene logs"),
-    ("train",): ("drivebet.train", "train a planner: VQ-BeT (RVQ-VAE, then GPT + heads) or a baseline kind"),
+    ("train",): ("drivebet.train.cli", "train a planner: VQ-BeT (RVQ-VAE, then GPT + heads) or a baseline kind"),
     ("export",): ("drivebet.export", "a trained run -> one ONNX graph + the config.json that plans with it alone"),
     ("eval", "open-loop"): ("eval.open_loop", "nuScenes-style open-loop L2 / collision / multimodality report"),
     ("eval", "closed-loop"): ("eval.closed_loop.cli", "drive highway-env episodes with a planner or reference driver"),

@@ -3,7 +3,9 @@
 Every job's configuration is a (possibly nested) dataclass holding every hyperparameter
 with its default. ``load_config(path, Cls, overrides)`` reads YAML, applies overrides,
 rejects unknown keys and wrong types by their dotted name, then runs each dataclass's
-``__post_init__`` validation (which raises ``ConfigError`` naming the key).
+``__post_init__`` validation (which raises ``ConfigError`` naming the key). A dataclass with a
+classmethod ``config_class(data)`` is a choice among its subclasses: ``from_dict`` builds the one
+it returns for the data (``drivebet.train_config.RunConfig``: one subclass per model kind).
 """
 
 from __future__ import annotations
@@ -61,10 +63,17 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[s
 
 
 def from_dict(cls: type[T], data: dict[str, Any] | None, prefix: str = "") -> T:
-    """Build dataclass ``cls`` from a nested dict; unknown keys and wrong types raise ConfigError."""
+    """Build dataclass ``cls`` (or the subclass its ``config_class(data)`` picks) from a nested dict; unknown
+    keys and wrong types raise ConfigError."""
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {data!r}")
+    choose = getattr(cls, "config_class", None)
+    if choose is not None:
+        try:
+            cls = choose(data)
+        except ConfigError as e:
+            raise ConfigError(f"{prefix}{e}") from None
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))

@@ -20,7 +20,8 @@ plan the caller repeats - and, per kind, ``codes`` (B, S, Nq) int64, ``probs`` (
 (B, S, T, 3) normalised. A code is drawn by inverse CDF from its ``uniform`` (the first code whose
 cumulative probability exceeds it; ONNX's Multinomial cannot take a dynamic sample count), so the
 numpy step beside the graph (``drivebet.onnx_planner``) only draws the uniforms or the noise from a
-numpy Generator seeded by ``seed``. ARBeT does not export (``ARBeT.export_unsupported`` says why).
+numpy Generator seeded by ``seed``. A kind whose ``MODEL_KINDS`` entry does not declare ``exports`` (ARBeT) is
+refused with its ``no_export`` reason.
 
 The folder is written under a temporary name and renamed when complete; the same run gives the
 same bytes.
@@ -43,6 +44,7 @@ from drivebet.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_model
 from drivebet.errors import ConfigError
 from drivebet.io import atomic_path, write_json
 from drivebet.model import kernels
+from drivebet.model.registry import MODEL_KINDS
 from drivebet.normalize import Normalizer, cv_times, plan_frame
 from drivebet.samples import ALL_ARRAYS, OBS_KEYS
 from drivebet.train_config import RunConfig
@@ -134,11 +136,10 @@ def example_inputs(shapes: dict[str, list[int | str]], batch: int = 2, samples: 
     return out
 
 
-def export_unsupported(model: nn.Module, cfg: RunConfig) -> str | None:
-    """Why a model cannot be exported (None when it can)."""
-    if hasattr(model, "traced_plan"):
-        return None
-    return getattr(model, "export_unsupported", f"model kind {cfg.model!r} has no traced_plan")
+def export_unsupported(cfg: RunConfig) -> str | None:
+    """Why a run's model kind cannot be exported (None when its registry entry declares ``exports``)."""
+    kind = MODEL_KINDS[cfg.model]
+    return None if kind.exports else kind.no_export
 
 
 def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats: dict[str, Any],
@@ -147,7 +148,7 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
     config.json (file, opset, inputs, controls, outputs, and ``choices``: K of the codes drawn). A kind that cannot be exported is a
     ConfigError naming ``where`` and saying why."""
     dims = header["dims"]
-    reason = export_unsupported(model, cfg)
+    reason = export_unsupported(cfg)
     if reason is not None:
         raise ConfigError(f"{where}: model {cfg.model!r} cannot be exported to ONNX: {reason}")
     model = model.eval()
@@ -194,9 +195,11 @@ def _dtype(name: str) -> str:
 
 def export_header(header: dict[str, Any], stats: dict[str, Any], graph: dict[str, Any],
                   weights_sha256: str | None) -> dict[str, Any]:
-    """The export's config.json: the run's model kind, RunConfig, feature dims and names, observation config and
+    """The export's config.json: the run's model kind, RunConfig (``run``, of format ``run_version``: ``header``'s
+    ``version``), feature dims and names, observation config and
     normalisation statistics (also in the graph), and the graph's ``graph`` entry."""
     out = {"format": FORMAT, "version": VERSION, "model": header["model"], "run": header["run"],
+           "run_version": header["version"],
            "dims": header["dims"], "features": header["features"], "stats": stats, "graph": graph}
     if "observation" in header:
         out["observation"] = header["observation"]

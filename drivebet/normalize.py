@@ -184,17 +184,18 @@ def plan_stats(target: np.ndarray, mask: np.ndarray, ego_state: np.ndarray, time
 
 
 def cv_times(cfg: Any, dims: dict[str, int], observation: dict[str, Any] | None) -> np.ndarray | None:
-    """The waypoint times (T,) s a VQ-BeT run with ``rvq.residual: cv`` plans against (None otherwise), from
-    the run's horizon and its samples' observation config (``future_hz``; the builder's default if none)."""
-    if cfg.model != "vqbet" or cfg.rvq.residual != "cv":
+    """The waypoint times (T,) s a run whose ``plan_residual`` is "cv" (VQ-BeT's ``rvq.residual: cv``) plans
+    against (None otherwise), from the run's horizon and its samples' observation config (``future_hz``; the
+    builder's default if none)."""
+    if cfg.plan_residual != "cv":
         return None
     hz = float((observation or {}).get("future_hz", ObservationConfig.future_hz))
     return np.arange(1, dims["horizon"] + 1, dtype=np.float64) / hz
 
 
 def plan_frame(cfg: Any) -> str:
-    """The frame a run's model sees its target in: ``rvq.frame`` for VQ-BeT, else the ego frame."""
-    return cfg.rvq.frame if cfg.model == "vqbet" else "ego"
+    """The frame a run's model sees its target in: its ``plan_frame`` ("ego", or "lane": VQ-BeT's ``rvq.frame``)."""
+    return cfg.plan_frame
 
 
 def feature_dims(arrays: dict[str, np.ndarray]) -> dict[str, int]:

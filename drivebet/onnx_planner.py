@@ -22,12 +22,11 @@ import numpy as np
 import torch
 
 from drivebet.checkpoint import CONFIG_FILE
-from drivebet.config import from_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.export import CONTROLS, FORMAT, GRAPH_FILE, graph_bytes, observation_shapes
 from drivebet.io import read_json_object
 from drivebet.planner import Plan, check_sampling, checked_observation
-from drivebet.train_config import RunConfig
+from drivebet.train_config import RunConfig, run_config
 
 FIXED_SESSIONS = 4     # batch-1 sessions kept, one per sample count S
 # observation array -> the dims entry its feature names (config.json ``features``) must count
@@ -57,7 +56,7 @@ class OnnxPlanner:
         self.config = config
         self.name: str = config["model"]
         try:
-            self.cfg = from_dict(RunConfig, config["run"], "run.")
+            self.cfg = run_config(config["run"], config.get("run_version", 1))
         except ConfigError as e:
             raise DataError(f"{where}: {e}") from None
         self.dims: dict[str, int] = config["dims"]

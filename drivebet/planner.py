@@ -19,7 +19,7 @@ from drivebet.checkpoint import load_model
 from drivebet.config import with_overrides
 from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
-from drivebet.model.registry import build_model
+from drivebet.model.registry import MODEL_KINDS, build_model
 from drivebet.normalize import Normalizer, cv_times, feature_dims, plan_frame
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
 from drivebet.train_config import RunConfig
@@ -77,7 +77,7 @@ def checked_observation(obs: dict[str, np.ndarray], dims: dict[str, int]) -> dic
 
 
 class Planner:
-    """A trained model with its normalisation; ``name`` is ``"vqbet"`` or ``"mlp"``."""
+    """A trained model with its normalisation; ``name`` is its kind (a ``MODEL_KINDS`` key)."""
 
     def __init__(self, model: nn.Module, cfg: RunConfig, dims: dict[str, int], stats: dict[str, Any],
                  device: str | torch.device = "cpu", observation: dict[str, Any] | None = None):
@@ -134,9 +134,9 @@ class Planner:
         greedy: the most likely code at each layer (deterministic; every sample equal).
         Otherwise codes are drawn from softmax(logits / temperature) over the top_k codes, with a
         private generator seeded by ``seed`` (reproducible) or torch's global one when None.
-        The MLP baseline returns its one prediction S times, with ``codes`` and ``probs`` None.
-        primary_bias (B, K): log-odds added to the primary code's logits before choosing (VQ-BeT
-        only; the closed-loop driver's hysteresis towards the code it chose last time).
+        A regressor (the MLP baseline) returns its one prediction S times, with ``codes`` and ``probs`` None.
+        primary_bias (B, K): log-odds added to the primary code's logits before choosing (kinds declaring
+        ``primary_bias``: VQ-BeT; the closed-loop driver's hysteresis towards the code it chose last time).
         """
         check_sampling(num_samples, temperature, top_k)
         generator = torch.Generator(self.device).manual_seed(seed) if seed is not None else None
@@ -144,8 +144,8 @@ class Planner:
             x = self.observation_tensors(obs)
             extra = {}
             if primary_bias is not None:
-                if self.name != "vqbet":
-                    raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
+                if not MODEL_KINDS[self.name].primary_bias:
+                    raise ConfigError(f"primary_bias: model kind {self.name!r} has no primary codes")
                 extra["primary_bias"] = torch.as_tensor(primary_bias, dtype=torch.float32, device=self.device)
             chunk, codes, probs = self.model.plan(x, num_samples, greedy, temperature, top_k, generator, **extra)
             ego = torch.as_tensor(np.asarray(obs["ego_state"], np.float32))

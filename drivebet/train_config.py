@@ -1,22 +1,27 @@
-"""The run configuration: which model, its parts, and how to train it (``configs/vqbet.yaml``)."""
+"""The run configuration: which model kind, its sections, and how to train it (``configs/<kind>.yaml``).
+
+``RunConfig`` holds what every kind shares; each kind's subclass (``drivebet/model/<kind>/config.py``) adds
+its own sections, so a run's ``config.json`` carries its kind's sections only. ``RUN_VERSION`` is the
+format of that ``run`` entry; ``run_config`` reads any version (``migrate_run``).
+"""
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
-from drivebet.config import require
-from drivebet.model.config import (
-    ARBeTConfig,
-    BeTConfig,
-    DiTFlowConfig,
-    EncoderConfig,
-    GPTConfig,
-    HeadConfig,
-    MLPConfig,
-    RVQConfig,
-)
-from drivebet.model.registry import MODEL_KINDS
+from drivebet.config import from_dict, require
+from drivebet.errors import ConfigError
+from drivebet.model.config import EncoderConfig
+from drivebet.model.registry import DEFAULT_KIND, MODEL_KINDS, run_config_class
+
+# 1: every kind's sections, whatever the run's kind; dataclass defaults of some keys were the values of runs
+#    written before the key existed. 2: the run's kind's sections only; defaults are configs/<kind>.yaml's.
+RUN_VERSION = 2
+# dotted key -> the value a version-1 config that lacks the key means (today's default differs)
+LEGACY_V1 = {"rvq.num_quantizers": 2, "rvq.residual": "none", "rvq.frame": "ego"}
 
 
 def _is_count(v: object) -> bool:
@@ -26,7 +31,7 @@ def _is_count(v: object) -> bool:
 
 @dataclass
 class TrainConfig:
-    """Optimisation and bookkeeping. Stage 1 (RVQ-VAE) runs ``rvq_steps``, stage 2 ``steps``."""
+    """Optimisation and bookkeeping. Stage 1 (a kind's pre-stage) runs ``rvq_steps``, stage 2 ``steps``."""
 
     seed: int = 0
     threads: int | Literal["auto"] = 1   # intra-op threads; auto (opt-in, load-following): drivebet.cpu
@@ -34,7 +39,7 @@ class TrainConfig:
                                      # bf16 hardware (else fp32); on CUDA bf16 where supported, else fp16 + grad scaler
     device: Literal["auto", "cpu", "cuda"] = "auto"      # auto: cuda when torch sees a GPU, else cpu
     batch_size: int = 256
-    rvq_steps: int = 2000            # stage 1; ignored by the MLP baseline
+    rvq_steps: int = 2000            # stage 1 (kinds declaring one: VQ-BeT's RVQ-VAE); ignored by the others
     rvq_lr: float = 1e-3
     steps: int = 6000                # stage 2: encoders + GPT + heads (or the MLP)
     lr: float = 5e-4
@@ -81,18 +86,61 @@ class TrainConfig:
 
 @dataclass
 class RunConfig:
-    """Everything ``drivebet train`` needs; stored as ``RUN/config.json`` under ``run``."""
+    """Everything ``drivebet train`` needs; stored as ``RUN/config.json`` under ``run``.
 
-    model: str = "vqbet"             # a kind of drivebet.model.registry.MODEL_KINDS
+    The sections every kind has; ``MODEL_KINDS[model].config`` is the subclass with the kind's own.
+    ``from_dict`` / ``load_config`` build that subclass (``config_class``), so ``RunConfig`` is what callers
+    name and the kind's subclass is what they get."""
+
+    model: str                       # a kind of drivebet.model.registry.MODEL_KINDS
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    rvq: RVQConfig = field(default_factory=RVQConfig)
-    gpt: GPTConfig = field(default_factory=GPTConfig)
-    heads: HeadConfig = field(default_factory=HeadConfig)
-    mlp: MLPConfig = field(default_factory=MLPConfig)
-    ditflow: DiTFlowConfig = field(default_factory=DiTFlowConfig)
-    bet: BeTConfig = field(default_factory=BeTConfig)
-    arbet: ARBeTConfig = field(default_factory=ARBeTConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self) -> None:
         require(self.model in MODEL_KINDS, "model", f"{self.model!r} is not one of {list(MODEL_KINDS)}")
+        require(type(self) is run_config_class(self.model), "model",
+                f"{self.model!r} is configured by {MODEL_KINDS[self.model].config}, not {type(self).__name__}")
+
+    @classmethod
+    def config_class(cls, data: dict[str, Any]) -> type[RunConfig]:
+        """The subclass of the kind ``data["model"]`` names (``DEFAULT_KIND`` when it names none)."""
+        kind = data.get("model", DEFAULT_KIND)
+        require(isinstance(kind, str) and kind in MODEL_KINDS, "model", f"{kind!r} is not one of {list(MODEL_KINDS)}")
+        return run_config_class(kind)
+
+    @property
+    def plan_residual(self) -> str:
+        """What the target is tokenised relative to: "none" (the chunk itself) or "cv" (``drivebet.normalize``)."""
+        return "none"
+
+    @property
+    def plan_frame(self) -> str:
+        """The frame the model sees its target in: "ego" or "lane" (``drivebet.normalize``)."""
+        return "ego"
+
+
+def migrate_run(run: dict[str, Any], version: int) -> dict[str, Any]:
+    """A stored ``run`` entry of format ``version`` as a version-``RUN_VERSION`` one (a copy).
+
+    Version 1: a key the config lacks gets its ``LEGACY_V1`` value, and the sections of other kinds go.
+    A current entry comes back equal."""
+    run = copy.deepcopy(run)
+    if version < 2:
+        kind = run.get("model", DEFAULT_KIND)
+        if kind not in MODEL_KINDS:
+            return run                   # run_config names the unknown kind
+        sections = {f.name for f in dataclasses.fields(run_config_class(kind))}
+        for key, value in LEGACY_V1.items():
+            section, leaf = key.split(".")
+            if section in sections:
+                run.setdefault(section, {}).setdefault(leaf, value)
+        run = {k: v for k, v in run.items() if k in sections}
+    return run
+
+
+def run_config(run: dict[str, Any], version: int, prefix: str = "run.") -> RunConfig:
+    """The ``RunConfig`` of a stored ``run`` entry of format ``version`` (``migrate_run``); a ConfigError
+    naming the key (after ``prefix``) that is unknown or invalid, or a version newer than this code reads."""
+    if not isinstance(version, int) or version > RUN_VERSION:
+        raise ConfigError(f"version: {version!r} is newer than this drivebet reads (up to {RUN_VERSION})")
+    return from_dict(RunConfig, migrate_run(run, version), prefix)

@@ -295,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.no_closed_loop:
             closed = closed_loop(entries, args.data, args, tmp / "closed_loop")
         tokenizer = {e.name: tokenizer_round_trip(e.planner, args.data, args.split, args.limit)
-                     for e in entries if e.kind == "arbet"}
+                     for e in entries if e.kind in MODEL_KINDS and MODEL_KINDS[e.kind].tokenizer}
         rows = summary_rows(entries, ol.metrics, bench, closed, args.select)
         result = {"format": FORMAT, "settings": {"data": str(args.data), "split": args.split, "samples": args.samples,
                                                  "miss_threshold_m": eval_cfg.miss_threshold, "env": args.env,

@@ -31,8 +31,7 @@ from typing import Any
 from drivebet.checkpoint import CONFIG_FILE
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import read_json_object
-from drivebet.model.registry import MODEL_KINDS
-from drivebet.train_config import RunConfig
+from drivebet.model.registry import MODEL_KINDS, run_config_class
 
 REFERENCES = ("cv", "expert", "expert-tracked")
 EXPERTS = ("expert", "expert-tracked")   # references that only a command driving highway-env can run
@@ -57,7 +56,7 @@ def add_runtime_argument(parser: argparse.ArgumentParser) -> None:
 
 def takes_steps(kind: str) -> bool:
     """Whether runs of ``kind`` have a ``<kind>.steps`` setting (integration steps, an inference setting)."""
-    section = getattr(RunConfig(), kind, None)
+    section = getattr(run_config_class(kind)(), kind, None)
     return dataclasses.is_dataclass(section) and any(f.name == "steps" for f in dataclasses.fields(section))
 
 

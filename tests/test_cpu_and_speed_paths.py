@@ -185,7 +185,6 @@ def _check_policy_targets():
     assert whole["codes"].shape == (n, 2) and whole["codes"].dtype == torch.long
     assert whole["decoded"].shape == (n, 12, 3)
     assert len(whole["codes"].unique()) > 3                           # real assignments, not one code
-    assert policy_targets(_tiny("mlp"), target, mask) == {}           # kinds without them: nothing
     obs = {"ego_state": torch.randn(n, 10, generator=g), "ego_history": torch.randn(n, 4, 4, generator=g),
            "ego_history_mask": torch.ones(n, 4, dtype=torch.bool), "objects": torch.randn(n, 16, 10, generator=g),
            "objects_mask": torch.rand(n, 16, generator=g) < 0.5, "command": torch.zeros(n, dtype=torch.long)}

@@ -12,7 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-import drivebet.train as train_module
+import drivebet.train.loop as train_module
 from drivebet import distributed
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config

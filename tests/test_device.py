@@ -96,8 +96,9 @@ def test_model_code_creates_its_tensors_on_the_input_device(kind, objects):
     from the heads on."""
     arrays = synthetic_split(6, np.random.default_rng(0))
     dims = dict(feature_dims(arrays), horizon=12)
+    dropout = {"vqbet": "gpt", "bet": "gpt", "mlp": "mlp", "ditflow": "ditflow.trunk", "arbet": "arbet.trunk"}[kind]
     cfg = load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig,
-                      ["gpt.dropout=0.1", f"encoder.objects={objects}"])
+                      [f"{dropout}.dropout=0.1", f"encoder.objects={objects}"])
     model = build_model(cfg, dims).to("meta").train()
     obs = {k: torch.from_numpy(np.asarray(arrays[k])).to("meta") for k in OBS_KEYS if k in arrays}
     obs["command"] = obs["command"].long()
@@ -106,7 +107,7 @@ def test_model_code_creates_its_tensors_on_the_input_device(kind, objects):
         chunk, _, _ = model.plan(obs, 2, greedy, 1.0, None, None)
         assert chunk.device.type == "meta" and chunk.shape == (6, 2, 12, 3)
     if kind == "vqbet":            # the loss without the quantizer's code statistics (bincount needs data)
-        h = model.query_features(obs)
+        h = model.encode(obs)
         codes = torch.zeros(6, cfg.rvq.num_quantizers, dtype=torch.long, device="meta")
         loss, _ = model.heads.loss(h, codes, model.rvq.decode_codes(codes), target, mask)
     else:

@@ -7,7 +7,7 @@ from safetensors.torch import load_file
 from two_modes import check_reload, lane_shares, train_two_modes
 
 from drivebet import Planner, load_samples
-from drivebet.model.bet import kmeans
+from drivebet.model.bet.model import kmeans
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,16 @@
 """The model-kind registry, the baselines' configs and VQ-BeT's ablation configs."""
 
+import inspect
+
 import pytest
 import torch
 import yaml
 
 from drivebet.config import CONFIG_DIR, default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError
+from drivebet.model.protocol import Exportable, FitsData, PlannerModel, PolicyTargets, Stage1
 from drivebet.model.registry import MODEL_KINDS, build_model, stage1_steps
-from drivebet.train import _flatten
+from drivebet.train.resume import flatten as _flatten
 from drivebet.train_config import RunConfig
 
 DIMS = {"history": 4, "history_features": 4, "ego_features": 10, "objects": 16, "object_features": 10, "horizon": 12}
@@ -27,7 +30,31 @@ def test_every_kind_has_a_default_and_a_tiny_config_that_build(kind):
         model = build_model(cfg, DIMS)
         assert type(model).__name__ == MODEL_KINDS[kind].cls
         assert stage1_steps(cfg) == (cfg.train.rvq_steps if kind == "vqbet" else 0)
-        assert all(hasattr(model, m) for m in ("policy_parameters", "policy_loss", "plan"))
+        assert isinstance(model, PlannerModel)
+
+
+@pytest.mark.parametrize("kind", sorted(MODEL_KINDS))
+def test_every_kind_has_exactly_the_optional_hooks_its_registry_entry_declares(kind):
+    entry = MODEL_KINDS[kind]
+    model = build_model(load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig), DIMS)
+    declared = {Stage1: entry.stage1, FitsData: entry.fits_data, PolicyTargets: entry.policy_targets,
+                Exportable: entry.exports}
+    assert {p.__name__: isinstance(model, p) for p in declared} == {p.__name__: v for p, v in declared.items()}
+    assert ("primary_bias" in inspect.signature(model.plan).parameters) == entry.primary_bias
+    assert bool(entry.no_export) == (not entry.exports)
+    assert sum(e.reference for e in MODEL_KINDS.values()) == 1
+
+
+@pytest.mark.parametrize("kind", sorted(MODEL_KINDS))
+def test_a_run_config_holds_its_kinds_sections_only(kind):
+    cfg = load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig)
+    sections = set(to_dict(cfg)) - {"model", "encoder", "train"}
+    owners = {"rvq": "vqbet", "heads": "vqbet", "mlp": "mlp", "ditflow": "ditflow", "bet": "bet", "arbet": "arbet",
+              "gpt": {"vqbet", "bet"}}
+    assert sections and all(kind in (owners[s] if isinstance(owners[s], set) else {owners[s]}) for s in sections)
+    other = next(k for k in sorted(MODEL_KINDS) if k != kind)
+    with pytest.raises(ConfigError, match=f"unknown config key {other}"):
+        load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig, [f"{other}.x=1"])
 
 
 def test_an_unknown_kind_is_refused_by_name():

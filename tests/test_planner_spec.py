@@ -125,7 +125,7 @@ def test_overrides_integrate_the_steps_asked_for_without_touching_the_run(runs):
         assert np.array_equal(b, c)                      # the same as a run configured with 3 steps
         assert np.abs(a - b).max() > 1e-3                # and not the 10-step plans
     assert (runs["ditflow"] / "config.json").read_bytes() == before
-    with pytest.raises(ConfigError, match="'ditflow.stepz' is not a RunConfig setting"):
+    with pytest.raises(ConfigError, match="'ditflow.stepz' is not a DiTFlowRunConfig setting"):
         Planner.load(runs["ditflow"], overrides={"ditflow.stepz": 3})
     with pytest.raises(ConfigError, match="ditflow.steps: must be >= 1"):
         Planner.load(runs["ditflow"], overrides={"ditflow.steps": 0})

@@ -5,7 +5,8 @@ import pytest
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError, DataError
-from drivebet.train import resolve_config, train
+from drivebet.train import train
+from drivebet.train.cli import resolve_config
 from drivebet.train_config import RunConfig
 from eval.bench.model import synthetic_samples
 

@@ -3,7 +3,7 @@
 import pytest
 from safetensors.torch import load_file
 
-import drivebet.train as train_module
+import drivebet.train.loop as train_module
 from drivebet.config import default_config_path, load_config
 from drivebet.train import train
 from drivebet.train_config import RunConfig

@@ -5,6 +5,8 @@ encoder:
   objects: tokens          # the default is pooled; tiny runs exercise the per-object path
 rvq:
   num_quantizers: 2
+  residual: none           # tiny runs tokenise the chunk itself in the ego frame (the default: cv, lane)
+  frame: ego
   codebook_size: 8
   latent_dim: 8
   hidden: 64

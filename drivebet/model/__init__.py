@@ -1,3 +1,4 @@
-"""The planner models: VQ-BeT (``vqbet``: RVQ-VAE + MiniGPT + code/offset heads) and the MLP baseline
-(``mlp``); their parts live in ``encoders``, ``rvq``, ``gpt`` and ``heads``, their hyperparameters
-in ``config``. ``drivebet.checkpoint.build_model`` builds either from a run config."""
+"""The planner models. One package per kind (``vqbet``, ``mlp``, ``ditflow``, ``bet``, ``arbet``: its run config
+and its module), registered in ``registry``, providing ``protocol``; the parts they share live beside them
+(``encoders``, ``gpt``, ``attention``, ``heads``, ``rvq``, ``tokenizer``, ``pool``, ``dropout``, ``adaln``,
+``kernels``), their hyperparameters in ``config``."""

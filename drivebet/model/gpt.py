@@ -90,3 +90,12 @@ def _init_weights(m: nn.Module) -> None:
     if isinstance(m, nn.Linear):
         nn.init.normal_(m.weight, std=0.02)
         nn.init.zeros_(m.bias)
+
+
+def query_output(gpt: MiniGPT, tokens: torch.Tensor, present: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+    """The GPT output at a learned action-query token (1, 1, D) appended after the observation tokens (B, L, D)
+    with their presence (B, L) -> (B, D): the causal trunk's reading of the observation (VQ-BeT, BeT)."""
+    b = tokens.shape[0]
+    x = torch.cat([tokens, query.expand(b, -1, -1)], dim=1)                   # (B, L+1, D)
+    present = torch.cat([present, torch.ones(b, 1, dtype=torch.bool, device=x.device)], dim=1)
+    return gpt(x, present, last_only=True)[:, 0]

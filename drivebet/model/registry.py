@@ -1,20 +1,21 @@
-"""The model kinds: a run config's ``model:`` value -> the module and class that build its network.
+"""The model kinds: ONE table from a run config's ``model:`` value to the kind's package and what it declares.
 
-Every kind is an ``nn.Module`` built as ``Class(cfg: RunConfig, dims)`` that provides
-``policy_parameters()``, ``policy_loss(obs, target, mask) -> (loss, logs)`` and
-``plan(obs, num_samples, greedy, temperature, top_k, generator) -> (chunks, codes | None,
-probs | None)`` on normalised tensors. Two optional pre-stages run before ``policy_loss``:
+A kind is a package ``drivebet/model/<kind>/`` with ``config.py`` (its ``RunConfig`` subclass: the shared
+``encoder`` and ``train`` sections plus its own, defaults equal to ``configs/<kind>.yaml``) and
+``model.py`` (its ``nn.Module``, built as ``Class(cfg, dims)``). The module provides
+``drivebet.model.protocol.PlannerModel``; the optional hooks it has are declared here, and the
+trainer, the exporter and the planner call a hook only where its kind declares it:
 
-- a gradient stage 1 of ``train.rvq_steps`` steps (``stage1_parameters()`` and
-  ``rvq_loss(target, mask)``): VQ-BeT's RVQ-VAE, for kinds with ``stage1=True``;
-- a one-shot fit on the whole train split (``fit_data(target, mask, target_mean, target_std, seed)``): BeT's k-means
-  bins, ARBeT's BPE merges. What it fits lives in the module's buffers, so it is saved with
-  the weights and ``Planner.load`` needs nothing else.
-
-A kind whose stage-2 loss reads fixed per-sample values of its frozen stage 1 (VQ-BeT: the
-target's RVQ codes and their decoded chunk) provides ``policy_targets(target, mask) -> dict of
-(N, ...) tensors`` and takes them as ``policy_loss(obs, target, mask, targets)``: the trainer then
-computes them once per train sample when stage 2 starts instead of at every step.
+- ``stage1``: a gradient stage 1 of ``train.rvq_steps`` steps before the policy (``Stage1``: VQ-BeT's RVQ-VAE);
+- ``fits_data``: a one-shot fit on the whole train split before training (``FitsData``: BeT's k-means bins,
+  ARBeT's BPE merges), kept in the module's buffers so that ``Planner.load`` needs nothing else;
+- ``policy_targets``: stage 2 reads fixed per-sample values of the frozen stage 1, computed once per train
+  sample when stage 2 starts (``PolicyTargets``);
+- ``exports``: ``export_controls`` / ``traced_plan`` (``Exportable``: ``drivebet export``); where a kind has
+  none, ``no_export`` says why;
+- ``primary_bias``: ``plan`` takes log-odds added to the primary code's logits (``PrimaryBias``);
+- ``tokenizer``: plans are token strings whose round trip ``eval compare`` reports;
+- ``reference``: the kind benchmarks quote other kinds' latency and speed against.
 
 This module imports no torch: the config layer validates ``model:`` against ``MODEL_KINDS``.
 """
@@ -23,52 +24,67 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from torch import nn
-
+    from drivebet.model.protocol import PlannerModel
     from drivebet.train_config import RunConfig
+
+DEFAULT_KIND = "vqbet"   # the kind of a run config without a ``model:`` key
 
 
 @dataclass(frozen=True)
 class ModelKind:
-    """Where a kind's class lives, and which pre-stages it has."""
+    """Where a kind lives (package ``drivebet.model.<name>``, its module class and run-config class) and the
+    optional hooks it declares (module docstring)."""
 
-    module: str
     cls: str
-    stage1: bool = False            # trains a gradient stage 1 of train.rvq_steps steps
+    config: str
+    summary: str
+    stage1: bool = False
+    fits_data: bool = False
+    policy_targets: bool = False
+    exports: bool = True
+    no_export: str = ""
+    primary_bias: bool = False
+    tokenizer: bool = False
+    reference: bool = False
     samples: bool = True            # its K plans can differ (False: a regressor repeats one plan)
-    summary: str = ""
 
 
 MODEL_KINDS: dict[str, ModelKind] = {
-    "vqbet": ModelKind("drivebet.model.vqbet", "VQBeT", stage1=True,
-                       summary="RVQ-VAE codes + MiniGPT code/offset heads"),
-    "mlp": ModelKind("drivebet.model.mlp", "MLPPlanner", samples=False, summary="MLP regression baseline"),
-    "ditflow": ModelKind("drivebet.model.ditflow", "DiTFlow",
-                         summary="flow-matching diffusion transformer, Euler integration"),
-    "bet": ModelKind("drivebet.model.bet", "BeT", summary="k-means bins + MiniGPT bin/offset heads"),
-    "arbet": ModelKind("drivebet.model.arbet", "ARBeT",
-                       summary="autoregressive transformer over directional-step BPE tokens"),
+    "vqbet": ModelKind("VQBeT", "VQBeTRunConfig", "RVQ-VAE codes + MiniGPT code/offset heads",
+                       stage1=True, policy_targets=True, primary_bias=True, reference=True),
+    "mlp": ModelKind("MLPPlanner", "MLPRunConfig", "MLP regression baseline", samples=False),
+    "ditflow": ModelKind("DiTFlow", "DiTFlowRunConfig", "flow-matching diffusion transformer, Euler integration"),
+    "bet": ModelKind("BeT", "BeTRunConfig", "k-means bins + MiniGPT bin/offset heads", fits_data=True),
+    "arbet": ModelKind("ARBeT", "ARBeTRunConfig", "autoregressive transformer over directional-step BPE tokens",
+                       fits_data=True, tokenizer=True, exports=False,
+                       no_export="its plan is a data-dependent loop: one transformer pass per token with a growing "
+                                 "key/value cache until every string holds T waypoint marks, then the BPE tokenizer "
+                                 "(numpy) decodes the tokens to waypoints; a one-token step graph with the cache as "
+                                 "inputs and outputs and that loop outside it are not written"),
 }
 
 
-def build_model(cfg: RunConfig, dims: dict[str, int]) -> nn.Module:
+def is_reference_kind(name: str) -> bool:
+    """Whether ``name`` is the kind benchmarks quote the others against (``reference``); False for a name that is
+    no model kind (a reference planner such as ``cv``)."""
+    kind = MODEL_KINDS.get(name)
+    return kind is not None and kind.reference
+
+
+def run_config_class(kind: str) -> type[RunConfig]:
+    """The ``RunConfig`` subclass of ``kind`` (``drivebet.model.<kind>.config``)."""
+    return getattr(importlib.import_module(f"drivebet.model.{kind}.config"), MODEL_KINDS[kind].config)
+
+
+def build_model(cfg: RunConfig, dims: dict[str, int]) -> PlannerModel:
     """The network ``cfg.model`` names, sized for the feature ``dims`` of its samples."""
-    kind = MODEL_KINDS[cfg.model]
-    cls = getattr(importlib.import_module(kind.module), kind.cls)
+    cls = getattr(importlib.import_module(f"drivebet.model.{cfg.model}.model"), MODEL_KINDS[cfg.model].cls)
     return cls(cfg, dims)
 
 
 def stage1_steps(cfg: RunConfig) -> int:
     """Gradient steps of the pre-stage ``cfg.model`` trains before the policy (0 when it has none)."""
     return cfg.train.rvq_steps if MODEL_KINDS[cfg.model].stage1 else 0
-
-
-def fit_data(model: Any, target: Any, mask: Any, target_mean: Any, target_std: Any, seed: int) -> None:
-    """Run the model's one-shot fit, if it has one, on the normalised train targets (N, T, 3) with
-    their mask (N, T) and the normalisation (T, 3) that maps them back to metres."""
-    fit = getattr(model, "fit_data", None)
-    if fit is not None:
-        fit(target, mask, target_mean, target_std, seed)

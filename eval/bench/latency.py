@@ -24,6 +24,7 @@ import numpy as np
 
 from data_tools.highway.env import SIM_HZ
 from drivebet.errors import ConfigError
+from drivebet.model.registry import is_reference_kind
 from drivebet.observation import ObservationConfig, build_observation
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.frames import ego_to_world
@@ -181,7 +182,7 @@ def latency_report(specs: list, data: str | Path | None, k: int = 8, calls: int 
     planners = {f"{s.label} {r}": s.build(runtime=r) for s in learned for r in runtimes}
     figures = compare_backends(planners, load_samples(data, "test", limit=256, keys=OBS_KEYS), k, calls, 256,
                                batch_calls)
-    ref = next((f"{s.label} {runtimes[-1]}" for s in learned if s.kind == "vqbet"), None)
+    ref = next((f"{s.label} {runtimes[-1]}" for s in learned if is_reference_kind(s.kind)), None)
     result: dict[str, Any] = {"reference": ref, "calls": calls, "batch_calls": batch_calls, "k": k,
                               "plans": figures}
     lines = format_latency(figures)

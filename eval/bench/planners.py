@@ -25,6 +25,7 @@ from tqdm import tqdm
 from drivebet.cliargs import positive_int
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json
+from drivebet.model.registry import is_reference_kind
 from drivebet.samples import OBS_KEYS, load_samples, observation_arrays
 from eval.bench.latency import latency_report
 from eval.open_loop import EvalConfig, build_planners
@@ -59,13 +60,14 @@ def load_entries(specs: list[PlannerSpec], data: str | Path, split: str, cfg: Ev
 
 
 def reference_entry(entries: list[Entry], name: str | None) -> Entry | None:
-    """The planner ratios are taken to: ``name``, else the first vqbet one (None when there is none)."""
+    """The planner ratios are taken to: ``name``, else the first of the reference kind (``MODEL_KINDS``' ``reference``;
+    None when there is none)."""
     if name is not None:
         for e in entries:
             if e.name == name:
                 return e
         raise ConfigError(f"--reference {name!r}: no planner of that name (have {[e.name for e in entries]})")
-    return next((e for e in entries if e.kind == "vqbet"), None)
+    return next((e for e in entries if is_reference_kind(e.kind)), None)
 
 
 def parameter_count(spec: PlannerSpec) -> int:

@@ -1,6 +1,6 @@
 """VQ-BeT: observation tokens + an action query through a causal GPT, then code and offset heads.
 
-Training has two stages: the RVQ-VAE learns to tokenise future chunks (``rvq_loss``), is
+Training has two stages: the RVQ-VAE learns to tokenise future chunks (``stage1_loss``), is
 frozen, and the rest learns to predict the tokens of the expert's chunk plus a continuous
 offset (``policy_loss``). At inference the chosen codes are decoded and the offset added.
 """
@@ -12,16 +12,16 @@ from torch import nn
 
 from drivebet.model.config import CHANNELS
 from drivebet.model.encoders import ObservationEncoder
-from drivebet.model.gpt import MiniGPT
+from drivebet.model.gpt import MiniGPT, query_output
 from drivebet.model.heads import CodeHeads, draw_with_uniforms
 from drivebet.model.rvq import RVQVAE
-from drivebet.train_config import RunConfig
+from drivebet.model.vqbet.config import VQBeTRunConfig
 
 
 class VQBeT(nn.Module):
     """All parts of the planner; ``rvq`` is stage 1, everything else stage 2."""
 
-    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+    def __init__(self, cfg: VQBeTRunConfig, dims: dict[str, int]):
         super().__init__()
         d = cfg.gpt.n_embd
         self.rvq = RVQVAE(dims["horizon"], CHANNELS, cfg.rvq)
@@ -39,16 +39,13 @@ class VQBeT(nn.Module):
         """Parameters trained in stage 1 (the RVQ-VAE's encoder and decoder; codebooks are EMA buffers)."""
         return list(self.rvq.parameters())
 
-    def query_features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Normalised observation -> the GPT output at the action-query token, (B, D)."""
         tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
-        b = tokens.shape[0]
-        x = torch.cat([tokens, self.query.expand(b, -1, -1)], dim=1)            # (B, L+1, D)
-        present = torch.cat([present, torch.ones(b, 1, dtype=torch.bool, device=x.device)], dim=1)
-        return self.gpt(x, present, last_only=True)[:, 0]
+        return query_output(self.gpt, tokens, present, self.query)
 
-    def rvq_loss(self, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Stage 1: target (B, T, 3) normalised, mask (B, T) -> loss and logged terms."""
+    def stage1_loss(self, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Stage 1: target (B, T, 3) normalised, mask (B, T) -> the RVQ-VAE's loss and logged terms."""
         out = self.rvq(target, mask)
         logs = {"recon_loss": out["recon_loss"], "commit_loss": out["commit_loss"]}
         for i in range(out["usage"].shape[0]):
@@ -56,6 +53,15 @@ class VQBeT(nn.Module):
             logs[f"perplexity{i}"] = out["perplexity"][i]
             logs[f"dead{i}"] = out["dead"][i]
         return out["loss"], logs
+
+    def stage1_reconstruction(self, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The RVQ-VAE's reconstruction (B, T, 3) of target (B, T, 3) normalised, mask (B, T)."""
+        return self.rvq(target, mask)["recon"]
+
+    def freeze_stage1(self) -> None:
+        """The RVQ-VAE in eval mode (no EMA codebook updates) and without gradients."""
+        self.rvq.eval()
+        self.rvq.requires_grad_(False)
 
     @torch.no_grad()
     def policy_targets(self, target: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -75,14 +81,14 @@ class VQBeT(nn.Module):
         """Stage 2: focal losses on the target's codes + L1 of decoded chunk + offset vs target.
         ``targets``: this batch's ``policy_targets(target, mask)`` when computed beforehand."""
         t = self.policy_targets(target, mask) if targets is None else targets
-        return self.heads.loss(self.query_features(obs), t["codes"], t["decoded"], target, mask)
+        return self.heads.loss(self.encode(obs), t["codes"], t["decoded"], target, mask)
 
     def plan(self, obs: dict[str, torch.Tensor], num_samples: int, greedy: bool, temperature: float,
              top_k: int | None, generator: torch.Generator | None,
              primary_bias: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> normalised chunks (B, S, T, 3), codes (B, S, Nq), probabilities (B, S); one GPT pass.
         ``primary_bias`` (B, K): added to the primary code logits before choosing (hysteresis)."""
-        h = self.query_features(obs)                                           # (B, D)
+        h = self.encode(obs)                                           # (B, D)
         b = h.shape[0]
         codes, prob = self.heads.sample(h, num_samples, greedy, temperature, top_k, generator, primary_bias)
         chunk = self.rvq.decode_codes(codes) + self.heads.offsets(h.repeat_interleave(num_samples, 0), codes)
@@ -101,7 +107,7 @@ class VQBeT(nn.Module):
         top_k () int64 in 1..K, greedy () bool, primary_bias (B, K). -> chunks (B, S, T, 3) normalised,
         codes (B, S, Nq), probs (B, S), code_logits (B, S, Nq, K) (each layer's, given the codes before it)
         and offsets (B, S, T, 3), the offset head's part of the chunks."""
-        h = self.query_features(obs)                                           # (B, D)
+        h = self.encode(obs)                                           # (B, D)
         b, s, nq = uniform.shape
         hs = h[:, None].expand(-1, s, -1).reshape(b * s, -1)                   # (B*S, D)
         u = uniform.reshape(b * s, nq)

@@ -18,13 +18,12 @@ from torch import nn
 
 from drivebet.model.config import CHANNELS
 from drivebet.model.encoders import ObservationEncoder, mlp
-from drivebet.model.gpt import MiniGPT
+from drivebet.model.gpt import MiniGPT, query_output
 from drivebet.model.heads import draw_with_uniforms, focal_loss, sample_logits
 from drivebet.model.rvq import masked_mean
-from drivebet.model.vqbet import VQBeT
 
 if TYPE_CHECKING:
-    from drivebet.train_config import RunConfig
+    from drivebet.model.bet.config import BeTRunConfig
 
 
 def masked_sq_dist(x: torch.Tensor, w: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
@@ -55,7 +54,7 @@ def kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> t
 class BeT(nn.Module):
     """Observation tokens + action query through MiniGPT, then bin logits and per-bin offsets."""
 
-    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+    def __init__(self, cfg: BeTRunConfig, dims: dict[str, int]):
         super().__init__()
         self.cfg = cfg.bet
         d = cfg.gpt.n_embd
@@ -91,8 +90,10 @@ class BeT(nn.Module):
         w = mask[..., None].expand_as(target).flatten(1).type_as(target)
         return masked_sq_dist(target.flatten(1), w, self.centres).argmin(1)
 
-    # VQ-BeT's trunk, read the same way: observation tokens + the action query through MiniGPT, (B, D)
-    query_features = VQBeT.query_features
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised observation -> the GPT output at the action-query token, (B, D) (as VQ-BeT's trunk)."""
+        tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
+        return query_output(self.gpt, tokens, present, self.query)
 
     def _chunks(self, h: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
         """h (N, D), bins (N,) -> centre + offset of those bins, (N, T, 3)."""
@@ -104,7 +105,7 @@ class BeT(nn.Module):
                     mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Focal loss on the target's bin + weighted L1 of that bin's centre + offset vs the target."""
         bins = self.assign(target, mask)
-        h = self.query_features(obs)
+        h = self.encode(obs)
         focal = focal_loss(self.bin_head(h), bins, self.cfg.focal_gamma)
         offset = masked_mean((self._chunks(h, bins) - target).abs(), mask)
         return focal + self.cfg.offset_weight * offset, {"bin_loss": focal, "offset_loss": offset}
@@ -112,7 +113,7 @@ class BeT(nn.Module):
     def plan(self, obs: dict[str, torch.Tensor], num_samples: int, greedy: bool, temperature: float,
              top_k: int | None, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> normalised chunks (B, S, T, 3), bins (B, S, 1), bin probabilities (B, S); one GPT pass."""
-        h = self.query_features(obs)                                           # (B, D)
+        h = self.encode(obs)                                           # (B, D)
         b = h.shape[0]
         logits = self.bin_head(h).repeat_interleave(num_samples, 0)            # (B*S, K)
         bins = sample_logits(logits, greedy, temperature, top_k, generator)
@@ -128,7 +129,7 @@ class BeT(nn.Module):
                     top_k: torch.Tensor, greedy: torch.Tensor) -> dict[str, torch.Tensor]:
         """``plan`` with its randomness given (uniform (B, S, 1) in [0, 1); see ``VQBeT.traced_plan``) ->
         chunks (B, S, T, 3) normalised, codes (B, S, 1) the bins, probs (B, S), code_logits (B, S, 1, K)."""
-        h = self.query_features(obs)                                           # (B, D)
+        h = self.encode(obs)                                           # (B, D)
         b, s, _ = uniform.shape
         hs = h[:, None].expand(-1, s, -1).reshape(b * s, -1)                   # (B*S, D)
         logits = self.bin_head(h)[:, None].expand(-1, s, -1).reshape(b * s, -1)  # (B*S, K)

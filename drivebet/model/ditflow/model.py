@@ -26,7 +26,7 @@ from drivebet.model.config import CHANNELS
 from drivebet.model.rvq import masked_mean
 
 if TYPE_CHECKING:
-    from drivebet.train_config import RunConfig
+    from drivebet.model.ditflow.config import DiTFlowRunConfig
 
 
 def time_features(t: torch.Tensor, n: int) -> torch.Tensor:
@@ -39,7 +39,7 @@ def time_features(t: torch.Tensor, n: int) -> torch.Tensor:
 class DiTFlow(nn.Module):
     """Velocity network v(x_t, t | obs) and its Euler sampler."""
 
-    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+    def __init__(self, cfg: DiTFlowRunConfig, dims: dict[str, int]):
         super().__init__()
         c = cfg.ditflow
         d = c.trunk.n_embd
@@ -56,6 +56,10 @@ class DiTFlow(nn.Module):
         """Every parameter (no pre-stage)."""
         return list(self.parameters())
 
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised observation -> the (B, D) vector that conditions every block."""
+        return self.obs(obs)
+
     def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x (N, T, 3) at flow time t (N,), observation vector cond (N, D) -> velocity (N, T, 3)."""
         c = cond + self.time(time_features(t, self.time_dim))                  # (N, D)
@@ -69,13 +73,13 @@ class DiTFlow(nn.Module):
         x0 = torch.randn_like(x1)
         t = torch.rand(b, device=target.device)
         xt = (1.0 - t[:, None, None]) * x0 + t[:, None, None] * x1
-        loss = masked_mean((self.velocity(xt, t, self.obs(obs)) - (x1 - x0)).pow(2), mask)
+        loss = masked_mean((self.velocity(xt, t, self.encode(obs)) - (x1 - x0)).pow(2), mask)
         return loss, {"flow_loss": loss}
 
     def plan(self, obs: dict[str, torch.Tensor], num_samples: int, greedy: bool, temperature: float,
              top_k: int | None, generator: torch.Generator | None) -> tuple[torch.Tensor, None, None]:
         """-> normalised chunks (B, S, T, 3) after ``self.steps`` Euler steps; S noise draws in one batch."""
-        cond = self.obs(obs)                                                   # (B, D)
+        cond = self.encode(obs)                                                # (B, D)
         b = cond.shape[0]
         cond = cond.repeat_interleave(num_samples, dim=0)                      # (B*S, D)
         shape = (b * num_samples, self.horizon, CHANNELS)
@@ -99,7 +103,7 @@ class DiTFlow(nn.Module):
     def traced_plan(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> dict[str, torch.Tensor]:
         """``plan`` from the given x0 = noise (B, S, T, 3): N(0, temperature^2) draws, or zeros for greedy;
         the ``self.steps`` Euler steps unrolled -> chunks (B, S, T, 3) normalised."""
-        cond = self.obs(obs)                                                   # (B, D)
+        cond = self.encode(obs)                                                # (B, D)
         b, s = noise.shape[:2]
         cond = cond[:, None].expand(-1, s, -1).reshape(b * s, -1)              # (B*S, D)
         x = self.integrate(noise.reshape(b * s, self.horizon, CHANNELS), cond)

@@ -29,19 +29,13 @@ from drivebet.model.heads import sample_logits
 from drivebet.model.tokenizer import BASE_VOCAB, BOS, EOS, PAD, StepTokenizer, headings
 
 if TYPE_CHECKING:
-    from drivebet.train_config import RunConfig
+    from drivebet.model.arbet.config import ARBeTRunConfig
 
 
 class ARBeT(nn.Module):
     """Token embedding + learned positions -> causal adaLN transformer -> next-token logits."""
 
-    # why ``drivebet export`` refuses this kind (``drivebet.export``)
-    export_unsupported = ("its plan is a data-dependent loop: one transformer pass per token with a growing "
-                          "key/value cache until every string holds T waypoint marks, then the BPE tokenizer "
-                          "(numpy) decodes the tokens to waypoints; a one-token step graph with the cache as "
-                          "inputs and outputs and that loop outside it are not written")
-
-    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+    def __init__(self, cfg: ARBeTRunConfig, dims: dict[str, int]):
         super().__init__()
         c = self.cfg = cfg.arbet
         d = c.trunk.n_embd
@@ -80,11 +74,15 @@ class ARBeT(nn.Module):
     def _metres(self, target: torch.Tensor) -> np.ndarray:
         return (target * self.target_std + self.target_mean).cpu().numpy()
 
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised observation -> the (B, D) vector that conditions every block."""
+        return self.obs(obs)
+
     def logits(self, obs: dict[str, torch.Tensor], inputs: torch.Tensor) -> torch.Tensor:
         """inputs (B, L) token ids starting with BOS -> next-token logits (B, L, V)."""
         n = inputs.shape[1]
         x = self.embed(inputs) + self.pos[:, :n]
-        return self.net(x, self.obs(obs), causal=True)
+        return self.net(x, self.encode(obs), causal=True)
 
     def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,
                     mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -112,7 +110,7 @@ class ARBeT(nn.Module):
         seq = torch.full((n, 1), BOS, dtype=torch.long, device=dev)
         marks = torch.zeros(n, dtype=torch.long, device=dev)
         prob = torch.ones(n, device=dev)
-        cond = self.obs(obs_s)                                                 # (N, D)
+        cond = self.encode(obs_s)                                              # (N, D)
         caches: list[list[torch.Tensor]] = [[] for _ in self.net.blocks]       # keys / values of the prefix
         for i in range(self.cfg.max_tokens):
             x = self.embed(seq[:, -1:]) + self.pos[:, i:i + 1]                 # the newest token only

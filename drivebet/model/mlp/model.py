@@ -7,14 +7,14 @@ from torch import nn
 
 from drivebet.model.config import CHANNELS
 from drivebet.model.encoders import ObservationEncoder, mlp
+from drivebet.model.mlp.config import MLPRunConfig
 from drivebet.model.rvq import masked_mean
-from drivebet.train_config import RunConfig
 
 
 class MLPPlanner(nn.Module):
     """One deterministic chunk per observation, trained with masked L1 or L2."""
 
-    def __init__(self, cfg: RunConfig, dims: dict[str, int]):
+    def __init__(self, cfg: MLPRunConfig, dims: dict[str, int]):
         super().__init__()
         self.cfg = cfg.mlp
         self.horizon = dims["horizon"]
@@ -26,11 +26,14 @@ class MLPPlanner(nn.Module):
         """Every parameter (there is no stage 1)."""
         return list(self.parameters())
 
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised observation -> the encoded tokens, flattened, (B, L * D); absent objects contribute 0."""
+        tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
+        return (tokens * present[..., None]).flatten(1)
+
     def predict(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Normalised observation -> normalised chunk (B, T, 3)."""
-        tokens, present = self.encoder(obs)                                    # (B, L, D), (B, L)
-        x = (tokens * present[..., None]).flatten(1)                           # absent objects contribute 0
-        return self.net(x).view(-1, self.horizon, CHANNELS)
+        return self.net(self.encode(obs)).view(-1, self.horizon, CHANNELS)
 
     def policy_loss(self, obs: dict[str, torch.Tensor], target: torch.Tensor,
                     mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

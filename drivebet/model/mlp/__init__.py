@@ -1,0 +1,2 @@
+"""The MLP regression baseline. ``config`` holds the run config, ``model`` the
+module (``drivebet.model.registry``)."""

@@ -1,0 +1,67 @@
+"""Which train samples a step draws: the epoch's pool (every sample once, some sources and closing-leader
+samples several times) and each step's batch of it, a pure function of (seed, stage, step)."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+
+from drivebet.errors import ConfigError
+from drivebet.observation import NEIGHBOUR_SLOTS
+
+CLOSING_MIN_MPS = 0.5  # m/s: a leader closing in slower than this is no closing leader
+
+
+def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
+    """(B,) bool: the in-lane leader (``NEIGHBOUR_SLOTS`` slot ego_ahead) is present and closes in at more
+    than ``CLOSING_MIN_MPS`` with gap / closing speed < ``ttc_s`` (a gap <= 0 counts: the boxes overlap)."""
+    slot = NEIGHBOUR_SLOTS.index("ego_ahead")
+    gap, closing = neighbours[:, slot, 0].astype(np.float64), neighbours[:, slot, 1].astype(np.float64)
+    return mask[:, slot] & (closing > CLOSING_MIN_MPS) & (gap < ttc_s * closing)
+
+
+def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, where: str) -> np.ndarray | None:
+    """Per-sample draw counts from ``train.repeat_closing`` (None when 1: every sample once)."""
+    if times == 1:
+        return None
+    if "neighbours" not in arrays:
+        raise ConfigError(f"train.repeat_closing: {where} has no neighbours array (build the samples with "
+                          "observation.neighbours: true)")
+    return np.where(closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s), times, 1)
+
+
+def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str,
+                sample_repeats: np.ndarray | None = None) -> np.ndarray:
+    """The train-sample indices one epoch draws from: every sample once, those of a scene whose
+    source is in ``repeat`` that many times (oversampling a small source such as DAgger labels),
+    times ``sample_repeats`` (per sample, e.g. ``closing_repeats``) where given."""
+    sources = np.array([s.get("source", "") for s in manifest["scenes"]] or [""])
+    unknown = sorted(set(repeat) - set(sources.tolist()))
+    if unknown:
+        raise ConfigError(f"train.repeat: source {unknown[0]!r} has no scenes in {where} "
+                          f"(sources: {', '.join(sorted(set(sources.tolist())))})")
+    counts = np.ones(len(scene_index), np.int64)
+    for source, times in repeat.items():
+        counts[sources[scene_index] == source] = times
+    if sample_repeats is not None:
+        counts = counts * sample_repeats
+    return np.repeat(np.arange(len(scene_index)), counts)
+
+
+def batch_indices(seed: int, stage: int, step: int, n: int, batch_size: int) -> np.ndarray:
+    """The sample indices of ``step`` within ``stage``: epoch-wise permutations, no partial batches."""
+    bs = min(batch_size, n)
+    per_epoch = n // bs
+    epoch, pos = divmod(step, per_epoch)
+    return _epoch_permutation(seed, stage, epoch, n)[pos * bs:(pos + 1) * bs].copy()
+
+
+@functools.lru_cache(maxsize=2)
+def _epoch_permutation(seed: int, stage: int, epoch: int, n: int) -> np.ndarray:
+    """One epoch's order of the ``n`` samples, drawn once per epoch (each step only slices it: drawing
+    a permutation of ~100k samples took ~3.5 ms, a tenth of a stage-2 step). Read-only: shared."""
+    perm = np.random.default_rng([seed, stage, epoch]).permutation(n)
+    perm.flags.writeable = False
+    return perm
