@@ -52,7 +52,6 @@ class OnnxPlanner:
 
     def __init__(self, graph: bytes | str, config: dict[str, Any], where: str, device: str = "cpu",
                  threads: int | None = None):
-
         self.config = config
         self.name: str = config["model"]
         try:

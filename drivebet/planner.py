@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -23,6 +23,9 @@ from drivebet.model.registry import MODEL_KINDS, build_model
 from drivebet.normalize import Normalizer, cv_times, feature_dims, plan_frame
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
 from drivebet.train_config import RunConfig
+
+if TYPE_CHECKING:
+    from drivebet.onnx_planner import OnnxPlanner
 
 
 @dataclass
@@ -90,7 +93,7 @@ class Planner:
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str | torch.device = "cpu", backend: str = "torch",
-             overrides: dict[str, Any] | None = None) -> Planner:
+             overrides: dict[str, Any] | None = None) -> Planner | OnnxPlanner:
         """Read ``run_dir/config.json``, ``model.safetensors`` and ``stats.json`` (any model kind).
 
         ``device``: ``cpu`` (the default: fastest at batch 1), ``cuda``, ``auto`` (CUDA when torch
