@@ -35,6 +35,7 @@ from drivebet.errors import ConfigError, DataError
 from drivebet.integrity import checked_read, write_file_list
 from drivebet.io import atomic_path, read_json_object, write_json
 from drivebet.model.registry import build_model
+from drivebet.samples import stored_observation
 from drivebet.train_config import RUN_VERSION, RunConfig, run_config
 
 FORMAT = "drivebet-run"
@@ -104,7 +105,8 @@ def has_header(folder: str | Path) -> bool:
 
 def read_header(folder: str | Path) -> tuple[dict[str, Any], RunConfig, dict[str, Any]]:
     """-> (config.json content, its RunConfig, stats) of a run or checkpoint folder; a header of an older
-    ``version`` (none: 1) comes back migrated to ``VERSION``, its ``run`` entry that of the RunConfig."""
+    ``version`` (none: 1) comes back migrated to ``VERSION``, its ``run`` entry that of the RunConfig, its
+    ``observation`` entry completed (``drivebet.samples.stored_observation``)."""
     folder = Path(folder)
     cpath, spath = folder / CONFIG_FILE, folder / STATS_FILE
     for p in (cpath, spath):
@@ -125,6 +127,8 @@ def _read_header(cpath: Path, spath: Path) -> tuple[dict[str, Any], RunConfig, d
         cfg = run_config(header["run"], header.get("version", 1))
     except ConfigError as e:
         raise DataError(f"{cpath}: {e}") from None
+    if isinstance(header.get("observation"), dict):
+        header = {**header, "observation": stored_observation(header["observation"])}
     return {**header, "version": VERSION, "run": to_dict(cfg)}, cfg, stats
 
 

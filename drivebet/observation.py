@@ -51,20 +51,19 @@ class ObservationConfig:
     occlusion_candidates: int = 32   # nearest perceived objects tested for occlusion; farther ones are dropped
     kinematics_window_s: float = 0.5 # backward finite-difference span for acceleration and yaw rate, s
     # lane geometry ahead (lanes_ahead / lanes_ahead_mask) and the nearest observed vehicle ahead and
-    # behind in the ego / left / right lane (neighbours / neighbours_mask). Off when a stored config
-    # lacks them (runs built before they existed); configs/samples.yaml turns them on.
-    lanes_ahead: bool = False
+    # behind in the ego / left / right lane (neighbours / neighbours_mask). A stored config that lacks a
+    # key was written before it existed: drivebet.samples.stored_observation gives it the value of then.
+    lanes_ahead: bool = True
     lanes_ahead_step: float = 10.0   # m of arc length between lane points
     lanes_ahead_points: int = 20     # P points at step, 2 step, ..., P step ahead (200 m: 6 s at 33 m/s)
-    neighbours: bool = False
+    neighbours: bool = True
     # two more neighbour features: each slot's vehicle's offset from the ego lane's centre and its speed across
-    # the lane (a car cutting in shows as a side-lane car >= 1 m towards the ego lane, moving in); off when a
-    # stored config lacks it
+    # the lane (a car cutting in shows as a side-lane car >= 1 m towards the ego lane, moving in)
     neighbour_lateral: bool = False
     # s: a vehicle also takes an ego-lane slot when its offset from the ego lane's centre, moved on at its speed
     # across the lane for this long, lies in the ego lane (a car cutting in fills the slot of the car ahead before
     # it crosses, as a follower that anticipates lane changes sees it); 0: by its offset now
-    neighbour_lookahead_s: float = 0.0
+    neighbour_lookahead_s: float = 1.5
 
     def __post_init__(self) -> None:
         require(self.dt > 0, "dt", "must be > 0")

@@ -81,6 +81,10 @@ from drivebet.integrity import checked_read
 FORMAT = "drivebet-samples"
 VERSION = 2
 READABLE_VERSIONS = (1, 2)
+# observation-config key -> the value a stored config (a manifest's ``config.observation``, samples format 1-2; a
+# run's config.json ``observation``, run format 1-2) that lacks the key means: it was written before the key existed
+LEGACY_OBSERVATION = {"lanes_ahead": False, "neighbours": False, "neighbour_lateral": False,
+                      "neighbour_lookahead_s": 0.0}
 SPLITS = ("train", "val", "test")
 
 # what load_samples returns and write_samples takes: key -> (dtype, ndim)
@@ -240,7 +244,15 @@ def _read_manifest(path: str | Path) -> dict[str, Any]:
     for key in ("features", "splits", "stats", "scenes", "config"):
         if key not in manifest:
             raise DataError(f"{mpath}: missing field '{key}'")
+    if isinstance(manifest["config"].get("observation"), dict):
+        manifest["config"]["observation"] = stored_observation(manifest["config"]["observation"])
     return manifest
+
+
+def stored_observation(observation: dict[str, Any]) -> dict[str, Any]:
+    """A stored observation config (``LEGACY_OBSERVATION``) with every key it lacks set to its value from before
+    the key existed, for ``ObservationConfig``, whose defaults are ``configs/samples.yaml``'s."""
+    return {**LEGACY_OBSERVATION, **observation}
 
 
 def train_stats_of(manifest: dict[str, Any], path: str | Path) -> dict[str, Any]:

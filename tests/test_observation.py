@@ -15,6 +15,7 @@ from drivebet.observation import (
     to_ego_frame,
     to_world_frame,
 )
+from drivebet.samples import LEGACY_OBSERVATION
 from drivebet.scenelog import Lane, Road
 
 EGO = {n: i for i, (n, _) in enumerate(EGO_STATE_FEATURES)}
@@ -280,7 +281,7 @@ def test_neighbour_lateral_offset_and_speed_are_hand_computed():
     # ego (100, 4) at 25 m/s in the middle lane: a car 20 m ahead in the right lane 1 m towards the ego lane
     # (y = 1; its lane centre y = 0), moving across at 1 m/s, 4 m/s slower: a cut-in starting; a left-lane car
     # 10 m behind 0.3 m left of its lane centre; a leader 50 m ahead on the ego lane's centre
-    on = ObservationConfig(neighbour_lateral=True, **LANES_ON)
+    on = ObservationConfig(neighbour_lateral=True, neighbour_lookahead_s=0.0, **LANES_ON)
     snap = _ego_at(_snapshot(np.array([[[120.0, 1.0], [90.0, 8.3], [150.0, 4.0]]]), on), 4.0)
     snap.agents[0, 0, 3:5] = 21.0, 1.0
     obs = build_observation(snap, _four_metre_road(), on)
@@ -291,12 +292,12 @@ def test_neighbour_lateral_offset_and_speed_are_hand_computed():
     assert nb[SLOT["ego_ahead"]].tolist() == pytest.approx([50.0 - 4.5, 0.0, 0.0, 0.0], abs=1e-4)
     assert not nb[~obs["neighbours_mask"][0]].any()
     # the first two features are the plain neighbours' own, and the feature names follow the width
-    plain = build_observation(snap, _four_metre_road(), ObservationConfig(**LANES_ON))["neighbours"][0]
-    assert np.array_equal(plain, nb[:, :2])
+    plain = build_observation(snap, _four_metre_road(), ObservationConfig(neighbour_lookahead_s=0.0, **LANES_ON))
+    assert np.array_equal(plain["neighbours"][0], nb[:, :2])
     assert [f["name"] for f in observation_features(on)["neighbours"]] == ["gap", "closing", "lateral",
                                                                          "lateral_speed"]
     with pytest.raises(ConfigError, match="neighbour_lateral"):
-        ObservationConfig(neighbour_lateral=True)
+        ObservationConfig(neighbours=False, neighbour_lateral=True)
 
 
 def test_an_occluded_car_is_not_a_neighbour_and_oncoming_cars_are_not_leaders():
@@ -330,17 +331,17 @@ def test_neighbours_follow_a_curved_lane():
     assert obs["neighbours"][0, 0, 1] == pytest.approx(5.0, abs=0.01)  # 25 - 20 m/s, along the lane
 
 
-def test_lane_and_neighbour_features_are_named_and_off_by_default():
+def test_lane_and_neighbour_features_are_named_and_off_in_a_config_stored_before_them():
     cfg = ObservationConfig(**LANES_ON)
     f = observation_features(cfg)
     obs = build_observation(_snapshot(np.array([[[130.0, 0.0]]]), cfg), _four_metre_road(), cfg)
     for key in ("lanes_ahead", "neighbours"):
         assert len(f[key]) == obs[key].shape[-1] and f"{key}_mask" in f
     assert "[10.0, 20.0, 30.0" in f["lanes_ahead"][0]["unit"]
-    plain = build_observation(_snapshot(np.array([[[130.0, 0.0]]]), ObservationConfig()), _four_metre_road(),
-                              ObservationConfig())
+    legacy = ObservationConfig(**LEGACY_OBSERVATION)
+    plain = build_observation(_snapshot(np.array([[[130.0, 0.0]]]), legacy), _four_metre_road(), legacy)
     assert not set(plain) & {"lanes_ahead", "lanes_ahead_mask", "neighbours", "neighbours_mask"}
-    assert "lanes_ahead" not in observation_features(ObservationConfig())
+    assert "lanes_ahead" not in observation_features(legacy)
 
 
 def test_neighbour_lookahead_puts_a_car_cutting_in_into_the_ego_lane_slot_before_it_crosses():
@@ -364,9 +365,10 @@ def test_neighbour_lookahead_puts_a_car_cutting_in_into_the_ego_lane_slot_before
         pytest.approx(45.5, abs=1e-4)
     # the lookahead is part of the feature layout: a run trained with it is refused samples built without it
     units = [f["unit"] for f in observation_features(ObservationConfig(neighbour_lookahead_s=1.5, **LANES_ON))["neighbours"]]
-    plain = [f["unit"] for f in observation_features(ObservationConfig(**LANES_ON))["neighbours"]]
+    plain = [f["unit"] for f in observation_features(ObservationConfig(neighbour_lookahead_s=0.0, **LANES_ON))
+             ["neighbours"]]
     assert all("1.5 s on" in u for u in units) and units != plain and not any("s on" in u for u in plain)
     with pytest.raises(ConfigError, match="neighbour_lookahead_s"):
         ObservationConfig(neighbour_lookahead_s=-1.0, **LANES_ON)
     with pytest.raises(ConfigError, match="neighbour_lookahead_s"):
-        ObservationConfig(neighbour_lookahead_s=1.0)
+        ObservationConfig(neighbours=False, neighbour_lookahead_s=1.0)

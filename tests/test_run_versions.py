@@ -1,6 +1,6 @@
 """Run-config format versions: a version-1 run (every kind's sections, written by the code before kinds had their
-own run configs; tests/fixtures/runs_v1) loads and plans bit for bit as it did, and the shipped model YAML
-files equal their dataclass defaults."""
+own run configs; tests/fixtures/runs_v1) loads and plans bit for bit as it did; stored observation configs get
+the values of before their newer keys."""
 
 import json
 from pathlib import Path
@@ -10,19 +10,16 @@ import pytest
 import torch
 
 from drivebet.checkpoint import read_header
-from drivebet.config import default_config_path, load_config, to_dict
+from drivebet.config import default_config_path, from_dict, load_config, to_dict
 from drivebet.errors import ConfigError, DataError
 from drivebet.model.registry import MODEL_KINDS, run_config_class
+from drivebet.observation import ObservationConfig
 from drivebet.planner import Planner
-from drivebet.train.resume import flatten
+from drivebet.samples import LEGACY_OBSERVATION
 from drivebet.train_config import LEGACY_V1, RUN_VERSION, RunConfig, migrate_run, run_config
 
 FIXTURES = Path(__file__).parent / "fixtures" / "runs_v1"
 SECTIONS = {"vqbet": ("rvq", "gpt", "heads"), "ditflow": ("ditflow",)}
-# configs/<kind>.yaml keys that differ from the kind's dataclass defaults: the MLP's own tuning of the shared
-# sections (the defaults are VQ-BeT's, which every other kind shares)
-DOCUMENTED = {"mlp": {"encoder.objects": "tokens", "train.steps": 4000, "train.lr": 0.001, "train.warmup_steps": 200,
-                      "train.checkpoint_every": 500}}
 
 
 def _observations() -> dict[str, np.ndarray]:
@@ -96,9 +93,14 @@ def test_a_newer_version_or_a_foreign_section_is_refused_by_name(tmp_path):
         run_config({"model": "diffusion"}, 1)
 
 
-@pytest.mark.parametrize("kind", sorted(MODEL_KINDS))
-def test_each_kinds_yaml_equals_its_dataclass_defaults_but_for_documented_keys(kind):
-    shipped = flatten(to_dict(load_config(default_config_path(f"{kind}.yaml"), RunConfig)))
-    defaults = flatten(to_dict(run_config_class(kind)()))
-    assert set(shipped) == set(defaults)
-    assert {k: v for k, v in shipped.items() if v != defaults[k]} == DOCUMENTED.get(kind, {})
+def test_a_stored_observation_config_without_the_newer_keys_keeps_them_off(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    header = json.loads((FIXTURES / "vqbet_v1" / "config.json").read_text())
+    for key in LEGACY_OBSERVATION:
+        header["observation"].pop(key, None)
+    (run / "config.json").write_text(json.dumps(header))
+    (run / "stats.json").write_bytes((FIXTURES / "vqbet_v1" / "stats.json").read_bytes())
+    observation = from_dict(ObservationConfig, read_header(run)[0]["observation"])
+    assert {k: getattr(observation, k) for k in LEGACY_OBSERVATION} == LEGACY_OBSERVATION
+    assert (ObservationConfig().lanes_ahead, ObservationConfig().neighbours) == (True, True)

@@ -14,6 +14,7 @@ observation:
   lanes_ahead_step: 10.0
   lanes_ahead_points: 20
   neighbours: true
+  neighbour_lookahead_s: 0.0   # tiny samples: ego-lane slots by the offset now (the default anticipates 1.5 s)
 anchor_interval_s: 0.5
 min_future_s: 6.0
 min_history_s: 0.0

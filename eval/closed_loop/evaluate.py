@@ -19,7 +19,7 @@ from drivebet.errors import ConfigError, DataError
 from drivebet.io import read_json_object
 from drivebet.observation import ObservationConfig, observation_features
 from drivebet.parallel import Backend, Task, raise_failures, run_tasks
-from drivebet.samples import read_manifest
+from drivebet.samples import read_manifest, stored_observation
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode
@@ -89,7 +89,7 @@ def observation_config(run: str | Path, data: str | Path | None) -> tuple[Observ
         raise DataError(f"{cpath}: missing (not a drivebet run folder)")
     header = read_json_object(cpath)
     if "observation" in header:
-        cfg, source = from_dict(ObservationConfig, header["observation"], "observation."), str(cpath)
+        cfg, source = from_dict(ObservationConfig, stored_observation(header["observation"]), "observation."), str(cpath)
     elif data is not None:
         manifest = read_manifest(data)
         obs = manifest["config"].get("observation")
