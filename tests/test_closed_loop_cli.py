@@ -33,7 +33,7 @@ def test_cli_writes_metrics_report_plots_and_video(tmp_path, capsys):
 def test_cli_rejects_a_kind_for_a_run_and_select_on_a_reference(tmp_path, capsys):
     out = tmp_path / "r"
     assert main(["eval", "closed-loop", "--planner", "vqbet", "--config", TINY, "--out", str(out)]) == 2
-    assert "--planner 'vqbet': vqbet is neither a run folder nor one of ['cv', 'expert']" in capsys.readouterr().err
+    assert "--planner 'vqbet': vqbet is neither a run folder nor one of ['cv', 'expert', 'expert-tracked']" in capsys.readouterr().err
     assert main(["eval", "closed-loop", "--planner", "cv+select4=cv", "--config", TINY, "--out", str(out)]) == 2
     assert "--planner 'cv+select4=cv': +select4 needs a planner that samples" in capsys.readouterr().err
     assert main(["eval", "closed-loop", "--config", TINY, "--set", "replan_hz=3", "--out", str(out)]) == 2

@@ -63,7 +63,7 @@ def test_a_run_folder_named_like_a_reference_is_still_reachable(runs, tmp_path, 
 
 
 @pytest.mark.parametrize("text,select,expert,message", [
-    ("runs/nowhere", False, False, "is neither a run folder nor one of ['cv', 'expert']"),
+    ("runs/nowhere", False, False, "is neither a run folder nor one of ['cv', 'expert', 'expert-tracked']"),
     ("vqbet", False, False, "vqbet is neither a run folder"),
     ("x@3={vqbet}", False, False, "@3 sets integration steps (>= 1), which a vqbet planner does not take"),
     ("m+select4={mlp}", True, False, "+select4 needs a planner that samples K >= 1 different plans, not mlp"),

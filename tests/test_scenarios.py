@@ -141,20 +141,25 @@ def test_a_scenario_episode_repeats_exactly_and_another_episode_differs():
     assert a == b and a["events"] != c["events"]
 
 
-def test_at_fault_rule_front_hits_and_lane_changes_count_rear_and_stopped_do_not():
+def test_at_fault_rule_only_a_rear_hit_keeping_lane_without_hard_braking_is_not_the_egos_fault():
     cfg = MetricsConfig()
-    ego = np.array([0.0, 0.0, 0.0, 20.0])
+    steady = np.array([[-2.0 * (10 - k), 0.0, 0.0, 20.0] for k in range(11)])          # 1 s at 20 m/s
     behind = np.array([-4.0, 0.0, 0.0, 25.0, 0.0, 5.0, 2.0])
     ahead = np.array([4.5, 0.0, 0.0, 15.0, 0.0, 5.0, 2.0])
     beside = np.array([1.0, 1.8, 0.0, 20.0, 0.0, 5.0, 2.0])
-    assert not collision_at_fault(ego, 5.0, 0.0, behind, cfg)           # rear-ended keeping its lane
-    assert collision_at_fault(ego, 5.0, 0.0, ahead, cfg)                # ran into the car ahead
-    assert not collision_at_fault(ego, 5.0, 0.0, beside, cfg)           # side-swiped keeping its lane
-    turning = np.array([0.0, 0.0, 0.05, 20.0])                          # 1 m/s across its lane
-    assert collision_at_fault(turning, 5.0, 0.0, beside, cfg)
-    assert collision_at_fault(turning, 5.0, 0.0, behind, cfg)           # cut in front of a follower
-    assert not collision_at_fault(np.array([0.0, 0.0, 0.0, 0.2]), 5.0, 0.0, behind, cfg)   # stopped
-    assert collision_at_fault(ego, 5.0, 0.0, None, cfg)
+    assert not collision_at_fault(steady, 0.1, 0.0, behind, cfg)        # rear-ended keeping its lane
+    assert collision_at_fault(steady, 0.1, 0.0, ahead, cfg)             # ran into the car ahead
+    assert collision_at_fault(steady, 0.1, 0.0, beside, cfg)            # a side hit counts
+    turning = steady.copy()
+    turning[:, 2] = 0.05                                                 # 1 m/s across its lane
+    assert collision_at_fault(turning, 0.1, 0.0, behind, cfg)           # cut in front of a follower
+    braking = steady.copy()
+    braking[:, 3] = 20.0 - 0.5 * np.arange(11)                           # -5 m/s^2: harder than the -4.05 bound
+    assert collision_at_fault(braking, 0.1, 0.0, behind, cfg)           # a brake check
+    gentle = steady.copy()
+    gentle[:, 3] = 20.0 - 0.3 * np.arange(11)                            # -3 m/s^2
+    assert not collision_at_fault(gentle, 0.1, 0.0, behind, cfg)
+    assert collision_at_fault(steady, 0.1, 0.0, None, cfg)
 
 
 def test_cli_writes_one_report_with_a_keep_rule_row_per_scenario(tmp_path, capsys):
@@ -191,3 +196,13 @@ def test_tracked_expert_on_an_empty_road_drives_the_experts_own_track():
     # wishes of its own generator, drawn afresh at each replan, so the lanes may differ)
     assert np.abs(tracked.state[:, 0] - own.state[:, 0]).max() < 0.5
     assert np.abs(tracked.state[:, 3] - own.state[:, 3]).max() < 0.1
+
+
+def test_expert_tracked_is_a_reference_where_the_expert_is_and_refused_elsewhere():
+    from drivebet.errors import ConfigError
+    from eval.planner_spec import parse_planner_spec
+
+    spec = parse_planner_spec("expert-tracked", expert=True)
+    assert (spec.kind, spec.run, spec.label, spec.is_reference) == ("expert-tracked", None, "expert-tracked", True)
+    with pytest.raises(ConfigError, match="cannot drive the highway-env expert"):
+        parse_planner_spec("expert-tracked")

@@ -136,8 +136,8 @@ class MetricsConfig:
     weight_ttc: float = 5.0
     weight_comfort: float = 2.0
     lane_change_hold_s: float = 1.0  # s a new lane must be held to count as a lane change
-    at_fault_min_speed: float = 0.5  # m/s: a collision of an ego slower than this is not its fault
     at_fault_lane_keep_mps: float = 0.3  # m/s: an ego moving across its lane slower than this keeps its lane
+    at_fault_window_s: float = 1.0  # s before a rear-end collision in which braking below min_lon_accel is the ego's fault
     wilson_z: float = 1.959963984540054  # 95% two-sided
 
     def __post_init__(self) -> None:
@@ -149,7 +149,7 @@ class MetricsConfig:
         require(self.derivative_order >= 2, "metrics.derivative_order", "jerk needs order >= 2")
         require(self.ttc_threshold > 0, "metrics.ttc_threshold", "must be > 0")
         require(self.lane_change_hold_s >= 0, "metrics.lane_change_hold_s", "must be >= 0")
-        require(self.at_fault_min_speed >= 0, "metrics.at_fault_min_speed", "must be >= 0")
+        require(self.at_fault_window_s >= 0, "metrics.at_fault_window_s", "must be >= 0")
         require(self.at_fault_lane_keep_mps >= 0, "metrics.at_fault_lane_keep_mps", "must be >= 0")
 
 

@@ -46,7 +46,7 @@ class EpisodeLog:
     (observation, planner, selection), simulating the world, and in the whole loop (logging
     included); end: "duration" | "crash" | "terminated"; env_id: the world source's name;
     partner: (7,) box (x, y, yaw, vx, vy, length, width) of the agent hit, None without a crash;
-    events: what the world's scripted events did; ego_length: m, of the ego box.
+    events: what the world's scripted events did.
     """
 
     driver: str
@@ -67,7 +67,6 @@ class EpisodeLog:
     road: Road | None = field(repr=False, default=None)
     partner: np.ndarray | None = None
     events: list[dict] = field(default_factory=list)
-    ego_length: float = 5.0
 
 
 def is_usable(plan: np.ndarray | None) -> bool:
@@ -167,4 +166,4 @@ def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, 
                       t=np.round(np.arange(len(states_arr)) * SIM_DT, 6), state=states_arr, ttc=np.array(ttcs),
                       crashed=world.crashed, crash_time=crash_time, replans=replans, fallbacks=fallbacks,
                       plan_s=plan_s, sim_s=sim_s, wall_s=wall_s, end=end, road=world.road,
-                      partner=partner, events=events, ego_length=float(world.ego_size()[0]))
+                      partner=partner, events=events)

@@ -120,25 +120,24 @@ def count_lane_changes(events: np.ndarray, hold_steps: int) -> int:
     return int(np.abs(np.diff(level[starts][keep])).sum())
 
 
-def collision_at_fault(state: np.ndarray, length: float, lane_heading: float, partner: np.ndarray | None,
+def collision_at_fault(states: np.ndarray, dt: float, lane_heading: float, partner: np.ndarray | None,
                        cfg: MetricsConfig) -> bool:
-    """Whether a collision is the ego's fault (nuPlan's at-fault rule in a highway's terms).
+    """Whether a collision counts against the ego (METRICS.md: nuPlan's rule simplified to a highway).
 
-    ``state`` (4,) the ego's world x, y, yaw, speed at the collision, ``length`` its box length (m),
-    ``lane_heading`` the direction of its lane there (rad), ``partner`` the (7,) box it hit. Not at
-    fault: an ego (nearly) stopped (speed < ``at_fault_min_speed``), or one keeping its lane (speed
-    across the lane <= ``at_fault_lane_keep_mps``) hit from behind or from the side (the partner's
-    centre not ahead of the ego's front bumper). At fault: every front hit, and every hit while
-    changing lanes. Without a known partner the collision counts as at fault.
+    ``states`` (K, 4) the ego's world x, y, yaw, speed every ``dt`` s up to the collision (the last row),
+    ``lane_heading`` the direction of its lane there (rad), ``partner`` the (7,) box it hit (None: unknown,
+    at fault). Not at fault only when it was hit from behind (the partner's centre behind the ego's) while
+    it kept its lane (speed across the lane <= ``at_fault_lane_keep_mps``) and did not brake harder than the
+    comfort bound ``min_lon_accel`` in the last ``at_fault_window_s`` s.
     """
-    x, y, yaw, speed = (float(v) for v in state)
-    if speed < cfg.at_fault_min_speed:
-        return False
+    x, y, yaw, speed = (float(v) for v in states[-1])
     if partner is None:
         return True
     rel_x = np.cos(yaw) * (partner[0] - x) + np.sin(yaw) * (partner[1] - y)     # m ahead of the ego's centre
     keeps_lane = abs(speed * np.sin(yaw - lane_heading)) <= cfg.at_fault_lane_keep_mps
-    return bool(rel_x > 0.5 * length or not keeps_lane)
+    recent = states[-(round(cfg.at_fault_window_s / dt) + 1):, 3]
+    braked = len(recent) > 1 and float(np.min(np.diff(recent))) / dt < cfg.min_lon_accel
+    return not (rel_x < 0.0 and keeps_lane and not braked)
 
 
 def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry | None = None) -> dict[str, Any]:
@@ -153,8 +152,7 @@ def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry 
     progress = float((np.diff(xy, axis=0) * direction).sum())
     events = lane_changes(geometry, xy[:, None], yaw[:, None], np.ones((len(xy), 1), dtype=bool))[:, 0]
     min_ttc = float(np.min(log.ttc))
-    at_fault = log.crashed and collision_at_fault(log.state[-1], log.ego_length, float(lane["heading"][-1]),
-                                                  log.partner, cfg)
+    at_fault = log.crashed and collision_at_fault(log.state, dt, float(lane["heading"][-1]), log.partner, cfg)
     return {
         "driver": log.driver,
         "env_id": log.env_id,

@@ -59,9 +59,10 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "## Conventions (METRICS.md, closed loop)",
         "",
-        "- Collision: the world's box collision of the ego (highway-env's own); rate over episodes, 95% Wilson "
-        "score interval. At fault: every front hit and every hit while changing lanes; not being hit from behind "
-        "or the side while keeping lane, nor any hit while (nearly) stopped (nuPlan's rule).",
+        "- Collision: the world's box collision of the ego (highway-env's own in highway-env; oriented boxes at "
+        "10 Hz in log replay); rate over episodes, 95% Wilson score interval. At fault: every collision except "
+        "being hit from behind while keeping lane without braking harder than the comfort bound in the last 1 s "
+        "(nuPlan's rule simplified to a highway).",
         "- Progress: distance travelled along the lane direction; off-road: the ego centre outside the union of "
         "lane polygons at any step.",
         "- Comfort (nuPlan bounds, Savitzky-Golay derivatives of the 10 Hz track): longitudinal acceleration in "
