@@ -20,7 +20,6 @@ PENDING = {
     "drivebet/observation.py": 567,                            # the observation / ONNX export work
     "drivebet/observation.py::_neighbours": 81,
     "drivebet/observation.py::build_observation": 61,
-    "eval/closed_loop/harness.py::run_episode": 70,            # the closed-loop work
 }
 
 

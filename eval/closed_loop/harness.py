@@ -97,6 +97,38 @@ def fallback_plan(world: World, times: np.ndarray, decel: float) -> np.ndarray:
 OnStep = Callable[[World, Decision, np.ndarray | None, np.ndarray | None], None]
 
 
+def log_stride(obs_cfg) -> int:
+    """Simulation steps per observation step (``obs_cfg.dt``); ConfigError unless a whole number."""
+    stride = round(obs_cfg.dt * SIM_HZ)
+    if stride < 1 or abs(obs_cfg.dt * SIM_HZ - stride) > 1e-6:
+        raise ConfigError(f"observation.dt: {obs_cfg.dt} s is not a multiple of the simulation step {SIM_DT} s")
+    return stride
+
+
+def start_track(world: World, obs_cfg, stride: int) -> EgoTrack:
+    """The ego track at the start: the world's logged past (a replay's; none in highway-env) every
+    ``stride`` steps, then the ego's state now."""
+    track = EgoTrack(obs_cfg.track_len)
+    past = world.history((obs_cfg.track_len - 1) * stride)      # oldest first
+    for past_state in past[::-1][stride - 1::stride][::-1]:
+        track.push(past_state)
+    track.push(world.ego_state())
+    return track
+
+
+def execute(world: World, decision: Decision, state: np.ndarray, times: np.ndarray, cfg: ClosedLoopConfig,
+            future_dt: float) -> tuple[np.ndarray, bool]:
+    """Hand a decision's plan (T, 3, ego frame at ``state``) to the world's tracker, braking in lane instead
+    when it is unusable; (the plan executed, whether it was the fallback)."""
+    plan = decision.trajectory
+    fallback = not is_usable(plan)
+    if fallback:
+        plan = fallback_plan(world, times, cfg.fallback.decel)
+    anchor = state[:3]
+    world.follow(reference_from_plan(ego_to_world(plan, anchor), anchor, state[3], future_dt))
+    return plan, fallback
+
+
 def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, cfg: ClosedLoopConfig,
                 render: bool = False, on_step: OnStep | None = None) -> EpisodeLog:
     """Drive episode ``episode`` of run seed ``run_seed`` of ``source`` (a WorldSource, or a highway-env
@@ -106,57 +138,41 @@ def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, 
     ``on_step`` (see ``OnStep``) lets the video writer draw the plan being tracked.
     """
     obs_cfg = driver.obs_cfg
-    log_stride = round(obs_cfg.dt * SIM_HZ)
-    if log_stride < 1 or abs(obs_cfg.dt * SIM_HZ - log_stride) > 1e-6:
-        raise ConfigError(f"observation.dt: {obs_cfg.dt} s is not a multiple of the simulation step {SIM_DT} s")
+    stride = log_stride(obs_cfg)
     source = source_of(source, cfg)
     world, env_seed, expert_seed = source.make(run_seed, episode, render=render)
     driver.install(world, cfg.tracker, expert_seed)
     world.start()
-    track = EgoTrack(obs_cfg.track_len)
+    track = start_track(world, obs_cfg, stride)
     times = np.arange(1, obs_cfg.future_steps + 1) / obs_cfg.future_hz
-    n_steps = round(episode_duration(world, cfg) * SIM_HZ)
-
-    past = world.history((obs_cfg.track_len - 1) * log_stride)      # a replay's logged past, oldest first
-    for past_state in past[::-1][log_stride - 1::log_stride][::-1]:
-        track.push(past_state)
     state = world.ego_state()
-    track.push(state)
     states, ttcs = [state], [world.leader_ttc()]
     decision, anchor, plan = Decision(trajectory=None), None, None
     replans = fallbacks = 0
     plan_s = sim_s = 0.0
     end, crash_time = "duration", float("nan")
     start = time.perf_counter()
-    for step in range(n_steps):
+    for step in range(round(episode_duration(world, cfg) * SIM_HZ)):
         if step % cfg.steps_per_replan == 0:
             tic = time.perf_counter()
             decision = driver.decide(world, track, replans, env_seed)
             if driver.tracks_plans and not decision.keep:
-                plan = decision.trajectory
-                if not is_usable(plan):
-                    plan = fallback_plan(world, times, cfg.fallback.decel)
-                    fallbacks += 1
-                anchor = state[:3]
-                world.follow(reference_from_plan(ego_to_world(plan, anchor), anchor, state[3],
-                                                 1.0 / obs_cfg.future_hz))
+                plan, fell_back = execute(world, decision, state, times, cfg, 1.0 / obs_cfg.future_hz)
+                anchor, fallbacks = state[:3], fallbacks + fell_back
             replans += 1
             plan_s += time.perf_counter() - tic
         tic = time.perf_counter()
         terminated = world.step()
         sim_s += time.perf_counter() - tic
         state = world.ego_state()
-        if (step + 1) % log_stride == 0:
+        if (step + 1) % stride == 0:
             track.push(state)
         states.append(state)
         ttcs.append(world.leader_ttc())
         if on_step is not None:
             on_step(world, decision, anchor, plan)
-        if world.crashed:
-            end, crash_time = "crash", round((step + 1) * SIM_DT, 6)
-            break
-        if terminated:
-            end = "terminated"
+        if world.crashed or terminated:
+            end, crash_time = ("crash", round((step + 1) * SIM_DT, 6)) if world.crashed else ("terminated", crash_time)
             break
     wall_s = time.perf_counter() - start
     partner, events = world.crash_partner(), world.events_log()
