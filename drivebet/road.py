@@ -32,11 +32,12 @@ import numpy as np
 import shapely
 
 from drivebet.errors import DataError
-from drivebet.road_search import Buckets, Near, run_argmin, run_starts
+from drivebet.road_search import Buckets, Near, run_argmin, run_sizes, run_starts
 from drivebet.scenelog import Road
 
 _PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
 _KEY_SPAN = 1e7  # m: longer than any lane, so (lane, arc) search keys of different lanes never mix
+_INT_MAX = np.iinfo(np.int64).max
 _NEAR_CELL = 2.0  # m: the fine grid of ``abreast`` (only lanes within half their width of a point count)
 
 
@@ -153,10 +154,12 @@ class RoadGeometry:
         """
         bucket = buckets.of(xy)
         n = buckets.count(bucket)
-        ends = np.cumsum(n)
-        cuts = np.searchsorted(ends, np.arange(_PAIRS, int(ends[-1]) if len(ends) else 0, _PAIRS), side="right")
+        total = int(n.sum())
+        bounds = [0, len(xy)]
+        if total > _PAIRS:
+            bounds[1:1] = n.cumsum().searchsorted(np.arange(_PAIRS, total, _PAIRS), side="right").tolist()
         parts = []
-        for lo, hi in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(xy)]]), strict=True):
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             if hi > lo:
                 point, seg = buckets.pairs(bucket[lo:hi], n[lo:hi])
                 parts.append(self._nearest_pairs(xy[lo:hi], point, seg, within, lo))
@@ -172,11 +175,11 @@ class RoadGeometry:
         ry = xy[:, 1][point] - self._ay[seg]                                # than indexing (point, 0)
         ux, uy = self._ux[seg], self._uy[seg]
         t = rx * ux + ry * uy                                               # along-segment coordinate
-        tc = np.clip(t, 0.0, self._len[seg])
+        tc = np.minimum(np.maximum(t, 0.0), self._len[seg])
         px, py = rx - tc * ux, ry - tc * uy
         d2 = px * px + py * py
         if within is not None:
-            keep = np.flatnonzero(d2 <= within[seg])
+            keep = (d2 <= within[seg]).nonzero()[0]
             point, seg, d2 = point[keep], seg[keep], d2[keep]
         lane = self._lane[seg]
         b = run_argmin(d2, run_starts(point * len(self.lane_ids) + lane))  # nearest pair of each (point, lane)
@@ -205,15 +208,14 @@ class RoadGeometry:
         point order) the index of its assigned entry (R,), and per entry (G,): overlapping, and
         overlapping and aligned (a carriageway candidate)."""
         starts = run_starts(near.point)
-        sizes = np.diff(np.append(starts, len(near.point)))
         # lanes beyond reach take no part, unless no lane is within reach (then the nearest counts)
         within = near.dist <= self.reach
-        if len(starts):
-            within |= np.repeat(~np.logical_or.reduceat(within, starts), sizes)
+        if len(starts) and not within.all():
+            within |= (~np.logical_or.reduceat(within, starts)).repeat(run_sizes(starts, len(near.point)))
         overlap = within & (near.s >= -1e-6) & (near.s <= self.lane_len[near.lane] + 1e-6)
         if yaw is None:
             pick = run_argmin(near.dist + 1e6 * ~overlap + 1e8 * ~within, starts)
-            ref = np.repeat(near.heading[pick], sizes)
+            ref = near.heading[pick].repeat(run_sizes(starts, len(near.point)))
         else:
             ref = yaw[near.point]
         aligned = np.cos(near.heading - ref) > self.align_cos
@@ -232,11 +234,10 @@ class RoadGeometry:
         M = len(xy)
         near = self._nearest_lanes(xy)
         pick, overlap, cand = self._assign(near, None if yaw is None else np.asarray(yaw, dtype=np.float64).reshape(-1))
-        point = near.point[pick]
-        out = {"lane": np.zeros(M, np.int64), "lateral": np.zeros(M), "s": np.zeros(M), "heading": np.zeros(M),
-               "overlaps": np.zeros(M, bool)}
-        out["lane"][point], out["lateral"][point] = near.lane[pick], near.lateral[pick]
-        out["s"][point], out["heading"][point] = near.s[pick], near.heading[pick]
+        entry = np.empty(M, np.int64)       # every point has one assigned entry: its index in ``near``
+        entry[near.point[pick]] = pick
+        out = {"lane": near.lane[entry], "lateral": near.lateral[entry], "s": near.s[entry],
+               "heading": near.heading[entry], "overlaps": np.zeros(M, bool)}
         out["overlaps"][near.point[overlap]] = True
         out.update(lane_id=self.lane_ids[out["lane"]], width=self.widths[out["lane"]])
         return out, near, cand
@@ -265,23 +266,24 @@ class RoadGeometry:
         valid = np.zeros((M, L), bool)
         valid[near.point, near.lane] = cand
         valid[rows, a] = True
-        order = np.argsort(np.where(valid, lateral, np.inf), axis=1, kind="stable")
-        v = np.take_along_axis(lateral, order, axis=1)                      # ascending: leftmost lane first
+        order = np.where(valid, lateral, np.inf).argsort(axis=1, kind="stable")
+        v = lateral[rows[:, None], order]                                   # ascending: leftmost lane first
         w = self.widths[order]
-        valid = np.take_along_axis(valid, order, axis=1)                    # candidates come first
-        pos_a = np.argmax(order == a[:, None], axis=1)
-        spacing = np.diff(v, axis=1) / (0.5 * (w[:, 1:] + w[:, :-1]))       # centre gap in lane widths
+        valid = valid[rows[:, None], order]                                 # candidates come first
+        pos_a = (order == a[:, None]).argmax(axis=1)
+        spacing = (v[:, 1:] - v[:, :-1]) / (0.5 * (w[:, 1:] + w[:, :-1]))  # centre gap in lane widths
         spacing = np.where(valid[:, 1:], spacing, np.inf)
-        group = np.concatenate([np.zeros((M, 1), int), np.cumsum(spacing > self.gap_factor, axis=1)], axis=1)
+        group = np.zeros((M, L), np.int64)
+        group[:, 1:] = (spacing > self.gap_factor).cumsum(axis=1)
         in_group = valid & (group == group[rows, pos_a][:, None])
-        start = np.concatenate([np.ones((M, 1), bool), spacing >= 0.5], axis=1)
-        cluster = np.cumsum(start, axis=1)
+        cluster = np.ones((M, L), np.int64)                                 # runs of lanes closer than half a width
+        cluster[:, 1:] += (spacing >= 0.5).cumsum(axis=1)
         c_a = cluster[rows, pos_a]
         c_max = np.where(in_group, cluster, -1).max(axis=1)
-        c_min = np.where(in_group, cluster, np.iinfo(np.int64).max).min(axis=1)
+        c_min = np.where(in_group, cluster, _INT_MAX).min(axis=1)
         return {
-            "lane_index": (c_max - c_a).astype(np.int64),
-            "n_lanes": (c_max - c_min + 1).astype(np.int64),
+            "lane_index": (c_max - c_a).astype(np.int64, copy=False),
+            "n_lanes": (c_max - c_min + 1).astype(np.int64, copy=False),
             "dist_left_edge": np.where(in_group, 0.5 * w - v, -np.inf).max(axis=1),
             "dist_right_edge": np.where(in_group, 0.5 * w + v, -np.inf).max(axis=1),
         }
@@ -299,7 +301,7 @@ class RoadGeometry:
         while True:  # each hop moves a point by a whole lane length, so this ends (also on loops)
             fwd = (s > self.lane_len[lane]) & (self.successor[lane] >= 0)
             back = (s < 0.0) & (self.predecessor[lane] >= 0)
-            if not (fwd.any() or back.any()):
+            if not (fwd | back).any():
                 break
             s[fwd] -= self.lane_len[lane[fwd]]
             lane[fwd] = self.successor[lane[fwd]]
@@ -307,10 +309,11 @@ class RoadGeometry:
             s[back] += self.lane_len[prev]
             lane[back] = prev
         first = self._first[lane]
-        j = first + np.clip(np.searchsorted(self._seg_key, lane * _KEY_SPAN + s, side="right") - 1 - first,
-                            0, self._nseg[lane] - 1)
+        j = first + np.minimum(np.maximum(self._seg_key.searchsorted(lane * _KEY_SPAN + s, side="right") - 1 - first,
+                                          0), self._nseg[lane] - 1)
         d = s - self._s0[j]
-        xy = np.stack([self._ax[j] + self._ux[j] * d, self._ay[j] + self._uy[j] * d], axis=-1)
+        xy = np.empty((len(s), 2))
+        xy[:, 0], xy[:, 1] = self._ax[j] + self._ux[j] * d, self._ay[j] + self._uy[j] * d
         valid = (s >= -1e-6) & (s <= self.lane_len[lane] + 1e-6)
         return {"xy": xy, "heading": self._heading[j], "width": self.widths[lane], "lane": lane, "s": s,
                 "valid": valid}
@@ -327,17 +330,19 @@ class RoadGeometry:
         """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         heading = np.asarray(heading, dtype=np.float64).reshape(-1)
-        q = xy + np.asarray(offset, dtype=np.float64).reshape(-1, 1) * np.stack([-np.sin(heading), np.cos(heading)], -1)
+        offset = np.asarray(offset, dtype=np.float64).reshape(-1)
+        q = np.empty(xy.shape)
+        q[:, 0], q[:, 1] = xy[:, 0] + offset * -np.sin(heading), xy[:, 1] + offset * np.cos(heading)
         if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
             self._near = self._prune(Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
         near = self._nearest(q, self._near, within=self._half2)
-        inside = np.flatnonzero((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
+        inside = ((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
                                 & (near.s <= self.lane_len[near.lane] + 1e-6)
-                                & (np.cos(near.heading - heading[near.point]) > self.align_cos))
+                   & (np.cos(near.heading - heading[near.point]) > self.align_cos)).nonzero()[0]
         near = near.take(inside[run_argmin(np.abs(near.lateral[inside]), run_starts(near.point[inside]))])
         centre, valid = q.copy(), np.zeros(len(q), dtype=bool)
-        centre[near.point] = q[near.point] - near.lateral[:, None] * np.stack([-np.sin(near.heading),
-                                                                                np.cos(near.heading)], -1)
+        p = near.point
+        centre[p, 0], centre[p, 1] = q[p, 0] - near.lateral * -np.sin(near.heading), q[p, 1] - near.lateral * np.cos(near.heading)
         valid[near.point] = True
         return centre, valid
 

@@ -14,16 +14,26 @@ def run_argmin(v: np.ndarray, starts: np.ndarray) -> np.ndarray:
     run ends at G); ``starts`` (R,) ascending, runs non-empty. What ``np.argmin`` gives row by row."""
     if len(starts) == len(v):  # runs of one
         return starts
-    low = np.repeat(np.minimum.reduceat(v, starts), np.diff(np.append(starts, len(v))))
-    hit = np.flatnonzero(v == low)
-    return hit[np.searchsorted(hit, starts)]
+    hit = (v == np.minimum.reduceat(v, starts).repeat(run_sizes(starts, len(v)))).nonzero()[0]
+    return hit[hit.searchsorted(starts)]
 
 
 def run_starts(key: np.ndarray) -> np.ndarray:
     """(R,) first index of each run of equal consecutive values of ``key`` (G,)."""
     if not len(key):
         return np.zeros(0, np.int64)
-    return np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    change = np.empty(len(key), bool)
+    change[0] = True
+    np.not_equal(key[1:], key[:-1], out=change[1:])
+    return change.nonzero()[0]
+
+
+def run_sizes(starts: np.ndarray, n: int) -> np.ndarray:
+    """(R,) length of each run given its first index ``starts`` (R,) ascending; the last run ends at ``n``."""
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:]
+    ends[-1:] = n
+    return ends - starts
 
 
 @dataclass
@@ -88,13 +98,17 @@ class Buckets:
 
     def count(self, bucket: np.ndarray) -> np.ndarray:
         """(M,) segments in each bucket (0 for -1)."""
+        if self.index is None:
+            return self.ptr[1:].repeat(len(bucket))
         return np.where(bucket >= 0, self.ptr[bucket + 1] - self.ptr[bucket], 0)
 
     def pairs(self, bucket: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(point, segment) pairs (P,) of points in ``bucket`` (M,) holding ``n`` (M,) segments,
         ascending by point, then segment."""
-        point = np.repeat(np.arange(len(bucket)), n)
-        pos = np.arange(len(point)) + np.repeat(self.ptr[np.maximum(bucket, 0)] - (np.cumsum(n) - n), n)
+        if self.index is None:     # every point holds every segment
+            return np.arange(len(bucket)).repeat(len(self.seg)), self.seg[None].repeat(len(bucket), axis=0).ravel()
+        point = np.arange(len(bucket)).repeat(n)
+        pos = np.arange(len(point)) + (self.ptr[np.maximum(bucket, 0)] - (n.cumsum() - n)).repeat(n)
         return point, self.seg[pos]
 
 
@@ -113,6 +127,8 @@ class Near:
 
     @classmethod
     def concat(cls, parts: list[Near]) -> Near:
+        if len(parts) == 1:
+            return parts[0]
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
                      ("point", "lane", "dist", "lateral", "s", "heading")))
 

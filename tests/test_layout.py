@@ -17,9 +17,6 @@ MAX_FUNCTION_LINES = 60
 # Files and functions over the limits that other work in progress owns, with their size now: an entry
 # may not grow, and goes when its file or function is split (a listed one within the limits fails).
 PENDING = {
-    "drivebet/observation.py": 567,                            # the observation / ONNX export work
-    "drivebet/observation.py::_neighbours": 81,
-    "drivebet/observation.py::build_observation": 61,
 }
 
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from drivebet.observation import _nearest_point
+from drivebet.lane_features import _nearest_point
 
 
 def test_nearest_chain_point_is_the_first_argmin_of_the_squared_distances():
@@ -20,11 +20,12 @@ def test_nearest_chain_point_is_the_first_argmin_of_the_squared_distances():
     x[:30], y[:30] = cx[b[:30], 4], cy[b[:30], 4]                         # exactly on a point
     ref = np.argmin((x[:, None] - cx[b]) ** 2 + (y[:, None] - cy[b]) ** 2, axis=1)
     assert _nearest_point(x, y, cx, cy, b).tolist() == ref.tolist()
+    assert _nearest_point(x[:40], y[:40], cx, cy, b[:40]).tolist() == ref[:40].tolist()   # few pairs: every pair
     assert _nearest_point(x[:0], y[:0], cx, cy, b[:0]).tolist() == []
 
 
 def test_gather_is_take_along_axis_on_axis_1():
-    from drivebet.observation import _gather
+    from drivebet.perception import _gather
 
     rng = np.random.default_rng(2)
     B, N = 37, 11

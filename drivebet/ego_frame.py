@@ -1,0 +1,44 @@
+"""World frame <-> ego frame: the ego frame of a pose (x, y, yaw) has x forward, y left and its origin at the
+pose. ``EgoFrame`` holds B poses with the cosine and sine of their yaw, computed once for every array an
+observation moves into the frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class EgoFrame:
+    """The ego frames of B poses (B, 3) world x, y, yaw: ``xy`` moves world points into them."""
+
+    def __init__(self, pose: np.ndarray):
+        self.x, self.y, self.yaw = pose[:, 0], pose[:, 1], pose[:, 2]
+        self.cos, self.sin = np.cos(self.yaw), np.sin(self.yaw)
+        self._terms = np.array([self.x, self.y, self.cos, self.sin, -self.sin])   # (5, B) the terms of ``xy``
+
+    def xy(self, x: np.ndarray, y: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Ego-frame x, y of world points given as components x, y (..., B, ...) with the sample axis at
+        ``axis`` (0: (B, ...))."""
+        shape = [1] * x.ndim
+        shape[axis] = len(self.x)
+        px, py, c, s, neg_s = self._terms.reshape(5, *shape)     # shaped to broadcast against x
+        dx, dy = x - px, y - py
+        return c * dx + s * dy, neg_s * dx + c * dy
+
+
+def to_ego_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World points (B, ..., 2) -> the ego frame of ``pose`` (B, 3) world x, y, yaw."""
+    return np.stack(EgoFrame(pose).xy(xy[..., 0], xy[..., 1]), axis=-1)
+
+
+def to_world_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Ego-frame points (B, ..., 2) of ``pose`` (B, 3) -> world points; inverse of ``to_ego_frame``."""
+    p = pose.reshape(pose.shape[0], *([1] * (xy.ndim - 2)), 3)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    return np.stack([p[..., 0] + c * xy[..., 0] - s * xy[..., 1], p[..., 1] + s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+
+def rotate_to_ego(vxy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """World vectors (B, ..., 2) expressed in the ego frame of heading ``yaw`` (B,)."""
+    y = yaw.reshape(yaw.shape[0], *([1] * (vxy.ndim - 2)))
+    c, s = np.cos(y), np.sin(y)
+    return np.stack([c * vxy[..., 0] + s * vxy[..., 1], -s * vxy[..., 0] + c * vxy[..., 1]], axis=-1)

@@ -1,0 +1,190 @@
+"""Lane features of the observation: the ego's lane chain (its centre line followed along the lane links),
+the lane centre points ahead of the ego (``lanes_ahead``) and the nearest observed vehicle ahead and behind in
+the ego, left and right lane (``neighbours``); see ``drivebet.observation``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from drivebet.ego_frame import EgoFrame
+from drivebet.road import RoadGeometry, wrap_angle
+from drivebet.road_search import run_starts
+
+if TYPE_CHECKING:
+    from drivebet.observation import ObservationConfig
+
+LANE_ROWS = ("ego", "left", "right")
+NEIGHBOUR_SLOTS = ("ego_ahead", "ego_behind", "left_ahead", "left_behind", "right_ahead", "right_behind")
+_DENSE_PAIRS = 1 << 14  # (object, chain point) pairs up to which ``_nearest_point`` tests every pair
+
+
+@dataclass
+class LaneChain:
+    """The ego's lane followed along its links, sampled at arc ``offsets`` (J,) m from the ego's projection
+    (offset 0 at index ``j0``): world ``xy`` (B, J, 2), lane ``heading`` rad, ``width`` m, ``valid`` (B, J)
+    (``RoadGeometry.along``), and the points in the ego frame, ``x``, ``y`` (B, J) m."""
+
+    offsets: np.ndarray
+    j0: int
+    xy: np.ndarray
+    heading: np.ndarray
+    width: np.ndarray
+    valid: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+
+def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFrame,
+                   cfg: ObservationConfig) -> LaneChain:
+    """The chain of the ego's lane (``lane``: ``RoadGeometry.project`` of the ego poses) every
+    ``lanes_ahead_step`` from behind the perception range (with ``neighbours``) to the last lane point ahead
+    or the range ahead."""
+    back = math.ceil(cfg.perception_range / cfg.lanes_ahead_step) if cfg.neighbours else 0
+    fwd = max(cfg.lanes_ahead_points if cfg.lanes_ahead else 0, back)
+    offsets = cfg.lanes_ahead_step * np.arange(-back, fwd + 1)
+    B, J = len(lane["lane"]), len(offsets)
+    w = geom.along(lane["lane"].repeat(J), (lane["s"][:, None] + offsets).ravel())
+    xy = w["xy"].reshape(B, J, 2)
+    x, y = frame.xy(xy[..., 0], xy[..., 1])
+    return LaneChain(offsets, back, xy, w["heading"].reshape(B, J), w["width"].reshape(B, J),
+                     w["valid"].reshape(B, J), x, y)
+
+
+def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lane centre points ahead (B, 3, P = ``points``, 2) float32 ego frame (rows ``LANE_ROWS``; zeros where not
+    valid) and valid (B, 3, P): the ego lane at the chain points, its neighbours abreast of them."""
+    sl = slice(chain.j0 + 1, chain.j0 + 1 + points)
+    xy, heading, width = chain.xy[:, sl].reshape(-1, 2), chain.heading[:, sl].ravel(), chain.width[:, sl].ravel()
+    B, P = len(chain.x), points
+    # one query for both sides: the points one lane width to the left, then to the right
+    c, v = geom.abreast(np.concatenate([xy, xy]), np.concatenate([heading, heading]),
+                        np.concatenate([width, -width]))
+    mask = np.empty((B, 3, P), bool)
+    mask[:, 0], mask[:, 1:] = chain.valid[:, sl], v.reshape(2, B, P).transpose(1, 0, 2)
+    out = np.empty((B, 3, P, 2), np.float32)    # ego frame in float64, stored rounded to float32
+    out[:, 0, :, 0], out[:, 0, :, 1] = chain.x[:, sl], chain.y[:, sl]
+    side = c.reshape(2, B, P, 2)
+    sx, sy = frame.xy(side[..., 0], side[..., 1], axis=1)                     # (2, B, P)
+    out[:, 1:, :, 0], out[:, 1:, :, 1] = sx.transpose(1, 0, 2), sy.transpose(1, 0, 2)
+    out[~mask] = 0.0
+    return out, mask
+
+
+def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarray, yaw: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Ego-frame points (x, y) (P,) of samples b (P,) along their chain (a polyline through the chain points,
+    its first and last segments extended; the nearer of the two segments at the point's nearest chain point):
+    arc s from the ego's projection, signed offset d (left positive), the ego lane's width there and the lane
+    direction at the place (cos, sin; the chain points' lane headings interpolated, ego frame of ``yaw``)."""
+    cx, cy = chain.x, chain.y
+    J = cx.shape[1]
+    S = J - 1                                                                   # segments
+    dx, dy = cx[:, 1:] - cx[:, :-1], cy[:, 1:] - cy[:, :-1]
+    seg_len = np.maximum(np.hypot(dx, dy), 1e-9)                               # (B, S)
+    ux, uy = (dx / seg_len).ravel(), (dy / seg_len).ravel()
+    lenf, cxf, cyf = seg_len.ravel(), cx.ravel(), cy.ravel()  # (B, J) / (B, S) arrays read flat at rows b
+    near_pt = _nearest_point(x, y, cx, cy, b)                                   # (P,)
+    seg = np.empty((2, len(x)), np.int64)               # candidates: the segments ending / starting there
+    np.maximum(near_pt - 1, 0, out=seg[0])
+    np.minimum(near_pt, S - 1, out=seg[1])
+    bj, bs = b * J, b * S
+    pj, ps = bj + seg, bs + seg                                                # (2, P)
+    rx, ry = x - cxf[pj], y - cyf[pj]
+    sx, sy = ux[ps], uy[ps]
+    lo, hi = np.where(seg == 0, -np.inf, 0.0), np.where(seg == S - 1, np.inf, lenf[ps])
+    tc = np.minimum(np.maximum(rx * sx + ry * sy, lo), hi)
+    e = (rx - tc * sx) ** 2 + (ry - tc * sy) ** 2
+    second = e[1] < np.where(e[0] < np.inf, e[0], np.inf)                      # the first nearer one wins ties
+    best, t = np.where(second, seg[1], seg[0]), np.where(second, tc[1], tc[0])
+    pj, ps = bj + best, bs + best
+    rx, ry = x - cxf[pj], y - cyf[pj]
+    s = chain.offsets[best] + t
+    lat = ux[ps] * ry - uy[ps] * rx
+    hf = wrap_angle(chain.heading - yaw[:, None]).ravel()                       # (B * J,) ego frame
+    h0 = hf[pj]
+    hd = h0 + np.minimum(np.maximum(t / lenf[ps], 0.0), 1.0) * wrap_angle(hf[pj + 1] - h0)
+    return s, lat, chain.width.ravel()[pj], np.cos(hd), np.sin(hd)
+
+
+def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame: EgoFrame, ego_length: np.ndarray,
+               speed: np.ndarray, align_cos: float, lateral: bool = False, lookahead_s: float = 0.0
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest observed vehicle ahead and behind in the ego, left and right lane.
+
+    objects (B, K, Fo) / present (B, K): the observation's object slots (``OBJECT_FEATURES``, ego frame). Each
+    object is placed along the ego lane's chain (``_place_on_chain``): arc s from the ego's projection and signed
+    offset d (left positive). With w the ego lane's width there, it is in the ego lane when |d| <= w/2, the left
+    lane when w/2 < d <= 3w/2, the right lane when -3w/2 <= d < -w/2, and only when it heads the lane's way
+    (cos > ``align_cos``). Ahead: s > 0. Gap = |s| - half of both lengths; closing = ego minus object speed along
+    the lane (ahead), the reverse (behind), each speed taken along the lane direction at its place.
+    With ``lateral`` also d and the object's velocity along the lane's left normal at its place. With
+    ``lookahead_s`` > 0 an object is in the ego lane as well when |d + lookahead_s x that velocity| <= w/2.
+    Returns (B, 6, F) float32 gap, closing[, d, lateral speed] in ``NEIGHBOUR_SLOTS`` order (0 where empty)
+    and present (B, 6).
+    """
+    B, K = present.shape
+    idx = present.ravel().nonzero()[0]                                          # the present objects, (P,)
+    b, k = np.divmod(idx, K)
+    o = objects.reshape(B * K, -1)[idx]                                         # (P, Fo)
+    s, lat, w, lx, ly = _place_on_chain(chain, o[:, 0], o[:, 1], b, frame.yaw)
+    vx = o[:, 2] + speed[b]                                                     # relative velocity + ego's
+    across = -vx * ly + o[:, 3] * lx                                            # velocity on the lane's left normal
+    in_ego = np.abs(lat) <= 0.5 * w
+    if lookahead_s > 0:
+        in_ego |= np.abs(lat + lookahead_s * across) <= 0.5 * w
+    aligned = o[:, 4] * lx + o[:, 5] * ly > align_cos
+    ahead = s > 0.0
+    slot = np.where(in_ego, 0, np.where(lat > 0, 2, 4)) + ~ahead               # (P,) into NEIGHBOUR_SLOTS
+    # the nearest (smallest |s|, then first slot k) object of each (sample, slot)
+    n_slots = len(NEIGHBOUR_SLOTS)
+    key = np.full((B * n_slots, K), np.inf)
+    f = ((np.abs(lat) <= 1.5 * w) & aligned).nonzero()[0]
+    key[b[f] * n_slots + slot[f], k[f]] = np.abs(s[f])
+    pick = key.argmin(axis=1)                                                   # (B * 6,)
+    found = np.isfinite(key.min(axis=1)).reshape(B, n_slots)
+    n_feats = 4 if lateral else 2
+    per_object = np.zeros((B * K, n_feats))
+    per_object[idx, 0] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])             # gap
+    obj_along = vx * lx + (o[:, 3] + 0.0) * ly
+    per_object[idx, 1] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(wrap_angle(chain.heading[:, chain.j0]
+                                                                                  - frame.yaw)))[b] - obj_along)
+    if lateral:
+        per_object[idx, 2], per_object[idx, 3] = lat, across                  # offset; velocity across
+    feats = per_object[pick + K * (np.arange(B * n_slots) // n_slots)].reshape(B, n_slots, n_feats)
+    out = np.zeros((B, n_slots, n_feats), np.float32)
+    out[found] = feats[found]
+    return out, found
+
+
+def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Index j (P,) of the first nearest of the points (cx[b], cy[b]) (rows of (B, J)) to each point
+    (x, y) (P,): ``np.argmin((x - cx[b]) ** 2 + (y - cy[b]) ** 2, axis=1)``, that formula itself up to
+    ``_DENSE_PAIRS`` pairs; beyond, testing only the points whose x lies within the distance to the
+    nearest-in-x point (a point farther in x alone is farther), found by searching each row sorted by x."""
+    B, J = cx.shape
+    if len(x) * J <= _DENSE_PAIRS:
+        return np.argmin((x[:, None] - cx[b]) ** 2 + (y[:, None] - cy[b]) ** 2, axis=1)
+    order = np.argsort(cx, axis=1, kind="stable")
+    span = 2.0 * (np.abs(cx).max(initial=0.0) + np.abs(x).max(initial=0.0) + 1.0)  # keeps the rows apart
+    keys = (np.take_along_axis(cx, order, axis=1) + span * np.arange(B)[:, None]).ravel()
+    flat_order = order.ravel()
+    base, first = span * b, b * J
+    guess = flat_order[np.clip(np.searchsorted(keys, x + base), first, first + J - 1)]
+    cxf, cyf = cx.ravel(), cy.ravel()
+    ex, ey = x - cxf[first + guess], y - cyf[first + guess]
+    r = np.sqrt(ex * ex + ey * ey) * (1.0 + 1e-9) + 1e-12 * span * B + 1e-9    # covers the keys' rounding
+    lo = np.clip(np.searchsorted(keys, x + base - r, side="left"), first, first + J)
+    hi = np.clip(np.searchsorted(keys, x + base + r, side="right"), first, first + J)
+    n = hi - lo
+    q = np.repeat(np.arange(len(x)), n)                                         # (point, candidate) pairs
+    j = flat_order[np.arange(n.sum()) + np.repeat(lo - (np.cumsum(n) - n), n)]
+    fq = first[q] + j
+    ex, ey = x[q] - cxf[fq], y[q] - cyf[fq]
+    d2 = ex * ex + ey * ey
+    starts = run_starts(q)
+    nearest = np.repeat(np.minimum.reduceat(d2, starts), np.diff(np.append(starts, len(q)))) if len(q) else d2
+    return np.minimum.reduceat(np.where(d2 == nearest, j, J), starts) if len(q) else np.zeros(0, np.int64)
