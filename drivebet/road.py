@@ -93,6 +93,8 @@ class RoadGeometry:
             length.append(seg_len[keep])
             s0.append(np.concatenate([[0.0], np.cumsum(seg_len[keep])[:-1]]))
         self.lane_len = np.array([x.sum() for x in length])
+        self._lane_end = self.lane_len + 1e-6     # arc up to which a lane overlaps a point
+        self._half_width = 0.5 * self.widths
         # the flat segment table (S,): start point, unit direction, length, lane arc at its start, lane
         start, unit = np.concatenate(a), np.concatenate(u)
         self._ax, self._ay, self._ux, self._uy = start[:, 0], start[:, 1], unit[:, 0], unit[:, 1]
@@ -212,7 +214,7 @@ class RoadGeometry:
         within = near.dist <= self.reach
         if len(starts) and not within.all():
             within |= (~np.logical_or.reduceat(within, starts)).repeat(run_sizes(starts, len(near.point)))
-        overlap = within & (near.s >= -1e-6) & (near.s <= self.lane_len[near.lane] + 1e-6)
+        overlap = within & (near.s >= -1e-6) & (near.s <= self._lane_end[near.lane])
         if yaw is None:
             pick = run_argmin(near.dist + 1e6 * ~overlap + 1e8 * ~within, starts)
             ref = near.heading[pick].repeat(run_sizes(starts, len(near.point)))
@@ -314,7 +316,7 @@ class RoadGeometry:
         d = s - self._s0[j]
         xy = np.empty((len(s), 2))
         xy[:, 0], xy[:, 1] = self._ax[j] + self._ux[j] * d, self._ay[j] + self._uy[j] * d
-        valid = (s >= -1e-6) & (s <= self.lane_len[lane] + 1e-6)
+        valid = (s >= -1e-6) & (s <= self._lane_end[lane])
         return {"xy": xy, "heading": self._heading[j], "width": self.widths[lane], "lane": lane, "s": s,
                 "valid": valid}
 
@@ -336,8 +338,8 @@ class RoadGeometry:
         if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
             self._near = self._prune(Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
         near = self._nearest(q, self._near, within=self._half2)
-        inside = ((near.dist < 0.5 * self.widths[near.lane]) & (near.s >= -1e-6)
-                                & (near.s <= self.lane_len[near.lane] + 1e-6)
+        inside = ((near.dist < self._half_width[near.lane]) & (near.s >= -1e-6)
+                  & (near.s <= self._lane_end[near.lane])
                    & (np.cos(near.heading - heading[near.point]) > self.align_cos)).nonzero()[0]
         near = near.take(inside[run_argmin(np.abs(near.lateral[inside]), run_starts(near.point[inside]))])
         centre, valid = q.copy(), np.zeros(len(q), dtype=bool)

@@ -93,7 +93,7 @@ class Buckets:
         nx, ny = self.index.shape
         cx = np.floor(xy[:, 0] / self.size).astype(np.int64) - self.origin[0]
         cy = np.floor(xy[:, 1] / self.size).astype(np.int64) - self.origin[1]
-        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        inside = (cx.astype(np.uint64) < nx) & (cy.astype(np.uint64) < ny)     # a negative cell wraps to a huge one
         return np.where(inside, self.index.ravel()[np.where(inside, cx * ny + cy, 0)], -1)
 
     def count(self, bucket: np.ndarray) -> np.ndarray:
