@@ -234,7 +234,7 @@ class HighwayWorld:
         install_expert(self.env, rng, cfg)
 
     def expert_rollout(self, cfg: ExpertConfig, seed: int, since_change_s: float, times: np.ndarray,
-                       reach_m: float = 150.0) -> np.ndarray:
+                       reach_m: float = 100.0) -> np.ndarray:
         """The recorder's expert (parameters from ``seed``) in place of the ego in a deep copy of the env
         holding the vehicles within ``reach_m`` of the ego, simulated to the last of ``times`` (multiples of
         SIM_DT); its world poses at ``times``. The copy's traffic drives on by its own rules (scripted events
