@@ -97,7 +97,8 @@ def test_record_sumo_on_ray_runs_each_scene_in_a_fresh_worker_and_writes_the_loc
     assert main([*args, "--out", str(tmp_path / "local")]) == 0
     assert main([*args, "--out", str(tmp_path / "ray"), *RAY]) == 0
     local = _files(tmp_path / "local")
-    assert len(local) == 3 and local == _files(tmp_path / "ray")
+    assert sorted(local) == ["agents/sumo-0-0000.parquet", "agents/sumo-0-0001.parquet", "files.json", "scenes.json"]
+    assert local == _files(tmp_path / "ray")
 
 
 def test_import_highd_on_ray_writes_the_local_bytes(tmp_path):
