@@ -66,8 +66,9 @@ scenarios:                  # a slice of the hard scenario suite (eval scenarios
   episodes: 10
   seed: 7000                # neither the recordings' nor the closed loop's seeds
   workers: 2
-replay:                     # log replay (eval replay) of every recorded test scene: the ego starts at the logged
-  enabled: true             #   driver's state, the other agents follow their logged paths with IDM
+replay:                     # log replay (eval replay) of the recorded test scenes: the ego starts at the logged
+  episodes: 40              #   driver's state, the other agents follow their logged paths with IDM; 40 of the
+                            #   test scenes' (scene, ego, anchor) episodes spread evenly over them
   mode: reactive
   horizon_s: 15.0
   workers: 2

@@ -11,6 +11,7 @@ from synthetic import AgentSpec, known_scene, scene_from_specs, straight_road, w
 from data_tools.highway.record import HighwayRecordConfig, record_highway
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
+from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, Decision
@@ -273,3 +274,13 @@ def test_split_replays_only_the_scenes_of_that_split_of_the_samples(tmp_path, pi
     assert main(["eval", "replay", "--logs", str(pipeline / "logs"), "--data", str(pipeline / "samples"),
                  "--split", "holdout", "--planner", "cv", "--out", str(tmp_path / "no")]) == 2
     assert "holdout" in capsys.readouterr().err and not (tmp_path / "no").exists()
+
+
+def test_episodes_are_spread_over_the_selection_first_and_last_included():
+    from eval.replay.cli import spread
+
+    items = list(range(10))
+    assert spread(items, None) == items and spread(items, 1) == [0] and spread(items, 10) == items
+    assert spread(items, 4) == [0, 3, 6, 9] and spread(items, 2) == [0, 9]
+    with pytest.raises(ConfigError, match="11 asked, the selection holds 10"):
+        spread(items, 11)

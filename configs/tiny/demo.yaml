@@ -51,7 +51,7 @@ scenarios:
   seed: 7000
   workers: 1
 replay:
-  enabled: true
+  episodes: 1
   mode: reactive
   horizon_s: 5.0
   workers: 1

@@ -79,9 +79,10 @@ class ScenariosStage:
 
 @dataclass
 class ReplayStage:
-    """One log replay (``eval replay``): every episode of the test split's scenes of the demo's recordings."""
+    """One log replay (``eval replay``) of the test split's scenes of the demo's recordings: ``episodes`` of their
+    (scene, ego, anchor) episodes spread evenly over them (``eval replay --episodes``)."""
 
-    enabled: bool = True
+    episodes: int = 40      # spread evenly over every test scene's episodes (0: no replay stage)
     mode: str = "reactive"
     horizon_s: float = 15.0
     workers: int = 2
@@ -125,4 +126,5 @@ class DemoConfig:
         require(self.dagger.repeat >= 1, "dagger.repeat", "must be >= 1")
         require(self.dagger.label_every_s > 0, "dagger.label_every_s", "must be > 0")
         require(self.scenarios.episodes >= 1, "scenarios.episodes", "must be >= 1")
+        require(self.replay.episodes >= 0, "replay.episodes", "must be >= 0 (0: no replay stage)")
         require(self.replay.mode in ("reactive", "non-reactive"), "replay.mode", "expected reactive or non-reactive")

@@ -131,9 +131,9 @@ def _hard_closed_loop_stages(cfg: DemoConfig, out: Path, base: Path, samples: Pa
                    "--workers", str(s.workers), "--no-progress"]
         stages.append(Stage("scenario suite (slice)", command, out / "scenarios", "metrics.json", reads))
     r = cfg.replay
-    if r.enabled:
+    if r.episodes:
         command = ["eval", "replay", "--logs", *map(str, logs), "--data", str(samples), "--split", "test", *learned,
-                   "--mode", r.mode, "--horizon-s", str(r.horizon_s),
+                   "--mode", r.mode, "--horizon-s", str(r.horizon_s), "--episodes", str(r.episodes),
                    "--out", str(out / "replay"), "--config", _resolve(cfg.closed_loop.config, base),
                    "--workers", str(r.workers)]
         stages.append(Stage(f"log replay ({r.mode}, test scenes)", command, out / "replay", "metrics.json",

@@ -14,6 +14,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+import numpy as np
+
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError
@@ -46,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizon-s", type=float, default=None,
                         help="s driven from each anchor (default: the replay config's, 15)")
     parser.add_argument("--episodes", type=positive_int, default=None,
-                        help="the first N (scene, ego, anchor) episodes of the selection (default: all)")
+                        help="N (scene, ego, anchor) episodes spread evenly over the selection, first and last "
+                             "included (default: all)")
     parser.add_argument("--seed", type=seed_arg, default=0, help="run seed: seeds the planners' sampling (default 0)")
     parser.add_argument("--out", default="out/replay", help="report folder (default out/replay)")
     parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
@@ -83,6 +86,16 @@ def split_scenes(logs: list[str], scenes: list[str] | None, split: str | None, d
     return ids
 
 
+def spread(episodes: list, n: int | None) -> list:
+    """``n`` of ``episodes`` spread evenly over the list, first and last included (all when ``n`` is None), so
+    that a few episodes still sample every log and scene of the selection; ConfigError when it holds fewer."""
+    if n is None:
+        return episodes
+    if n > len(episodes):
+        raise ConfigError(f"--episodes: {n} asked, the selection holds {len(episodes)}")
+    return [episodes[i] for i in np.round(np.linspace(0, len(episodes) - 1, n)).astype(int)]
+
+
 def run(args: argparse.Namespace) -> int:
     """Check the input, drive every planner and reference through the replay episodes, then write the
     report folder atomically; 0 on success."""
@@ -95,8 +108,9 @@ def run(args: argparse.Namespace) -> int:
                                **({} if args.horizon_s is None else {"horizon_s": args.horizon_s}))
     logs = [str(p) for p in args.logs]
     episodes = replay_episodes(logs, split_scenes(logs, args.scenes, args.split, args.data), rcfg)
-    n = len(episodes) if args.episodes is None else args.episodes
-    check_feeds(obs, episodes[:n])
+    episodes = spread(episodes, args.episodes)
+    n = len(episodes)
+    check_feeds(obs, episodes)
     for spec in specs:
         spec.check()           # a damaged run folder fails here, before any episode is driven
     source = ReplaySource(tuple(episodes), mode, rcfg, name=f"replay {mode}: {', '.join(args.logs)}")
