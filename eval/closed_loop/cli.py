@@ -37,15 +37,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_arg, default=0,
                         help="run seed; episode i uses record-highway's seeds of (seed, i) (default 0)")
     parser.add_argument("--out", default="out/closed_loop", help="report folder (default out/closed_loop)")
-    parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
-                        help="closed-loop config YAML (default configs/closed_loop.yaml)")
-    add_set_argument(parser, "env.common.vehicles_count=10")
+    add_driving_arguments(parser, "closed-loop config YAML (default configs/closed_loop.yaml)",
+                          "env.common.vehicles_count=10")
+    parser.add_argument("--video", action="store_true",
+                        help="also write a GIF of episode video.episode per driver with the plan drawn on it")
+
+
+def add_driving_arguments(parser: argparse.ArgumentParser, config_help: str, set_example: str) -> None:
+    """The options every command that drives episodes shares: ``--config`` (the closed-loop YAML), ``--set``,
+    ``--workers``, ``--backend``/``--address`` and ``--runtime``."""
+    parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")), help=config_help)
+    add_set_argument(parser, set_example)
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="'spawn' worker processes (or local Ray CPUs); figures are identical for any value "
                              "(default 1)")
     add_backend_arguments(parser, "episode")
-    parser.add_argument("--video", action="store_true",
-                        help="also write a GIF of episode video.episode per driver with the plan drawn on it")
     add_runtime_argument(parser)
 
 

@@ -16,17 +16,18 @@ from pathlib import Path
 
 import numpy as np
 
-from drivebet.cliargs import add_set_argument, positive_int, seed_arg
+from drivebet.cliargs import positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError
 from drivebet.io import atomic_path
-from drivebet.parallel import add_backend_arguments, backend_from_args
+from drivebet.parallel import backend_from_args
 from drivebet.samples import read_manifest
 from drivebet.scenelog import read_scenes_index
+from eval.closed_loop.cli import add_driving_arguments
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec
 from eval.closed_loop.report import write_report
-from eval.planner_spec import add_runtime_argument, parse_planner_specs, spec_help
+from eval.planner_spec import parse_planner_specs, spec_help
 from eval.replay.episodes import MODES, ReplayConfig, check_mode, replay_episodes
 from eval.replay.evaluate import check_feeds, evaluate_replay, history_s, observation_configs
 from eval.replay.world import ReplaySource
@@ -52,15 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "included (default: all)")
     parser.add_argument("--seed", type=seed_arg, default=0, help="run seed: seeds the planners' sampling (default 0)")
     parser.add_argument("--out", default="out/replay", help="report folder (default out/replay)")
-    parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
-                        help="closed-loop config YAML: tracker, planner, metrics (default configs/closed_loop.yaml)")
     parser.add_argument("--replay-config", default=str(default_config_path("replay.yaml")),
                         help="replay config YAML: anchors, egos, IDM (default configs/replay.yaml)")
-    add_set_argument(parser, "tracker.lookahead_min=4.0")
-    parser.add_argument("--workers", type=positive_int, default=1,
-                        help="'spawn' worker processes (or local Ray CPUs); figures are identical for any value")
-    add_backend_arguments(parser, "episode")
-    add_runtime_argument(parser)
+    add_driving_arguments(parser, "closed-loop config YAML: tracker, planner, metrics (default "
+                          "configs/closed_loop.yaml)", "tracker.lookahead_min=4.0")
 
 
 def driver_specs(planners: list[str], data: str | None, runtime: str) -> list[DriverSpec]:

@@ -11,15 +11,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from drivebet.cliargs import add_set_argument, positive_int, seed_arg
-from drivebet.config import default_config_path, load_config, to_dict
+from drivebet.cliargs import positive_int, seed_arg
+from drivebet.config import load_config, to_dict
 from drivebet.io import atomic_path
-from drivebet.parallel import add_backend_arguments, backend_from_args
-from eval.closed_loop.cli import driver_specs
+from drivebet.parallel import backend_from_args
+from eval.closed_loop.cli import add_driving_arguments, driver_specs
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec, make_driver
 from eval.closed_loop.video import record_video
-from eval.planner_spec import add_runtime_argument, spec_help
+from eval.planner_spec import spec_help
 from eval.scenarios.config import Scenario, load_suite
 from eval.scenarios.report import write_report
 from eval.scenarios.suite import run_suite, with_references
@@ -39,19 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_arg, default=7000,
                         help="run seed; episode i starts from record-highway's seeds of (seed, i) (default 7000)")
     parser.add_argument("--out", default="out/scenarios", help="report folder (default out/scenarios)")
-    parser.add_argument("--config", default=str(default_config_path("closed_loop.yaml")),
-                        help="closed-loop config YAML (tracker, planner, metrics; its env section does not apply)")
-    add_set_argument(parser, "planner.greedy=false")
-    parser.add_argument("--workers", type=positive_int, default=1,
-                        help="'spawn' worker processes (or local Ray CPUs); figures are identical for any value")
-    add_backend_arguments(parser, "episode")
+    add_driving_arguments(parser, "closed-loop config YAML (tracker, planner, metrics; its env section does not "
+                          "apply)", "planner.greedy=false")
     parser.add_argument("--no-tracked-expert", action="store_true",
-                        help="leave out expert-tracked (the expert's own plans through the tracker; ~3x the expert's "
-                             "cost per episode)")
+                        help="leave out expert-tracked (the expert's own plans through the tracker), which costs "
+                             "3.4-4x the expert's time per episode")
     parser.add_argument("--video", action="store_true",
                         help="also write a GIF of episode video.episode per scenario and driver, the plan drawn on it")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    add_runtime_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
