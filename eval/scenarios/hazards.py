@@ -214,7 +214,7 @@ class HardBrake:
 @dataclass
 class StoppedCarHazard:
     """A broken-down car stands in the ego's lane ``ahead_m`` ahead of it at the start (beyond the
-    perception range: first seen as the ego closes in); that stretch of lane is cleared."""
+    perception range: first seen as the ego closes in); the lane between the ego and the car is cleared."""
 
     ahead_m: tuple[float, float] = (130.0, 200.0)
 
@@ -237,7 +237,10 @@ class StoppedCar:
         ahead = _uniform(rng, self.cfg.ahead_m)
         lane = world.env.road.network.get_lane(ego.lane_index)
         s = _s(ego, lane) + ahead
-        _clear(world, ego.lane_index, s - 15.0, s + 15.0)
+        # the lane is cleared from the ego to past the car: the hazard is the car itself, not a queue of traffic
+        # merging out of the blocked lane in front of the ego (highway-env's MOBIL cars crash into each other
+        # there, and the ego with them)
+        _clear(world, ego.lane_index, _s(ego, lane) + 1.0, s + 15.0)
         _place(world, ego.lane_index, s, 0.0, cls=Vehicle)
         self.log.update(fired=True, ahead_m=round(ahead, 3))
 
