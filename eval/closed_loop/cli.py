@@ -18,9 +18,9 @@ from drivebet.config import default_config_path, load_config, to_dict
 from drivebet.io import atomic_path
 from drivebet.parallel import add_backend_arguments, backend_from_args
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.evaluate import DriverSpec, evaluate, make_driver
+from eval.closed_loop.evaluate import DriverSpec, evaluate
 from eval.closed_loop.report import write_report
-from eval.closed_loop.video import record_video
+from eval.closed_loop.video import record_videos
 from eval.planner_spec import add_runtime_argument, parse_planner_specs, spec_help
 
 
@@ -76,11 +76,7 @@ def run(args: argparse.Namespace) -> int:
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         if args.video:
-            result["videos"] = []
-            for spec in specs:
-                path = tmp / f"video_{spec.label}.gif"
-                record_video(make_driver(spec, cfg), args.env, args.seed, cfg, path)
-                result["videos"].append(str(out / path.name))
+            result["videos"] = [str(out / n) for n in record_videos(specs, args.env, args.seed, cfg, tmp)]
         report = write_report(result, tmp)
         print(report.read_text())
     print(f"wrote {out / 'report.md'}, metrics.json and plots")

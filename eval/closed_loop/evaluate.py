@@ -22,7 +22,7 @@ from drivebet.parallel import Backend, Task, raise_failures, run_tasks
 from drivebet.samples import read_manifest, stored_observation
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
-from eval.closed_loop.harness import run_episode
+from eval.closed_loop.harness import run_episode, source_of
 from eval.closed_loop.metrics import aggregate, episode_metrics
 from eval.closed_loop.world import WorldSource
 from eval.planner_spec import RUNTIMES, PlannerSpec
@@ -195,7 +195,8 @@ def evaluate(specs: list[DriverSpec], source: str | WorldSource, episodes: int, 
         raise ConfigError(f"--planner: two drivers would share a label in {labels}")
     expert = next((s for s in specs if s.kind == "expert"), DriverSpec("expert"))
     drive = specs if expert in specs or not reference else [expert, *specs]
-    name = source if isinstance(source, str) else source.name
+    source = source_of(source, cfg)
+    name = source.name
     tasks = [Task(f"{spec.label}/{ep}", run_job, (spec, source, seed, ep, cfg)) for spec in drive for ep in range(episodes)]
     results = episode_results(tasks, backend or Backend("local", workers), f"closed-loop {name}", progress)
     expert_progress = {ep: m["progress_m"] for ep, m in results[expert].items()} if expert in results else None

@@ -22,6 +22,12 @@ from drivebet.io import atomic_path, write_json, write_text  # noqa: E402
 FORMAT = "drivebet-closed-loop"
 
 
+def collision_text(aggregate: dict[str, Any], digits: int = 1) -> str:
+    """A driver's collision rate with its 95% Wilson interval, in %: ``"12.5% [5.1, 27.4]"``."""
+    lo, hi = aggregate["collision_rate_ci95"]
+    return f"{100 * aggregate['collision_rate']:.{digits}f}% [{100 * lo:.{digits}f}, {100 * hi:.{digits}f}]"
+
+
 def markdown(result: dict[str, Any]) -> str:
     """The report's markdown: settings (``result["description"]`` where a world source words them), the
     side-by-side table, timings and conventions."""
@@ -40,11 +46,9 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     for label, d in result["drivers"].items():
         a = d["aggregate"]
-        lo, hi = a["collision_rate_ci95"]
         name = label if d["requested"] else f"{label} (reference)"
         lines.append(
-            f"| {name} | {100 * a['collision_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] "
-            f"| {100 * a['at_fault_rate']:.1f}% | {a['mean_speed']:.2f} "
+            f"| {name} | {collision_text(a)} | {100 * a['at_fault_rate']:.1f}% | {a['mean_speed']:.2f} "
             f"| {a['mean_progress_m']:.1f} | {a['mean_progress_ratio']:.3f} | {100 * a['off_road_rate']:.1f}% "
             f"| {100 * a['comfort_rate']:.1f}% | {100 * a['ttc_ok_rate']:.1f}% | {a['mean_lane_changes']:.2f} "
             f"| {a['fallbacks']} ({100 * a['fallback_rate']:.1f}% of replans) | {a['score']:.3f} |")

@@ -92,3 +92,15 @@ def record_video(driver, source: str | HighwaySource, run_seed: int, cfg: Closed
     with atomic_path(out) as tmp:
         iio.imwrite(tmp, np.stack(recorder.frames), extension=".gif", duration=1000.0 / v.fps, loop=0)
     return log
+
+
+def record_videos(specs: list, source: str | HighwaySource, run_seed: int, cfg: ClosedLoopConfig, folder: Path,
+                  prefix: str = "video") -> list[str]:
+    """``record_video`` of every driver spec (``eval.closed_loop.evaluate.DriverSpec``) into
+    ``folder/{prefix}_{label}.gif``; the file names, in ``specs`` order."""
+    from eval.closed_loop.evaluate import make_driver
+
+    names = [f"{prefix}_{spec.label}.gif" for spec in specs]
+    for spec, name in zip(specs, names, strict=True):
+        record_video(make_driver(spec, cfg), source, run_seed, cfg, Path(folder) / name)
+    return names

@@ -251,14 +251,13 @@ class HighwayWorld:
         expert = install_expert(sim, np.random.default_rng(seed), cfg)
         expert.since_change = since_change_s
         steps = np.round(np.asarray(times) * SIM_HZ).astype(int)
-        poses = np.zeros((len(steps), 3))
-        for k in range(1, int(steps[-1]) + 1):
+        track = []                                     # (x, y, yaw) after each simulation step
+        for _ in range(int(steps[-1])):
             step_simulation(sim)
-            for i in np.flatnonzero(steps == k):
-                r = vehicle_rows([expert], self.lane_id_of)
-                poses[i] = (r["x"][0], r["y"][0], r["yaw"][0])
+            r = vehicle_rows([expert], self.lane_id_of)
+            track.append((r["x"][0], r["y"][0], r["yaw"][0]))
         sim.close()
-        return poses
+        return np.array(track, dtype=np.float64)[steps - 1]
 
     def start(self) -> None:
         """Start the episode's events (after the ego is installed), each with its own seeded generator."""

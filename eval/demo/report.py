@@ -8,6 +8,7 @@ from typing import Any
 
 from drivebet.errors import DataError
 from drivebet.io import read_json_object
+from eval.closed_loop.report import collision_text
 from eval.demo.config import DemoConfig
 from eval.demo.runner import StageRunner
 
@@ -59,8 +60,7 @@ def summary_table(out: Path) -> str:
                  if label not in cl["drivers"] or label.startswith("vqbet")]
     for label, d in rows:
         a = d["aggregate"]
-        lo, hi = a["collision_rate_ci95"]
-        lines.append(f"| {label} | {a['episodes']} | {100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | "
+        lines.append(f"| {label} | {a['episodes']} | {collision_text(a, 0)} | "
                      f"{_fmt(a['mean_speed'], 1)} | {_fmt(a['mean_progress_m'], 0)} | {_fmt(a.get('score'))} | "
                      f"{100 * a['comfort_rate']:.0f}% | {_fmt(a['mean_lane_changes'], 1)} | {a['fallbacks']} |")
     return "\n".join(lines + _hard_closed_loop_summary(out))
@@ -81,9 +81,8 @@ def _hard_closed_loop_summary(out: Path) -> list[str]:
                   "|---|---|---|---|---|---|"]
         for label, d in replay["drivers"].items():
             a = d["aggregate"]
-            lo, hi = a["collision_rate_ci95"]
-            lines.append(f"| {label} | {a['episodes']} | {100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, "
-                         f"{100 * hi:.0f}] | {100 * a['at_fault_rate']:.0f}% | {_fmt(a.get('mean_progress_ratio'))} "
+            lines.append(f"| {label} | {a['episodes']} | {collision_text(a, 0)} | {100 * a['at_fault_rate']:.0f}% "
+                         f"| {_fmt(a.get('mean_progress_ratio'))} "
                          f"| {_fmt(a.get('score'))} |")
     return lines
 

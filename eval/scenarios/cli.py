@@ -17,8 +17,8 @@ from drivebet.io import atomic_path
 from drivebet.parallel import backend_from_args
 from eval.closed_loop.cli import add_driving_arguments, driver_specs
 from eval.closed_loop.config import ClosedLoopConfig
-from eval.closed_loop.evaluate import DriverSpec, make_driver
-from eval.closed_loop.video import record_video
+from eval.closed_loop.evaluate import DriverSpec
+from eval.closed_loop.video import record_videos
 from eval.planner_spec import spec_help
 from eval.scenarios.config import Scenario, load_suite
 from eval.scenarios.report import write_report
@@ -53,17 +53,17 @@ def run(args: argparse.Namespace) -> int:
     """Run the suite, then write the report folder atomically; 0 on success."""
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
     suite, scenarios = load_suite(args.suite, args.scenario)
-    specs = driver_specs(args.planner, args.data, args.runtime) if args.planner else []
+    specs = with_references(driver_specs(args.planner, args.data, args.runtime) if args.planner else [],
+                            not args.no_tracked_expert)
     result = run_suite(suite, scenarios, specs, args.episodes, args.seed, cfg, backend_from_args(args),
-                       progress=not args.no_progress, tracked_expert=not args.no_tracked_expert)
+                       progress=not args.no_progress)
     result["config"] = to_dict(cfg)
     result["config_path"] = args.config
     out = Path(args.out)
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         if args.video:
-            result["videos"] = write_videos(scenarios, with_references(specs, not args.no_tracked_expert), args.seed,
-                                            cfg, tmp)
+            result["videos"] = write_videos(scenarios, specs, args.seed, cfg, tmp)
         report = write_report(result, tmp)
         print(report.read_text())
     print(f"wrote {out / 'report.md'}, metrics.json and suite.png")
@@ -73,11 +73,6 @@ def run(args: argparse.Namespace) -> int:
 def write_videos(scenarios: list[Scenario], specs: list[DriverSpec], seed: int, cfg: ClosedLoopConfig,
                  folder: Path) -> list[str]:
     """One GIF per (scenario, driver) of episode ``cfg.video.episode``; their file names."""
-    names = []
-    for scenario in scenarios:
-        scenario_cfg = scenario.closed_loop_config(cfg)
-        for spec in specs:
-            name = f"video_{scenario.name}_{spec.label}.gif"
-            record_video(make_driver(spec, scenario_cfg), scenario.source(cfg), seed, scenario_cfg, folder / name)
-            names.append(name)
-    return names
+    return [name for scenario in scenarios
+            for name in record_videos(specs, scenario.source(cfg), seed, scenario.closed_loop_config(cfg), folder,
+                                      f"video_{scenario.name}")]

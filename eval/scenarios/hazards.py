@@ -62,6 +62,20 @@ def _place(world: HighwayWorld, lane_index: Any, s: float, speed: float, target_
     return v
 
 
+class HazardEvent:
+    """Base of one episode's hazard: ``cfg`` its config, ``log`` what it did (``kind``, ``fired`` and its
+    draws); ``before_move`` does nothing unless the hazard acts during the episode."""
+
+    kind = ""
+
+    def __init__(self, cfg: Any) -> None:
+        self.cfg = cfg
+        self.log: dict[str, Any] = {"kind": self.kind, "fired": False}
+
+    def before_move(self, world: HighwayWorld) -> None:
+        return
+
+
 def _hold_speed(v: Any, final: float, idm_accel: float) -> float:
     """Acceleration that keeps ``v`` at or below ``final`` m/s without going backwards."""
     return max(min(idm_accel, (final - v.speed) / SIM_DT), -v.speed / SIM_DT)
@@ -99,13 +113,11 @@ class CutInHazard:
         return CutIn(self)
 
 
-class CutIn:
+class CutIn(HazardEvent):
     """One episode's cut-in (``CutInHazard``)."""
 
-    def __init__(self, cfg: CutInHazard) -> None:
-        self.cfg = cfg
-        self.log: dict[str, Any] = {"kind": "cut_in", "fired": False}
-        self.car: Any = None
+    kind = "cut_in"
+    car: Any = None             # the vehicle placed beside the ego (set by start)
 
     def start(self, world: HighwayWorld, rng: np.random.Generator) -> None:
         c, ego = self.cfg, world.ego
@@ -177,13 +189,11 @@ class HardBrakeHazard:
         return HardBrake(self)
 
 
-class HardBrake:
+class HardBrake(HazardEvent):
     """One episode's hard braking of the leader (``HardBrakeHazard``)."""
 
-    def __init__(self, cfg: HardBrakeHazard) -> None:
-        self.cfg = cfg
-        self.log: dict[str, Any] = {"kind": "hard_brake", "fired": False}
-        self.final: float | None = None
+    kind = "hard_brake"
+    final: float | None = None  # m/s it brakes to, fixed when it fires
 
     def start(self, world: HighwayWorld, rng: np.random.Generator) -> None:
         c, ego = self.cfg, world.ego
@@ -225,12 +235,10 @@ class StoppedCarHazard:
         return StoppedCar(self)
 
 
-class StoppedCar:
+class StoppedCar(HazardEvent):
     """One episode's broken-down car (``StoppedCarHazard``)."""
 
-    def __init__(self, cfg: StoppedCarHazard) -> None:
-        self.cfg = cfg
-        self.log: dict[str, Any] = {"kind": "stopped_car", "fired": False}
+    kind = "stopped_car"
 
     def start(self, world: HighwayWorld, rng: np.random.Generator) -> None:
         ego = world.ego
@@ -243,9 +251,6 @@ class StoppedCar:
         _clear(world, ego.lane_index, _s(ego, lane) + 1.0, s + 15.0)
         _place(world, ego.lane_index, s, 0.0, cls=Vehicle)
         self.log.update(fired=True, ahead_m=round(ahead, 3))
-
-    def before_move(self, world: HighwayWorld) -> None:
-        return
 
 
 class TruckVehicle(IDMVehicle):
@@ -275,12 +280,10 @@ class TrucksHazard:
         return Trucks(self)
 
 
-class Trucks:
+class Trucks(HazardEvent):
     """One episode's trucks (``TrucksHazard``)."""
 
-    def __init__(self, cfg: TrucksHazard) -> None:
-        self.cfg = cfg
-        self.log: dict[str, Any] = {"kind": "trucks", "fired": False}
+    kind = "trucks"
 
     def start(self, world: HighwayWorld, rng: np.random.Generator) -> None:
         c, road = self.cfg, world.env.road
@@ -310,9 +313,6 @@ class Trucks:
         return not any(o is not v and o.lane_index == v.lane_index and abs(_s(o, lane) - s) < reach
                        for o in world.env.road.vehicles)
 
-    def before_move(self, world: HighwayWorld) -> None:
-        return
-
 
 @dataclass
 class TrafficSpeedHazard:
@@ -331,12 +331,10 @@ class TrafficSpeedHazard:
         return TrafficSpeed(self)
 
 
-class TrafficSpeed:
+class TrafficSpeed(HazardEvent):
     """One episode's traffic speeds (``TrafficSpeedHazard``)."""
 
-    def __init__(self, cfg: TrafficSpeedHazard) -> None:
-        self.cfg = cfg
-        self.log: dict[str, Any] = {"kind": "traffic_speed", "fired": False}
+    kind = "traffic_speed"
 
     def start(self, world: HighwayWorld, rng: np.random.Generator) -> None:
         others = world.others()
@@ -347,6 +345,3 @@ class TrafficSpeed:
             world.ego.speed = float(speeds[0])
         self.log.update(fired=True, mean_speed_mps=round(float(speeds[1:].mean()), 3) if len(others) else None,
                         ego_speed_mps=round(float(world.ego.speed), 3))
-
-    def before_move(self, world: HighwayWorld) -> None:
-        return

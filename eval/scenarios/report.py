@@ -18,14 +18,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivebet.io import write_json, write_text  # noqa: E402
+from eval.closed_loop.report import collision_text  # noqa: E402
 from eval.scenarios.suite import CV_MIN, EXPERT_MAX  # noqa: E402
 
 FORMAT = "drivebet-scenario-suite"
-
-
-def _rate(a: dict[str, Any]) -> str:
-    lo, hi = a["collision_rate_ci95"]
-    return f"{100 * a['collision_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
 def _cell(result: dict[str, Any], label: str, key: str) -> str:
@@ -33,7 +29,7 @@ def _cell(result: dict[str, Any], label: str, key: str) -> str:
     if d is None:
         return "-"
     a = d["aggregate"]
-    return _rate(a) if key == "collisions" else f"{a['score']:.3f}"
+    return collision_text(a, 0) if key == "collisions" else f"{a['score']:.3f}"
 
 
 def overview(result: dict[str, Any], heading: str = "## ") -> list[str]:
@@ -72,7 +68,7 @@ def markdown(result: dict[str, Any]) -> str:
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for lab, d in sc[n]["drivers"].items():
             a = d["aggregate"]
-            lines.append(f"| {lab} | {_rate(a)} | {100 * a['at_fault_rate']:.0f}% | {100 * a['off_road_rate']:.0f}% "
+            lines.append(f"| {lab} | {collision_text(a, 0)} | {100 * a['at_fault_rate']:.0f}% | {100 * a['off_road_rate']:.0f}% "
                          f"| {a['mean_progress_m']:.0f} | {a['mean_progress_ratio']:.3f} "
                          f"| {100 * a['comfort_rate']:.0f}% | {100 * a['ttc_ok_rate']:.0f}% "
                          f"| {a['mean_lane_changes']:.2f} | {a['score']:.3f} |")

@@ -43,10 +43,10 @@ def hazard_rate(result: dict[str, Any]) -> float:
 
 
 def run_suite(suite: str, scenarios: list[Scenario], specs: list[DriverSpec], episodes: int, seed: int,
-              cfg: ClosedLoopConfig, backend: Backend | None = None, progress: bool = True,
-              tracked_expert: bool = True) -> dict[str, Any]:
-    """Evaluate ``specs`` (plus the references) on every scenario; the suite result (JSON-ready)."""
-    drive = with_references(specs, tracked_expert)
+              cfg: ClosedLoopConfig, backend: Backend | None = None, progress: bool = True) -> dict[str, Any]:
+    """Evaluate ``specs`` (the references included: ``with_references``) on every scenario; the suite result
+    (JSON-ready)."""
+    drive = list(specs)
     out: dict[str, Any] = {"suite": suite, "episodes": episodes, "seed": seed, "scenarios": {},
                            "order": [s.name for s in scenarios], "drivers": [s.label for s in drive]}
     for scenario in scenarios:
