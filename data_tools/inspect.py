@@ -6,8 +6,8 @@ sample builder's commands; raw ``lane_id`` switches are shown too), perturbation
 perturbed frames (recovery data), speed distribution.
 Samples: samples and scenes per split, command counts, object fill, each feature's range,
 recovery samples (anchors at most ``--recovery-s`` after the end of a perturbation burst of
-their ego, read from the scene logs the manifest names) and the distribution of the ego's
-|lateral offset| and |heading error| from its lane.
+their ego, read from the scene logs the manifest names), the distribution of the ego's
+|lateral offset| and |heading error| from its lane, and what they cover (``data_tools.coverage``).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from data_tools.build.scene import DenseScene, dense_scene
+from data_tools.coverage import coverage, plot_coverage, print_coverage
 from drivebet.errors import DataError
 from drivebet.road import RoadGeometry, lane_changes
 from drivebet.samples import COMMANDS, SPLITS, load_samples, read_manifest
@@ -221,6 +222,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame", type=int, default=None, help="frame to draw (scene logs; default: the middle)")
     parser.add_argument("--split", default="train", choices=SPLITS, help="split of the sample to draw (samples)")
     parser.add_argument("--index", type=int, default=0, help="index of the sample to draw within --split (samples)")
+    parser.add_argument("--coverage", metavar="OUT.png", default=None,
+                        help="samples: also plot what they cover (speed, leader gap and TTC, lanes, hazards in view, "
+                             "scene roads and events)")
     parser.add_argument("--recovery-s", type=float, default=RECOVERY_S,
                         help=f"an anchor this many s or less after a perturbation burst of its ego is a recovery sample "
                              f"(samples; default {RECOVERY_S:g})")
@@ -234,6 +238,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {_plot_scene_log(folder, args.plot, args.scene, args.frame)}")
     elif (folder / "manifest.json").is_file():
         _print_samples(summarise_samples(folder, args.recovery_s))
+        cover = coverage(folder)
+        print_coverage(cover)
+        if args.coverage:
+            print(f"wrote {plot_coverage(cover, args.coverage, title=f'coverage of {folder}')}")
         if args.plot:
             print(f"wrote {_plot_sample(folder, args.plot, args.split, args.index)}")
     else:
