@@ -41,6 +41,7 @@ dagger:                     # one DAgger round: the trained VQ-BeT drives, the e
   episodes: 20              # highway-fast-v0 episodes driven (0: no DAgger round)
   seed: 2000                # traffic neither the recordings nor the closed-loop evaluation use
   label_every_s: 1.0
+  anticipate_s: 1.5         # the labelling branches anticipate cut-ins as the recordings' teacher did (anticipate_s)
   workers: 2
   repeat: 20                # each DAgger sample drawn 20x per epoch (train.repeat): ~600 labels among 170k samples
   label_overrides: ["expert.discretionary_rate=[0.0, 0.0]"]   # the labelling expert makes no random lane-change

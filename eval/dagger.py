@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
+from data_tools.highway.cut_ins import anticipate_cut_ins
 from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds
@@ -87,13 +88,18 @@ def since_lane_change(history: list[dict[str, np.ndarray]], ego_id: int, free_s:
 
 
 def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, expert_cfg: ExpertConfig,
-                 rng: np.random.Generator, n_future: int, scene_id: str) -> tuple[SceneMeta, pd.DataFrame]:
+                 rng: np.random.Generator, n_future: int, scene_id: str,
+                 anticipate_s: float = 0.0) -> tuple[SceneMeta, pd.DataFrame]:
     """One labelled scene: ``history`` (the planner's last frames, the branch state last), then the expert
-    driving ``n_future`` steps from a deep copy of ``env``; the original env is not touched. The scene's
-    ``seed`` and ``generator`` are left for the caller."""
+    driving ``n_future`` steps from a deep copy of ``env``; the original env is not touched. With
+    ``anticipate_s`` > 0 every vehicle of the copy, the expert included, also counts a car predicted in its
+    lane within that many s (``record-highway``'s ``anticipate_s``: label with the rule the recordings' teacher
+    drove by). The scene's ``seed`` and ``generator`` are left for the caller."""
     base = env.unwrapped
     ego_id = frames.agent_of[id(base.vehicle)]
     sim = copy.deepcopy(base)
+    if anticipate_s > 0:
+        anticipate_cut_ins(sim.road, anticipate_s)
     # the copy's vehicles keep their agent ids: same list order as the original's at the branch
     ids = {id(c): frames.agent_of[id(v)] for c, v in zip(sim.road.vehicles, base.road.vehicles, strict=True)}
     expert = install_expert(sim, rng, expert_cfg)
@@ -119,7 +125,8 @@ def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, exp
     meta = SceneMeta(scene_id=scene_id, source=SOURCE, dt=SIM_DT, n_frames=len(rows), road=road_from_env(sim.road),
                      ego_candidates=[ego_id], recorded_ego=ego_id, crashed=bool(expert.crashed),
                      crash_frame=crash_frame, perturbed={ego_id: [[0, len(history) - 1]]},
-                     extra={"expert": expert.params.to_json(), "end": end, "since_change_s": timer})
+                     extra={"expert": expert.params.to_json(), "end": end, "since_change_s": timer,
+                            "anticipate_s": anticipate_s})
     return meta, agents_frame(columns, scene_id)
 
 
@@ -127,8 +134,9 @@ class _Labeller:
     """``run_episode``'s ``on_step``: keeps the last frames of the road and branches every ``every`` steps."""
 
     def __init__(self, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig, obs_cfg, every: int,
-                 driver_name: str):
+                 driver_name: str, anticipate_s: float = 0.0):
         self.every, self.n_future = every, obs_cfg.future_stride * obs_cfg.future_steps
+        self.anticipate_s = anticipate_s
         self.history: deque[dict[str, np.ndarray]] = deque(maxlen=obs_cfg.track_len)
         self.expert_cfg = cfg.expert
         self.rng = np.random.default_rng(dagger_seed(run_seed, episode))
@@ -136,7 +144,7 @@ class _Labeller:
         env_seed, _ = episode_seeds(run_seed, episode)
         self.generator = {"driver": driver_name, "env_id": env_id, "run_seed": run_seed, "episode": episode,
                           "env_seed": env_seed, "dagger_seed": dagger_seed(run_seed, episode),
-                          "label_every_s": every * SIM_DT}
+                          "label_every_s": every * SIM_DT, "anticipate_s": anticipate_s}
         self.frames: _Frames | None = None
         self.step = 0
         self.scenes: list[tuple[SceneMeta, pd.DataFrame]] = []
@@ -150,33 +158,34 @@ class _Labeller:
         if base.vehicle.crashed or len(self.history) < self.history.maxlen or self.step % self.every:
             return
         meta, df = branch_scene(env, list(self.history), self.frames, self.expert_cfg, self.rng, self.n_future,
-                                f"{self.prefix}-{self.step:04d}")
+                                f"{self.prefix}-{self.step:04d}", self.anticipate_s)
         meta.seed = self.generator["env_seed"]
         meta.generator = {**self.generator, "branch_step": self.step}
         self.scenes.append((meta, df))
 
 
 def dagger_episode(driver, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig,
-                   label_every_s: float) -> list[tuple[SceneMeta, pd.DataFrame]]:
+                   label_every_s: float, anticipate_s: float = 0.0) -> list[tuple[SceneMeta, pd.DataFrame]]:
     """Drive one closed-loop episode with ``driver``; return a labelled scene every ``label_every_s`` s
-    once the ego has the observation's history (``driver.obs_cfg.history_s``) behind it."""
+    once the ego has the observation's history (``driver.obs_cfg.history_s``) behind it (``branch_scene``
+    for ``anticipate_s``)."""
     every = round(label_every_s * SIM_HZ)
     if every < 1 or abs(label_every_s * SIM_HZ - every) > 1e-6:
         raise ConfigError(f"--label-every-s: {label_every_s} s is not a positive multiple of the {SIM_DT} s step")
-    labeller = _Labeller(env_id, run_seed, episode, cfg, driver.obs_cfg, every, driver.name)
+    labeller = _Labeller(env_id, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s)
     run_episode(driver, env_id, run_seed, episode, cfg, on_step=labeller)
     return labeller.scenes
 
 
 def _dagger_task(spec: DriverSpec, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig,
-                 label_every_s: float) -> list[tuple[SceneMeta, pd.DataFrame]]:
+                 label_every_s: float, anticipate_s: float) -> list[tuple[SceneMeta, pd.DataFrame]]:
     """Task: ``dagger_episode`` with this process's driver of ``spec`` (built once per process)."""
-    return dagger_episode(cached_driver(spec, cfg), env_id, run_seed, episode, cfg, label_every_s)
+    return dagger_episode(cached_driver(spec, cfg), env_id, run_seed, episode, cfg, label_every_s, anticipate_s)
 
 
 def run_dagger(planner: str, env_id: str, episodes: int, seed: int, out: str | Path, cfg: ClosedLoopConfig,
                label_every_s: float = 1.0, data: str | None = None, progress: bool = True,
-               backend: parallel.Backend | None = None) -> list[SceneMeta]:
+               backend: parallel.Backend | None = None, anticipate_s: float = 0.0) -> list[SceneMeta]:
     """Label ``episodes`` closed-loop episodes of the ``--planner`` spec ``planner`` (not the expert);
     write the scene log ``out`` atomically and return its scene metas.
 
@@ -185,11 +194,13 @@ def run_dagger(planner: str, env_id: str, episodes: int, seed: int, out: str | P
     that fail twice are left out, then ``drivebet.parallel.TasksFailed`` names them."""
     spec = DriverSpec.of(parse_planner_spec(planner, select=True), data)
     spec.check()
+    if not anticipate_s >= 0:
+        raise ConfigError(f"--anticipate-s: {anticipate_s} s must be >= 0")
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
-    tasks = [parallel.Task(f"{env_id}-{seed}-{ep:04d}", _dagger_task, (spec, env_id, seed, ep, cfg, label_every_s))
-             for ep in range(episodes)]
+    tasks = [parallel.Task(f"{env_id}-{seed}-{ep:04d}", _dagger_task,
+                           (spec, env_id, seed, ep, cfg, label_every_s, anticipate_s)) for ep in range(episodes)]
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         metas, failures = parallel.write_scene_outcomes(
@@ -218,6 +229,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default configs/closed_loop.yaml)")
     parser.add_argument("--label-every-s", type=float, default=1.0,
                         help="s of driving between labelled states (default 1.0)")
+    parser.add_argument("--anticipate-s", type=float, default=0.0,
+                        help="s: in the labelling branches every vehicle, the expert included, also counts a car "
+                             "predicted in its lane within this long, as record-highway's anticipate_s: give the "
+                             "recordings' value to label by the rule their teacher drove by (default 0: highway-env's "
+                             "own rule)")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="episodes driven in parallel (processes, or local Ray CPUs); output is identical for "
                              "any value (default 1)")
@@ -229,7 +245,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
     metas = run_dagger(args.planner, args.env, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
-                       progress=not args.no_progress, backend=parallel.backend_from_args(args))
+                       progress=not args.no_progress, backend=parallel.backend_from_args(args),
+                       anticipate_s=args.anticipate_s)
     crashes = sum(m.crashed for m in metas)
     print(f"wrote {len(metas)} labelled states from {args.episodes} episodes ({crashes} expert branches crashed) "
           f"to {args.out}")

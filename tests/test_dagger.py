@@ -89,3 +89,51 @@ def test_dagger_labelling_expert_takes_config_overrides(mlp_run, tmp_path):
     assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(tmp_path / "default"), *DRIVE]) == 0
     default, _ = read_scene_log(tmp_path / "default")
     assert all(0.05 <= m.extra["expert"]["discretionary_rate"] <= 0.15 for m in default)
+
+
+def test_an_anticipating_labeller_brakes_for_a_car_drifting_into_its_lane_before_it_arrives():
+    # the recordings' teacher counts a car as in its lane once its offset, moved on anticipate_s at its speed
+    # across, lies in the lane (record-highway anticipate_s); the labelling branch must drive by the same rule
+    import copy
+
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from data_tools.highway.env import make_env
+    from data_tools.highway.expert import ExpertConfig
+    from eval.dagger import _Frames, branch_scene
+
+    env = make_env("highway-fast-v0", {"vehicles_count": 1}, seed=3)
+    base = env.unwrapped
+    ego, road = base.vehicle, base.road
+    lane = road.network.get_lane(ego.lane_index)
+    side = road.network.get_lane((*ego.lane_index[:2], ego.lane_index[2] + 1 if ego.lane_index[2] < 2 else 1))
+    s0 = lane.local_coordinates(ego.position)[0]
+    ego.speed = 25.0
+    # 30 m ahead in the next lane (4 m off the ego lane's centre) at 20 m/s, drifting towards it at 2 m/s:
+    # in the ego lane (offset < 2 m) after 1 s; within 1.5 s' anticipation (4 - 3 = 1 m) at once
+    toward = np.sign(lane.local_coordinates(side.position(s0, 0.0))[1])
+    drift = -toward * np.arcsin(2.0 / 20.0)
+    car = Vehicle(road, side.position(s0 + 30.0, 0.0), lane.heading_at(s0) + drift, 20.0)
+    road.vehicles = [ego, car]
+    frames = _Frames(road, {})
+    history = [frames.rows(road.vehicles)] * 21
+    cfg = ExpertConfig(desired_speed=(25.0, 25.0), time_headway=(1.5, 1.5), politeness=(0.0, 0.0),
+                       discretionary_rate=(0.0, 0.0))
+    speeds = {}
+    for anticipate in (0.0, 1.5):
+        meta, df = branch_scene(env, list(history), copy.deepcopy(frames), cfg, np.random.default_rng(0), 10,
+                                f"b{anticipate}", anticipate_s=anticipate)
+        assert meta.extra["anticipate_s"] == anticipate
+        speeds[anticipate] = df.query("agent_id == 0").sort_values("frame")["speed"].to_numpy()[21:]
+    assert road.vehicles == [ego, car] and ego.speed == 25.0            # the branch drove a copy
+    # anticipating, the expert brakes at once; without, it keeps its speed until the car is in its lane
+    assert speeds[1.5][4] < speeds[0.0][4] - 0.3
+    assert abs(speeds[0.0][4] - 25.0) < 0.3
+    env.close()
+
+
+def test_dagger_rejects_a_negative_anticipation(mlp_run, tmp_path, capsys):
+    rc = main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(tmp_path / "x"), "--anticipate-s",
+               "-1", *DRIVE])
+    assert rc == 2 and "--anticipate-s" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

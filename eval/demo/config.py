@@ -34,6 +34,7 @@ class DaggerStage:
     episodes: int = 20       # episodes the trained VQ-BeT drives; 0 leaves the DAgger round out
     seed: int = 2000         # neither the recording's nor the closed-loop evaluation's traffic
     label_every_s: float = 1.0
+    anticipate_s: float = 1.5  # the labelling branches anticipate cut-ins as the recordings' teacher (highway.overrides)
     repeat: int = 20         # each DAgger sample is drawn this many times per epoch (train.repeat)
     workers: int = 2         # episodes driven in parallel
     # closed-loop config overrides of the labelling expert (``data dagger --set``): no random lane-change wishes,

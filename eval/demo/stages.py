@@ -75,7 +75,8 @@ def _dagger_stages(cfg: DemoConfig, out: Path, base: Path, logs: tuple[Path, ...
     dagger_logs = out / "logs" / "dagger1"
     samples_d1 = out / "samples_dagger1"
     drive = ["data", "dagger", "--planner", f"vqbet={runs['vqbet']}", "--env", cfg.closed_loop.env, "--episodes",
-             str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s), "--out",
+             str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s),
+             "--anticipate-s", str(d.anticipate_s), "--out",
              str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--workers", str(d.workers),
              "--no-progress", *_set_args(d.label_overrides)]
     build = ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), str(dagger_logs),
