@@ -50,11 +50,11 @@ AGENT_COLUMNS: dict[str, tuple[str, str]] = {
     "vy": ("float64", "m/s, world frame"),
     "length": ("float64", "m"),
     "width": ("float64", "m"),
-    "agent_type": ("int8", "0 car, 1 truck"),
+    "agent_type": ("int8", "0 car, 1 truck, 2 static (an obstacle: speed 0, never an ego)"),
     "lane_id": ("int32", "lane id in the scene's road, -1 if unknown"),
 }
 FLOAT_COLUMNS = [c for c, (dt, _) in AGENT_COLUMNS.items() if dt.startswith("float")]
-AGENT_TYPES = {"car": 0, "truck": 1}
+AGENT_TYPES = {"car": 0, "truck": 1, "static": 2}
 # physical ranges [low, high] a value must lie in (larger values are corrupt data, not driving)
 VALUE_RANGES: dict[str, tuple[float, float]] = {
     "frame": (0, 2**31 - 1), "t": (-1e7, 1e7), "agent_id": (0, 2**31 - 1), "x": (-1e7, 1e7), "y": (-1e7, 1e7),

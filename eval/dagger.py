@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
+from data_tools.highway.convert import lane_keys, road_agents, road_from_env, vehicle_rows
 from data_tools.highway.cut_ins import anticipate_cut_ins
 from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
@@ -56,7 +56,8 @@ def dagger_seed(run_seed: int, episode: int) -> int:
 
 
 class _Frames:
-    """Scene-log columns of the vehicles of one road, one dict per frame, with stable agent ids."""
+    """Scene-log columns of the agents of one road (vehicles, static obstacles), one dict per frame, with stable
+    agent ids."""
 
     def __init__(self, road, agent_of: dict[int, int]):
         self.lane_id_of = {key: i for i, key in enumerate(lane_keys(road))}
@@ -101,7 +102,7 @@ def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, exp
     if anticipate_s > 0:
         anticipate_cut_ins(sim.road, anticipate_s)
     # the copy's vehicles keep their agent ids: same list order as the original's at the branch
-    ids = {id(c): frames.agent_of[id(v)] for c, v in zip(sim.road.vehicles, base.road.vehicles, strict=True)}
+    ids = {id(c): frames.agent_of[id(v)] for c, v in zip(road_agents(sim.road), road_agents(base.road), strict=True)}
     expert = install_expert(sim, rng, expert_cfg)
     expert.since_change = timer = since_lane_change(history, ego_id, expert_cfg.min_interval_s)
     ids[id(expert)] = ego_id
@@ -110,7 +111,7 @@ def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, exp
     end, crash_frame = "duration", -1
     for _ in range(n_future):
         terminated = step_simulation(sim)
-        rows.append(future.rows(sim.road.vehicles))
+        rows.append(future.rows(road_agents(sim.road)))
         if expert.crashed:
             end, crash_frame = "crash", len(rows) - 1
             break
@@ -154,7 +155,7 @@ class _Labeller:
         if self.frames is None:
             self.frames = _Frames(base.road, {})
         self.step += 1
-        self.history.append(self.frames.rows(base.road.vehicles))
+        self.history.append(self.frames.rows(road_agents(base.road)))
         if base.vehicle.crashed or len(self.history) < self.history.maxlen or self.step % self.every:
             return
         meta, df = branch_scene(env, list(self.history), self.frames, self.expert_cfg, self.rng, self.n_future,

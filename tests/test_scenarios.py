@@ -34,7 +34,7 @@ def test_the_hard_suite_lists_every_shipped_scenario_and_each_loads():
     suite, scenarios = load_suite("hard")
     shipped = sorted(p.stem for p in default_config_path("scenarios").glob("*.yaml"))
     assert suite == "hard" and sorted(s.name for s in scenarios) == shipped
-    assert len(shipped) == 8
+    assert len(shipped) == 9
 
 
 def test_cut_in_car_enters_the_ego_lane_at_the_drawn_time_gap_and_cv_hits_it():

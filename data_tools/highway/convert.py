@@ -7,12 +7,14 @@ drivebet's world frame is x east, y north, yaw counter-clockwise, so we mirror y
 positions in highway-env are already box centres.
 
 Used by the recorder (offline) and by the closed-loop harness (online), so both see the
-same road and the same boxes.
+same road and the same boxes. Static obstacles (``road.objects``, e.g. merge-v0's block at the end of
+its acceleration lane) are agents too: boxes at speed 0 with ``agent_type`` static (``road_agents``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
 
 from drivebet.scenelog import AGENT_TYPES, Lane, Road
 
@@ -52,8 +54,26 @@ def road_from_env(env_road) -> Road:
     return Road(lanes=lanes)
 
 
+def static_objects(env_road) -> list:
+    """The solid, collidable objects of ``road.objects`` (obstacles; not landmarks or goals), in road order."""
+    return [o for o in env_road.objects if o.solid and o.collidable and not isinstance(o, Vehicle)]
+
+
+def road_agents(env_road) -> list:
+    """Every agent a scene log holds: ``road.vehicles`` in road order, then the static objects."""
+    return list(env_road.vehicles) + static_objects(env_road)
+
+
+def agent_type_of(v) -> int:
+    """Scene-log agent type of a highway-env vehicle or object: static (not a Vehicle), truck (a class name
+    with "Truck"), car."""
+    if not isinstance(v, Vehicle):
+        return AGENT_TYPES["static"]
+    return AGENT_TYPES["truck"] if "Truck" in type(v).__name__ else AGENT_TYPES["car"]
+
+
 def vehicle_rows(vehicles, lane_id_of: dict[tuple, int]) -> dict[str, np.ndarray]:
-    """World-frame boxes of highway-env vehicles as scene-log columns (no scene/frame/t/agent_id).
+    """World-frame boxes of highway-env vehicles or static objects as scene-log columns (no scene/frame/t/agent_id).
 
     ``lane_id_of`` maps highway-env lane indices to drivebet lane ids (see ``lane_keys``).
     """
@@ -72,8 +92,7 @@ def vehicle_rows(vehicles, lane_id_of: dict[tuple, int]) -> dict[str, np.ndarray
         "vy": speed * np.sin(yaw),
         "length": np.array([v.LENGTH for v in vehicles], dtype=np.float64),
         "width": np.array([v.WIDTH for v in vehicles], dtype=np.float64),
-        "agent_type": np.array([AGENT_TYPES["truck"] if "Truck" in type(v).__name__ else AGENT_TYPES["car"]
-                                for v in vehicles], dtype=np.int8),
+        "agent_type": np.array([agent_type_of(v) for v in vehicles], dtype=np.int8),
         "lane_id": np.array([lane_id_of.get(tuple(v.lane_index), -1) if v.lane_index is not None else -1
                              for v in vehicles], dtype=np.int32),
     }

@@ -27,12 +27,15 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import gymnasium as gym  # noqa: E402
 import highway_env  # noqa: E402,F401  (registers the envs with gymnasium)
 
+from data_tools.highway.lane_drop import ENV_ID as LANE_DROP  # noqa: E402  (registers drivebet's lane drop)
+
 SIM_HZ = 10
 SIM_DT = 1.0 / SIM_HZ
 
-# Straight multi-lane highways and on-ramp merges: the roads the scene-log format and the
-# observation builder are written for.
-SUPPORTED_ENVS = ("highway-v0", "highway-fast-v0", "merge-v0", "merge-v1", "merge-generic-v0", "merge-generic-v1")
+# Straight multi-lane highways, on-ramp merges and drivebet's lane drop (``lane_drop``): the roads the
+# scene-log format and the observation builder are written for.
+SUPPORTED_ENVS = ("highway-v0", "highway-fast-v0", "merge-v0", "merge-v1", "merge-generic-v0", "merge-generic-v1",
+                  LANE_DROP)
 
 # Keys make_env owns: the 10 Hz contract.
 _FIXED = {"simulation_frequency": SIM_HZ, "policy_frequency": SIM_HZ}

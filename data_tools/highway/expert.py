@@ -90,7 +90,15 @@ class ExpertVehicle(IDMVehicle):
     ``stats`` counts completed changes (``left``/``right``), started ones by reason
     (``mobil``/``discretionary``), ``aborted`` ones (target lane became unsafe mid-change)
     and discretionary ``wishes`` (executed or not).
+
+    Where its lane ends ahead (its leader is a static obstacle of ``road.objects`` within
+    ``LANE_END_LOOKAHEAD`` m) it also keeps IDM distance to the leader of the lane beside it, as a
+    driver who must merge does: it slows to that lane's speed behind a car there, so a gap that MOBIL's
+    safety rule accepts comes by, instead of racing past the traffic and stopping at the end; and there it
+    may change lanes below ``min_speed`` (down to highway-env's 1 m/s).
     """
+
+    LANE_END_LOOKAHEAD = 200.0  # m (a model constant, as highway-env's IDM and MOBIL ones)
 
     def __init__(self, road, position, heading: float, speed: float, params: ExpertParams,
                  cfg: ExpertConfig, rng: np.random.Generator, dt: float):
@@ -118,6 +126,23 @@ class ExpertVehicle(IDMVehicle):
             return
         self.decided_at = self.clock
         super().act()
+        self._merge_before_lane_end()
+
+    def lane_ends_ahead(self) -> bool:
+        """True when the leader in the expert's lane is a static obstacle within ``LANE_END_LOOKAHEAD`` m."""
+        leader, _ = self.road.neighbour_vehicles(self)
+        return (leader is not None and not isinstance(leader, Vehicle)
+                and self.lane_distance_to(leader) <= self.LANE_END_LOOKAHEAD)
+
+    def _merge_before_lane_end(self) -> None:
+        """Where the lane ends ahead (class docstring): acceleration at most IDM's behind the side lane's leader."""
+        if self.lane_index != self.target_lane_index or not self.lane_ends_ahead():
+            return                                   # changing lanes: IDMVehicle already follows the target lane
+        for lane in self.reachable_side_lanes():
+            side_leader, _ = self.road.neighbour_vehicles(self, lane)
+            if side_leader is not None:
+                accel = min(self.action["acceleration"], self.acceleration(self, front_vehicle=side_leader))
+                self.action["acceleration"] = float(np.clip(accel, -self.ACC_MAX, self.ACC_MAX))
 
     def step(self, dt: float) -> None:
         """Move (highway-env dynamics), then book-keep completed lane changes and timers."""
@@ -140,7 +165,9 @@ class ExpertVehicle(IDMVehicle):
                 self.target_lane_index = self.lane_index
                 self.stats["aborted"] += 1
             return
-        if self.since_change < self.cfg.min_interval_s or self.speed < self.cfg.min_speed:
+        # below min_speed only a lane that ends ahead is left (MOBIL's safety rule still decides when)
+        if self.since_change < self.cfg.min_interval_s or (self.speed < self.cfg.min_speed and not (
+                self.speed >= 1.0 and self.lane_ends_ahead())):
             return
         lanes = self.reachable_side_lanes()
         if not lanes:

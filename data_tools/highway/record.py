@@ -2,9 +2,10 @@
 
 Each episode is one scene: a fresh env reset with a seed derived from (``--seed``,
 episode index), the expert installed as ego, then one frame per 10 Hz simulation step
-with every vehicle's world-frame box, speed and lane. Agent ids are given in order of
-first appearance (``road.vehicles`` order, so the recorded ego is agent 0 on the shipped
-envs). An episode ends after ``duration_s``, when the expert crashes (recorded, with
+with every vehicle's world-frame box, speed and lane, and every static obstacle of ``road.objects``
+(``agent_type`` static, speed 0; never an ego candidate). Agent ids are given in order of
+first appearance (``road.vehicles`` order, then the objects, so the recorded ego is agent 0 on the
+shipped envs). An episode ends after ``duration_s``, when the expert crashes (recorded, with
 ``crashed``/``crash_frame``), or when the env's own termination fires (end of a merge).
 
 With ``noise`` on (configs/highway-fast.yaml), short bursts offset the steering and
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
+from data_tools.highway.convert import lane_keys, road_agents, road_from_env, static_objects, vehicle_rows
 from data_tools.highway.cut_ins import CutInConfig, CutInEvents, anticipate_cut_ins, make_cutting_in
 from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
@@ -163,7 +164,7 @@ def _drive(env: Any, ego: Any, cfg: HighwayRecordConfig, bursts: BurstInjector, 
             events.step(road, frame, agent_of)
         perturb = partial(bursts.perturb, perturbed, frame) if cfg.noise.enabled else None
         terminated = frame > 0 and step_simulation(env, perturb)
-        vehicles = road.vehicles
+        vehicles = road_agents(road)
         cols = vehicle_rows(vehicles, lane_id_of)
         cols["agent_id"] = np.array([agent_of.setdefault(id(v), len(agent_of)) for v in vehicles], dtype=np.int32)
         cols["frame"] = np.full(len(vehicles), frame, dtype=np.int32)
@@ -181,9 +182,10 @@ def _ego_candidates(cfg: HighwayRecordConfig, road: Any, ego: Any, agent_of: dic
                     agent_ids: np.ndarray) -> list[int]:
     """The agents present ``min_candidate_s`` or longer (rows ``agent_ids``, one per agent and frame), the recorded
     ego always: another vehicle that crashed is no example of driving, nor is a cutting-in vehicle (``cut_in``):
-    its lane changes break the expert's safety rule on purpose."""
+    its lane changes break the expert's safety rule on purpose; a static obstacle never drives."""
     ego_id = agent_of[id(ego)]
-    excluded = {agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego} | set(cut_ids)
+    excluded = ({agent_of[id(v)] for v in road.vehicles if v.crashed and v is not ego} | set(cut_ids)
+                | {agent_of[id(o)] for o in static_objects(road)})
     present = np.bincount(agent_ids, minlength=len(agent_of))
     long_enough = np.flatnonzero(present >= round(cfg.min_candidate_s * SIM_HZ) + 1)
     return sorted({ego_id} | {int(a) for a in long_enough if a not in excluded})

@@ -16,7 +16,8 @@ A ``WorldSource`` makes episode i's world from (run seed, episode), so an evalua
 deterministic function of (source, driver, run seed, episode). ``HighwaySource`` /
 ``HighwayWorld`` wrap highway-env; boxes come from ``data_tools.highway.convert.vehicle_rows``
 (the recorder's conversion), so a snapshot holds exactly what a scene log of the same state
-would hold and ``build_observation`` sees the same numbers online and offline.
+would hold and ``build_observation`` sees the same numbers online and offline: the other vehicles and
+the road's static obstacles (``road.objects``: agents at speed 0, agent type static, ``is_truck`` 0).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from data_tools.highway.convert import lane_keys, road_from_env, vehicle_rows
+from data_tools.highway.convert import lane_keys, road_from_env, static_objects, vehicle_rows
 from data_tools.highway.env import SIM_HZ, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds
@@ -196,9 +197,13 @@ class HighwayWorld:
         return bool(self.ego.crashed)
 
     def others(self) -> list:
-        """Every road vehicle but the ego, in road order."""
+        """Every road vehicle but the ego, in road order (the traffic; hazards edit it)."""
         ego = self.ego
         return [v for v in self.env.road.vehicles if v is not ego]
+
+    def statics(self) -> list:
+        """The road's static obstacles (``road.objects``, solid ones), in road order."""
+        return static_objects(self.env.road)
 
     def ego_state(self) -> np.ndarray:
         """(4,) world x, y, yaw, speed of the ego."""
@@ -214,8 +219,9 @@ class HighwayWorld:
         return np.zeros((0, 4))
 
     def agents(self) -> tuple[np.ndarray, np.ndarray]:
-        """Other vehicles: ((N, 7) x, y, yaw, vx, vy, length, width world frame, (N,) int8 type)."""
-        others = self.others()
+        """Other vehicles, then static obstacles (speed 0, their LENGTH/WIDTH and heading): ((N, 7) x, y, yaw,
+        vx, vy, length, width world frame, (N,) int8 type)."""
+        others = self.others() + self.statics()
         if not others:
             return np.zeros((0, 7)), np.zeros(0, dtype=np.int8)
         r = vehicle_rows(others, self.lane_id_of)
@@ -277,7 +283,8 @@ class HighwayWorld:
         return step_simulation(self.env, self._before_move if self.events else None)
 
     def leader_ttc(self) -> float:
-        """Time-to-collision (s) of the ego to the vehicle ahead in its lane at constant speeds.
+        """Time-to-collision (s) of the ego to the vehicle or static obstacle ahead in its lane at constant speeds
+        (highway-env's ``neighbour_vehicles`` searches ``road.objects`` too).
 
         Gap = distance along the lane between the box centres minus half of both lengths;
         0 when the boxes already overlap along the lane, inf with no leader or no closing speed.
@@ -297,10 +304,11 @@ class HighwayWorld:
         return float(gap / closing) if closing > 0.0 else float("inf")
 
     def crash_partner(self) -> np.ndarray | None:
-        """(7,) box of the crashed vehicle nearest to the ego once the ego crashed (highway-env marks both)."""
+        """(7,) box of the crashed vehicle or obstacle nearest to the ego once the ego crashed (highway-env
+        marks both)."""
         if not self.crashed:
             return None
-        hit = [v for v in self.others() if v.crashed]
+        hit = [v for v in self.others() + self.statics() if v.crashed]
         if not hit:
             return None
         r = vehicle_rows(hit, self.lane_id_of)

@@ -22,12 +22,13 @@ from eval.closed_loop.world import HighwaySource
 from eval.scenarios.hazards import (
     CutInHazard,
     HardBrakeHazard,
+    LaneDropHazard,
     StoppedCarHazard,
     TrafficSpeedHazard,
     TrucksHazard,
 )
 
-HAZARD_KEYS = ("traffic_speed", "trucks", "stopped_car", "hard_brake", "cut_in")  # the order they start in
+HAZARD_KEYS = ("traffic_speed", "trucks", "stopped_car", "hard_brake", "cut_in", "lane_drop")  # the order they start in
 
 
 @dataclass
@@ -43,6 +44,7 @@ class ScenarioConfig:
     stopped_car: StoppedCarHazard | None = None
     hard_brake: HardBrakeHazard | None = None
     cut_in: CutInHazard | None = None
+    lane_drop: LaneDropHazard | None = None
 
     def __post_init__(self) -> None:
         require(self.env_id in SUPPORTED_ENVS, "env_id", f"unknown env (known: {', '.join(SUPPORTED_ENVS)})")

@@ -345,3 +345,46 @@ class TrafficSpeed(HazardEvent):
             world.ego.speed = float(speeds[0])
         self.log.update(fired=True, mean_speed_mps=round(float(speeds[1:].mean()), 3) if len(others) else None,
                         ego_speed_mps=round(float(world.ego.speed), 3))
+
+
+@dataclass
+class LaneDropHazard:
+    """The ego's lane ends ahead (a road whose lane ends at a static block: ``drivebet-lane-drop-v0``): the
+    hazard watches, and fires once the ego's front reaches the drop zone, the last ``zone_m`` m before the
+    block at the end of its starting lane (in that lane or beside it); ``log`` has the distance to the end at
+    the start and whether the ego was still in the ending lane when it got there."""
+
+    zone_m: float = 30.0
+
+    def __post_init__(self) -> None:
+        require(self.zone_m >= 0, "lane_drop.zone_m", "must be >= 0 m")
+
+    def event(self) -> LaneDrop:
+        return LaneDrop(self)
+
+
+class LaneDrop(HazardEvent):
+    """One episode's lane drop (``LaneDropHazard``)."""
+
+    kind = "lane_drop"
+
+    def start(self, world: HighwayWorld, rng: np.random.Generator) -> None:
+        ego = world.ego
+        self.lane_index = ego.lane_index
+        lane = world.env.road.network.get_lane(self.lane_index)
+        ends = [o for o in world.statics() if o.lane_index == self.lane_index and _s(o, lane) > _s(ego, lane)]
+        require(len(ends) > 0, "lane_drop", f"no static block ahead in the ego's lane {self.lane_index} "
+                                            f"(env {world.env.spec.id}: a lane-drop road needs one)")
+        self.end = min(ends, key=lambda o: _s(o, lane))
+        self.log.update(ahead_m=round(self._to_end(world), 3))
+
+    def _to_end(self, world: HighwayWorld) -> float:
+        """m from the ego's front bumper to the block's rear, along the ending lane."""
+        ego, lane = world.ego, world.env.road.network.get_lane(self.lane_index)
+        return _s(self.end, lane) - _s(ego, lane) - 0.5 * (ego.LENGTH + self.end.LENGTH)
+
+    def before_move(self, world: HighwayWorld) -> None:
+        if self.log["fired"] or self._to_end(world) > self.cfg.zone_m:
+            return
+        self.log.update(fired=True, fired_at_s=round(world.time, 3),
+                        in_ending_lane=world.ego.lane_index == self.lane_index)
