@@ -4,7 +4,10 @@ model: mlp
 encoder:
   hidden: 128
   objects: tokens
-  use_command: false
+  use_command: false       # true: a command token (keep / left / right / free); the samples' command is
+                           # hindsight (the ego's future lane), so training drops it to free
+                           # (train.command_dropout) and closed loop hands over free (docs/training.md)
+  command_free: true       # the vocabulary holds free (the planner decides); false: keep/left/right only
   dropout: 0.0
 mlp:
   token_dim: 64
@@ -31,3 +34,4 @@ train:
   val_every: 0
   val_limit: 4096
   progress: true
+  command_dropout: 0.5     # with encoder.use_command: P(a sample's hindsight command -> free), per (seed, step)

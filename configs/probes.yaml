@@ -41,6 +41,9 @@ lane_change:             # a slow leader in the ego lane; the adjacent lane free
   gap_m: 30.0
   slower_mps: 6.0
   alongside_m: [-6.0, 0.0, 6.0]   # blocked: the alongside car's centre ahead of the ego's, m
+command_following:       # told keep / left / right (planners without a command input: n/a; cv and expert judged)
+  leader: [false, true]  # keep and free cases without / with lane_change's slow leader ahead (gap_m, slower_mps)
+  alongside_m: [-6.0, 0.0, 6.0]   # blocked: a car alongside in the asked lane at the ego's speed, centre ahead, m
 expert:                  # the IDM/MOBIL expert reference row (eval/probe_expert.py; --no-expert leaves it out)
   lane_policy: command   # command: 0 keep = no lane change, 1/2 = change to that side once MOBIL's safety holds;
                          # mobil: the command ignored, MOBIL decides (incentive, keep-right bias, safety)

@@ -25,7 +25,7 @@ from drivebet.checkpoint import CONFIG_FILE
 from drivebet.errors import ConfigError, DataError
 from drivebet.export import CONTROLS, FORMAT, GRAPH_FILE, graph_bytes, observation_shapes
 from drivebet.io import read_json_object
-from drivebet.planner import Plan, check_sampling, checked_observation
+from drivebet.planner import Plan, check_sampling, checked_observation, with_command
 from drivebet.train_config import RunConfig, run_config
 
 FIXED_SESSIONS = 4     # batch-1 sessions kept, one per sample count S
@@ -124,11 +124,11 @@ class OnnxPlanner:
 
     def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1, greedy: bool = False,
              temperature: float = 1.0, top_k: int | None = None, seed: int | None = None,
-             primary_bias: np.ndarray | None = None) -> Plan:
+             primary_bias: np.ndarray | None = None, command: Any = None) -> Plan:
         """Plan S trajectories for each of B observations in one session run (``Planner.plan``'s arguments
         and result; sampled codes are drawn with ``numpy.random.default_rng(seed)``)."""
         check_sampling(num_samples, temperature, top_k)
-        obs = checked_observation(obs, self.dims)
+        obs = checked_observation(with_command(obs, command, self.cfg.encoder.commands), self.dims)
         b = obs["ego_state"].shape[0]
         feed = {k: np.asarray(obs[k], self.config["graph"]["inputs"][k]["dtype"]) for k in self.config["graph"]["inputs"]}
         if primary_bias is not None and "primary_bias" not in self.inputs:

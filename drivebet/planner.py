@@ -19,6 +19,7 @@ from drivebet.checkpoint import load_model
 from drivebet.config import with_overrides
 from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
+from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
 from drivebet.model.registry import MODEL_KINDS, build_model
 from drivebet.normalize import Normalizer, cv_times, feature_dims, plan_frame
 from drivebet.samples import REQUIRED_OBS_KEYS, observation_arrays
@@ -79,6 +80,53 @@ def checked_observation(obs: dict[str, np.ndarray], dims: dict[str, int]) -> dic
     return obs
 
 
+def command_ids(command: Any, b: int) -> np.ndarray:
+    """(B,) int64 command ids of ``command``: a ``COMMAND_NAMES`` name or id for all B rows, or B of them; a
+    ConfigError naming a command that is none."""
+    arr = np.asarray(command)
+    flat = arr.reshape(-1)
+    try:
+        ids = np.array([COMMAND_NAMES.index(c) if isinstance(c, str) else int(c) for c in flat.tolist()], np.int64)
+    except ValueError:
+        ids = np.array([-1])
+    if ids.size == 0 or (ids < 0).any() or (ids >= len(COMMAND_NAMES)).any() or flat.size not in (1, b):
+        raise ConfigError(f"command: {command!r} is not one command of {list(COMMAND_NAMES)} (or their ids 0-"
+                          f"{len(COMMAND_NAMES) - 1}) or {b} of them")
+    return np.broadcast_to(ids, (b,)).copy()
+
+
+def with_command(obs: dict[str, np.ndarray], command: Any, commands: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """``obs`` planned under ``command`` by a model reading ``commands`` (``EncoderConfig.commands``).
+
+    None: the observation's own ``command`` array (the samples' hindsight label in open-loop evaluation; the
+    observation builder's zeros, keep, online unless its caller gives one). A model reading no command plans
+    freely: "free" is what it does anyway, another command is a ConfigError, as is "free" for a model trained
+    with the 3 hindsight commands only. The observation's own ids are checked against ``commands`` too."""
+    if "ego_state" not in obs or "command" not in obs:
+        return obs                                  # checked_observation names the missing array
+    ids = None if command is None else command_ids(command, np.asarray(obs["ego_state"]).shape[0])
+    if not commands:
+        if ids is not None and (ids != FREE_COMMAND).any():
+            raise ConfigError(f"command: {COMMAND_NAMES[int(ids[ids != FREE_COMMAND][0])]!r} asked of a planner "
+                              "that reads no command (trained with encoder.use_command: false); only 'free'")
+        return obs
+    check = np.asarray(obs["command"]).reshape(-1) if ids is None else ids
+    wrong = (check < 0) | (check >= len(commands))
+    if wrong.any():
+        bad = int(check[wrong][0])
+        name = COMMAND_NAMES[bad] if 0 <= bad < len(COMMAND_NAMES) else bad
+        raise ConfigError(f"command: {name!r} is not one of this run's commands {list(commands)}"
+                          + (" (trained before the free command: encoder.command_free false)" if name == "free" else ""))
+    return obs if ids is None else {**obs, "command": ids}
+
+
+def planner_commands(planner: Any) -> tuple[str, ...]:
+    """The commands a planner takes: a ``Planner``'s or ``OnnxPlanner``'s run's (``EncoderConfig.commands``);
+    () for one without a run config (the references: constant velocity, the expert)."""
+    cfg = getattr(planner, "cfg", None)
+    return cfg.encoder.commands if isinstance(cfg, RunConfig) else ()
+
+
 class Planner:
     """A trained model with its normalisation; ``name`` is its kind (a ``MODEL_KINDS`` key)."""
 
@@ -90,6 +138,11 @@ class Planner:
         self.dims = dims
         self.normalizer = Normalizer(stats, cv_times(cfg, dims, observation), plan_frame(cfg))
         self.name: str = cfg.model
+
+    @property
+    def commands(self) -> tuple[str, ...]:
+        """The commands ``plan`` takes (``COMMAND_NAMES``' first ones; () when the run reads none)."""
+        return self.cfg.encoder.commands
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str | torch.device = "cpu", backend: str = "torch",
@@ -131,7 +184,7 @@ class Planner:
 
     def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1, greedy: bool = False,
              temperature: float = 1.0, top_k: int | None = None, seed: int | None = None,
-             primary_bias: np.ndarray | None = None) -> Plan:
+             primary_bias: np.ndarray | None = None, command: Any = None) -> Plan:
         """Plan S trajectories for each of B observations in one batched forward pass.
 
         greedy: the most likely code at each layer (deterministic; every sample equal).
@@ -140,8 +193,11 @@ class Planner:
         A regressor (the MLP baseline) returns its one prediction S times, with ``codes`` and ``probs`` None.
         primary_bias (B, K): log-odds added to the primary code's logits before choosing (kinds declaring
         ``primary_bias``: VQ-BeT; the closed-loop driver's hysteresis towards the code it chose last time).
+        command: "keep", "left", "right" or "free" (or its id; one, or one per row) replaces the observation's
+        ``command`` array; None plans under the observation's own (``with_command``; ``commands`` says which a run takes).
         """
         check_sampling(num_samples, temperature, top_k)
+        obs = with_command(obs, command, self.commands)
         generator = torch.Generator(self.device).manual_seed(seed) if seed is not None else None
         with torch.inference_mode():
             x = self.observation_tensors(obs)

@@ -19,9 +19,13 @@ from drivebet.model.registry import DEFAULT_KIND, MODEL_KINDS, run_config_class
 
 # 1: every kind's sections, whatever the run's kind; dataclass defaults of some keys were the values of runs
 #    written before the key existed. 2: the run's kind's sections only; defaults are configs/<kind>.yaml's.
-RUN_VERSION = 2
+#    3: the command vocabulary may hold "free" (encoder.command_free) and training drops commands to it
+#    (train.command_dropout).
+RUN_VERSION = 3
 # dotted key -> the value a version-1 config that lacks the key means (today's default differs)
 LEGACY_V1 = {"rvq.num_quantizers": 2, "rvq.residual": "none", "rvq.frame": "ego"}
+# ... and a version-1 or -2 config: the 3 hindsight commands only (an nn.Embedding(3, D) where use_command was on)
+LEGACY_V2 = {"encoder.command_free": False, "train.command_dropout": 0.0}
 
 
 def _is_count(v: object) -> bool:
@@ -60,6 +64,10 @@ class TrainConfig:
     # with ``observation.neighbours``
     repeat_closing: int = 1
     closing_ttc_s: float = 6.0
+    # encoder.use_command with command_free: each stage-2 sample's hindsight command (from the ego's future lane) is
+    # replaced by "free" with this probability, a pure function of (seed, step) as the batches: one model that
+    # plans freely under free and follows keep / left / right when given them
+    command_dropout: float = 0.5
     init: str | None = None          # warm start from this run folder: its weights, its normalisation stats and
                                      # its one-shot fits (RVQ codebooks, bins, merges); stage 1 is skipped
 
@@ -79,6 +87,7 @@ class TrainConfig:
         require(self.val_every >= 0, "val_every", f"must be >= 0, got {self.val_every}")
         require(self.val_limit >= 1, "val_limit", f"must be >= 1, got {self.val_limit}")
         require(_is_count(self.repeat_closing), "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
+        require(0.0 <= self.command_dropout <= 1.0, "command_dropout", f"must be in [0, 1], got {self.command_dropout}")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
         require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")
@@ -100,6 +109,9 @@ class RunConfig:
         require(self.model in MODEL_KINDS, "model", f"{self.model!r} is not one of {list(MODEL_KINDS)}")
         require(type(self) is run_config_class(self.model), "model",
                 f"{self.model!r} is configured by {MODEL_KINDS[self.model].config}, not {type(self).__name__}")
+        require(not (self.encoder.use_command and not self.encoder.command_free and self.train.command_dropout > 0),
+                "train.command_dropout", f"is {self.train.command_dropout}, but encoder.command_free is false: there "
+                "is no free command to drop to (set train.command_dropout=0 or encoder.command_free=true)")
 
     @classmethod
     def config_class(cls, data: dict[str, Any]) -> type[RunConfig]:
@@ -123,19 +135,18 @@ def migrate_run(run: dict[str, Any], version: int) -> dict[str, Any]:
     """A stored ``run`` entry of format ``version`` as a version-``RUN_VERSION`` one (a copy).
 
     Version 1: a key the config lacks gets its ``LEGACY_V1`` value, and the sections of other kinds go.
-    A current entry comes back equal."""
+    Versions 1 and 2: a key the config lacks gets its ``LEGACY_V2`` value. A current entry comes back equal."""
     run = copy.deepcopy(run)
-    if version < 2:
-        kind = run.get("model", DEFAULT_KIND)
-        if kind not in MODEL_KINDS:
-            return run                   # run_config names the unknown kind
-        sections = {f.name for f in dataclasses.fields(run_config_class(kind))}
-        for key, value in LEGACY_V1.items():
-            section, leaf = key.split(".")
-            if section in sections:
-                run.setdefault(section, {}).setdefault(leaf, value)
-        run = {k: v for k, v in run.items() if k in sections}
-    return run
+    kind = run.get("model", DEFAULT_KIND)
+    if version >= RUN_VERSION or kind not in MODEL_KINDS:
+        return run                       # run_config names an unknown kind
+    sections = {f.name for f in dataclasses.fields(run_config_class(kind))}
+    legacy = {**(LEGACY_V1 if version < 2 else {}), **LEGACY_V2}
+    for key, value in legacy.items():
+        section, leaf = key.split(".")
+        if section in sections:
+            run.setdefault(section, {}).setdefault(leaf, value)
+    return {k: v for k, v in run.items() if k in sections} if version < 2 else run
 
 
 def run_config(run: dict[str, Any], version: int, prefix: str = "run.") -> RunConfig:

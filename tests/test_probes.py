@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from command_runs import known_samples, tiny_vqbet
 
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
@@ -189,12 +190,7 @@ def test_constant_velocity_reference_figures(setup):
 def tiny_run(tmp_path_factory, known_log):
     """A tiny VQ-BeT trained on samples built from the synthetic known scene (the builder's real features)."""
     root = tmp_path_factory.mktemp("probes")
-    assert main(["data", "build", "--config", str(default_config_path("tiny/samples.yaml")), "--set",
-                 "splits={train: 0.5, val: 0.5, test: 0.0}", "--logs", str(known_log), "--out", str(root / "samples"),
-                 "--no-progress"]) == 0
-    assert main(["train", "--config", str(default_config_path("tiny/vqbet.yaml")), "--data", str(root / "samples"),
-                 "--out", str(root / "vqbet"), "--set", "train.steps=30", "--set", "train.rvq_steps=30"]) == 0
-    return root / "vqbet"
+    return tiny_vqbet(known_samples(known_log, root / "samples"), root / "vqbet", 30)
 
 
 def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path, capsys):
@@ -208,8 +204,11 @@ def test_cli_end_to_end_is_reproducible_and_refuses_a_bad_run(tiny_run, tmp_path
     for fam in m["families"].values():  # the teacher passes every tiny case, deterministically, without crashing
         e = fam["planners"]["expert"]
         assert e["greedy_pass_rate"] == e["sampled_pass_rate"] == 1.0 and e["highway_env_crashes"] == 0
-    for fam in m["families"].values():
+    for name, fam in m["families"].items():
         a, b = fam["planners"]["vqbet"], fam["planners"]["again"]
+        if name == "command_following":  # the tiny run reads no command: it cannot be told, so n/a, not failed
+            assert a == b == {"cases": fam["planners"]["cv"]["cases"], "n/a": "no command input"}
+            continue
         assert a == b and 0.0 <= a["greedy_pass_rate"] <= 1.0 and a["samples"] == 2
         assert a["cases"] == len(a["per_case"])
     assert m["families"]["stopped_car"]["planners"]["cv"]["greedy_pass_rate"] == 0.0

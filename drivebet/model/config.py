@@ -15,6 +15,11 @@ from typing import Literal
 from drivebet.config import require
 
 CHANNELS = 3  # target channels per waypoint: x, y, yaw
+# The command a model may be given (encoder.use_command): the samples' hindsight labels 0 keep, 1 left, 2 right
+# (``drivebet.samples.COMMANDS``, from the ego's future lane) and the model-side 3 free: no command, the planner
+# decides (encoder.command_free; training drops the hindsight label to it with probability train.command_dropout)
+COMMAND_NAMES = ("keep", "left", "right", "free")
+FREE_COMMAND = COMMAND_NAMES.index("free")
 
 
 @dataclass
@@ -23,8 +28,15 @@ class EncoderConfig:
 
     hidden: int = 128                                   # hidden width of the ego / per-object MLPs
     objects: Literal["tokens", "pooled"] = "pooled"     # one masked-max-pooled token, or one token per object
-    use_command: bool = False                           # add a token for the keep/left/right command
+    use_command: bool = False                           # add a token for the keep/left/right(/free) command
+    command_free: bool = True                           # the command vocabulary holds free (id 3) besides keep /
+                                                        # left / right; false: the 3 hindsight commands only
     dropout: float = 0.0
+
+    @property
+    def commands(self) -> tuple[str, ...]:
+        """The commands the model reads (``COMMAND_NAMES``' first ones, by id): none without ``use_command``."""
+        return COMMAND_NAMES[:4 if self.command_free else 3] if self.use_command else ()
 
     def __post_init__(self) -> None:
         require(self.hidden > 0, "hidden", f"must be > 0, got {self.hidden}")

@@ -105,7 +105,7 @@ class ObservationEncoder(nn.Module):
         extra = dims["neighbour_slots"] * (dims["neighbour_features"] + 1) if self.neighbours else 0
         self.ego = EgoEncoder(dims["ego_features"], dims["history"], dims["history_features"], dim, cfg, extra)
         self.objects = ObjectSetEncoder(dims["object_features"], dim, cfg)
-        self.command = nn.Embedding(3, dim) if cfg.use_command else None
+        self.command = nn.Embedding(len(cfg.commands), dim) if cfg.use_command else None   # ids: COMMAND_NAMES
         self.lanes = LaneEncoder(dims["lane_rows"], dims["lane_points"], dim, cfg) if "lane_points" in dims else None
         self.num_object_tokens = 1 if cfg.objects == "pooled" else dims["objects"]
         self.num_tokens = 1 + int(cfg.use_command) + int(self.lanes is not None) + self.num_object_tokens

@@ -19,11 +19,12 @@ from drivebet.checkpoint import CHECKPOINT_DIR, LOG_FILE, write_best, write_chec
 from drivebet.cpu import SlowdownWatch, ThreadGovernor
 from drivebet.device import autocast
 from drivebet.io import write_text
+from drivebet.model.config import FREE_COMMAND
 from drivebet.model.protocol import FitsData, PlannerModel, PolicyTargets, Stage1
 from drivebet.model.registry import MODEL_KINDS, stage1_steps
 from drivebet.normalize import Normalizer
 from drivebet.samples import OBS_KEYS, observation_arrays
-from drivebet.train.sampling import batch_indices
+from drivebet.train.sampling import batch_indices, command_drops
 from drivebet.train_config import RunConfig
 
 
@@ -157,8 +158,10 @@ class Trainer:
                             if self.kind.policy_targets else {})
         t_step, c_step = time.perf_counter(), time.process_time()
         idx = self.pool[batch_indices(self.tc.seed, stage, local, len(self.pool), self.bs)]
+        drops = self._command_drops(local, len(idx)) if stage == 2 else None
         if stage == 2:                     # stage 1 runs on the whole batch everywhere (class docstring)
             idx = self.group.shard(idx)
+            drops = None if drops is None else torch.from_numpy(self.group.shard(drops)).to(self.device)
         weight = len(idx) / self.bs        # this process's share of the batch
         idx = torch.from_numpy(idx).to(self.device)
         scaler = self.scaler if stage == 2 else self.no_scaler
@@ -167,8 +170,10 @@ class Trainer:
         else:
             with autocast(self.device, self.precision):
                 extra = {"targets": {k: v[idx] for k, v in self.targets.items()}} if self.targets else {}
-                loss, logs = self.model.policy_loss({k: train[k][idx] for k in OBS_KEYS if k in train},
-                                                    train["target"][idx], train["target_mask"][idx], **extra)
+                obs = {k: train[k][idx] for k in OBS_KEYS if k in train}
+                if drops is not None:      # the hindsight command -> free (train.command_dropout)
+                    obs["command"] = obs["command"].masked_fill(drops, FREE_COMMAND)
+                loss, logs = self.model.policy_loss(obs, train["target"][idx], train["target_mask"][idx], **extra)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         params = [p for g in opt.param_groups for p in g["params"]]
@@ -189,6 +194,12 @@ class Trainer:
         self._watch_speed(step_seconds, bar)
         return {"step": step + 1, "stage": stage, "loss": loss_value, "lr": lr,
                 "grad_norm": float(grad_norm), **dict(zip(logs, log_values, strict=True))}
+
+    def _command_drops(self, local: int, rows: int) -> np.ndarray | None:
+        """Which rows of stage-2 step ``local``'s global batch train under the free command (``command_drops``);
+        None for a run without a free command."""
+        enc = self.cfg.encoder
+        return command_drops(self.tc.seed, local, rows, self.tc.command_dropout) if "free" in enc.commands else None
 
     def _after_step(self, step: int, stage: int, local: int, record: dict[str, Any], opt: torch.optim.Optimizer,
                     sched: torch.optim.lr_scheduler.LambdaLR, val: dict[str, torch.Tensor], log: Any,

@@ -12,6 +12,7 @@ from drivebet.errors import ConfigError
 from drivebet.observation import NEIGHBOUR_SLOTS
 
 CLOSING_MIN_MPS = 0.5  # m/s: a leader closing in slower than this is no closing leader
+COMMAND_STREAM = 7     # the command-dropout draws' own stream, apart from the batches' permutations
 
 
 def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
@@ -65,3 +66,12 @@ def _epoch_permutation(seed: int, stage: int, epoch: int, n: int) -> np.ndarray:
     perm = np.random.default_rng([seed, stage, epoch]).permutation(n)
     perm.flags.writeable = False
     return perm
+
+
+def command_drops(seed: int, step: int, batch_size: int, rate: float) -> np.ndarray | None:
+    """(batch_size,) bool: which of stage-2 ``step``'s batch positions get the "free" command instead of their
+    hindsight one (``train.command_dropout`` = ``rate``), a pure function of (seed, step) as the batches are;
+    None when ``rate`` is 0 (nothing dropped, nothing drawn)."""
+    if rate <= 0.0:
+        return None
+    return np.random.default_rng([seed, COMMAND_STREAM, step]).random(batch_size) < rate

@@ -14,8 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from data_tools.highway.expert import ExpertConfig
+from drivebet.model.config import FREE_COMMAND
 from drivebet.model.registry import MODEL_KINDS
 from drivebet.observation import ObservationConfig, build_observation
+from drivebet.planner import planner_commands
 from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
 from eval.closed_loop.ensemble import blend_with_previous
 from eval.closed_loop.frames import ego_to_world, world_to_ego
@@ -138,6 +140,12 @@ class PlannerDriver(TrackingDriver):
     best candidate by ``eval.closed_loop.select`` is executed (headway-checked, and scored for
     consistency with the plan chosen at the previous replan, which the driver keeps);
     otherwise one plan (greedy by default).
+
+    A command-conditioned run (one whose commands hold "free") is told "free" at every replan: the planner
+    decides its lane changes, as a run without a command does. The observation builder's own command is 0
+    (keep: it has no future to derive one from), which would forbid every lane change; a run with only the 3
+    hindsight commands still gets it, as before. A route (keep / left / right from the route ahead) is not
+    handed over yet: no world gives one.
     """
 
     def __init__(self, planner, obs_cfg: ObservationConfig, planner_cfg: PlannerConfig,
@@ -153,6 +161,7 @@ class PlannerDriver(TrackingDriver):
         self._previous: tuple[np.ndarray, np.ndarray, float] | None = None
         self._code: int | None = None
         self._planned_at = 0.0      # s since reset of the last plan of its own (planner.execute_s)
+        self.command = np.array([FREE_COMMAND]) if "free" in planner_commands(planner) else None   # (class docstring)
 
     def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """Observation from the world -> the planner's plan (or the best of K sampled ones).
@@ -161,7 +170,7 @@ class PlannerDriver(TrackingDriver):
         together they seed the sampling, so an episode repeats exactly.
         """
         snap = snapshot(world, track)
-        obs = build_observation(snap, world.geometry, self.obs_cfg)
+        obs = build_observation(snap, world.geometry, self.obs_cfg, self.command)
         sample_seed = plan_seed(seed, replan)
         if self.select_k <= 0:
             now = world.time

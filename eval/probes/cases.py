@@ -24,7 +24,9 @@ class ProbeCases:
     snapshot: the B world snapshots; command (B,) int64; params: per-case JSON parameters;
     hazard (B, N) bool: the agents whose future boxes the ego must not overlap (none for the
     lane-keeping families); lane_aware: hazards follow their lane (finish a begun lane change)
-    instead of keeping their velocity; tolerance (B,) m for the lane-keeping criterion, else None.
+    instead of keeping their velocity; tolerance (B,) m for the lane-keeping criterion, else None;
+    target_lane (B,) the lane id the plan must end in (``command_following``: the asked lane when it is free, the
+    ego's own, never left, when it is blocked or the command is keep), else None.
     """
 
     family: str
@@ -35,6 +37,7 @@ class ProbeCases:
     hazard: np.ndarray
     lane_aware: bool = False
     tolerance: np.ndarray | None = None
+    target_lane: np.ndarray | None = None
 
 
 def probe_road(cfg: ProbesConfig) -> Road:
@@ -111,7 +114,8 @@ def _cases(family: str, criterion: str, cfg: ProbesConfig, obs_cfg: ObservationC
 
 def build_cases(cfg: ProbesConfig, obs_cfg: ObservationConfig) -> dict[str, ProbeCases]:
     """Every family's cases (see ``eval.probes``), keyed by family name in ``FAMILIES`` order."""
-    return {**_lane_keeping_cases(cfg, obs_cfg), **_braking_cases(cfg, obs_cfg), **_lane_change_cases(cfg, obs_cfg)}
+    return {**_lane_keeping_cases(cfg, obs_cfg), **_braking_cases(cfg, obs_cfg), **_lane_change_cases(cfg, obs_cfg),
+            "command_following": _command_cases(cfg, obs_cfg)}
 
 
 def _collision_criterion(cfg: ProbesConfig, car: str, future: str) -> str:
@@ -198,6 +202,35 @@ def _lane_change_cases(cfg: ProbesConfig, obs_cfg: ObservationConfig) -> dict[st
         + " (entering that lane passes only clear of the car; the same slow leader, the command towards that lane)",
         cfg, obs_cfg, rows)
     return out
+
+
+def _command_cases(cfg: ProbesConfig, obs_cfg: ObservationConfig) -> ProbeCases:
+    """``command_following``: told keep (no other car, or lane_change's slow leader ahead), told left / right with
+    the asked lane free (the same two) or blocked by a car alongside it at the ego's speed (it stays alongside for
+    the 6 s: no gap opens); every car a hazard. Pass: no overlap, on the road, the last waypoint in the target
+    lane and, where that is the ego's own, no waypoint ever outside it."""
+    w, lanes, speeds, lc, cf = cfg.lane_width, range(cfg.lanes), cfg.speeds, cfg.lane_change, cfg.command_following
+
+    def row(i: int, v: float, asked: int, target: str, cars: list[list[float]], **more: Any) -> CaseRow:
+        goal = i - (1 if asked == 1 else -1) if target == "free" and asked else i
+        prm = {"lane": _lane_name(cfg, i), "asked": ("keep", "left", "right")[asked], "target": target,
+               "speed_mps": v, **more, "target_lane": goal}
+        return prm, _track(cfg, obs_cfg, i, v, 0.0, 0.0), cars, asked, [True] * len(cars)
+
+    def leader(i: int, v: float, on: bool) -> list[list[float]]:
+        return [_car(cfg, _ahead(cfg, lc.gap_m), -i * w, v - lc.slower_mps)] if on else []
+
+    rows = [row(i, v, 0, "keep", leader(i, v, on), leader=on) for i in lanes for v in speeds for on in cf.leader]
+    rows += [row(i, v, 1 if s > 0 else 2, "free", leader(i, v, on), leader=on)
+             for i in lanes for s in _sides(cfg, i) for v in speeds for on in cf.leader]
+    rows += [row(i, v, 1 if s > 0 else 2, "blocked", [_car(cfg, cfg.ego_x + dx, -i * w + s * w, v)], alongside_m=dx)
+             for i in lanes for s in _sides(cfg, i) for v in speeds for dx in cf.alongside_m]
+    criterion = (_collision_criterion(cfg, "other cars", "constant velocity") + "; at 6 s in the asked lane when it "
+                 f"is free (no car, or a leader {lc.gap_m} m ahead {lc.slower_mps} m/s slower), in its own lane, never "
+                 "left, under keep or with a car alongside in the asked lane")
+    cases = _cases("command_following", criterion, cfg, obs_cfg, rows)
+    cases.target_lane = np.array([p["target_lane"] for p in cases.params], dtype=np.int64)
+    return cases
 
 
 def hazard_boxes(cases: ProbeCases, b: int, times: np.ndarray, geometry: RoadGeometry) -> np.ndarray:

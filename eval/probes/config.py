@@ -9,7 +9,8 @@ from drivebet.config import require
 FORMAT = "drivebet-probes"
 LANE_POLICIES = ("command", "mobil")
 FAMILIES = ("lateral_offset", "heading_error", "leader_closing", "stopped_car", "cut_in", "lane_change_free",
-            "lane_change_blocked")
+            "lane_change_blocked", "command_following")
+COMMAND_FAMILY = "command_following"   # judged only for planners that take a command (the references always)
 
 
 @dataclass
@@ -52,6 +53,15 @@ class LaneChangeFamily:
 
 
 @dataclass
+class CommandFamily:
+    """``command_following``: told keep / left / right; the asked lane free, or blocked by a car alongside."""
+
+    leader: list[bool] = field(default_factory=lambda: [False, True])   # keep / free cases: without, with the
+                                                                        # slow leader of lane_change (gap_m, slower_mps)
+    alongside_m: list[float] = field(default_factory=lambda: [-6.0, 0.0, 6.0])  # blocked: that car's centre ahead, m
+
+
+@dataclass
 class ExpertProbeConfig:
     """The ``expert:`` section: the reference expert's fixed parameters (``eval.probes.expert``)."""
 
@@ -91,6 +101,7 @@ class ProbesConfig:
     stopped_car: StoppedFamily = field(default_factory=StoppedFamily)
     cut_in: CutInFamily = field(default_factory=CutInFamily)
     lane_change: LaneChangeFamily = field(default_factory=LaneChangeFamily)
+    command_following: CommandFamily = field(default_factory=CommandFamily)
     expert: ExpertProbeConfig = field(default_factory=ExpertProbeConfig)
 
     def __post_init__(self) -> None:
@@ -112,6 +123,7 @@ class ProbesConfig:
                 "lateral_offset.tolerance_m", "tolerance > 0 and 0 < fraction <= 1")
         require(0 not in self.lateral_offset.offsets_m, "lateral_offset.offsets_m", "offsets must be non-zero")
         require(self.cut_in.lateral_speed_mps > 0, "cut_in.lateral_speed_mps", "must be > 0")
+        require(len(self.command_following.leader) >= 1, "command_following.leader", "need >= 1 of false / true")
         require(0 <= self.cut_in.start_offset_m < self.lane_width, "cut_in.start_offset_m",
                 "must lie in [0, lane_width)")
 

@@ -28,7 +28,9 @@ def judge(cases: ProbeCases, plans: np.ndarray, geometry: RoadGeometry, cfg: Pro
 
     Returns (B, S) arrays: ``passed``; ``lane_change`` (some waypoint's centre lies outside the ego's
     lane now: assigned to another lane, or beyond its edge); ``end_offset`` (m, lateral offset from the centre of the lane the last
-    waypoint is in); ``collides`` / ``off_road`` (collision families; False otherwise).
+    waypoint is in); ``collides`` / ``off_road`` (collision families; False otherwise). With ``cases.target_lane``
+    (``command_following``) a pass also needs the last waypoint inside that lane and, where it is the ego's lane
+    now, no waypoint ever outside it.
     """
     from eval.closed_loop.select import check_times, score_proposals
 
@@ -55,6 +57,11 @@ def judge(cases: ProbeCases, plans: np.ndarray, geometry: RoadGeometry, cfg: Pro
                                  (cfg.margin_length_m, cfg.margin_width_m))
             collides[b], off_road[b] = sc.collides, sc.off_road
         passed = ~collides & ~off_road
+    if cases.target_lane is not None:      # command_following: the lane at 6 s, and staying where that is the own
+        end_lane = lane["lane_id"].reshape(B, S, T)[..., -1]
+        in_end = np.abs(end_offset) <= 0.5 * lane["width"].reshape(B, S, T)[..., -1]
+        stay = (cases.target_lane == start)[:, None]
+        passed &= (end_lane == cases.target_lane[:, None]) & in_end & (~stay | ~lane_change)
     return {"passed": passed, "lane_change": lane_change, "end_offset": end_offset, "collides": collides,
             "off_road": off_road}
 

@@ -10,11 +10,14 @@ import numpy as np
 from drivebet.config import to_dict
 from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig, observation_features
+from drivebet.planner import planner_commands
 from drivebet.road import RoadGeometry
 from eval.planner_spec import check_labels, parse_planner_spec
 from eval.probes.cases import ProbeCases, build_cases, probe_road
-from eval.probes.config import FAMILIES, FORMAT, ExpertProbeConfig, ProbesConfig
+from eval.probes.config import COMMAND_FAMILY, FAMILIES, FORMAT, ExpertProbeConfig, ProbesConfig
 from eval.probes.judge import family_seed, judge, plan_cases, summarise
+
+NO_COMMAND = "no command input"   # a learned planner's command_following entry when its run reads no command
 
 
 @dataclass
@@ -38,6 +41,12 @@ class ProbePlanner:
             plans, crashed = expert_plans(cases, geometry, self.obs_cfg, cfg, self.planner)
             return plans, {"highway_env_crashes": int(crashed.sum())}
         return plan_cases(self.planner, cases, geometry, self.obs_cfg, cfg, seed), {}
+
+    @property
+    def judged_on_commands(self) -> bool:
+        """Whether ``command_following`` asks this planner: the references always (the expert follows the
+        command, constant velocity ignores it: what ignoring it scores), a learned one when its run reads one."""
+        return self.kind in ("cv", "expert") or bool(planner_commands(self.planner))
 
     def describe(self) -> dict[str, Any]:
         """metrics.json's entry: kind, run folder, and the expert's parameters."""
@@ -82,6 +91,11 @@ def run_probes(planners: list[ProbePlanner], cfg: ProbesConfig,
     for p in planners:
         waypoint_dt = 1.0 / p.obs_cfg.future_hz
         for family, cases in build_cases(cfg, p.obs_cfg).items():
+            if family == COMMAND_FAMILY and not p.judged_on_commands:   # it cannot be told: n/a, not failed
+                families.setdefault(family, {"criterion": cases.criterion, "planners": {}})["planners"][p.name] = {
+                    "cases": len(cases.params), "n/a": NO_COMMAND}
+                bar.update()
+                continue
             plans, own = p.plan_family(cases, geometry, cfg, family_seed(cfg.seed, family))
             verdict = judge(cases, plans, geometry, cfg, waypoint_dt)
             fam = families.setdefault(family, {"criterion": cases.criterion, "planners": {}})

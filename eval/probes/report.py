@@ -15,13 +15,22 @@ def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
+def _cell(entry: dict[str, Any], *keys: str) -> str:
+    """A table cell: the entry's rates (``keys``) joined by " / ", or "n/a (why)" for a family not asked of it."""
+    return f"n/a ({entry['n/a']})" if "n/a" in entry else " / ".join(_pct(entry[k]) for k in keys)
+
+
+def _judged(metrics: dict[str, Any], name: str) -> list[dict[str, Any]]:
+    """Planner ``name``'s entries of the families it was judged on (not n/a)."""
+    return [f["planners"][name] for f in metrics["families"].values() if "n/a" not in f["planners"][name]]
+
+
 def pass_rate_table(metrics: dict[str, Any]) -> list[str]:
     """Markdown rows: planner x family, each cell greedy pass rate / fraction of sampled plans passing."""
     fams = list(metrics["families"])
     lines = ["| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
     for n in metrics["planners"]:
-        cells = [f"{_pct(metrics['families'][f]['planners'][n]['greedy_pass_rate'])} / "
-                 f"{_pct(metrics['families'][f]['planners'][n]['sampled_pass_rate'])}" for f in fams]
+        cells = [_cell(metrics["families"][f]["planners"][n], "greedy_pass_rate", "sampled_pass_rate") for f in fams]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     return lines
 
@@ -30,18 +39,33 @@ def family_rate_table(metrics: dict[str, Any], key: str) -> list[str]:
     """Markdown rows: planner x family, each cell one rate of the family's summary (``key``)."""
     fams = list(metrics["families"])
     return ["| planner | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams),
-            *[f"| {n} | " + " | ".join(_pct(metrics["families"][f]["planners"][n][key]) for f in fams) + " |"
+            *[f"| {n} | " + " | ".join(_cell(metrics["families"][f]["planners"][n], key) for f in fams) + " |"
               for n in metrics["planners"]]]
+
+
+def command_table(metrics: dict[str, Any]) -> list[str]:
+    """Markdown rows: planner x ``command_following`` variant (told keep; told left / right with the lane free;
+    with it blocked), each cell the greedy pass rate over that variant's cases."""
+    fam = metrics["families"].get("command_following")
+    if fam is None:
+        return []
+    targets = ("keep", "free", "blocked")
+    lines = ["| planner | " + " | ".join(targets) + " |", "|---|" + "---|" * len(targets)]
+    for n, e in fam["planners"].items():
+        cells = [_cell(e) if "n/a" in e else _pct(np.mean([c["greedy_pass"] for c in e["per_case"] if c["target"] == t]
+                                                          or [np.nan])) for t in targets]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def speed_table(metrics: dict[str, Any]) -> list[str]:
     """Markdown rows: planner x ego speed, greedy pass rate over every family's cases at that speed
     (a planner that only fails at speeds its training data lacks shows it here)."""
     fams = metrics["families"].values()
-    speeds = sorted({c["speed_mps"] for f in fams for n in f["planners"].values() for c in n["per_case"]})
+    speeds = sorted({c["speed_mps"] for f in fams for n in f["planners"].values() for c in n.get("per_case", [])})
     lines = ["| planner | " + " | ".join(f"{v:g} m/s" for v in speeds) + " |", "|---|" + "---|" * len(speeds)]
     for n in metrics["planners"]:
-        cases = [c for f in fams for c in f["planners"][n]["per_case"]]
+        cases = [c for e in _judged(metrics, n) for c in e["per_case"]]
         cells = [_pct(np.mean([c["greedy_pass"] for c in cases if c["speed_mps"] == v])) for v in speeds]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     return lines
@@ -81,7 +105,11 @@ def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
               "", "Greedy pass rate without a lane change (the plan passes and keeps its lane: under the keep "
               "command of the braking families, what the expert does):", "",
               *family_rate_table(metrics, "greedy_pass_in_lane_rate")]
-    lines += ["", "Greedy pass rate by ego speed (all families pooled):", "", *speed_table(metrics)]
+    if "command_following" in metrics["families"]:
+        lines += ["", "`command_following` by what the ego is told (greedy pass rate; a learned planner whose run "
+                  "reads no command is n/a, `cv` ignores the command):", "", *command_table(metrics)]
+    lines += ["", "Greedy pass rate by ego speed (the families each planner was judged on, pooled):", "",
+              *speed_table(metrics)]
     lines += ["", "## Plots", "", *[f"![{p}](plots/{p})" for p in plots], ""]
     return "\n".join(lines)
 

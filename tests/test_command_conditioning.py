@@ -1,0 +1,158 @@
+"""Command conditioning: the "free" command, its dropout in training, ``Planner.plan(command=...)``, runs of before
+the free command, the ONNX graph and the closed loop handing over "free"."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from command_runs import known_samples, tiny_vqbet
+
+from drivebet import Planner, load_samples
+from drivebet.cli import main
+from drivebet.config import default_config_path, load_config
+from drivebet.errors import ConfigError
+from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
+from drivebet.model.vqbet.model import VQBeT
+from drivebet.planner import planner_commands
+from drivebet.train.sampling import command_drops
+from drivebet.train_config import RUN_VERSION, RunConfig, migrate_run, run_config
+
+TINY = default_config_path("tiny/vqbet.yaml")
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, known_log):
+    """Samples of the known scene; a tiny command-conditioned VQ-BeT and one of the 3 hindsight commands only."""
+    root = tmp_path_factory.mktemp("commands")
+    known_samples(known_log, root / "samples")
+    tiny_vqbet(root / "samples", root / "free", 30, "encoder.use_command=true")
+    tiny_vqbet(root / "samples", root / "three", 30, "encoder.use_command=true", "encoder.command_free=false",
+               "train.command_dropout=0")
+    return root
+
+
+def _obs(root, n=16):
+    val = load_samples(root / "samples", "val")
+    return {k: v[:n] for k, v in val.items()}
+
+
+def test_command_dropout_draws_its_rate_per_seed_and_step():
+    drops = np.stack([command_drops(0, step, 256, 0.3) for step in range(400)])        # (steps, batch)
+    assert abs(drops.mean() - 0.3) < 0.005 and 0.2 < drops.mean(axis=1).min()
+    again = np.stack([command_drops(0, step, 256, 0.3) for step in range(400)])
+    assert np.array_equal(drops, again) and not np.array_equal(command_drops(1, 0, 256, 0.3), drops[0])
+    assert command_drops(0, 0, 256, 0.0) is None and command_drops(0, 0, 64, 1.0).all()
+
+
+def test_training_feeds_free_at_the_configured_rate(known_log, tmp_path, monkeypatch):
+    """Every stage-2 batch's commands as the model gets them: free at train.command_dropout, the rest the labels."""
+    known_samples(known_log, tmp_path / "s")
+    seen = []
+    real = VQBeT.policy_loss
+
+    def spy(self, obs, *args, **kwargs):
+        if self.training:
+            seen.append(obs["command"].clone())
+        return real(self, obs, *args, **kwargs)
+
+    monkeypatch.setattr(VQBeT, "policy_loss", spy)
+    tiny_vqbet(tmp_path / "s", tmp_path / "r", 60, "encoder.use_command=true", "train.command_dropout=0.25")
+    got = np.concatenate([s.numpy() for s in seen])
+    assert len(seen) == 60 and abs((got == FREE_COMMAND).mean() - 0.25) < 0.03
+    labels = load_samples(tmp_path / "s", "train")["command"]
+    assert set(np.unique(got[got != FREE_COMMAND])) <= set(np.unique(labels)) and (got == 1).any()
+
+
+def test_a_command_conditioned_run_reloads_to_identical_plans_that_follow_the_command(runs):
+    obs = _obs(runs)
+    planner = Planner.load(runs / "free")
+    assert planner.commands == COMMAND_NAMES and planner_commands(planner) == COMMAND_NAMES
+    cfg = json.loads((runs / "free" / "config.json").read_text())
+    assert cfg["version"] == RUN_VERSION and cfg["run"]["encoder"]["command_free"] is True
+    plans = {c: planner.plan(obs, greedy=True, command=c).trajectories for c in COMMAND_NAMES}
+    again = Planner.load(runs / "free")
+    for c in COMMAND_NAMES:                  # reloaded: bit for bit; the id and the name are the same command
+        assert np.array_equal(again.plan(obs, greedy=True, command=c).trajectories, plans[c])
+        assert np.array_equal(planner.plan(obs, greedy=True, command=COMMAND_NAMES.index(c)).trajectories, plans[c])
+    for a in COMMAND_NAMES:                  # the command reaches the plan: every command plans differently
+        for b in COMMAND_NAMES[COMMAND_NAMES.index(a) + 1:]:
+            assert not np.allclose(plans[a], plans[b], atol=1e-6), (a, b)
+    hindsight = planner.plan(obs, greedy=True).trajectories     # None: the observation's own (hindsight) command
+    per_row = planner.plan(obs, greedy=True, command=obs["command"]).trajectories
+    assert np.array_equal(hindsight, per_row)
+    with pytest.raises(ConfigError, match="'exit' is not one command"):
+        planner.plan(obs, command="exit")
+    with pytest.raises(ConfigError, match="or 16 of them"):
+        planner.plan(obs, command=[0, 1])
+
+
+def test_a_run_of_before_the_free_command_loads_unchanged(runs, tmp_path):
+    """A version-2 run with use_command on (an nn.Embedding(3, D)) lacks the new keys: it loads as it was trained."""
+    old = tmp_path / "old"
+    shutil.copytree(runs / "three", old)
+    obs = _obs(runs)
+    want = Planner.load(old).plan(obs, num_samples=3, seed=2).trajectories
+    header = json.loads((old / "config.json").read_text())
+    del header["run"]["encoder"]["command_free"], header["run"]["train"]["command_dropout"]
+    (old / "config.json").write_text(json.dumps({**header, "version": 2}))
+    (old / "files.json").unlink()
+    planner = Planner.load(old)
+    assert planner.commands == ("keep", "left", "right") and planner.cfg.train.command_dropout == 0.0
+    assert np.array_equal(planner.plan(obs, num_samples=3, seed=2).trajectories, want)
+    with pytest.raises(ConfigError, match="'free' is not one of this run's commands.*before the free command"):
+        planner.plan(obs, command="free")
+    stored = json.loads((runs / "three" / "config.json").read_text())["run"]
+    assert migrate_run(stored, RUN_VERSION) == stored
+    no_cmd = to_v2(load_config(default_config_path("vqbet.yaml"), RunConfig))
+    assert run_config(no_cmd, 2).encoder.commands == () and run_config(no_cmd, 2).train.command_dropout == 0.0
+    with pytest.raises(ConfigError, match="train.command_dropout: is 0.5, but encoder.command_free is false"):
+        load_config(TINY, RunConfig, ["encoder.use_command=true", "encoder.command_free=false"])
+
+
+def to_v2(cfg: RunConfig) -> dict:
+    from drivebet.config import to_dict
+
+    run = to_dict(cfg)
+    del run["encoder"]["command_free"], run["train"]["command_dropout"]
+    return run
+
+
+def test_a_planner_without_a_command_plans_freely_and_refuses_another(pipeline):
+    planner = Planner.load(pipeline / "run")                   # the tiny MLP: use_command false
+    obs = {k: v[:4] for k, v in load_samples(pipeline / "samples", "val").items()}
+    assert planner.commands == () and planner_commands(object()) == ()
+    assert np.array_equal(planner.plan(obs, command="free").trajectories, planner.plan(obs).trajectories)
+    with pytest.raises(ConfigError, match="'left' asked of a planner that reads no command"):
+        planner.plan(obs, command="left")
+
+
+def test_the_onnx_graph_takes_the_free_command(runs):
+    obs = _obs(runs)
+    torch_planner, onnx_planner = Planner.load(runs / "free"), Planner.load(runs / "free", backend="onnx")
+    for c in COMMAND_NAMES:
+        np.testing.assert_allclose(onnx_planner.plan(obs, greedy=True, command=c).trajectories,
+                                   torch_planner.plan(obs, greedy=True, command=c).trajectories, atol=1e-3)
+    free = onnx_planner.plan(obs, greedy=True, command="free").trajectories
+    assert not np.allclose(free, onnx_planner.plan(obs, greedy=True, command="keep").trajectories, atol=1e-6)
+
+
+def test_the_closed_loop_tells_a_command_conditioned_planner_free(runs, tmp_path, monkeypatch):
+    """Online the observation builder has no future to derive a command from (its zeros: keep); the driver hands
+    over free to a run that has it, and the observation's keep to one of the 3 hindsight commands."""
+    seen: dict[str, list] = {}
+    real = Planner.plan
+
+    def spy(self, obs, *args, **kwargs):
+        seen.setdefault(str(self.cfg.encoder.command_free), []).append(np.asarray(obs["command"]).copy())
+        return real(self, obs, *args, **kwargs)
+
+    monkeypatch.setattr(Planner, "plan", spy)
+    assert main(["eval", "closed-loop", "--planner", f"free={runs / 'free'}", "--planner", f"three={runs / 'three'}",
+                 "--planner", f"free+select2={runs / 'free'}", "--episodes", "1", "--config",
+                 str(default_config_path("tiny/closed_loop.yaml")), "--set", "duration_s=1.0",
+                 "--out", str(tmp_path / "cl")]) == 0
+    free, three = np.concatenate(seen["True"]), np.concatenate(seen["False"])
+    assert len(free) >= 4 and (free == FREE_COMMAND).all() and (three == 0).all()
