@@ -46,3 +46,5 @@ anticipate_s: 0.0     # s: every vehicle (expert and traffic) also counts a car 
                       # moved on this long at its speed across the lane, lies in the lane: followers brake for a car
                       # moving in (a cut-in or a drift) before it crosses; 0: highway-env's rule (a car counts once its
                       # centre is less than 1 m outside the lane's edge)
+env_ranges: {}        # per-episode draws of env config keys, uniform in [low, high] over env_config (lanes_count,
+                      # vehicles_count as integers): configs/highway-diverse.yaml records every lane count and density

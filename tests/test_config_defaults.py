@@ -23,6 +23,7 @@ CLASSES = {
 }
 # files that are a variant of another's dataclass, not its defaults
 VARIANTS = {"highway-fast.yaml": "highway-fast-v0 recording (the defaults are highway.yaml's highway-v0)",
+            "highway-diverse.yaml": "a recording over lane counts, densities, speeds and hazards (highway-fast-v0 based)",
             "demo.yaml": "the demo's stages: data counts and configs of the whole pipeline run"}
 # file -> {dotted key: the shipped value}, each differing from its dataclass default for the reason given
 DOCUMENTED = {

@@ -42,6 +42,8 @@ from drivebet.io import atomic_path
 from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
 
 SOURCE = "highway-env"
+# env config keys that count things: ``env_ranges`` draws them as integers
+INTEGER_ENV_KEYS = frozenset({"lanes_count", "vehicles_count", "controlled_vehicles", "initial_lane_id"})
 
 
 @dataclass
@@ -64,10 +66,20 @@ class HighwayRecordConfig:
     # observer sees (a drift as much as a lane change); 0: highway-env's rule alone (a car counts once its centre is
     # less than 1 m outside the lane's edge; the same bytes as before this key)
     anticipate_s: float = 0.0
+    # per-episode draws of env config keys, uniform in [low, high] and applied over ``env_config`` (integers for the
+    # env's integer keys): e.g. {lanes_count: [2, 5], vehicles_density: [0.5, 2.5]} records every lane count and
+    # density in one run; drawn from a seed stream of their own (``env_draw_seed``); {}: none
+    env_ranges: dict[str, list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         check_env_id(self.env_id)
         check_env_config(self.env_id, self.env_config)
+        for key, span in self.env_ranges.items():
+            require(isinstance(span, (list, tuple)) and len(span) == 2
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in span),
+                    f"env_ranges.{key}", f"expected [low, high], got {span!r}")
+            require(span[0] <= span[1], f"env_ranges.{key}", f"expected low <= high, got {list(span)}")
+            check_env_config(self.env_id, {key: span[0]}, "env_ranges")
         if self.traffic_speed is not None:
             lo, hi = self.traffic_speed
             require(0 < lo <= hi, "traffic_speed", f"expected 0 < low <= high m/s, got {[lo, hi]}")
@@ -109,6 +121,26 @@ def events_seed(run_seed: int, episode: int) -> int:
 
 
 
+def env_draw_seed(run_seed: int, episode: int) -> int:
+    """Seed of one episode's draws of ``env_ranges`` (a stream of its own)."""
+    return int(np.random.SeedSequence([run_seed, episode]).generate_state(7)[6])
+
+
+def drawn_env_config(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> dict[str, Any]:
+    """``env_config`` with this episode's draws of ``env_ranges`` over it (``INTEGER_ENV_KEYS`` drawn as integers,
+    both bounds included)."""
+    if not cfg.env_ranges:
+        return cfg.env_config
+    rng = np.random.default_rng(env_draw_seed(run_seed, episode))
+    drawn = {}
+    for key, (lo, hi) in sorted(cfg.env_ranges.items()):
+        if key in INTEGER_ENV_KEYS:
+            drawn[key] = int(rng.integers(round(lo), round(hi) + 1))
+        else:
+            drawn[key] = round(float(rng.uniform(lo, hi)), 6)
+    return {**cfg.env_config, **drawn}
+
+
 def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.random.Generator) -> None:
     """Give every vehicle of ``vehicles`` a speed and IDM target speed drawn uniformly from ``speeds`` m/s."""
     for v, speed in zip(vehicles, rng.uniform(*speeds, size=len(vehicles)), strict=True):
@@ -118,7 +150,7 @@ def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.rando
 def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tuple[SceneMeta, pd.DataFrame]:
     """Simulate one episode with the expert ego; return its metadata and scene-log agent table."""
     env_seed, expert_seed = episode_seeds(run_seed, episode)
-    env = make_env(cfg.env_id, cfg.env_config, env_seed)
+    env = make_env(cfg.env_id, drawn_env_config(cfg, run_seed, episode), env_seed)
     ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
     road = env.unwrapped.road
     if cfg.anticipate_s > 0:
@@ -198,6 +230,9 @@ def _generator(cfg: HighwayRecordConfig, run_seed: int, episode: int, env_seed: 
     return {"config": to_dict(cfg), "run_seed": run_seed, "episode": episode, "env_seed": env_seed,
             "expert_seed": expert_seed, **({"noise_seed": noise_seed(run_seed, episode)} if cfg.noise.enabled else {}),
             **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {}),
+            **({"env_draw_seed": env_draw_seed(run_seed, episode),
+                "env_drawn": {k: drawn_env_config(cfg, run_seed, episode)[k] for k in sorted(cfg.env_ranges)}}
+               if cfg.env_ranges else {}),
             **({"cut_in_seed": cut_in_seed(run_seed, episode), "cutting_in": cut_ids} if cfg.cut_in.enabled else {}),
             **({"events_seed": events_seed(run_seed, episode), "events": events.log} if events is not None else {})}
 
