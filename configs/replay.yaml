@@ -16,3 +16,9 @@ idm:                      # reactive agents (--mode reactive): IDM along their l
   min_desired_speed: 1.0  # m/s, floor of the desired speed (the logged speed at the agent's point of its path)
   lookahead_m: 120.0      # m of path searched for a leader
   step_m: 2.0             # m between the path points searched
+video:                    # --video's top-down view (frame rate and stride: the closed-loop config's video.fps / every)
+  width: 800              # px
+  height: 320             # px
+  scale: 5.0              # px per m: 160 m x 64 m
+  ego_at: 0.3             # the ego's column as a fraction of the width (48 m behind, 112 m ahead)
+  hold_s: 1.5             # s the last frame (the crash) stays before the GIF loops

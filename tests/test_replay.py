@@ -69,20 +69,28 @@ def highway_log(tmp_path_factory):
     return out
 
 
-@pytest.fixture(scope="module")
-def stopped_car_log(tmp_path_factory):
+def write_stopped_car_log(folder):
     """A car stands in lane 0 130 m ahead of the ego's start; the logged ego changes to lane 1 from 2 s on."""
     specs = [AgentSpec(lane=0, x0=EGO_X0, speed=25.0, change_frame=20, change_to=1),
              AgentSpec(lane=0, x0=EGO_X0 + 130.0, speed=0.0),
              AgentSpec(lane=2, x0=EGO_X0 + 10.0, speed=24.0)]
-    return write_log(tmp_path_factory.mktemp("replay") / "stopped", [scene_from_specs("stopped", specs, 200)])
+    return write_log(folder / "stopped", [scene_from_specs("stopped", specs, 200)])
+
+
+def write_follower_log(folder):
+    """The ego at 25 m/s in lane 0 with a car 40 m behind it at the same speed, 20 s."""
+    specs = [AgentSpec(lane=0, x0=EGO_X0, speed=25.0), AgentSpec(lane=0, x0=EGO_X0 - 40.0, speed=25.0)]
+    return write_log(folder / "follower", [scene_from_specs("follower", specs, 200)])
+
+
+@pytest.fixture(scope="module")
+def stopped_car_log(tmp_path_factory):
+    return write_stopped_car_log(tmp_path_factory.mktemp("replay"))
 
 
 @pytest.fixture(scope="module")
 def follower_log(tmp_path_factory):
-    """The ego at 25 m/s in lane 0 with a car 40 m behind it at the same speed, 20 s."""
-    specs = [AgentSpec(lane=0, x0=EGO_X0, speed=25.0), AgentSpec(lane=0, x0=EGO_X0 - 40.0, speed=25.0)]
-    return write_log(tmp_path_factory.mktemp("replay") / "follower", [scene_from_specs("follower", specs, 200)])
+    return write_follower_log(tmp_path_factory.mktemp("replay"))
 
 
 def test_kinematics_match_highway_env_vehicle_step():

@@ -2,7 +2,8 @@
 
 Frames come from highway-env's own renderer (``render_mode="rgb_array"``, off-screen);
 the plan (red) and, under sample-and-select, the other proposals (light blue) are drawn
-on the image with highway-env's world-to-pixel mapping of that frame.
+on the image with highway-env's world-to-pixel mapping of that frame. ``record_video`` also drives a
+log replay with its own drawing recorder (``eval.replay.render``); ``write_gif`` writes every GIF.
 """
 
 from __future__ import annotations
@@ -12,13 +13,14 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
+from PIL import Image
 
 from drivebet.io import atomic_path
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import Decision
 from eval.closed_loop.frames import ego_to_world
-from eval.closed_loop.harness import EpisodeLog, run_episode, source_of
-from eval.closed_loop.world import HighwaySource
+from eval.closed_loop.harness import EpisodeLog, OnStep, run_episode, source_of
+from eval.closed_loop.world import HighwaySource, WorldSource
 
 PLAN_COLOUR = np.array([230, 30, 30], dtype=np.uint8)
 PROPOSAL_COLOUR = np.array([90, 170, 255], dtype=np.uint8)
@@ -56,6 +58,9 @@ def draw_polyline(image: np.ndarray, pixels: np.ndarray, colour: np.ndarray, thi
 class FrameRecorder:
     """``run_episode`` step callback: renders every ``every``-th step and draws the plans on it."""
 
+    hold_s = 0.0        # the GIF as ``write_gif`` writes it: no hold, each frame's own palette
+    palette = None
+
     def __init__(self, every: int) -> None:
         self.every = every
         self.count = 0
@@ -79,18 +84,46 @@ class FrameRecorder:
         self.frames.append(image)
 
 
-def record_video(driver, source: str | HighwaySource, run_seed: int, cfg: ClosedLoopConfig,
-                 out: str | Path) -> EpisodeLog:
-    """Drive episode ``cfg.video.episode`` of ``source`` (a highway-env id or a HighwaySource, e.g. a
-    scenario's) with rendering on and write it as a GIF at ``out``."""
-    v = cfg.video
-    screen = {"screen_width": v.screen_width, "screen_height": v.screen_height}
-    source = source_of(source, cfg)
-    source = dataclasses.replace(source, env_config={**source.env_config, **screen})
-    recorder = FrameRecorder(v.every)
-    log = run_episode(driver, source, run_seed, v.episode, cfg, render=True, on_step=recorder)
+def write_gif(frames: list[np.ndarray], out: str | Path, fps: int, hold_s: float = 0.0,
+              palette: list[tuple[int, int, int]] | None = None) -> None:
+    """Write ``frames`` (each (H, W, 3) uint8) as a looping GIF at ``out`` (atomically), ``fps`` frames a
+    second, the last one shown ``hold_s`` s longer (a crash stays on screen before the loop restarts).
+
+    ``palette`` (at most 256 RGB colours): every pixel is mapped to its nearest colour, no dithering (fast,
+    exact for frames drawn in those colours); None: each frame's own adaptive palette (rendered frames).
+    """
+    duration = [1000.0 / fps] * len(frames)
+    duration[-1] += 1000.0 * hold_s
     with atomic_path(out) as tmp:
-        iio.imwrite(tmp, np.stack(recorder.frames), extension=".gif", duration=1000.0 / v.fps, loop=0)
+        if palette is None:
+            iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=duration if hold_s else duration[0],
+                        loop=0)
+            return
+        flat = [c for rgb in palette for c in rgb]
+        table = Image.new("P", (1, 1))
+        table.putpalette(flat + flat[:3] * (256 - len(palette)))
+        images = [Image.fromarray(f).quantize(palette=table, dither=Image.Dither.NONE) for f in frames]
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0)
+
+
+def record_video(driver, source: str | WorldSource, run_seed: int, cfg: ClosedLoopConfig, out: str | Path,
+                 episode: int | None = None, recorder: OnStep | None = None) -> EpisodeLog:
+    """Drive episode ``episode`` (default ``cfg.video.episode``) of ``source`` (a highway-env id or a
+    WorldSource, e.g. a scenario's) with rendering on and write it as a GIF at ``out``.
+
+    ``recorder``: the step callback whose ``frames`` are written, with its ``hold_s`` and ``palette``
+    (``write_gif``); default a ``FrameRecorder`` of highway-env's renderer at ``cfg.video``'s screen size
+    (a log replay passes its own drawing one, ``eval.replay.render.ReplayRecorder``).
+    """
+    v = cfg.video
+    source = source_of(source, cfg)
+    if recorder is None:
+        screen = {"screen_width": v.screen_width, "screen_height": v.screen_height}
+        source = dataclasses.replace(source, env_config={**source.env_config, **screen})
+        recorder = FrameRecorder(v.every)
+    log = run_episode(driver, source, run_seed, v.episode if episode is None else episode, cfg, render=True,
+                      on_step=recorder)
+    write_gif(recorder.frames, out, v.fps, recorder.hold_s, recorder.palette)
     return log
 
 

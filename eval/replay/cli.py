@@ -3,7 +3,8 @@
 Example: ``drivebet eval replay --logs out/sumo_logs --planner cv --planner vqbet=runs/vqbet --mode reactive
 --horizon-s 15 --episodes 20 --seed 0 --out out/replay``. Rows: every ``--planner``, then the
 references ``log-tracked`` (the logged future through the tracker) and ``log`` (the logged driver,
-the score's progress reference). The report folder (metrics.json, report.md, PNG plots) is written
+the score's progress reference). The report folder (metrics.json, report.md, PNG plots, with ``--video``
+top-down GIFs of episode 0 and of each driver's first collisions: ``eval.replay.video``) is written
 under a temporary name and renamed when complete; bad input (a scene not in the logs, a planner
 whose observation the logs cannot feed, an unknown mode) stops before anything is written.
 """
@@ -30,6 +31,7 @@ from eval.closed_loop.report import write_report
 from eval.planner_spec import parse_planner_specs, spec_help
 from eval.replay.episodes import MODES, ReplayConfig, check_mode, replay_episodes
 from eval.replay.evaluate import check_feeds, evaluate_replay, history_s, observation_configs
+from eval.replay.video import DEFAULT_CRASHES, video_request, write_replay_videos
 from eval.replay.world import ReplaySource
 
 
@@ -57,6 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay config YAML: anchors, egos, IDM (default configs/replay.yaml)")
     add_driving_arguments(parser, "closed-loop config YAML: tracker, planner, metrics (default "
                           "configs/closed_loop.yaml)", "tracker.lookahead_min=4.0")
+    parser.add_argument("--video", action="store_true",
+                        help="also write top-down GIFs (road, agents, ego, its logged track, the plan) of the "
+                             "--video-episodes and of each driver's first --video-crashes collision episodes")
+    parser.add_argument("--video-episodes", nargs="*", type=int, default=None, metavar="I",
+                        help="with --video: episodes (0 = the first of the replayed selection) drawn for every "
+                             "driver (default 0; given without a value: only collision episodes)")
+    parser.add_argument("--video-crashes", type=int, default=None, metavar="N",
+                        help=f"with --video: also each driver's first N episodes with a collision "
+                             f"(default {DEFAULT_CRASHES})")
 
 
 def driver_specs(planners: list[str], data: str | None, runtime: str) -> list[DriverSpec]:
@@ -107,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
     episodes = spread(episodes, args.episodes)
     n = len(episodes)
     check_feeds(obs, episodes)
+    video = video_request(args.video, args.video_episodes, args.video_crashes, n)
     for spec in specs:
         spec.check()           # a damaged run folder fails here, before any episode is driven
     source = ReplaySource(tuple(episodes), mode, rcfg, name=f"replay {mode}: {', '.join(args.logs)}")
@@ -125,7 +137,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
+        if args.video:
+            result["videos"] = [str(out / name) for name in
+                                write_replay_videos(specs, source, args.seed, cfg, result, tmp, *video)]
         report = write_report(result, tmp)
         print(report.read_text())
-    print(f"wrote {out / 'report.md'}, metrics.json and plots")
+    print(f"wrote {out / 'report.md'}, metrics.json and plots" + (f", {len(result['videos'])} GIFs" if args.video else ""))
     return 0

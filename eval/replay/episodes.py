@@ -22,6 +22,7 @@ from drivebet.errors import ConfigError, DataError
 from drivebet.road import RoadGeometry
 from drivebet.scenelog import SceneMeta, read_scene_agents, read_scenes_index
 from eval.replay.idm import IDMConfig
+from eval.replay.render import ReplayVideoConfig
 
 MODES = ("non-reactive", "reactive")
 EGOS = ("recorded", "candidates")
@@ -29,7 +30,7 @@ EGOS = ("recorded", "candidates")
 
 @dataclass
 class ReplayConfig:
-    """Which episodes a scene log gives and how its agents react (configs/replay.yaml)."""
+    """Which episodes a scene log gives, how its agents react and how ``--video`` draws them (configs/replay.yaml)."""
 
     horizon_s: float = 15.0         # s driven from each anchor (less where the log ends sooner)
     history_s: float = 2.0          # s of logged ego track an anchor needs before it (the observation's history)
@@ -37,6 +38,7 @@ class ReplayConfig:
     min_duration_s: float = 5.0     # s of logged ego track an anchor needs after it
     egos: str = "recorded"          # "recorded": the recorder's ego (the ego candidates where a scene has none); "candidates": all
     idm: IDMConfig = field(default_factory=IDMConfig)
+    video: ReplayVideoConfig = field(default_factory=ReplayVideoConfig)   # --video's view
 
     def __post_init__(self) -> None:
         require(self.horizon_s > 0, "replay.horizon_s", "must be > 0")

@@ -66,11 +66,21 @@ def history_s(obs: dict[str, ObservationConfig]) -> float:
     return max([ObservationConfig().history_s, *(cfg.history_s for cfg in obs.values())])
 
 
+def replay_driver(key: DriverSpec | str, cfg: ClosedLoopConfig):
+    """The driver of a row: a planner (``DriverSpec``, built once per process) or a reference (``log``,
+    ``log-tracked``)."""
+    return REFERENCES[key]() if isinstance(key, str) else cached_driver(key, cfg)
+
+
+def replay_closed_loop_config(cfg: ClosedLoopConfig) -> ClosedLoopConfig:
+    """``cfg`` as a replay drives it: the episode length is the source's horizon, not ``duration_s``."""
+    return dataclasses.replace(cfg, duration_s=None)
+
+
 def run_replay_job(key: DriverSpec | str, source: ReplaySource, seed: int, episode: int,
                    cfg: ClosedLoopConfig) -> dict[str, Any]:
     """Drive one replay episode with a planner (``DriverSpec``) or a reference (``log``, ``log-tracked``)."""
-    driver = REFERENCES[key]() if isinstance(key, str) else cached_driver(key, cfg)
-    return episode_metrics(run_episode(driver, source, seed, episode, cfg), cfg.metrics)
+    return episode_metrics(run_episode(replay_driver(key, cfg), source, seed, episode, cfg), cfg.metrics)
 
 
 def evaluate_replay(specs: list[DriverSpec], source: ReplaySource, episodes: int, seed: int, cfg: ClosedLoopConfig,
@@ -89,7 +99,7 @@ def evaluate_replay(specs: list[DriverSpec], source: ReplaySource, episodes: int
         if labels.count(label) > 1 or label in REFERENCES:
             raise ConfigError(f"--planner: label {label!r} is given twice or names a reference row "
                               f"({', '.join(REFERENCES)})")
-    cfg = dataclasses.replace(cfg, duration_s=None)
+    cfg = replay_closed_loop_config(cfg)
     rows: list[DriverSpec | str] = [*specs, *REFERENCES]
     label_of = {row: row if isinstance(row, str) else row.label for row in rows}
     tasks = [Task(f"{label_of[row]}/{ep}", run_replay_job, (row, source, seed, ep, cfg))

@@ -107,13 +107,17 @@ class ReplayWorld:
         first = self.anchor - len(usable) + (int(gap[-1]) + 1 if len(gap) else 0)
         return self.scene.dense.state[first:self.anchor, self.ego_col, :4].astype(np.float64)
 
+    def agent_columns(self) -> np.ndarray:
+        """(N,) the scene's dense column of every ``agents`` row now, in the same order (the video's agent ids)."""
+        present = self.scene.dense.valid[self.frame] if self._idm is None else self._idm.active
+        return self._others[present[self._others]]
+
     def agents(self) -> tuple[np.ndarray, np.ndarray]:
         """Other agents now: ((N, 7) x, y, yaw, vx, vy, length, width world frame, (N,) int8 type)."""
+        cols = self.agent_columns()
         if self._idm is None:
-            cols = self._others[self.scene.dense.valid[self.frame, self._others]]
             return self.scene.dense.state[self.frame, cols][:, _BOX], self.scene.dense.agent_type[self.frame, cols]
-        boxes, active = self._idm.boxes()
-        cols = self._others[active[self._others]]
+        boxes, _ = self._idm.boxes()
         return boxes[cols], self._types[cols]
 
     def lane_plan(self, distances: np.ndarray) -> np.ndarray:
@@ -262,9 +266,8 @@ class ReplaySource:
         check_mode(self.mode)
 
     def make(self, run_seed: int, episode: int, render: bool = False) -> tuple[ReplayWorld, int, int]:
-        """(world, episode seed, expert seed) of episode ``episode`` (seeds as ``episode_seeds``)."""
-        if render:
-            raise ConfigError("replay: no renderer (--video drives highway-env only)")
+        """(world, episode seed, expert seed) of episode ``episode`` (seeds as ``episode_seeds``). ``render``
+        changes nothing: a replay's frames are drawn from the world's state (``eval.replay.render``)."""
         if not 0 <= episode < len(self.episodes):
             raise ConfigError(f"replay: episode {episode} asked, the selection holds {len(self.episodes)}")
         key = self.episodes[episode]
