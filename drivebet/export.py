@@ -23,8 +23,10 @@ numpy step beside the graph (``drivebet.onnx_planner``) only draws the uniforms 
 numpy Generator seeded by ``seed``. A kind whose ``MODEL_KINDS`` entry does not declare ``exports`` (ARBeT) is
 refused with its ``no_export`` reason.
 
-The folder is written under a temporary name and renamed when complete; the same run gives the
-same bytes.
+A VQ-BeT export also holds ``greedy.onnx`` (``drivebet.export_greedy``; config.json ``graph.greedy``): the
+batch-1 greedy plan alone - the closed loop's call - in about half the nodes, which ``OnnxPlanner`` runs
+for every B = 1 greedy plan. The folder is written under a temporary name and renamed when complete; the
+same run gives the same bytes.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ from torch import nn
 
 from drivebet.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_model
 from drivebet.errors import ConfigError
+from drivebet.export_greedy import GREEDY_FILE, greedy_graph, supports_greedy
+from drivebet.export_greedy import OUTPUTS as GREEDY_OUTPUTS
 from drivebet.io import atomic_path, write_json
 from drivebet.model import kernels
 from drivebet.model.registry import MODEL_KINDS
@@ -143,10 +147,12 @@ def export_unsupported(cfg: RunConfig) -> str | None:
 
 
 def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats: dict[str, Any],
-                where: str = "run") -> tuple[bytes, dict[str, Any]]:
-    """The ONNX graph of a loaded run (``load_model``'s four values) and the ``graph`` entry of the export's
-    config.json (file, opset, inputs, controls, outputs, and ``choices``: K of the codes drawn). A kind that cannot be exported is a
-    ConfigError naming ``where`` and saying why."""
+                where: str = "run") -> tuple[dict[str, bytes], dict[str, Any]]:
+    """The ONNX graphs of a loaded run (``load_model``'s four values), file name -> bytes (``model.onnx``, and
+    for VQ-BeT the batch-1 greedy ``greedy.onnx``: ``drivebet.export_greedy``), and the ``graph`` entry of
+    the export's config.json (file, opset, inputs, controls, outputs, ``choices``: K of the codes drawn,
+    ``greedy``: the greedy graph's file, inputs and outputs). A kind that cannot be exported is a ConfigError
+    naming ``where`` and saying why."""
     dims = header["dims"]
     reason = export_unsupported(cfg)
     if reason is not None:
@@ -179,7 +185,13 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
     }
     if "code_logits" in traced:
         entry["choices"] = int(traced["code_logits"].shape[-1])   # K: the codes (bins) a layer picks from
-    return data, entry
+    files = {GRAPH_FILE: data}
+    if supports_greedy(model):
+        one = example_inputs({k: obs_shapes[k] for k in entry["inputs"]}, batch=1, stats=stats)
+        files[GREEDY_FILE] = greedy_graph(model, normalizer, dims, {k: torch.from_numpy(v) for k, v in one.items()})
+        entry["greedy"] = {"file": GREEDY_FILE, "inputs": graph_input_names(files[GREEDY_FILE]),
+                           "outputs": list(GREEDY_OUTPUTS)}
+    return files, entry
 
 
 def graph_input_names(data: bytes) -> list[str]:
@@ -216,11 +228,12 @@ def export_run(run: str | Path, out: str | Path, fmt: str = "onnx") -> dict[str,
         raise ConfigError(f"--format {fmt!r}: only 'onnx' is written")
     run = Path(run)
     model, header, cfg, stats = load_model(run)
-    data, graph = graph_bytes(model, header, cfg, stats, str(run / CONFIG_FILE))
+    files, graph = graph_bytes(model, header, cfg, stats, str(run / CONFIG_FILE))
     config = export_header(header, stats, graph, hashlib.sha256((run / WEIGHTS_FILE).read_bytes()).hexdigest())
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
-        (tmp / GRAPH_FILE).write_bytes(data)
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
         write_json(tmp / CONFIG_FILE, config)
     return config
 
@@ -246,4 +259,7 @@ def run(args: argparse.Namespace) -> int:
           f"inputs {', '.join([*graph['inputs'], *graph['controls']])}; outputs {', '.join(graph['outputs'])})")
     print(f"checked against torch on {worst['observations']} random observations: greedy plans max |d| "
           f"{worst['max_abs_m']:.2e} m, codes equal: {worst['codes_equal']}")
+    if "greedy" in graph:
+        print(f"batch-1 greedy graph {graph['greedy']['file']} on {worst['greedy_observations']} of them, one at a "
+              f"time: max |d| {worst['greedy_max_abs_m']:.2e} m, codes equal: {worst['greedy_codes_equal']}")
     return 0

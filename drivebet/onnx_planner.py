@@ -51,7 +51,7 @@ class OnnxPlanner:
     """An exported plan graph in an onnxruntime session, with the numpy step around it (module docstring)."""
 
     def __init__(self, graph: bytes | str, config: dict[str, Any], where: str, device: str = "cpu",
-                 threads: int | None = None):
+                 threads: int | None = None, greedy_graph: bytes | str | None = None):
         self.config = config
         self.name: str = config["model"]
         try:
@@ -69,22 +69,38 @@ class OnnxPlanner:
         self.outputs = [o.name for o in self.session.get_outputs()]
         check_graph(config, self.inputs, where)
         self.plan_outputs = [k for k in ("trajectories", "codes", "probs") if k in self.outputs]
+        self.greedy = None if greedy_graph is None else self._greedy_session(greedy_graph)
 
-    def _session_for(self, fixed: dict[str, int]) -> Any:
-        """An onnxruntime session of the graph, with the dynamic axes in ``fixed`` (name -> size) set."""
+    def _session_for(self, fixed: dict[str, int], graph: bytes | str | None = None, name: str = GRAPH_FILE) -> Any:
+        """An onnxruntime session of the graph (or of ``graph``, the file ``name``), with the dynamic axes in
+        ``fixed`` (name -> size) set."""
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = self.threads
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3
-        for name, size in fixed.items():
-            opts.add_free_dimension_override_by_name(name, size)
+        for axis, size in fixed.items():
+            opts.add_free_dimension_override_by_name(axis, size)
         try:
-            return ort.InferenceSession(self.graph, sess_options=opts, providers=self.providers)
+            return ort.InferenceSession(self.graph if graph is None else graph, sess_options=opts,
+                                        providers=self.providers)
         except Exception as e:  # onnxruntime raises its own exception types for unreadable graphs
-            raise DataError(f"{self.where}: {GRAPH_FILE} unreadable (truncated or corrupt): "
+            raise DataError(f"{self.where}: {name} unreadable (truncated or corrupt): "
                             f"{str(e).strip().splitlines()[0]}") from None
+
+    def _greedy_session(self, graph: bytes | str) -> tuple[Any, list[tuple[str, str]], list[str]]:
+        """The batch-1 greedy graph's session (``drivebet.export_greedy``), its observation inputs (name, dtype)
+        and its outputs; DataError naming the config.json field it does not match."""
+        entry = self.config["graph"]["greedy"]
+        session = self._session_for({}, graph, str(entry.get("file", "the greedy graph")))
+        have = [i.name for i in session.get_inputs()]
+        want = [k for k in entry.get("inputs", []) if k != "primary_bias"]
+        if sorted(have) != sorted([*want, "primary_bias"]) or any(k not in self.config["graph"]["inputs"] for k in want):
+            raise DataError(f"{self.where}: field 'graph.greedy.inputs' is {entry.get('inputs')} but "
+                            f"{entry.get('file')} reads {have}")
+        inputs = [(k, self.config["graph"]["inputs"][k]["dtype"]) for k in want]
+        return session, inputs, [o.name for o in session.get_outputs()]
 
     def session_for(self, b: int, s: int) -> Any:
         """The session a (B, S) call runs in: at B = 1 (the closed loop's call) one with the batch and sample
@@ -111,7 +127,11 @@ class OnnxPlanner:
         for key in ("model", "run", "dims", "features", "graph"):
             if key not in config:
                 raise DataError(f"{cpath}: missing field '{key}'")
-        return cls(str(gpath), config, str(cpath), device, threads)
+        greedy = config["graph"].get("greedy")
+        if greedy is not None and not (folder / str(greedy.get("file"))).is_file():
+            raise DataError(f"{folder / str(greedy.get('file'))}: missing (config.json's 'graph.greedy' names it)")
+        return cls(str(gpath), config, str(cpath), device, threads,
+                   None if greedy is None else str(folder / greedy["file"]))
 
     @classmethod
     def from_model(cls, model: torch.nn.Module, header: dict[str, Any], cfg: RunConfig, stats: dict[str, Any],
@@ -119,8 +139,9 @@ class OnnxPlanner:
         """Export a loaded run (``load_model``'s values) in memory and plan with it: no file is written."""
         from drivebet.export import export_header
 
-        data, graph = graph_bytes(model, header, cfg, stats, where)
-        return cls(data, export_header(dict(header, model=cfg.model), stats, graph, None), where, device, threads)
+        files, graph = graph_bytes(model, header, cfg, stats, where)
+        return cls(files[GRAPH_FILE], export_header(dict(header, model=cfg.model), stats, graph, None), where,
+                   device, threads, files.get(graph.get("greedy", {}).get("file", "")))
 
     def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1, greedy: bool = False,
              temperature: float = 1.0, top_k: int | None = None, seed: int | None = None,
@@ -130,6 +151,8 @@ class OnnxPlanner:
         check_sampling(num_samples, temperature, top_k)
         obs = checked_observation(with_command(obs, command, self.cfg.encoder.commands), self.dims)
         b = obs["ego_state"].shape[0]
+        if b == 1 and greedy and self.greedy is not None:
+            return self._plan_greedy(obs, num_samples, primary_bias)
         feed = {k: np.asarray(obs[k], self.config["graph"]["inputs"][k]["dtype"]) for k in self.config["graph"]["inputs"]}
         if primary_bias is not None and "primary_bias" not in self.inputs:
             raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
@@ -145,6 +168,17 @@ class OnnxPlanner:
         return Plan(trajectories=np.asarray(traj, np.float32),
                     codes=None if "codes" not in out else out["codes"].astype(np.int64),
                     probs=None if "probs" not in out else out["probs"].astype(np.float32))
+
+    def _plan_greedy(self, obs: dict[str, np.ndarray], num_samples: int, primary_bias: np.ndarray | None) -> Plan:
+        """A batch-1 greedy plan in one run of the greedy graph (S greedy plans are S copies of it)."""
+        session, inputs, outputs = self.greedy
+        feed = {k: np.asarray(obs[k], dtype) for k, dtype in inputs}
+        feed["primary_bias"] = self._control("primary_bias", [1, int(self.config["graph"]["choices"])], None,
+                                             True, 1.0, None, primary_bias)
+        traj, codes, probs = session.run(outputs, feed)
+        if num_samples > 1:
+            traj, codes, probs = (np.repeat(a, num_samples, axis=1) for a in (traj, codes, probs))
+        return Plan(trajectories=traj, codes=codes, probs=probs)
 
     def _control(self, name: str, shape: list[int], rng: np.random.Generator | None, greedy: bool,
                  temperature: float, top_k: int | None, primary_bias: np.ndarray | None) -> np.ndarray:
@@ -214,16 +248,24 @@ def _dims_field(dims: dict[str, int], key: str, axis: int, value: int) -> str:
     return f"dims.{fields[axis - 1]}" if 0 < axis <= len(fields) else f"dims (for '{key}', {value})"
 
 
-def verify_export(planner: OnnxPlanner, run: str | Path, batch: int = 64, seed: int = 0) -> dict[str, Any]:
+def verify_export(planner: OnnxPlanner, run: str | Path, batch: int = 64, seed: int = 0,
+                  greedy_batch: int = 16) -> dict[str, Any]:
     """Greedy plans of ``planner`` against the torch planner of ``run`` on ``batch`` random observations of the
     run's layout, drawn from its normalisation statistics: the largest waypoint difference (m) and whether the
-    codes are all equal."""
+    codes are all equal; with a greedy graph the same (``greedy_*``) for the first ``greedy_batch`` of them
+    planned one at a time (batch 1: that graph's call)."""
     from drivebet.export import example_inputs
     from drivebet.planner import Planner
 
     torch_planner = Planner.load(run)
     obs = example_inputs(observation_shapes(planner.dims), batch, 1, seed, planner.config["stats"])
     a, b = torch_planner.plan(obs, greedy=True), planner.plan(obs, greedy=True)
-    return {"observations": batch, "max_abs_m": float(np.abs(a.trajectories - b.trajectories).max()),
-            "codes_equal": a.codes is None or bool(np.array_equal(a.codes, b.codes))}
+    out = {"observations": batch, "max_abs_m": float(np.abs(a.trajectories - b.trajectories).max()),
+           "codes_equal": a.codes is None or bool(np.array_equal(a.codes, b.codes))}
+    if planner.greedy is not None:                  # batch 1 runs in the greedy graph: each observation alone
+        one = [planner.plan({k: v[i:i + 1] for k, v in obs.items()}, greedy=True) for i in range(greedy_batch)]
+        out.update(greedy_observations=greedy_batch, greedy_max_abs_m=max(
+            float(np.abs(p.trajectories[0] - a.trajectories[i]).max()) for i, p in enumerate(one)),
+            greedy_codes_equal=all(np.array_equal(p.codes[0], a.codes[i]) for i, p in enumerate(one)))
+    return out
 

@@ -28,7 +28,9 @@ from eval.planner_spec import parse_planner_specs
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 KINDS = {"vqbet": ["rvq.residual=cv", "rvq.frame=lane", "encoder.objects=pooled"], "mlp": [], "bet": [],
-         "ditflow": ["ditflow.steps=4"], "arbet": []}
+         "ditflow": ["ditflow.steps=4"], "arbet": [],
+         # the tiny config's own VQ-BeT (object tokens, ego frame, no residual) with a command, flat heads, no offsets
+         "vqbet_tokens": ["encoder.use_command=true", "heads.sequential=false", "heads.offset=false"]}
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def runs(tmp_path_factory):
     data = record_and_build(root, 4, "{train: 0.5, val: 0.25, test: 0.25}")
     out = {"data": data}
     for kind, sets in KINDS.items():
-        cfg = load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig,
+        cfg = load_config(default_config_path(f"tiny/{kind.split('_')[0]}.yaml"), RunConfig,
                           ["train.steps=60", "train.rvq_steps=60", *sets])
         train(cfg, data, root / kind)
         out[kind] = root / kind
@@ -48,7 +50,7 @@ def runs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def exports(runs, tmp_path_factory):
     root = tmp_path_factory.mktemp("exported")
-    for kind in ("vqbet", "mlp", "bet", "ditflow"):
+    for kind in ("vqbet", "mlp", "bet", "ditflow", "vqbet_tokens"):
         assert main(["export", "--run", str(runs[kind]), "--out", str(root / kind)]) == 0
     return root
 
@@ -76,6 +78,46 @@ def test_exported_vqbet_gives_the_torch_planners_greedy_plans(runs, exports):
                                                                                        primary_bias=bias)
     assert (b.codes[..., 0] == 3).all() and np.array_equal(a.codes, b.codes)
     assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4
+
+
+def _rows(obs, i):
+    return {k: v[i:i + 1] for k, v in obs.items()}
+
+
+@pytest.mark.parametrize("kind", ["vqbet", "vqbet_tokens"])
+def test_the_batch_1_greedy_graph_gives_the_torch_planners_plan_on_every_test_sample(runs, exports, kind):
+    obs = load_samples(runs["data"], "test", keys=OBS_KEYS)
+    torch_planner, onnx_planner = Planner.load(runs[kind]), Planner.load(exports / kind)
+    config = json.loads((exports / kind / "config.json").read_text())
+    assert config["graph"]["greedy"]["file"] == "greedy.onnx" and onnx_planner.greedy is not None
+    assert ("command" in config["graph"]["greedy"]["inputs"]) == (kind == "vqbet_tokens")
+    a = torch_planner.plan(obs, greedy=True)
+    for i in range(len(obs["ego_state"])):
+        b = onnx_planner.plan(_rows(obs, i), greedy=True)
+        assert b.trajectories.shape == (1, 1, 12, 3) and b.trajectories.dtype == np.float32
+        assert np.abs(a.trajectories[i] - b.trajectories[0]).max() <= 1e-4
+        assert np.array_equal(a.codes[i], b.codes[0]) and b.codes.dtype == np.int64
+        assert np.abs(a.probs[i] - b.probs[0]).max() <= 1e-5
+    three = onnx_planner.plan(_rows(obs, 0), num_samples=3, greedy=True)
+    assert three.trajectories.shape == (1, 3, 12, 3) and (three.codes == three.codes[:, :1]).all()
+    bias = np.zeros((1, torch_planner.cfg.rvq.codebook_size), np.float32)
+    bias[0, 3] = 50.0                                              # the primary code forced through the bias
+    a, b = torch_planner.plan(_rows(obs, 1), greedy=True, primary_bias=bias), onnx_planner.plan(
+        _rows(obs, 1), greedy=True, primary_bias=bias)
+    assert b.codes[0, 0, 0] == 3 and np.array_equal(a.codes, b.codes)
+    assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4 and np.abs(a.probs - b.probs).max() <= 1e-5
+
+
+def test_the_greedy_graph_runs_the_decoder_where_the_codes_are_too_many_to_tabulate(runs, monkeypatch):
+    import drivebet.export_greedy
+
+    obs = load_samples(runs["data"], "test", limit=6, keys=OBS_KEYS)
+    monkeypatch.setattr(drivebet.export_greedy, "MAX_TABLE", 1)
+    planner, torch_planner = Planner.load(runs["vqbet"], backend="onnx"), Planner.load(runs["vqbet"])
+    a = torch_planner.plan(obs, greedy=True)
+    for i in range(6):
+        b = planner.plan(_rows(obs, i), greedy=True)
+        assert np.abs(a.trajectories[i] - b.trajectories[0]).max() <= 1e-4 and np.array_equal(a.codes[i], b.codes[0])
 
 
 def test_backend_onnx_on_a_run_folder_plans_as_its_export(runs, exports):
@@ -142,7 +184,7 @@ def test_draws_from_uniforms_follow_softmax_within_the_top_k():
 
 def test_export_repeats_the_same_bytes(runs, exports, tmp_path):
     assert main(["export", "--run", str(runs["vqbet"]), "--out", str(tmp_path / "again")]) == 0
-    for name in ("model.onnx", "config.json"):
+    for name in ("model.onnx", "greedy.onnx", "config.json"):
         assert (tmp_path / "again" / name).read_bytes() == (exports / "vqbet" / name).read_bytes()
 
 
@@ -179,6 +221,7 @@ def test_an_unknown_kind_exits_2_naming_the_config(runs, tmp_path, capsys):
     ("dims.lane_points", lambda c: c["dims"].update(lane_points=3)),
     ("features.ego_state", lambda c: c["features"]["ego_state"].pop()),
     ("graph.inputs.command", lambda c: c["graph"]["inputs"].update(command={"dtype": "int64", "shape": ["batch"]})),
+    ("graph.greedy.inputs", lambda c: c["graph"]["greedy"]["inputs"].pop(0)),
 ])
 def test_an_export_whose_config_does_not_match_its_graph_is_refused_naming_the_field(exports, tmp_path, field, edit):
     folder = tmp_path / "export"
@@ -190,6 +233,17 @@ def test_an_export_whose_config_does_not_match_its_graph_is_refused_naming_the_f
         Planner.load(folder)
     with pytest.raises(DataError, match=re.escape(f"'{field}'")):
         Planner.load(folder, backend="onnx")
+
+
+def test_an_export_without_its_greedy_graph_is_refused_naming_the_file(exports, tmp_path):
+    folder = tmp_path / "export"
+    shutil.copytree(exports / "vqbet", folder)
+    (folder / "greedy.onnx").unlink()
+    with pytest.raises(DataError, match=re.escape(str(folder / "greedy.onnx"))):
+        Planner.load(folder)
+    (folder / "greedy.onnx").write_bytes(b"not a graph")
+    with pytest.raises(DataError, match="greedy.onnx unreadable"):
+        Planner.load(folder)
 
 
 def test_an_observation_of_another_layout_is_refused_naming_the_field(runs, exports):
