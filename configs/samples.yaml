@@ -18,6 +18,11 @@ observation:
   neighbour_lookahead_s: 1.5  # s: a car whose offset, moved on this long at its speed across the lane, lies in the ego
                               # lane takes an ego-lane slot (a cut-in fills "ego_ahead" before it crosses; the same
                               # 1.5 s as the demo recordings' anticipate_s); 0: by its offset now
+  lane_ends: false         # true: ego_state (B, 14): + lane_end_ego / _left / _right, m along the road to where the
+                           # ego's lane and the lanes beside it end (acceleration lanes, lane drops; a lane that goes
+                           # on in its successor does not end), lane_ends_range where none ends that near, 0 where no
+                           # lane lies beside (drivebet/lane_ends.py); off: the samples of before, byte for byte
+  lane_ends_range: 200.0   # m, as far as lanes_ahead looks
 anchor_interval_s: 0.5
 min_future_s: 6.0          # keep only anchors with the full 6 s future
 min_history_s: 0.0         # a partial (masked) history is allowed

@@ -24,13 +24,14 @@ import numpy as np
 from drivebet.config import require
 from drivebet.ego_frame import EgoFrame, rotate_to_ego, to_ego_frame, to_world_frame
 from drivebet.errors import DataError
+from drivebet.lane_ends import LANE_END_FEATURES, lane_ends
 from drivebet.lane_features import LANE_ROWS, NEIGHBOUR_SLOTS, ego_lane_chain, lanes_ahead, neighbours
 from drivebet.perception import perceived_objects
 from drivebet.road import RoadGeometry, wrap_angle
 from drivebet.scenelog import Road
 
-__all__ = ["EGO_HISTORY_FEATURES", "EGO_STATE_FEATURES", "LANE_ROWS", "NEIGHBOUR_SLOTS", "OBJECT_FEATURES",
-           "ObservationConfig", "WorldSnapshot", "build_observation", "neighbour_features", "observation_features",
+__all__ = ["EGO_HISTORY_FEATURES", "EGO_STATE_FEATURES", "LANE_END_FEATURES", "LANE_ROWS", "NEIGHBOUR_SLOTS", "OBJECT_FEATURES",
+           "ObservationConfig", "WorldSnapshot", "build_observation", "ego_state_features", "neighbour_features", "observation_features",
            "rotate_to_ego", "to_ego_frame", "to_world_frame"]
 
 
@@ -67,6 +68,12 @@ class ObservationConfig:
     # across the lane for this long, lies in the ego lane (a car cutting in fills the slot of the car ahead before
     # it crosses, as a follower that anticipates lane changes sees it); 0: by its offset now
     neighbour_lookahead_s: float = 1.5
+    # three more ego_state columns (LANE_END_FEATURES, drivebet.lane_ends): m along the road to where the ego's lane
+    # and the lanes beside it end (an acceleration lane, a lane drop), lane_ends_range where none ends that near, 0
+    # where no lane lies beside. Off by default, the value of every config stored before the key existed (so it
+    # needs no LEGACY_OBSERVATION entry while the default stays off)
+    lane_ends: bool = False
+    lane_ends_range: float = 200.0   # m: as far as lanes_ahead looks (a 6 s plan at 33 m/s)
 
     def __post_init__(self) -> None:
         require(self.dt > 0, "dt", "must be > 0")
@@ -89,6 +96,7 @@ class ObservationConfig:
         require(self.neighbours or not self.neighbour_lookahead_s, "neighbour_lookahead_s", "needs neighbours: true")
         require(self.lanes_ahead_step > 0, "lanes_ahead_step", "must be > 0")
         require(self.lanes_ahead_points >= 1, "lanes_ahead_points", "must be >= 1")
+        require(self.lane_ends_range > 0, "lane_ends_range", "must be > 0 m")
 
     @property
     def track_len(self) -> int:
@@ -173,6 +181,11 @@ NEIGHBOUR_LATERAL_FEATURES = [   # with neighbour_lateral
 ]
 
 
+def ego_state_features(cfg: ObservationConfig) -> list[tuple[str, str]]:
+    """The ego_state columns (name, unit) of ``cfg``: ``EGO_STATE_FEATURES``, with ``lane_ends`` the three more."""
+    return EGO_STATE_FEATURES + (LANE_END_FEATURES if cfg.lane_ends else [])
+
+
 def neighbour_features(cfg: ObservationConfig) -> list[tuple[str, str]]:
     """The neighbour features (name, unit) of ``cfg``: gap and closing, with ``neighbour_lateral`` the two more."""
     return NEIGHBOUR_FEATURES + (NEIGHBOUR_LATERAL_FEATURES if cfg.neighbour_lateral else [])
@@ -188,7 +201,7 @@ def observation_features(cfg: ObservationConfig) -> dict[str, list[dict[str, str
     return {
         "ego_history": _named(EGO_HISTORY_FEATURES),
         "ego_history_mask": [{"name": "valid", "unit": f"bool, poses at t = {[round(t, 3) for t in times]} s"}],
-        "ego_state": _named(EGO_STATE_FEATURES),
+        "ego_state": _named(ego_state_features(cfg)),
         "objects": _named(OBJECT_FEATURES),
         "objects_mask": [{"name": "present", "unit": "bool, object slot filled"}],
         "command": [{"name": "command", "unit": "0 keep, 1 left, 2 right"}],
@@ -245,10 +258,11 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     return accel, yaw_rate
 
 
-def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig
-                ) -> dict[str, np.ndarray]:
-    """ego_history (B, H, 4) float32, ego_history_mask (B, H) and ego_state (B, 11) float32 of
-    ``build_observation``; ``lane``: ``RoadGeometry.project`` of the ego poses."""
+def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig,
+                ends: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """ego_history (B, H, 4) float32, ego_history_mask (B, H) and ego_state (B, 11 [+ 3]) float32 of
+    ``build_observation``; ``lane``: ``RoadGeometry.project`` of the ego poses; ``ends`` (B, 3) the lane-end
+    columns (``lane_ends``) or None."""
     track, tmask = snap.ego_track, snap.ego_track_mask
     idx = np.arange(cfg.history_steps) * cfg.history_stride
     hist = track[:, idx]                                                       # (B, H, 4)
@@ -263,6 +277,8 @@ def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray
         track[:, -1, 3], accel, yaw_rate, lane["lateral"], wrap_angle(frame.yaw - lane["heading"]),
         lane["lane_index"], lane["n_lanes"], lane["dist_left_edge"], lane["dist_right_edge"],
         snap.ego_size[:, 0], snap.ego_size[:, 1]], dtype=np.float64)          # (11, B)
+    if ends is not None:
+        ego_state = np.concatenate([ego_state, ends.T])                         # (14, B)
     return {"ego_history": ego_history, "ego_history_mask": hmask,
             "ego_state": ego_state.T.astype(np.float32, order="C")}
 
@@ -275,7 +291,7 @@ def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: Obser
     batches on one road pass the geometry once). Returns, in the ego frame at each anchor:
     ego_history (B, H, 4) float32 x, y, yaw, speed of the past poses (oldest first, zeros
     where missing); ego_history_mask (B, H) bool; ego_state (B, 11) float32 (see
-    ``EGO_STATE_FEATURES``); objects (B, K, 10) float32 (see ``OBJECT_FEATURES``), nearest
+    ``EGO_STATE_FEATURES``; with ``cfg.lane_ends`` (B, 14): ``LANE_END_FEATURES`` appended); objects (B, K, 10) float32 (see ``OBJECT_FEATURES``), nearest
     first; objects_mask (B, K) bool; command (B,) int64 (0 keep, 1 left, 2 right; zeros when
     None). With ``cfg.lanes_ahead``: lanes_ahead (B, 3, P, 2) float32 lane centre points (ego,
     left, right lane) every ``lanes_ahead_step`` m of arc length ahead of the ego's projection on
@@ -292,13 +308,16 @@ def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: Obser
     pose, speed = snap.ego_track[:, -1, :3], snap.ego_track[:, -1, 3]
     frame = EgoFrame(pose)
     lane = geom.project(pose[:, 0:2], pose[:, 2])
-    out = _ego_arrays(snap, frame, lane, cfg)
+    chain = ego_lane_chain(geom, lane, frame, cfg) if cfg.lanes_ahead or cfg.neighbours else None
+    ends = None
+    if cfg.lane_ends:
+        centre = None if chain is None else (chain.xy[:, chain.j0], chain.heading[:, chain.j0])
+        ends = lane_ends(geom, lane, pose[:, 0:2], cfg.lane_ends_range, centre)
+    out = _ego_arrays(snap, frame, lane, cfg, ends)
     objects, objects_mask = perceived_objects(snap, frame, speed, cfg)
     out.update(objects=objects.astype(np.float32), objects_mask=objects_mask,
                command=np.zeros(B, dtype=np.int64) if command is None
                else np.asarray(command, dtype=np.int64).reshape(B))
-    if cfg.lanes_ahead or cfg.neighbours:
-        chain = ego_lane_chain(geom, lane, frame, cfg)
     if cfg.lanes_ahead:
         out["lanes_ahead"], out["lanes_ahead_mask"] = lanes_ahead(geom, chain, frame, cfg.lanes_ahead_points)
     if cfg.neighbours:

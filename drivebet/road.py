@@ -320,16 +320,9 @@ class RoadGeometry:
         return {"xy": xy, "heading": self._heading[j], "width": self.widths[lane], "lane": lane, "s": s,
                 "valid": valid}
 
-    def abreast(self, xy: np.ndarray, heading: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Centre points of the lanes beside points on a lane centre.
-
-        xy (M, 2) world points, heading (M,) rad their lane's direction, offset (M,) m to the
-        left (negative: right), typically +-the lane width. The point ``offset`` m along the left
-        normal counts when it falls inside a lane (within half its width of the centre line; the
-        nearest such) that overlaps it and runs the same way (cos > ``align_cos``). Returns the centre
-        point (M, 2) of that lane abreast of ``xy`` (the offset point moved onto its centre
-        line; the offset point itself where none) and valid (M,) bool.
-        """
+    def beside(self, xy: np.ndarray, heading: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, Near]:
+        """``abreast``'s offset points (M, 2) and the lane it finds at each (one ``Near`` entry per point that has one:
+        ``point``, ``lane``, ``s`` on it, ``lateral`` of the offset point from its centre)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         heading = np.asarray(heading, dtype=np.float64).reshape(-1)
         offset = np.asarray(offset, dtype=np.float64).reshape(-1)
@@ -341,7 +334,19 @@ class RoadGeometry:
         inside = ((near.dist < self._half_width[near.lane]) & (near.s >= -1e-6)
                   & (near.s <= self._lane_end[near.lane])
                    & (np.cos(near.heading - heading[near.point]) > self.align_cos)).nonzero()[0]
-        near = near.take(inside[run_argmin(np.abs(near.lateral[inside]), run_starts(near.point[inside]))])
+        return q, near.take(inside[run_argmin(np.abs(near.lateral[inside]), run_starts(near.point[inside]))])
+
+    def abreast(self, xy: np.ndarray, heading: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre points of the lanes beside points on a lane centre.
+
+        xy (M, 2) world points, heading (M,) rad their lane's direction, offset (M,) m to the
+        left (negative: right), typically +-the lane width. The point ``offset`` m along the left
+        normal counts when it falls inside a lane (within half its width of the centre line; the
+        nearest such) that overlaps it and runs the same way (cos > ``align_cos``). Returns the centre
+        point (M, 2) of that lane abreast of ``xy`` (the offset point moved onto its centre
+        line; the offset point itself where none) and valid (M,) bool.
+        """
+        q, near = self.beside(xy, heading, offset)
         centre, valid = q.copy(), np.zeros(len(q), dtype=bool)
         p = near.point
         centre[p, 0], centre[p, 1] = q[p, 0] - near.lateral * -np.sin(near.heading), q[p, 1] - near.lateral * np.cos(near.heading)

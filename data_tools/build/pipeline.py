@@ -13,7 +13,7 @@ from data_tools.build.anchors import scene_anchors
 from data_tools.build.config import BuildConfig
 from data_tools.build.sample import row_shapes, scene_batches
 from data_tools.build.split import split_scenes, train_only
-from data_tools.build.stats import train_stats
+from data_tools.build.stats import ego_state_floor, train_stats
 from drivebet import parallel
 from drivebet.config import to_dict
 from drivebet.errors import DataError
@@ -188,13 +188,23 @@ def _fill_pass(pool: parallel.Pool, tables: list[SceneTable], split_of: dict[str
     return splits
 
 
+def stored_config(cfg: BuildConfig) -> dict[str, Any]:
+    """The build config as the manifest stores it; without the ``lane_ends`` keys while that is off, so a build
+    with it off writes the bytes of a build from before it existed (a stored config that lacks them reads off)."""
+    out = to_dict(cfg)
+    if not cfg.observation.lane_ends:
+        out["observation"] = {k: v for k, v in out["observation"].items() if k not in ("lane_ends", "lane_ends_range")}
+    return out
+
+
 def _manifest(cfg: BuildConfig, scenes: list[tuple[SceneMeta, Path]], assignment: dict[str, list[str]],
               splits: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     return {
         "features": sample_features(cfg),
-        "config": to_dict(cfg),
+        "config": stored_config(cfg),
         "scenes": [{"scene_id": m.scene_id, "source": m.source, "log_dir": str(f)} for m, f in scenes],
-        "stats": train_stats(splits["train"]) if len(splits["train"]["command"]) else None,
+        "stats": train_stats(splits["train"], ego_state_floor([f["name"] for f in observation_features(
+            cfg.observation)["ego_state"]])) if len(splits["train"]["command"]) else None,
         "gt_layout": GT_LAYOUT,
         "splits": {s: {"scenes": assignment[s], "gt_waypoints": cfg.observation.future_steps,
                        "commands": {c: int((a["command"] == i).sum()) for i, c in enumerate(COMMANDS)}}

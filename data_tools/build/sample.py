@@ -14,12 +14,12 @@ from data_tools.build.config import BuildConfig
 from data_tools.build.scene import DenseScene
 from drivebet.observation import (
     EGO_HISTORY_FEATURES,
-    EGO_STATE_FEATURES,
     LANE_ROWS,
     NEIGHBOUR_SLOTS,
     OBJECT_FEATURES,
     WorldSnapshot,
     build_observation,
+    ego_state_features,
     neighbour_features,
     to_ego_frame,
 )
@@ -175,7 +175,7 @@ def row_shapes(cfg: BuildConfig) -> dict[str, tuple[int, ...]]:
     """Per-sample shape of every dense (``ARRAYS``) and stored (``STORED``) samples array."""
     o = cfg.observation
     shapes = {"ego_history": (o.history_steps, len(EGO_HISTORY_FEATURES)), "ego_history_mask": (o.history_steps,),
-              "ego_state": (len(EGO_STATE_FEATURES),), "objects": (o.max_objects, len(OBJECT_FEATURES)),
+              "ego_state": (len(ego_state_features(o)),), "objects": (o.max_objects, len(OBJECT_FEATURES)),
               "objects_mask": (o.max_objects,), "target": (o.future_steps, 3),
               "target_mask": (o.future_steps,), "gt_boxes": (cfg.max_gt_agents, o.future_steps, 5),
               "gt_boxes_mask": (cfg.max_gt_agents, o.future_steps), "anchor_pose": (3,),

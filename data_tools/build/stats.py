@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from drivebet.lane_ends import LANE_END_FEATURES, LANE_END_STD_FLOOR
 from drivebet.normalize import OPTIONAL_STATS
 
 STATS_ROWS = 4096  # train samples per block of the statistics: float64 temporaries of a few MB
@@ -35,8 +36,9 @@ def _position_stats(x: np.ndarray, mask: np.ndarray, floor: float) -> dict[str, 
     return {"mean": mean.tolist(), "std": np.maximum(std, floor).tolist()}
 
 
-def _stats(x: np.ndarray, mask: np.ndarray) -> dict[str, list]:
-    """Per-feature mean and std (floored at 1e-3) over the rows where ``mask``; x (..., F) or (B, T, 3)."""
+def _stats(x: np.ndarray, mask: np.ndarray, floor: float | np.ndarray = 1e-3) -> dict[str, list]:
+    """Per-feature mean and std (floored at ``floor``, one or per feature) over the rows where ``mask``; x (..., F)
+    or (B, T, 3)."""
     def blocks(mean: np.ndarray | None = None) -> Iterator[np.ndarray]:
         per_row = int(np.prod(mask.shape[1:], dtype=np.int64))
         buf = np.empty((min(len(x), STATS_ROWS) * per_row + 1, *x.shape[mask.ndim:]))
@@ -55,7 +57,7 @@ def _stats(x: np.ndarray, mask: np.ndarray) -> dict[str, list]:
         mean, std = np.zeros(x.shape[mask.ndim:]), np.ones(x.shape[mask.ndim:])
     else:   # numpy's mean and std: sum / n, then sqrt(sum of squared deviations / n)
         mean = _row_sum(blocks()) / n
-        std = np.maximum(np.sqrt(_row_sum(blocks(mean)) / n), 1e-3)
+        std = np.maximum(np.sqrt(_row_sum(blocks(mean)) / n), floor)
     return {"mean": mean.tolist(), "std": std.tolist()}
 
 
@@ -75,12 +77,20 @@ def _row_sum(blocks: Iterator[np.ndarray]) -> np.ndarray:
     return total
 
 
-def train_stats(train: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Normalisation statistics of the train split (see drivebet/samples.py and contracts)."""
+def ego_state_floor(names: list[str]) -> np.ndarray:
+    """The std floor of each ego_state column ``names``: 1e-3, ``LANE_END_STD_FLOOR`` m for the lane-end columns
+    (a train split where no lane ends would otherwise turn a lane end ahead into thousands of stds)."""
+    ends = {n for n, _ in LANE_END_FEATURES}
+    return np.array([LANE_END_STD_FLOOR if n in ends else 1e-3 for n in names])
+
+
+def train_stats(train: dict[str, np.ndarray], ego_floor: float | np.ndarray = 1e-3) -> dict[str, Any]:
+    """Normalisation statistics of the train split (see drivebet/samples.py and contracts); ``ego_floor``: the
+    ego_state std floor (``ego_state_floor``)."""
     n = len(train["ego_state"])
     return {
         "ego_history": _stats(train["ego_history"], train["ego_history_mask"]),
-        "ego_state": _stats(train["ego_state"], np.ones(n, dtype=bool)),
+        "ego_state": _stats(train["ego_state"], np.ones(n, dtype=bool), ego_floor),
         "objects": _stats(train["objects"], train["objects_mask"]),
         "target": _position_stats(train["target"], train["target_mask"], 1e-3),
         **{k: _position_stats(train[k], train[m], OPTIONAL_STD_FLOOR) for k, m in OPTIONAL_STATS.items() if k in train},
