@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from drivebet.samples import SPLITS, load_samples, read_manifest
-from drivebet.scenelog import read_scenes_index
+from drivebet.scenelog import manifest_scene_metas
 
 SPEED_BINS = np.arange(0.0, 42.5, 2.5)                     # m/s
 GAP_BINS = np.array([0, 5, 10, 15, 20, 30, 40, 60, 80, 100], dtype=float)  # m
@@ -102,15 +102,8 @@ def coverage(folder: Path) -> dict[str, Any]:
     arrays = _sample_arrays(folder, manifest)
     per = sample_coverage(arrays, manifest)
     n = len(per["speed"])
-    metas: dict[str, dict[str, Any]] = {}
-    tags = []
-    for scene in manifest["scenes"]:
-        log_dir = scene["log_dir"]
-        if log_dir not in metas:
-            index = Path(log_dir) / "scenes.json"
-            metas[log_dir] = {m.scene_id: m for m in read_scenes_index(Path(log_dir))} if index.is_file() else {}
-        meta = metas[log_dir].get(scene["scene_id"])
-        tags.append([scene.get("source", "?")] + (scene_tags(meta) if meta is not None else ["log not found"]))
+    tags = [[scene.get("source", "?")] + (scene_tags(meta) if meta is not None else ["log not found"])
+            for scene, meta in zip(manifest["scenes"], manifest_scene_metas(manifest["scenes"]), strict=True)]
     per_scene = np.bincount(arrays["scene_index"], minlength=len(tags))
     scene_share = Counter()
     for t, count in zip(tags, per_scene, strict=True):

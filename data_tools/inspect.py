@@ -24,7 +24,7 @@ from data_tools.coverage import coverage, plot_coverage, print_coverage
 from drivebet.errors import DataError
 from drivebet.road import RoadGeometry, lane_changes
 from drivebet.samples import COMMANDS, SPLITS, load_samples, read_manifest
-from drivebet.scenelog import SceneMeta, read_scene_agents, read_scenes_index
+from drivebet.scenelog import manifest_scene_metas, read_scene_agents, read_scenes_index
 
 RANGE_KEYS = {"ego_history": "ego_history_mask", "ego_state": None, "objects": "objects_mask", "target": "target_mask"}
 SPEED_PERCENTILES = (0, 5, 25, 50, 75, 95, 100)
@@ -91,16 +91,10 @@ def recovery_mask(manifest: dict[str, Any], arrays: dict[str, np.ndarray], recov
     """(B,) bool: the sample's anchor lies 0..``recovery_s`` s after the last perturbed frame of a burst of
     its ego (``SceneMeta.perturbed`` of the scene logs named in the manifest); None when a log is gone."""
     scene_index, ego_id, anchor_t = (np.asarray(arrays[k]) for k in ("scene_index", "ego_id", "anchor_t"))
-    metas: dict[Path, dict[str, SceneMeta]] = {}
+    metas = manifest_scene_metas(manifest["scenes"])
     out = np.zeros(len(scene_index), dtype=bool)
     for si in np.unique(scene_index).tolist():
-        scene = manifest["scenes"][si]
-        log_dir = Path(scene["log_dir"])
-        if log_dir not in metas:
-            if not (log_dir / "scenes.json").is_file():
-                return None
-            metas[log_dir] = {m.scene_id: m for m in read_scenes_index(log_dir)}
-        meta = metas[log_dir].get(scene["scene_id"])
+        meta = metas[si]
         if meta is None:
             return None
         rows = np.flatnonzero(scene_index == si)
@@ -205,10 +199,8 @@ def _plot_sample(folder: Path, out: str, split: str, index: int) -> Path:
         raise DataError(f"--index {index}: split {split} of {folder} has {len(a['command'])} samples")
     sample = {k: np.asarray(v[index]) for k, v in a.items()}
     scene = manifest["scenes"][int(sample["scene_index"])]
-    log_dir = Path(scene["log_dir"])
-    road = None
-    if (log_dir / "scenes.json").is_file():
-        road = next((m.road for m in read_scenes_index(log_dir) if m.scene_id == scene["scene_id"]), None)
+    meta = manifest_scene_metas([scene])[0]
+    road = None if meta is None else meta.road
     command = COMMANDS[int(sample["command"])]
     title = (f"{scene['scene_id']} ego {int(sample['ego_id'])} t={float(sample['anchor_t']):.1f} s "
              f"command {command}" + ("" if road else " (road not found)"))

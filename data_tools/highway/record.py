@@ -150,7 +150,8 @@ def set_traffic_speed(vehicles: list, speeds: tuple[float, float], rng: np.rando
 def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tuple[SceneMeta, pd.DataFrame]:
     """Simulate one episode with the expert ego; return its metadata and scene-log agent table."""
     env_seed, expert_seed = episode_seeds(run_seed, episode)
-    env = make_env(cfg.env_id, drawn_env_config(cfg, run_seed, episode), env_seed)
+    env_config = drawn_env_config(cfg, run_seed, episode)
+    env = make_env(cfg.env_id, env_config, env_seed)
     ego = install_expert(env, np.random.default_rng(expert_seed), cfg.expert)
     road = env.unwrapped.road
     if cfg.anticipate_s > 0:
@@ -175,7 +176,7 @@ def record_episode(cfg: HighwayRecordConfig, run_seed: int, episode: int) -> tup
         ego_candidates=_ego_candidates(cfg, road, ego, agent_of, cut_ids, columns["agent_id"]), seed=env_seed,
         recorded_ego=ego_id, crashed=bool(ego.crashed), crash_frame=crash_frame,
         perturbed={agent_of[key]: iv for key, iv in bursts.intervals.items()},
-        generator=_generator(cfg, run_seed, episode, env_seed, expert_seed, cut_ids, events),
+        generator=_generator(cfg, run_seed, episode, env_seed, expert_seed, cut_ids, events, env_config),
         extra={"expert": ego.params.to_json(), "expert_lane_changes": dict(ego.stats), "end": end},
     )
     return meta, agents_frame(columns, scene_id)
@@ -224,14 +225,15 @@ def _ego_candidates(cfg: HighwayRecordConfig, road: Any, ego: Any, agent_of: dic
 
 
 def _generator(cfg: HighwayRecordConfig, run_seed: int, episode: int, env_seed: int, expert_seed: int,
-               cut_ids: list[int], events: CutInEvents | None) -> dict[str, Any]:
-    """``SceneMeta.generator``: the config and every seed that drew the episode, the cutting-in vehicles and the
-    scripted events' log (keys only for what is turned on)."""
+               cut_ids: list[int], events: CutInEvents | None, env_config: dict[str, Any]) -> dict[str, Any]:
+    """``SceneMeta.generator``: the config and every seed that drew the episode, the drawn env keys (of
+    ``env_config``, the episode's), the cutting-in vehicles and the scripted events' log (keys only for what is
+    turned on)."""
     return {"config": to_dict(cfg), "run_seed": run_seed, "episode": episode, "env_seed": env_seed,
             "expert_seed": expert_seed, **({"noise_seed": noise_seed(run_seed, episode)} if cfg.noise.enabled else {}),
             **({"traffic_seed": traffic_seed(run_seed, episode)} if cfg.traffic_speed is not None else {}),
             **({"env_draw_seed": env_draw_seed(run_seed, episode),
-                "env_drawn": {k: drawn_env_config(cfg, run_seed, episode)[k] for k in sorted(cfg.env_ranges)}}
+                "env_drawn": {k: env_config[k] for k in sorted(cfg.env_ranges)}}
                if cfg.env_ranges else {}),
             **({"cut_in_seed": cut_in_seed(run_seed, episode), "cutting_in": cut_ids} if cfg.cut_in.enabled else {}),
             **({"events_seed": events_seed(run_seed, episode), "events": events.log} if events is not None else {})}
