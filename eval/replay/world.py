@@ -8,8 +8,9 @@ as in the highway-env closed loop. The other agents
 
 - ``non-reactive``: replay their logged boxes exactly, frame by frame (they appear and disappear
   as in the log);
-- ``reactive``: follow their logged paths with IDM that sees the ego and the other agents ahead
-  (``eval.replay.idm``).
+- ``reactive``: follow their logged paths with IDM that sees the ego and the other agents ahead,
+  and yield before a logged lane change that the objects in the target lane leave no safe gap for
+  (``eval.replay.idm``; the road's lanes tell the lane change).
 
 Collisions: the ego's oriented box against every agent's at each 10 Hz step
 (``eval.metrics.collision.boxes_overlap``, strict overlap). The episode ends after
@@ -71,7 +72,7 @@ class ReplayWorld:
         if mode == "reactive":
             exclude = np.zeros(len(dense.agent_ids), dtype=bool)
             exclude[self.ego_col] = True
-            self._idm = IDMAgents(dense.state, dense.valid, frame, idm, exclude)
+            self._idm = IDMAgents(dense.state, dense.valid, frame, idm, exclude, self.geometry)
         self._driving: str | None = None            # "tracker" | "log", set by the driver's install
         self._tracker: TrackerConfig | None = None
         self._reference: Reference | None = None
