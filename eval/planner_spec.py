@@ -15,7 +15,9 @@ A spec is one of
 ``NAME@STEPS`` sets the integration steps of a kind whose run config has a ``<kind>.steps`` setting
 (DiTFlow's Euler steps: ``ditflow@10=runs/ditflow``), ``NAME+selectK`` drives closed-loop
 sample-and-select over K plans (kinds that sample: ``MODEL_KINDS[kind].samples``;
-``vqbet+select8=runs/vqbet``). The label is ``NAME[@STEPS][+selectK]``.
+``vqbet+select8=runs/vqbet``), ``NAME+route`` hands a command-conditioned run (``encoder.use_command``) the
+route's command at every replan instead of free (``eval.closed_loop.route``; ``vqcmd+route=runs/vqcmd``); both
+only where a command drives closed loop. The label is ``NAME[@STEPS][+selectK][+route]``.
 """
 
 from __future__ import annotations
@@ -38,14 +40,16 @@ EXPERTS = ("expert", "expert-tracked")   # references that only a command drivin
 RUNTIMES = ("torch", "onnx")         # --runtime: Planner.load's backend
 SPEC_HELP = ("NAME=RUN (kind from RUN/config.json), RUN (named after its folder), or a reference: cv"
              "{expert}; options on the name: NAME@STEPS (DiTFlow integration steps){select}; repeatable")
+ROUTE_HELP = ", NAME+route (a command-conditioned run told the route's left / right where it changes lanes)"
 _NAME = re.compile(r"[A-Za-z0-9_.:-]+")
-_OPTION = re.compile(r"@(?P<steps>\d+)|\+select(?P<select>\d+)")
+_OPTION = re.compile(r"@(?P<steps>\d+)|\+select(?P<select>\d+)|\+(?P<route>route)")
 
 
 def spec_help(expert: bool = False, select: bool = False) -> str:
     """The ``--planner`` help text of a command that drives the expert / takes ``+selectK``, or not."""
     return SPEC_HELP.format(expert=", expert, expert-tracked" if expert else "",
-                            select=", NAME+selectK (closed-loop sample-and-select over K plans)" if select else "")
+                            select=", NAME+selectK (closed-loop sample-and-select over K plans)" + ROUTE_HELP
+                            if select else "")
 
 
 def add_runtime_argument(parser: argparse.ArgumentParser) -> None:
@@ -64,8 +68,8 @@ def takes_steps(kind: str) -> bool:
 class PlannerSpec:
     """A planner as a command names it: ``name`` (the label's base), ``kind`` (a ``MODEL_KINDS`` kind, ``cv``
     or ``expert``), ``run`` (the run folder of a learned kind, else None), ``steps`` (integration steps, or
-    None for the run's own) and ``select_k`` (closed-loop sample-and-select plans; 0 = off). ``text`` is the
-    spec as written, for error messages."""
+    None for the run's own), ``select_k`` (closed-loop sample-and-select plans; 0 = off) and ``route`` (the
+    route's commands handed over in closed loop). ``text`` is the spec as written, for error messages."""
 
     name: str
     kind: str
@@ -73,6 +77,7 @@ class PlannerSpec:
     steps: int | None = None
     select_k: int = 0
     text: str = ""
+    route: bool = False
 
     def __post_init__(self) -> None:
         where = f"--planner {self.text or self.label!r}"
@@ -88,6 +93,9 @@ class PlannerSpec:
             raise ConfigError(f"{where}: +select{self.select_k} needs a planner that samples K >= 1 different "
                               f"plans, not {self.kind} (kinds that do: "
                               f"{[k for k, v in MODEL_KINDS.items() if v.samples]})")
+        if self.route and self.is_reference:
+            raise ConfigError(f"{where}: +route hands a command-conditioned run the route's commands; {self.kind} "
+                              f"reads none")
 
     @property
     def is_reference(self) -> bool:
@@ -96,9 +104,9 @@ class PlannerSpec:
 
     @property
     def label(self) -> str:
-        """The planner's name in reports: ``NAME[@STEPS][+selectK]``."""
+        """The planner's name in reports: ``NAME[@STEPS][+selectK][+route]``."""
         return (self.name + ("" if self.steps is None else f"@{self.steps}")
-                + (f"+select{self.select_k}" if self.select_k else ""))
+                + (f"+select{self.select_k}" if self.select_k else "") + ("+route" if self.route else ""))
 
     @property
     def overrides(self) -> dict[str, Any]:
@@ -147,8 +155,8 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
     from its config.json now.
 
     ``expert``: the command can drive the highway-env expert; ``select``: it drives closed loop, where
-    ``+selectK`` means something. Otherwise those are a ConfigError naming the spec, as are a malformed name,
-    an option the kind cannot take and a run folder that does not exist."""
+    ``+selectK`` and ``+route`` mean something. Otherwise those are a ConfigError naming the spec, as are a
+    malformed name, an option the kind cannot take and a run folder that does not exist."""
     where = f"--planner {text!r}"
     head, sep, target = text.partition("=")
     if not sep or "/" in head:
@@ -156,18 +164,21 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
     if not target or (sep and not head):
         raise ConfigError(f"{where}: expected NAME=RUN, RUN, or one of {list(REFERENCES)}")
     name, options = re.match(r"([^@+]*)(.*)", head).groups()
-    steps, select_k = None, 0
+    steps, select_k, route = None, 0, False
     for part in re.finditer(r"[@+][^@+]*", options):
         m = _OPTION.fullmatch(part.group())
         if m is None:
-            raise ConfigError(f"{where}: option {part.group()!r} is neither @STEPS nor +selectK")
+            raise ConfigError(f"{where}: option {part.group()!r} is neither @STEPS nor +selectK nor +route")
         if m["steps"] is not None:
             steps = int(m["steps"])
+        elif m["route"] is not None:
+            route = True
         else:
             select_k = int(m["select"])
-    if select_k and not select:
-        raise ConfigError(f"{where}: +select{select_k} is a closed-loop option (eval closed-loop, "
-                          f"bench closed-loop, data dagger); this command does not drive")
+    if (select_k or route) and not select:
+        option = f"+select{select_k}" if select_k else "+route"
+        raise ConfigError(f"{where}: {option} is a closed-loop option (eval closed-loop, eval scenarios, "
+                          f"eval replay, bench closed-loop, data dagger); this command does not drive")
     if _is_run(target):
         if not Path(target).is_dir():
             raise ConfigError(f"{where}: {target} is neither a run folder nor one of {list(REFERENCES)}")
@@ -181,7 +192,7 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
                           f"bench closed-loop and eval probes do)")
     if head and not _NAME.fullmatch(name):
         raise ConfigError(f"{where}: name {name!r} must be letters, digits and _ . : - only")
-    return PlannerSpec(name, kind, run, steps, select_k, text)
+    return PlannerSpec(name, kind, run, steps, select_k, text, route)
 
 
 def parse_planner_specs(texts: list[str] | None, *, expert: bool = False, select: bool = False) -> list[PlannerSpec]:

@@ -22,6 +22,7 @@ from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
 from eval.closed_loop.ensemble import blend_with_previous
 from eval.closed_loop.frames import ego_to_world, world_to_ego
 from eval.closed_loop.lane_plan import distances_at
+from eval.closed_loop.route import RouteConfig, free_command, route_command
 from eval.closed_loop.select import (
     brake_along,
     check_times,
@@ -144,15 +145,18 @@ class PlannerDriver(TrackingDriver):
     A command-conditioned run (one whose commands hold "free") is told "free" at every replan: the planner
     decides its lane changes, as a run without a command does. The observation builder's own command is 0
     (keep: it has no future to derive one from), which would forbid every lane change; a run with only the 3
-    hindsight commands still gets it, as before. A route (keep / left / right from the route ahead) is not
-    handed over yet: no world gives one.
+    hindsight commands still gets it, as before. With ``route`` (``--planner NAME+route``) the command comes
+    from the route at every replan instead (``eval.closed_loop.route``: left / right where the route changes
+    lanes, else that free or keep).
     """
 
     def __init__(self, planner, obs_cfg: ObservationConfig, planner_cfg: PlannerConfig,
-                 select_cfg: SelectConfig, select_k: int = 0) -> None:
+                 select_cfg: SelectConfig, select_k: int = 0, route: RouteConfig | None = None,
+                 label: str | None = None) -> None:
         super().__init__(obs_cfg)
         self.planner = planner
-        self.name = planner.name if select_k <= 0 else f"{planner.name}+select{select_k}"
+        self.name = (planner.name + (f"+select{select_k}" if select_k > 0 else "")
+                     + ("+route" if route is not None else ""))
         self.planner_cfg = planner_cfg
         self.select_cfg = select_cfg
         self.select_k = int(select_k)
@@ -162,6 +166,9 @@ class PlannerDriver(TrackingDriver):
         self._code: int | None = None
         self._planned_at = 0.0      # s since reset of the last plan of its own (planner.execute_s)
         self.command = np.array([FREE_COMMAND]) if "free" in planner_commands(planner) else None   # (class docstring)
+        self.route = route
+        # what the route's free is for this run (a ConfigError naming the planner when it reads no command)
+        self._free = None if route is None else free_command(planner, label or self.name)
 
     def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """Observation from the world -> the planner's plan (or the best of K sampled ones).
@@ -170,7 +177,7 @@ class PlannerDriver(TrackingDriver):
         together they seed the sampling, so an episode repeats exactly.
         """
         snap = snapshot(world, track)
-        obs = build_observation(snap, world.geometry, self.obs_cfg, self.command)
+        obs = build_observation(snap, world.geometry, self.obs_cfg, self.command_now(world))
         sample_seed = plan_seed(seed, replan)
         if self.select_k <= 0:
             now = world.time
@@ -208,6 +215,14 @@ class PlannerDriver(TrackingDriver):
         best = choose(scores, probs, sc.progress_tolerance, sc.consistency_weight, sc.lane_change_cost)
         self._previous = (ego_to_world(plans[best], pose), pose.copy(), now)
         return Decision(trajectory=plans[best], proposals=plans, chosen=best)
+
+    def command_now(self, world: World) -> np.ndarray | None:
+        """(1,) int64 the command handed to the planner now: the route's (``route_command``, free as the run
+        takes it) with a route, else the fixed one (None: the observation builder's keep)."""
+        if self.route is None:
+            return self.command
+        command = route_command(world, self.route, float(self.times[-1]))
+        return np.array([self._free if command == FREE_COMMAND else command])
 
     def _own_plan(self, obs: dict[str, np.ndarray], pose: np.ndarray, replan: int, seed: int,
                   now: float) -> np.ndarray:

@@ -24,6 +24,7 @@ from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode, source_of
 from eval.closed_loop.metrics import aggregate, episode_metrics
+from eval.closed_loop.route import RouteConfig, free_command
 from eval.closed_loop.world import WorldSource
 from eval.planner_spec import RUNTIMES, PlannerSpec
 
@@ -34,7 +35,8 @@ TIMING_KEYS = ("plan_s", "sim_s", "wall_s")  # wall-clock, kept out of the (repr
 class DriverSpec:
     """What to drive: a ``--planner`` spec's ``kind`` (expert, cv or a model kind), ``run`` folder,
     ``select_k`` (sample-and-select with K plans; 0 = off), ``steps`` (integration steps; None = the
-    run's own) and ``name`` (the label's base, default the kind), plus the samples folder ``data`` that
+    run's own), ``route`` (the route's commands handed over: ``eval.closed_loop.route``) and ``name`` (the
+    label's base, default the kind), plus the samples folder ``data`` that
     holds the run's observation config when the run folder lacks it, and the ``runtime`` running the
     network (``Planner.load``'s backend). ``DriverSpec.of`` makes one from a parsed ``PlannerSpec``."""
 
@@ -45,11 +47,12 @@ class DriverSpec:
     name: str = ""
     steps: int | None = None
     runtime: str = "torch"
+    route: bool = False
 
     def __post_init__(self) -> None:
         if self.runtime not in RUNTIMES:
             raise ConfigError(f"--runtime: {self.runtime!r} is not one of {list(RUNTIMES)}")
-        self.planner.label  # noqa: B018  (building the PlannerSpec checks kind, run, steps and select_k)
+        self.planner.label  # noqa: B018  (building the PlannerSpec checks kind, run, steps, select_k and route)
 
     @classmethod
     def of(cls, planner: PlannerSpec, data: str | None = None, runtime: str = "torch") -> DriverSpec:
@@ -57,23 +60,28 @@ class DriverSpec:
         reference's spec stays ``DriverSpec(kind)``, the one ``evaluate`` adds as the score's reference)."""
         if planner.is_reference:
             return cls(planner.kind, name="" if planner.name == planner.kind else planner.name)
-        return cls(planner.kind, planner.run, data, planner.select_k, planner.name, planner.steps, runtime)
+        return cls(planner.kind, planner.run, data, planner.select_k, planner.name, planner.steps, runtime,
+                   planner.route)
 
     @property
     def planner(self) -> PlannerSpec:
         """The planner spec this driver drives."""
-        return PlannerSpec(self.name or self.kind, self.kind, self.run, self.steps, self.select_k)
+        return PlannerSpec(self.name or self.kind, self.kind, self.run, self.steps, self.select_k,
+                           route=self.route)
 
     @property
     def label(self) -> str:
-        """The driver's name in reports: ``NAME[@STEPS][+selectK]`` (NAME default the kind)."""
+        """The driver's name in reports: ``NAME[@STEPS][+selectK][+route]`` (NAME default the kind)."""
         return self.planner.label
 
     def check(self) -> None:
         """Load a learned planner and its observation config once, so that a damaged run folder (or one
-        without its observation config) fails here, naming the file, before any episode is driven."""
+        without its observation config, or a run reading no command given ``route``) fails here, naming the
+        file or the planner, before any episode is driven."""
         if self.run is not None:
-            self.planner.build(runtime=self.runtime)
+            planner = self.planner.build(runtime=self.runtime)
+            if self.route:
+                free_command(planner, self.label)
             observation_config(self.run, self.data)
 
 
@@ -123,7 +131,8 @@ def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
     if planner.name != spec.kind:
         raise ConfigError(f"--planner {spec.label}: run {spec.run} holds a {planner.name!r} model, not {spec.kind!r}")
     obs_cfg, _ = observation_config(spec.run, spec.data)
-    return PlannerDriver(planner, obs_cfg, cfg.planner, cfg.select, spec.select_k)
+    return PlannerDriver(planner, obs_cfg, cfg.planner, cfg.select, spec.select_k,
+                         RouteConfig() if spec.route else None, spec.label)
 
 
 # per process: drivers built so far, by spec and the config they were built with (a second evaluation

@@ -1,0 +1,113 @@
+"""Route commands: the navigation command a route hands a command-conditioned planner at each replan.
+
+A planner trained with ``encoder.use_command`` reads keep / left / right (the samples' hindsight labels: the
+ego's net lane change over the plan's horizon) or free (the planner decides). ``--planner NAME+route=RUN``
+drives it with the command of the route, what a navigation system knows, instead of free at every replan:
+
+- on a highway-env road (``eval closed-loop``, ``eval scenarios``) the route is the road's lane graph ahead:
+  when the ego's lane ends within ``RouteConfig.lane_end_m`` m along the road (a lane drop, merge-v0's
+  acceleration lane: ``drivebet.lane_ends``) and a lane beside it goes on further, the command is that side
+  (the side whose lane goes on further; left on a tie); otherwise free. Once the ego is in the lane that goes
+  on, its lane no longer ends: free.
+- in log replay (``eval replay``; a world that replays a log, ``LoggedWorld``) the route is the logged ego's
+  own lane sequence: when the logged ego's lane changes over the next ``horizon_s`` s of its log sum to a net
+  move left / right (``drivebet.road.lane_changes``, counted as the hindsight labels are; a change into an
+  off-ramp's deceleration lane is one), the command is that side until the ego is in the lane the log moves
+  to (the ego already that many lanes to that side of the logged ego now); otherwise free. A log that keeps
+  its lane gives free, also where the ego has left the logged lane: the route says where to go, not where the
+  log drove.
+
+A run that reads only keep / left / right (``encoder.command_free`` false) gets keep where the route says free,
+as it does without a route.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from data_tools.highway.env import SIM_DT
+from drivebet.errors import ConfigError
+from drivebet.lane_ends import lane_ends
+from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
+from drivebet.planner import planner_commands
+from drivebet.road import RoadGeometry, lane_changes
+
+KEEP, LEFT, RIGHT = (COMMAND_NAMES.index(c) for c in ("keep", "left", "right"))
+
+
+@dataclass(frozen=True)
+class RouteConfig:
+    """Where a route gives a command: ``lane_end_m`` m ahead of a lane's end on a highway-env road; over the
+    next ``horizon_s`` s of a replayed log (None: the plan's horizon, the window of the hindsight labels)."""
+
+    lane_end_m: float = 150.0       # a 6 s plan at 25 m/s
+    horizon_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.lane_end_m > 0 or not (self.horizon_s is None or self.horizon_s > 0):
+            raise ConfigError(f"route: lane_end_m ({self.lane_end_m}) and horizon_s ({self.horizon_s}) must be > 0")
+
+
+@runtime_checkable
+class LoggedWorld(Protocol):
+    """A world that replays a log (``eval.replay.world.ReplayWorld``): the frame now, the last frame of the
+    logged ego's track and its logged poses ahead."""
+
+    geometry: RoadGeometry
+    frame: int
+    log_end: int
+
+    def ego_state(self) -> np.ndarray: ...
+
+    def logged_future(self, times: np.ndarray) -> np.ndarray: ...
+
+
+def free_command(planner: Any, label: str) -> int:
+    """The command id that lets ``planner`` decide (free; keep for a run of the 3 hindsight commands only);
+    a ConfigError naming ``--planner label`` when the planner reads no left / right command."""
+    commands = planner_commands(planner)
+    if "left" not in commands or "right" not in commands:
+        raise ConfigError(f"--planner {label}: +route hands the planner the route's commands, but it reads none "
+                          f"(a run trained with encoder.use_command: true does)")
+    return FREE_COMMAND if "free" in commands else KEEP
+
+
+def lane_end_command(geometry: RoadGeometry, state: np.ndarray, lane_end_m: float) -> int:
+    """LEFT / RIGHT when the ego's lane ends within ``lane_end_m`` m and the lane on that side goes on further,
+    else FREE_COMMAND; ``state`` (>= 3,) the ego's world x, y, yaw."""
+    xy = np.asarray(state[:2], dtype=np.float64)[None]
+    lane = geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
+    ego, left, right = lane_ends(geometry, lane, xy, lane_end_m)[0]      # m, clipped to [0, lane_end_m]
+    if ego >= lane_end_m or max(left, right) <= ego:
+        return FREE_COMMAND
+    return LEFT if left >= right else RIGHT
+
+
+def logged_route_command(geometry: RoadGeometry, logged: np.ndarray, ego: np.ndarray) -> int:
+    """LEFT / RIGHT when the logged ego's poses ``logged`` (F, 3: world x, y, yaw, now first) change lanes to a
+    net side and the ego (pose ``ego`` (>= 3,) now) is not yet that many lanes to that side of the logged ego
+    now, else FREE_COMMAND."""
+    logged = np.asarray(logged, dtype=np.float64)
+    ones = np.ones((len(logged), 1), dtype=bool)
+    net = int(lane_changes(geometry, logged[:, None, :2], logged[:, None, 2], ones).sum())
+    if net == 0:
+        return FREE_COMMAND
+    pair = np.stack([logged[0, :3], np.asarray(ego[:3], dtype=np.float64)])     # the logged ego now, the ego now
+    beside = int(lane_changes(geometry, pair[:, None, :2], pair[:, None, 2], ones[:2])[0, 0])
+    if (net - beside) * np.sign(net) <= 0:
+        return FREE_COMMAND
+    return LEFT if net > 0 else RIGHT
+
+
+def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float) -> int:
+    """The route's command id now (module docstring): from the log of a ``LoggedWorld`` over ``cfg.horizon_s``
+    (None: ``plan_horizon_s``) s, else from the lane graph of the world's road."""
+    state = world.ego_state()
+    if not isinstance(world, LoggedWorld):
+        return lane_end_command(world.geometry, state, cfg.lane_end_m)
+    horizon = plan_horizon_s if cfg.horizon_s is None else cfg.horizon_s
+    frames = min(round(horizon / SIM_DT), world.log_end - world.frame)     # the log's own frames, not extrapolated
+    return logged_route_command(world.geometry, world.logged_future(np.arange(frames + 1) * SIM_DT), state)

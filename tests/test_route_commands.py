@@ -1,0 +1,178 @@
+"""Route commands (``eval.closed_loop.route``, ``--planner NAME+route``): the lane graph ahead on a highway-env
+road, the logged ego's lane sequence in replay, and the driver handing them to a command-conditioned run."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from command_runs import known_samples, tiny_vqbet
+from synthetic import AgentSpec, scene_from_specs, write_log
+
+from drivebet import Planner
+from drivebet.cli import main
+from drivebet.config import default_config_path, load_config
+from drivebet.errors import ConfigError
+from drivebet.model.config import FREE_COMMAND
+from eval.closed_loop.config import ClosedLoopConfig
+from eval.closed_loop.evaluate import DriverSpec, make_driver
+from eval.closed_loop.harness import run_episode
+from eval.closed_loop.route import LEFT, RIGHT, RouteConfig, logged_route_command, route_command
+from eval.closed_loop.world import HighwaySource
+from eval.planner_spec import parse_planner_spec
+from eval.replay.episodes import ReplayConfig, load_scene, replay_episodes
+from eval.replay.idm import IDMConfig
+from eval.replay.world import ReplaySource, ReplayWorld
+
+LANE_DROP = "drivebet-lane-drop-v0"
+TINY_CL = default_config_path("tiny/closed_loop.yaml")
+
+
+def put(world, lane: tuple, s: float) -> None:
+    """Move the highway-env ego onto ``lane`` at ``s`` m along it (the route reads the ego's position only)."""
+    world.ego.position = np.asarray(world.env.road.network.get_lane(lane).position(s, 0.0), dtype=np.float64)
+
+
+def test_lane_drop_route_is_left_before_the_end_and_free_in_the_lane_that_goes_on():
+    """highway-env counts lanes from the left: lane 2 (the ego's, the right one) ends at x = 300 m, 200 m
+    ahead of the ego's start; lanes 0 and 1 go on."""
+    world, _, _ = HighwaySource(LANE_DROP, {"drop_distance": [200.0, 200.0], "vehicles_count": 0}).make(0, 0)
+    try:
+        near, far = RouteConfig(lane_end_m=150.0), RouteConfig(lane_end_m=250.0)
+        assert world.ego.lane_index == ("0", "1", 2) and world.ego_state()[0] == pytest.approx(100.0)
+        assert route_command(world, far, 6.0) == LEFT                # ends 200 m ahead: within 250 m
+        assert route_command(world, near, 6.0) == FREE_COMMAND       # not within 150 m
+        put(world, ("0", "1", 2), 160.0)                             # 140 m to the end
+        assert route_command(world, near, 6.0) == LEFT
+        put(world, ("0", "1", 2), 299.0)                             # 1 m before it
+        assert route_command(world, near, 6.0) == LEFT
+        put(world, ("0", "1", 1), 160.0)                             # in the lane that goes on: free
+        assert route_command(world, near, 6.0) == FREE_COMMAND
+        put(world, ("0", "1", 1), 320.0)                             # past the end
+        assert route_command(world, far, 6.0) == FREE_COMMAND
+    finally:
+        world.close()
+
+
+def test_merge_route_is_free_on_the_main_road_and_left_in_the_acceleration_lane():
+    """merge-v0: the acceleration lane ("b", "c", 2) runs 80 m from x = 230 m, right of lane 1, and ends."""
+    world, _, _ = HighwaySource("merge-v0").make(0, 0)
+    try:
+        cfg = RouteConfig()
+        assert world.ego.lane_index == ("a", "b", 1) and route_command(world, cfg, 6.0) == FREE_COMMAND
+        put(world, ("b", "c", 2), 20.0)                              # 60 m before its end
+        assert route_command(world, cfg, 6.0) == LEFT
+        put(world, ("b", "c", 1), 20.0)
+        assert route_command(world, cfg, 6.0) == FREE_COMMAND
+    finally:
+        world.close()
+
+
+def write_route_log(folder):
+    """Agent 0 drives in lane 1 at 25 m/s and changes right to lane 0 over frames 50-90 (across the lane line at
+    frame 70); agent 1 keeps lane 2 80 m ahead; 20 s on the synthetic 3-lane road (lane 0 the rightmost)."""
+    specs = [AgentSpec(lane=1, x0=50.0, speed=25.0, change_frame=50, change_to=0),
+             AgentSpec(lane=2, x0=130.0, speed=25.0)]
+    return write_log(folder / "route", [scene_from_specs("route", specs, 200)])
+
+
+@pytest.fixture(scope="module")
+def route_log(tmp_path_factory):
+    return write_route_log(tmp_path_factory.mktemp("route"))
+
+
+def replay_world(log, ego: int, frame: int) -> ReplayWorld:
+    return ReplayWorld(load_scene(str(log), "route"), ego, frame, "non-reactive", 15.0, IDMConfig())
+
+
+def test_replay_route_is_the_side_of_the_logged_lane_change_within_the_horizon(route_log):
+    cfg = RouteConfig()
+    world = replay_world(route_log, 0, 20)
+    assert route_command(world, cfg, 6.0) == RIGHT                           # frames 20-80 cross at 70
+    assert route_command(world, RouteConfig(horizon_s=3.0), 6.0) == FREE_COMMAND    # frames 20-50: not yet
+    assert route_command(replay_world(route_log, 1, 20), cfg, 6.0) == FREE_COMMAND  # agent 1 keeps its lane
+    world.replay_log()
+    while world.frame < 75:          # the logged ego is across: the change is behind it
+        world.step()
+    assert route_command(world, cfg, 6.0) == FREE_COMMAND
+
+
+def test_replay_route_is_free_once_the_ego_is_in_the_lane_the_log_moves_to(route_log):
+    world = replay_world(route_log, 0, 20)
+    logged = world.logged_future(np.arange(61) * 0.1)                      # (61, 3) frames 20-80
+    x = logged[0, 0]
+    assert logged_route_command(world.geometry, logged, np.array([x, 3.5, 0.0])) == RIGHT      # with the log
+    assert logged_route_command(world.geometry, logged, np.array([x + 20.0, 7.0, 0.0])) == RIGHT  # left of it
+    assert logged_route_command(world.geometry, logged, np.array([x + 5.0, 0.0, 0.0])) == FREE_COMMAND  # there
+    keeps = replay_world(route_log, 1, 20).logged_future(np.arange(61) * 0.1)
+    assert logged_route_command(world.geometry, keeps, np.array([keeps[0, 0], 3.5, 0.0])) == FREE_COMMAND
+
+
+@pytest.fixture(scope="module")
+def cmd_run(tmp_path_factory, known_log):
+    """A tiny command-conditioned VQ-BeT (free, keep, left, right) on the known scene's samples."""
+    root = tmp_path_factory.mktemp("route_run")
+    known_samples(known_log, root / "samples")
+    return tiny_vqbet(root / "samples", root / "cmd", 30, "encoder.use_command=true")
+
+
+@pytest.fixture
+def commands_seen(monkeypatch):
+    """Every command array ``Planner.plan`` is handed, in call order."""
+    seen: list[np.ndarray] = []
+    real = Planner.plan
+
+    def spy(self, obs, *args, **kwargs):
+        seen.append(np.asarray(obs["command"]).copy())
+        return real(self, obs, *args, **kwargs)
+
+    monkeypatch.setattr(Planner, "plan", spy)
+    return seen
+
+
+def test_the_driver_hands_the_route_command_to_the_planner(cmd_run, route_log, commands_seen):
+    cfg = dataclasses.replace(load_config(TINY_CL, ClosedLoopConfig), duration_s=2.0)
+    drop = HighwaySource(LANE_DROP, {"drop_distance": [100.0, 100.0]})          # ends 100 m ahead: within 150
+    route = make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd", route=True), cfg)
+    assert route.name == "vqbet+route"
+    run_episode(route, drop, 0, 0, cfg)
+    assert len(commands_seen) == 4 and commands_seen[0].tolist() == [LEFT]
+    assert {int(c[0]) for c in commands_seen} <= {LEFT, FREE_COMMAND}
+    commands_seen.clear()
+    run_episode(make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd"), cfg), drop, 0, 0, cfg)
+    assert len(commands_seen) == 4 and all(c.tolist() == [FREE_COMMAND] for c in commands_seen)
+    commands_seen.clear()
+    rcfg = ReplayConfig(horizon_s=2.0)
+    replay = ReplaySource(tuple(replay_episodes([str(route_log)], None, rcfg)), "non-reactive", rcfg)
+    assert replay.episodes[0].frame == 20 and replay.episodes[0].ego == 0
+    run_episode(route, replay, 0, 0, cfg)
+    assert len(commands_seen) == 4 and commands_seen[0].tolist() == [RIGHT]
+
+
+def test_replay_cli_drives_a_route_row_beside_the_free_one(cmd_run, route_log, tmp_path, commands_seen):
+    out = tmp_path / "replay"
+    assert main(["eval", "replay", "--logs", str(route_log), "--planner", f"cmd+route={cmd_run}",
+                 "--planner", f"cmd={cmd_run}", "--horizon-s", "1.0", "--episodes", "1", "--config",
+                 str(TINY_CL), "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["order"][:2] == ["cmd+route", "cmd"]
+    # in order: the route row's 2 replans (the log changes right within 6 s), then the free row's
+    assert [int(c[0]) for c in commands_seen] == [RIGHT, RIGHT, FREE_COMMAND, FREE_COMMAND]
+
+
+def test_route_is_a_closed_loop_option_of_a_command_conditioned_run(cmd_run, pipeline, tmp_path, capsys):
+    spec = parse_planner_spec(f"v+route+select2={cmd_run}", select=True)
+    assert (spec.label, spec.route, spec.select_k) == ("v+select2+route", True, 2)
+    assert DriverSpec.of(spec).route and DriverSpec.of(spec).label == "v+select2+route"
+    with pytest.raises(ConfigError, match=r"\+route is a closed-loop option"):
+        parse_planner_spec(f"v+route={cmd_run}")                      # open loop, probes: nothing drives
+    with pytest.raises(ConfigError, match=r"\+route hands a command-conditioned run .*; cv reads none"):
+        parse_planner_spec("c+route=cv", select=True)
+    mlp = pipeline / "run"                                             # the tiny MLP: use_command false
+    assert main(["eval", "closed-loop", "--planner", f"m+route={mlp}", "--episodes", "1", "--config",
+                 str(TINY_CL), "--out", str(tmp_path / "cl")]) == 2
+    assert "--planner m+route: +route hands the planner the route's commands, but it reads none" \
+        in capsys.readouterr().err
+    assert not (tmp_path / "cl").exists()
