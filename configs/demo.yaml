@@ -30,15 +30,22 @@ sumo:
   count: 6                  # scenes
   workers: 2
 samples: samples.yaml
+# Training: one run after the other, each on 2 threads with the C kernels (drivebet/model/kernels, compiled with
+# the machine's cc; without one the torch ops run). On a 2-core AMD EPYC without AVX-512/bf16 a VQ-BeT stage-2
+# step took 245 ms at 1 thread, 96 ms at 2 threads with the kernels (`drivebet bench model --kernels`,
+# 2026-12-23); the two runs side by side at 1 thread each took 1,262 s, the demo's largest stage.
 vqbet:
   config: vqbet.yaml
-  overrides: []
+  overrides: [train.threads=2]
+  kernels: "1"              # DRIVEBET_KERNELS of this training only ("0": torch ops, the configs' default)
 mlp:
   config: mlp.yaml
-  overrides: []
-side_by_side: true          # the MLP trains in a second process while VQ-BeT trains (one thread each)
-dagger:                     # one DAgger round: the trained VQ-BeT drives, the expert labels what it would do
-  episodes: 20              # highway-fast-v0 episodes driven (0: no DAgger round)
+  overrides: [train.threads=2]
+  kernels: "1"
+side_by_side: false         # true: the MLP trains in a second process while VQ-BeT trains (then train.threads=1)
+dagger:                     # a DAgger round: the trained VQ-BeT drives, the expert labels what it would do
+  episodes: 0               # highway-fast-v0 episodes driven; 0: no DAgger round (the demo's round left greedy
+                            # VQ-BeT's closed-loop score at 0.87 -> 0.87, issue 27; 20 episodes add ~6 min)
   seed: 2000                # traffic neither the recordings nor the closed-loop evaluation use
   label_every_s: 1.0
   anticipate_s: 1.5         # the labelling branches anticipate cut-ins as the recordings' teacher did (anticipate_s)
@@ -56,7 +63,7 @@ closed_loop:
   config: closed_loop.yaml
   env: highway-fast-v0
   seed: 1000                # closed-loop episodes start from traffic the recordings never saw
-  episodes: 20
+  episodes: 10              # stock highway-fast-v0 traffic no longer separates planners: the suite slice does
   select: 8                 # VQ-BeT with sample-and-select over 8 plans
   workers: 2
   video: true
@@ -64,12 +71,13 @@ closed_loop:
 scenarios:                  # a slice of the hard scenario suite (eval scenarios): scripted hazards in highway-env
   suite: hard               #   traffic, the learned planners beside expert, expert-tracked and cv
   scenarios: [cut-in, hard-brake, stopped-car]
-  episodes: 10
+  episodes: 8
   seed: 7000                # neither the recordings' nor the closed loop's seeds
   workers: 2
 replay:                     # log replay (eval replay) of the recorded test scenes: the ego starts at the logged
-  episodes: 40              #   driver's state, the other agents follow their logged paths with IDM; 40 of the
-                            #   test scenes' (scene, ego, anchor) episodes spread evenly over them
+  episodes: 20              #   driver's state, the other agents follow their logged paths with IDM; 20 of the
+                            #   test scenes' (scene, ego, anchor) episodes spread evenly over them (40: 312 s
+                            #   of the demo's wall time on 2 cores)
   mode: reactive
   horizon_s: 15.0
   workers: 2

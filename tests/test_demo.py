@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 from pathlib import Path
 
 from drivebet.cli import main
@@ -19,11 +20,20 @@ def _finite_numbers(obj):
         yield obj
 
 
-def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp_path, capsys):
+def test_tiny_demo_writes_every_report_with_finite_figures_and_reuses_stages(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DRIVEBET_KERNELS", raising=False)
     out = tmp_path / "demo"
     assert main(["demo", "--config", str(default_config_path("tiny/demo.yaml")), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| vqbet |" in printed and "| expert |" in printed  # the summary table
+    # vqbet.kernels "1": VQ-BeT's training (in this process) and its DAgger round's (a second process) had
+    # DRIVEBET_KERNELS=1, the MLP's (kernels "0") had not, and the environment is as it was after the demo
+    done = [line for line in printed.splitlines() if " steps in " in line and "runs/vqbet" in line]
+    assert done and all("C kernels off" not in line and "C kernels" in line for line in done), done
+    assert "C kernels off" in (out / "stage_logs" / "train_mlp.log").read_text()
+    d1_log = (out / "stage_logs" / "DAgger_round_1_train.log").read_text()
+    assert "C kernels" in d1_log and "C kernels off" not in d1_log
+    assert "DRIVEBET_KERNELS" not in os.environ
 
     for rel in ["logs/highway/scenes.json", "logs/highway_fast/scenes.json", "logs/sumo/scenes.json",
                 "samples/manifest.json",

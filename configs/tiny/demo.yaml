@@ -22,6 +22,7 @@ sumo:
 samples: samples.yaml
 vqbet:
   config: vqbet.yaml
+  kernels: "1"              # the C kernels in VQ-BeT's trainings (and its DAgger round's), not the MLP's
 mlp:
   config: mlp.yaml
 side_by_side: true

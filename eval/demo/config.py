@@ -27,6 +27,10 @@ class FastTrafficStage(SourceStage):
 class TrainStage:
     config: str = "vqbet.yaml"
     overrides: list[str] = field(default_factory=list)
+    # DRIVEBET_KERNELS for this training (drivebet/model/kernels: "1" all C kernels, "0" torch ops only, or a
+    # list such as "attention,pool"); the process's own DRIVEBET_KERNELS, where set, wins. Only the training
+    # stage sees it: planning and evaluation run the torch ops as before
+    kernels: str = "0"
 
 
 @dataclass
@@ -123,6 +127,9 @@ class DemoConfig:
         require(self.open_loop.samples >= 1, "open_loop.samples", "must be >= 1")
         require(self.closed_loop.episodes >= 1, "closed_loop.episodes", "must be >= 1")
         require(self.closed_loop.select >= 0, "closed_loop.select", "must be >= 0")
+        for name in ("vqbet", "mlp"):
+            require(bool(getattr(self, name).kernels.strip()), f"{name}.kernels",
+                    'must be "0", "1" or a list of kernel names')
         require(self.dagger.episodes >= 0, "dagger.episodes", "must be >= 0")
         require(self.dagger.repeat >= 1, "dagger.repeat", "must be >= 1")
         require(self.dagger.label_every_s > 0, "dagger.label_every_s", "must be > 0")

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,7 +74,8 @@ class StageRunner:
         print(f"\n$ drivebet {' '.join(argv)}", flush=True)
         from drivebet.cli import main
 
-        rc = main(argv)
+        with _environment(stage.env):
+            rc = main(argv)
         if rc != 0:
             raise DrivebetError(f"demo stage `drivebet {' '.join(argv[:2])}` failed with exit code {rc}")
         _mark_trained(stage)
@@ -86,7 +90,7 @@ class StageRunner:
         argv = _command(stage)
         print(f"[demo] {stage.name} in the background (output: {log}) ...\n$ drivebet {' '.join(argv)}", flush=True)
         t0 = time.perf_counter()
-        with log.open("w") as f:
+        with log.open("w") as f, _environment(stage.env):
             proc = subprocess.Popen([sys.executable, "-m", "drivebet.cli", *argv], stdout=f, stderr=subprocess.STDOUT)
         ended: list[float] = []   # when the process exited: its own wall time, whenever the demo gets to wait
         waiter = threading.Thread(target=lambda: (proc.wait(), ended.append(time.perf_counter())), daemon=True)
@@ -105,6 +109,19 @@ class StageRunner:
         self.times[job.stage.name] = max(0.0, job.ended[0] - t_wait)
         self.own[job.stage.name] = job.ended[0] - job.start
         self._save()
+
+
+@contextlib.contextmanager
+def _environment(env: dict[str, str] | None) -> Iterator[None]:
+    """``env`` set in ``os.environ`` for the block (a variable the process already has keeps its value), then
+    the environment as it was."""
+    added = {k: v for k, v in (env or {}).items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
 
 
 def _skip(stage: Stage) -> bool:

@@ -28,6 +28,7 @@ class Stage:
     inputs: tuple[Path, ...] = ()
     background: bool = False
     resume: list[str] | None = None
+    env: dict[str, str] | None = None   # environment variables set for this stage only (unless already set)
 
 
 def demo_stages(cfg: DemoConfig, out: Path, base: Path) -> list[Stage]:
@@ -41,11 +42,12 @@ def demo_stages(cfg: DemoConfig, out: Path, base: Path) -> list[Stage]:
         *recordings,
         Stage("build samples", ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs),
                                 "--out", str(samples)], samples, "manifest.json", logs),
-        # every training runs at its config's fixed thread count (train.threads: 1), so its bits do not depend
-        # on the machine's cores or on the job beside it
+        # every training runs at a fixed thread count (train.threads: the configs' 1, the demo's 2), so its bits
+        # do not depend on the machine's cores or on the job beside it (the C kernels: on the CPU's instruction set)
         _train_stage("train mlp", runs["mlp"], samples, _resolve(cfg.mlp.config, base), cfg.mlp.overrides,
-                     background=cfg.side_by_side),
-        _train_stage("train vqbet", runs["vqbet"], samples, _resolve(cfg.vqbet.config, base), cfg.vqbet.overrides),
+                     background=cfg.side_by_side, kernels=cfg.mlp.kernels),
+        _train_stage("train vqbet", runs["vqbet"], samples, _resolve(cfg.vqbet.config, base), cfg.vqbet.overrides,
+                     kernels=cfg.vqbet.kernels),
     ]
     if cfg.dagger.episodes:
         runs["vqbet_dagger1"] = out / "runs" / "vqbet_dagger1"
@@ -83,7 +85,7 @@ def _dagger_stages(cfg: DemoConfig, out: Path, base: Path, logs: tuple[Path, ...
              "--out", str(samples_d1)]
     train = _train_stage("DAgger round 1: train", runs["vqbet_dagger1"], samples_d1, _resolve(cfg.vqbet.config, base),
                          [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}", f"train.repeat={{dagger: {d.repeat}}}",
-                          *d.overrides], background=True, reads=(runs["vqbet"],))
+                          *d.overrides], background=True, reads=(runs["vqbet"],), kernels=cfg.vqbet.kernels)
     return [Stage("DAgger round 1: drive", drive, dagger_logs, "scenes.json", (runs["vqbet"],)),
             Stage("DAgger round 1: build", build, samples_d1, "manifest.json", (*logs, dagger_logs)),
             train]
@@ -143,12 +145,12 @@ def _hard_closed_loop_stages(cfg: DemoConfig, out: Path, base: Path, samples: Pa
 
 
 def _train_stage(name: str, run_dir: Path, samples: Path, config: str, overrides: list[str],
-                 background: bool = False, reads: tuple[Path, ...] = ()) -> Stage:
+                 background: bool = False, reads: tuple[Path, ...] = (), kernels: str = "0") -> Stage:
     """`drivebet train` into ``run_dir`` from ``samples`` (and the runs its overrides name, ``reads``): afresh
-    with ``config``, or resumed from its checkpoint."""
+    with ``config``, or resumed from its checkpoint; ``kernels``: its DRIVEBET_KERNELS."""
     argv = ["train", "--data", str(samples), "--out", str(run_dir)]
     return Stage(name, [*argv, "--config", config, *_set_args(overrides)], run_dir, TRAIN_DONE, (samples, *reads),
-                 background=background, resume=[*argv, "--resume"])
+                 background=background, resume=[*argv, "--resume"], env={"DRIVEBET_KERNELS": kernels})
 
 
 def _record_command(command: str, stage: SourceStage, seed: int, out: Path, base: Path) -> list[str]:
