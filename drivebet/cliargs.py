@@ -13,6 +13,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (durations, budgets in seconds)."""
+    value = float(text)
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def seed_arg(text: str) -> int:
     """argparse type: a seed, an integer >= 0."""
     value = int(text)

@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from drivebet.onnx_planner import OnnxPlanner
 from drivebet.samples import OBS_KEYS
 from drivebet.train import train
 from drivebet.train_config import RunConfig
-from eval.bench.latency import latency_report
+from eval.bench.latency import BLOCK, compare_backends, latency_report
 from eval.planner_spec import parse_planner_specs
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -290,6 +291,40 @@ def test_latency_report_times_both_runtimes_and_the_decision_in_its_parts(runs):
         assert 5 <= parts["plan"]["calls"] <= 50
     assert result["p50_x_ref"]["vq onnx"] == {"greedy_b1": 1.0, "k4_b1": 1.0, "greedy_b256": 1.0}
     assert any("closed-loop decision" in line for line in lines) and lines[0].startswith("planner")
+
+
+class _Sleeper:
+    """A planner whose every call takes ``ms`` milliseconds (a stand-in for a slow one: DiTFlow-100)."""
+
+    def __init__(self, ms: float) -> None:
+        self.ms, self.calls = ms, 0
+
+    def plan(self, obs, **kwargs):
+        self.calls += 1
+        if self.ms:
+            time.sleep(self.ms / 1e3)
+
+
+def test_the_latency_time_cap_stops_a_slow_planner_and_leaves_a_fast_one_all_its_calls():
+    obs = {"ego_state": np.zeros((4, 3), np.float32)}
+    fast, slow = _Sleeper(0.0), _Sleeper(2.0)
+    # slow: each call >= 2 ms, so its calls of one kind stop once 0.05 s are spent: at most 25 + 1 of them
+    out = compare_backends({"fast": fast, "slow": slow}, obs, k=2, calls=3 * BLOCK, batch_size=8, batch_calls=40,
+                           warmup=0, max_s=0.05)
+    assert [out["fast"][c]["calls"] for c in out["fast"]] == [3 * BLOCK, 3 * BLOCK, 40]
+    assert all(2 <= out["slow"][c]["calls"] <= 26 for c in out["slow"]), out["slow"]
+    assert out["slow"]["greedy_b1"]["p50_ms"] >= 2.0
+    uncapped = compare_backends({"slow": _Sleeper(2.0)}, obs, k=2, calls=2 * BLOCK, batch_size=8, batch_calls=1,
+                                warmup=0)
+    assert uncapped["slow"]["greedy_b1"]["calls"] == 2 * BLOCK
+
+
+def test_latency_report_times_an_export_folder_on_onnx_only(runs, exports):
+    specs = parse_planner_specs([f"vq={runs['vqbet']}", f"vqx={exports / 'vqbet'}"])
+    result, lines = latency_report(specs, runs["data"], k=2, calls=2, batch_calls=1, budget=False, max_s=10.0)
+    assert list(result["plans"]) == ["vq torch", "vq onnx", "vqx onnx"]
+    assert result["reference"] == "vq onnx" and result["max_s"] == 10.0
+    assert any(line.startswith("vqx onnx") for line in lines)
 
 
 def test_an_export_plans_in_eval_open_loop_and_a_mismatched_one_exits_2_naming_the_field(runs, exports, tmp_path,

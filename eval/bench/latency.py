@@ -61,10 +61,12 @@ def plan_calls(obs: dict[str, np.ndarray], k: int, batch_size: int) -> dict[str,
 
 def compare_backends(planners: dict[str, Any], obs: dict[str, np.ndarray], k: int = 8, calls: int = 1000,
                      batch_size: int = 256, batch_calls: int = 20, warmup: int = 20,
-                     progress: Callable[[], None] | None = None) -> dict[str, dict[str, Any]]:
+                     progress: Callable[[], None] | None = None,
+                     max_s: float | None = None) -> dict[str, dict[str, Any]]:
     """Time every planner (name -> object with ``plan``) on the calls of ``plan_calls``, taking turns in blocks
     of ``BLOCK`` calls: ``calls`` batch-1 calls and ``batch_calls`` batch-``batch_size`` calls each, after
-    ``warmup`` untimed ones.
+    ``warmup`` untimed ones. ``max_s``: a planner's calls of one kind stop once they took ``max_s`` s in all
+    (so a slow planner - DiTFlow-100 - gets fewer calls; each figure says how many).
     -> name -> call name -> ``percentiles``; the batch call adds ``throughput_per_s`` (plans/s at its p50)."""
     todo = plan_calls(obs, k, batch_size)
     big = f"greedy_b{batch_size}"
@@ -77,10 +79,14 @@ def compare_backends(planners: dict[str, Any], obs: dict[str, np.ndarray], k: in
         for name, p in planners.items():
             for call, (o, kw) in todo.items():
                 n = min(BLOCK, calls - start) if call != big else min(BLOCK, batch_calls - start)
+                spent = sum(times[name][call])
                 for _ in range(max(n, 0)):
+                    if max_s is not None and spent >= max_s:
+                        break
                     t0 = time.perf_counter()
                     p.plan(o, **kw)
                     times[name][call].append(time.perf_counter() - t0)
+                    spent += times[name][call][-1]
         if progress is not None:
             progress()
     out: dict[str, dict[str, Any]] = {}
@@ -121,16 +127,20 @@ def live_states(obs_cfg: ObservationConfig, env_id: str = "highway-fast-v0", see
 
 
 def decision_budget(planners: dict[str, Any], obs_cfg: ObservationConfig, env_id: str = "highway-fast-v0",
-                    seed: int = 0, states: int = 50, calls_per_state: int = 20) -> dict[str, dict[str, Any]]:
+                    seed: int = 0, states: int = 50, calls_per_state: int = 20,
+                    max_s: float | None = None) -> dict[str, dict[str, Any]]:
     """The closed-loop decision of each planner (name -> planner, all of one observation config), split into
     ``PARTS`` and their sum ``total``, each ``percentiles`` over ``states * calls_per_state`` decisions (at each
-    live state the planners take turns, ``calls_per_state`` decisions each)."""
+    live state the planners take turns, ``calls_per_state`` decisions each). ``max_s``: a planner whose timed
+    decisions took ``max_s`` s in all makes no more."""
     times = {n: {p: [] for p in (*PARTS, "total")} for n in planners}
     future_dt = 1.0 / obs_cfg.future_hz
     for world, track in live_states(obs_cfg, env_id, seed, states):
         state = world.ego_state()
         for name, planner in planners.items():
             for _ in range(calls_per_state):
+                if max_s is not None and sum(times[name]["total"]) >= max_s:
+                    break
                 t0 = time.perf_counter()
                 obs = build_observation(snapshot(world, track), world.geometry, obs_cfg)
                 t1 = time.perf_counter()
@@ -147,30 +157,36 @@ def decision_budget(planners: dict[str, Any], obs_cfg: ObservationConfig, env_id
 def format_latency(figures: dict[str, dict[str, Any]]) -> list[str]:
     """``compare_backends`` figures as table lines: p50 / p90 / p99 ms per call, and batch throughput."""
     calls = list(next(iter(figures.values())))
-    head = f"{'planner':<22}" + "".join(f" {c + ' p50/p90/p99 ms':>30}" for c in calls) + f" {'plans/s':>10}"
+    head = (f"{'planner':<22}" + "".join(f" {c + ' p50/p90/p99 ms':>30}" for c in calls) + f" {'plans/s':>10}"
+            + f" {'calls':>16}")
     lines = [head]
     for name, per in figures.items():
         cells = "".join(f" {per[c]['p50_ms']:>9.3f} {per[c]['p90_ms']:>9.3f} {per[c]['p99_ms']:>9.3f}" for c in calls)
-        lines.append(f"{name:<22}{cells} {per[calls[-1]]['throughput_per_s']:>10.0f}")
+        counts = "/".join(str(per[c]["calls"]) for c in calls)
+        lines.append(f"{name:<22}{cells} {per[calls[-1]]['throughput_per_s']:>10.0f} {counts:>16}")
     return lines
 
 
 def format_budget(figures: dict[str, dict[str, Any]]) -> list[str]:
     """``decision_budget`` figures as table lines: p50 (p99) ms of each part and of the whole decision."""
-    lines = [f"{'planner':<22}" + "".join(f" {p + ' p50 (p99) ms':>26}" for p in (*PARTS, "total"))]
+    lines = [f"{'planner':<22}" + "".join(f" {p + ' p50 (p99) ms':>26}" for p in (*PARTS, "total"))
+             + f" {'calls':>6}"]
     for name, per in figures.items():
         lines.append(f"{name:<22}" + "".join(f" {per[p]['p50_ms']:>16.3f} ({per[p]['p99_ms']:>6.3f})"
-                                             for p in (*PARTS, "total")))
+                                             for p in (*PARTS, "total")) + f" {per['total']['calls']:>6}")
     return lines
 
 
 def latency_report(specs: list, data: str | Path | None, k: int = 8, calls: int = 1000, batch_calls: int = 20,
                    env_id: str = "highway-fast-v0", runtimes: tuple[str, ...] = RUNTIMES,
-                   budget: bool = True) -> tuple[dict[str, Any], list[str]]:
-    """Every learned ``PlannerSpec`` of ``specs`` on every runtime side by side (``NAME RUNTIME``): the
-    ``compare_backends`` figures on the test split of ``data`` (the reference, cv, is left out), ratios of
-    each p50 to the first VQ-BeT's on the last runtime, and with ``budget`` the ``decision_budget`` of each (the
-    run's observation config; specs of other configs are timed each with its own). -> (figures, table lines)."""
+                   budget: bool = True, max_s: float | None = None) -> tuple[dict[str, Any], list[str]]:
+    """Every learned ``PlannerSpec`` of ``specs`` on every runtime side by side (``NAME RUNTIME``; an export
+    folder - ``drivebet export`` - only on onnx, the one runtime it has): the ``compare_backends`` figures on
+    the test split of ``data`` (the reference, cv, is left out), ratios of each p50 to the first VQ-BeT's on
+    the last runtime, and with ``budget`` the ``decision_budget`` of each (the run's observation config; specs
+    of other configs are timed each with its own). ``max_s``: each planner's time cap per kind of call
+    (``compare_backends``, ``decision_budget``). -> (figures, table lines)."""
+    from drivebet.export import is_export
     from drivebet.samples import OBS_KEYS, load_samples
     from eval.closed_loop.evaluate import observation_config
 
@@ -179,12 +195,14 @@ def latency_report(specs: list, data: str | Path | None, k: int = 8, calls: int 
         return {}, []
     if data is None:
         raise ConfigError("latency: needs the samples folder the runs were trained on (--data)")
-    planners = {f"{s.label} {r}": s.build(runtime=r) for s in learned for r in runtimes}
+    on = {s.label: tuple(r for r in runtimes if r == "onnx" or not is_export(s.run)) for s in learned}
+    planners = {f"{s.label} {r}": s.build(runtime=r) for s in learned for r in on[s.label]}
     figures = compare_backends(planners, load_samples(data, "test", limit=256, keys=OBS_KEYS), k, calls, 256,
-                               batch_calls)
-    ref = next((f"{s.label} {runtimes[-1]}" for s in learned if is_reference_kind(s.kind)), None)
+                               batch_calls, max_s=max_s)
+    ref = next((f"{s.label} {runtimes[-1]}" for s in learned
+                if is_reference_kind(s.kind) and runtimes[-1] in on[s.label]), None)
     result: dict[str, Any] = {"reference": ref, "calls": calls, "batch_calls": batch_calls, "k": k,
-                              "plans": figures}
+                              "max_s": max_s, "plans": figures}
     lines = format_latency(figures)
     if ref is not None:
         result["p50_x_ref"] = {n: {c: per[c]["p50_ms"] / figures[ref][c]["p50_ms"] for c in per}
@@ -197,10 +215,10 @@ def latency_report(specs: list, data: str | Path | None, k: int = 8, calls: int 
             obs_cfg, _ = observation_config(s.run, data)
             key = repr(obs_cfg)
             groups.setdefault(key, {"cfg": obs_cfg, "planners": {}})["planners"].update(
-                {f"{s.label} {r}": planners[f"{s.label} {r}"] for r in runtimes})
+                {f"{s.label} {r}": planners[f"{s.label} {r}"] for r in on[s.label]})
         result["decision"] = {}
         for g in groups.values():
             result["decision"].update(decision_budget(g["planners"], g["cfg"], env_id, states=50,
-                                                      calls_per_state=max(1, calls // 50)))
+                                                      calls_per_state=max(1, calls // 50), max_s=max_s))
         lines += ["", f"closed-loop decision on {env_id} (B = 1, greedy):", *format_budget(result["decision"])]
     return result, lines

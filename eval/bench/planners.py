@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from drivebet.cliargs import positive_int
+from drivebet.cliargs import positive_float, positive_int
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import write_json
 from drivebet.model.registry import is_reference_kind
@@ -179,6 +179,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--latency", type=positive_int, default=0, metavar="CALLS",
                         help="also time every learned planner on torch and onnx side by side, p50/p90/p99 over "
                              "CALLS batch-1 calls, and the closed-loop decision's budget (eval.bench.latency)")
+    parser.add_argument("--latency-max-s", type=positive_float, default=None, metavar="S",
+                        help="with --latency: each planner's timed calls of one kind stop once they took S s in "
+                             "all, so a slow planner (DiTFlow-100) is timed on fewer calls; each row says how many "
+                             "(default: no cap)")
     add_runtime_argument(parser)
 
 
@@ -191,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     if args.latency:
         result["latency"], lines = latency_report(parse_planner_specs(args.planner), args.data, args.samples,
-                                                  args.latency)
+                                                  args.latency, max_s=args.latency_max_s)
         print("\n".join(lines))
     if args.out:
         write_json(Path(args.out), result)
