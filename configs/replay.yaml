@@ -16,7 +16,9 @@ idm:                      # reactive agents (--mode reactive): IDM along their l
   min_desired_speed: 1.0  # m/s, floor of the desired speed (the logged speed at the agent's point of its path)
   lookahead_m: 120.0      # m of path searched for a leader
   step_m: 2.0             # m between the path points searched
-  yield_lane_changes: true  # MOBIL check before a logged lane change: yield while the target lane's gap is unsafe
+  yield_lane_changes: false  # true: MOBIL check before a logged lane change, yield while the target lane's gap is
+                            # unsafe; off: on the demo's SUMO test scenes it added crashes (the logged driver 3 -> 5
+                            # of 40 episodes, the MLP 2 -> 6, VQ-BeT 15 -> 16, cv 3 -> 4) (2026-12-23)
   safe_decel: 4.0         # m/s^2, MOBIL's b_safe: the hardest braking entering may force on the new follower or the agent
 video:                    # --video's top-down view (frame rate and stride: the closed-loop config's video.fps / every)
   width: 800              # px

@@ -23,7 +23,8 @@ the two widths across of one of the path points sampled every ``step_m`` up to `
 the leader's speed along it. Objects behind are not seen (an agent hit from behind does not
 react). The acceleration is clipped to [-max_decel, a_max] and the speed to >= 0.
 
-Lane changes yield (MOBIL's safety criterion, Kesting, Treiber and Helbing 2007; ``yield_lane_changes``).
+Lane changes may yield (MOBIL's safety criterion, Kesting, Treiber and Helbing 2007; ``yield_lane_changes``,
+off by default: on the demo's SUMO test scenes it added more crashes than it removed).
 An agent held up is elsewhere than in its log, yet its path still changes lanes where the log
 did, into a lane whose objects the leader search cannot see while they are beside or behind the
 point where the path enters it. So every step each agent whose path ahead moves sideways by at
@@ -89,7 +90,8 @@ class IDMConfig:
     min_desired_speed: float = 1.0  # m/s, floor of v0 where the log stood still
     lookahead_m: float = 120.0      # m of path searched for a leader (and ahead and behind for a lane change's conflicts)
     step_m: float = 2.0             # m between the path points searched
-    yield_lane_changes: bool = True  # MOBIL safety check before a logged lane change (False: change as logged, blind)
+    yield_lane_changes: bool = False  # MOBIL safety check before a logged lane change (False: change as logged,
+    #                                   blind; on, the demo's SUMO replay got more crashes, not fewer: configs/replay.yaml)
     safe_decel: float = 4.0         # m/s^2, MOBIL's b_safe: the hardest braking a lane change may force on anyone
 
     def __post_init__(self) -> None:
