@@ -70,9 +70,13 @@ def reference_entry(entries: list[Entry], name: str | None) -> Entry | None:
     return next((e for e in entries if is_reference_kind(e.kind)), None)
 
 
-def parameter_count(spec: PlannerSpec) -> int:
-    """The trainable parameters of a spec's network (its torch model, whichever runtime times it); 0 for cv."""
-    return 0 if spec.is_reference else sum(p.numel() for p in spec.build().model.parameters())
+def parameter_count(spec: PlannerSpec) -> int | None:
+    """The trainable parameters of a spec's network (its torch model, whichever runtime times it); 0 for cv;
+    None for an export folder (an ONNX graph: no torch model to count)."""
+    if spec.is_reference:
+        return 0
+    model = getattr(spec.build(), "model", None)
+    return None if model is None else sum(p.numel() for p in model.parameters())
 
 
 def training_figures(run: str | Path | None) -> dict[str, Any]:
@@ -157,7 +161,8 @@ def format_table(result: dict[str, Any]) -> list[str]:
         def rel(key: str, r: dict[str, Any] = r) -> str:
             return f" ({r[key]:.2f}x {ref})" if ref is not None and key in r else ""
         wall = r["train_wall_s_to_best"]
-        lines.append(f"| {r['name']} | {r['kind']} | {r['parameters']:,} | {r['latency1_ms']:.2f}{rel('latency1_x_ref')} | "
+        params = "n/a (export)" if r["parameters"] is None else f"{r['parameters']:,}"
+        lines.append(f"| {r['name']} | {r['kind']} | {params} | {r['latency1_ms']:.2f}{rel('latency1_x_ref')} | "
                      f"{r['latency_k_ms']:.2f}{rel('latency_k_x_ref')} | {r['throughput_per_s']:,.0f}"
                      f"{rel('throughput_x_ref')} | {r['best_step']} | {'n/a' if wall is None else f'{wall:.0f}'} |")
     lines.append(f"torch threads: {result['threads']}; medians of {result['repeats']} batch-1 calls and "
