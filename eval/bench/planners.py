@@ -81,8 +81,10 @@ def parameter_count(spec: PlannerSpec) -> int | None:
 
 def training_figures(run: str | Path | None) -> dict[str, Any]:
     """From ``RUN/best.json``: the best checkpoint's step, its training wall time (s) and val L2 avg (m);
-    all None for a planner without a run (cv)."""
-    if run is None:
+    all None for a planner without a run (cv) or an export folder (``drivebet export`` keeps no training log)."""
+    from drivebet.export import is_export
+
+    if run is None or is_export(run):
         return {"best_step": None, "train_wall_s_to_best": None, "val_l2_avg_m": None}
     path = Path(run) / "best.json"
     if not path.is_file():
