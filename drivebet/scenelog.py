@@ -185,7 +185,6 @@ def read_scenes_index(folder: str | Path) -> list[SceneMeta]:
         return _read_scenes(path)
 
 
-
 def manifest_scene_metas(scenes: list[dict[str, Any]]) -> list[SceneMeta | None]:
     """The ``SceneMeta`` of each entry of a samples manifest's ``scenes`` (``log_dir``, ``scene_id``), each
     log's ``scenes.json`` read once; None where the log folder or the scene is gone."""
@@ -194,6 +193,7 @@ def manifest_scene_metas(scenes: list[dict[str, Any]]) -> list[SceneMeta | None]
         index = Path(log_dir) / "scenes.json"
         logs[log_dir] = {m.scene_id: m for m in read_scenes_index(log_dir)} if index.is_file() else {}
     return [logs[str(sc["log_dir"])].get(sc["scene_id"]) for sc in scenes]
+
 
 def _read_scenes(path: Path) -> list[SceneMeta]:
     try:

@@ -134,12 +134,13 @@ def decision_budget(planners: dict[str, Any], obs_cfg: ObservationConfig, env_id
     live state the planners take turns, ``calls_per_state`` decisions each). ``max_s``: a planner whose timed
     decisions took ``max_s`` s in all makes no more."""
     times = {n: {p: [] for p in (*PARTS, "total")} for n in planners}
+    spent = dict.fromkeys(planners, 0.0)                                  # s of timed decisions so far
     future_dt = 1.0 / obs_cfg.future_hz
     for world, track in live_states(obs_cfg, env_id, seed, states):
         state = world.ego_state()
         for name, planner in planners.items():
             for _ in range(calls_per_state):
-                if max_s is not None and sum(times[name]["total"]) >= max_s:
+                if max_s is not None and spent[name] >= max_s:
                     break
                 t0 = time.perf_counter()
                 obs = build_observation(snapshot(world, track), world.geometry, obs_cfg)
@@ -151,6 +152,7 @@ def decision_budget(planners: dict[str, Any], obs_cfg: ObservationConfig, env_id
                 t3 = time.perf_counter()
                 for part, dt in zip((*PARTS, "total"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0), strict=True):
                     times[name][part].append(dt)
+                spent[name] += t3 - t0
     return {name: {part: percentiles(t) for part, t in per.items()} for name, per in times.items()}
 
 

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from drivebet.cliargs import positive_float, positive_int
 from drivebet.errors import ConfigError, DataError
+from drivebet.export import is_export
 from drivebet.io import write_json
 from drivebet.model.registry import is_reference_kind
 from drivebet.samples import OBS_KEYS, load_samples, observation_arrays
@@ -70,20 +71,23 @@ def reference_entry(entries: list[Entry], name: str | None) -> Entry | None:
     return next((e for e in entries if is_reference_kind(e.kind)), None)
 
 
-def parameter_count(spec: PlannerSpec) -> int | None:
-    """The trainable parameters of a spec's network (its torch model, whichever runtime times it); 0 for cv;
-    None for an export folder (an ONNX graph: no torch model to count)."""
-    if spec.is_reference:
+def parameter_count(entry: Entry) -> int | None:
+    """The trainable parameters of an entry's network: its loaded torch model's, or for a run timed on
+    onnxruntime the run's torch model loaded once more; 0 for cv; None for an export folder (an ONNX graph:
+    no torch model to count)."""
+    if entry.spec.is_reference:
         return 0
-    model = getattr(spec.build(), "model", None)
-    return None if model is None else sum(p.numel() for p in model.parameters())
+    model = getattr(entry.planner, "model", None)
+    if model is None:
+        if is_export(entry.run):
+            return None
+        model = entry.spec.build().model
+    return sum(p.numel() for p in model.parameters())
 
 
 def training_figures(run: str | Path | None) -> dict[str, Any]:
     """From ``RUN/best.json``: the best checkpoint's step, its training wall time (s) and val L2 avg (m);
     all None for a planner without a run (cv) or an export folder (``drivebet export`` keeps no training log)."""
-    from drivebet.export import is_export
-
     if run is None or is_export(run):
         return {"best_step": None, "train_wall_s_to_best": None, "val_l2_avg_m": None}
     path = Path(run) / "best.json"
@@ -141,7 +145,7 @@ def benchmark(entries: list[Entry], obs: dict[str, np.ndarray], k: int = 8, repe
     rows = []
     for e in entries:
         row: dict[str, Any] = {"name": e.name, "kind": e.kind, "run": e.run, "steps": e.spec.steps,
-                               "parameters": parameter_count(e.spec),
+                               "parameters": parameter_count(e),
                                **timing[e.name], **training_figures(e.run)}
         if ref is not None:
             r = timing[ref.name]

@@ -8,9 +8,9 @@ as in the highway-env closed loop. The other agents
 
 - ``non-reactive``: replay their logged boxes exactly, frame by frame (they appear and disappear
   as in the log);
-- ``reactive``: follow their logged paths with IDM that sees the ego and the other agents ahead,
-  and yield before a logged lane change that the objects in the target lane leave no safe gap for
-  (``eval.replay.idm``; the road's lanes tell the lane change).
+- ``reactive``: follow their logged paths with IDM that sees the ego and the other agents ahead
+  (``eval.replay.idm``; with ``idm.yield_lane_changes``, off by default, they also yield before a
+  logged lane change that the target lane leaves no safe gap for - the road's lanes tell the change).
 
 Collisions: the ego's oriented box against every agent's at each 10 Hz step
 (``eval.metrics.collision.boxes_overlap``, strict overlap). The episode ends after
