@@ -31,6 +31,10 @@ gt_range: 150.0
 max_anchors_per_ego: 0       # 0 = all
 max_anchors_per_scene: 4000   # seeded random subset: a 120 s SUMO scene has ~50k anchors, highway-v0 ~3k
 exclude_crash: true
+refused_wish_commands: false  # true: an anchor whose ego refuses a lane-change wish (scene log column refused_wish) at
+                              # the anchor or up to refused_wish_window_s after it and keeps its lane takes that side's
+                              # command, target the keep future (configs/samples-commands.yaml); false: hindsight only
+refused_wish_window_s: 1.0    # s
 splits: {train: 0.8, val: 0.1, test: 0.1}   # by scene; data build --split NAME: every scene into NAME (train: 0 allowed)
 seed: 0
 batch_size: 1024

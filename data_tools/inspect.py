@@ -2,9 +2,11 @@
 
 Scene logs: scenes, sources, agents, frames, ego candidates, crashes, left/right lane
 changes (of all agents and of ego candidates, detected from the road geometry as in the
-sample builder's commands; raw ``lane_id`` switches are shown too), perturbation bursts and
-perturbed frames (recovery data), speed distribution.
-Samples: samples and scenes per split, command counts, object fill, each feature's range,
+sample builder's commands; raw ``lane_id`` switches are shown too), refused lane-change wishes
+(agent frames of the optional ``refused_wish`` column), perturbation bursts and perturbed frames
+(recovery data), speed distribution.
+Samples: samples and scenes per split, command counts (and the refused-wish commands among them,
+from the manifest, where the build labelled them), object fill, each feature's range,
 recovery samples (anchors at most ``--recovery-s`` after the end of a perturbation burst of
 their ego, read from the scene logs the manifest names), the distribution of the ego's
 |lateral offset| and |heading error| from its lane, and what they cover (``data_tools.coverage``).
@@ -53,6 +55,9 @@ def summarise_scene_log(folder: Path) -> dict[str, Any]:
         ego_left, ego_right = scene_lane_changes(dense, geom, ego)
         lid = dense.lane_id
         both = dense.valid[1:] & dense.valid[:-1]
+        wish = dense.refused_wish if dense.refused_wish is not None else np.zeros((0, 0), np.int8)
+        totals.update(refused_left=int((wish == 1).sum()), refused_right=int((wish == 2).sum()),
+                      refused_logged=int(dense.refused_wish is not None))
         totals.update(agents=len(dense.agent_ids), rows=len(df), frames=dense.n_frames, ego_candidates=len(ego),
                       crashed=int(meta.crashed), left=left, right=right, ego_left=ego_left, ego_right=ego_right,
                       lane_id_switches=int((both & (lid[1:] != lid[:-1])).sum()),
@@ -127,6 +132,7 @@ def summarise_samples(folder: Path, recovery_s: float = RECOVERY_S) -> dict[str,
         a = load_samples(folder, split, mmap=True)
         splits[split] = {"samples": int(len(a["command"])), "scenes": len(manifest["splits"][split].get("scenes", [])),
                          "commands": {c: int((a["command"] == i).sum()) for i, c in enumerate(COMMANDS)},
+                         "refused": manifest["splits"][split].get("refused"),
                          "objects_per_sample": float(a["objects_mask"].sum(axis=1).mean()) if len(a["command"]) else 0.0}
         for key in ("ego_history", "ego_history_mask", "ego_state", "objects", "objects_mask", "target", "target_mask",
                     "scene_index", "ego_id", "anchor_t"):
@@ -151,6 +157,8 @@ def _print_scene_log(s: dict[str, Any]) -> None:
     print(f"lane changes (all agents):      left {s['left']}   right {s['right']}")
     print(f"lane changes (ego candidates):  left {s['ego_left']}   right {s['ego_right']}")
     print(f"lane_id switches (raw column, includes lane joints): {s['lane_id_switches']}")
+    print(f"refused lane-change wishes (agent frames): left {s['refused_left']}   right {s['refused_right']}"
+          f"   ({s['refused_logged']} of {s['scenes']} scenes log them)")
     print(f"perturbation bursts: {s['bursts']} on {s['perturbed_agents']} agents, {s['perturbed_frames']} perturbed "
           f"frames")
     pct = "  ".join(f"p{p} {v:.1f}" for p, v in s["speed_percentiles"].items())
@@ -161,6 +169,8 @@ def _print_samples(s: dict[str, Any]) -> None:
     print(f"samples: {s['scenes']} scenes")
     for split, v in s["splits"].items():
         cmds = "  ".join(f"{k} {n}" for k, n in v["commands"].items())
+        if v["refused"] is not None:
+            cmds += "  (refused " + "  ".join(f"{k} {n}" for k, n in v["refused"].items()) + ")"
         print(f"  {split:<5} {v['samples']:>8} samples  {v['scenes']:>4} scenes  {cmds}  "
               f"objects/sample {v['objects_per_sample']:.1f}")
     rec = s["recovery_samples"]

@@ -6,7 +6,9 @@ A scene-log folder holds
   written after every agent table, so a folder without it is unfinished;
 - ``files.json``: every other file's size and sha256 (``drivebet.integrity``), written with it;
 - ``agents/<scene_id>.parquet``: one row per (frame, agent) of that scene with the columns
-  in ``AGENT_COLUMNS`` (world frame: x east, y north, yaw CCW from +x; box centre; SI units).
+  in ``AGENT_COLUMNS`` (world frame: x east, y north, yaw CCW from +x; box centre; SI units), and any
+  of the ``OPTIONAL_COLUMNS`` its recorder logs (a table without one reads as that column's default:
+  ``refused_wish`` 0, no wish; logs written before the column existed are read as they were).
 
 Per-scene metadata (``SceneMeta``) holds the source, generator config and seed, dt, the
 agents that may serve as ego, whether the recorded ego crashed, the frames where an agent's
@@ -53,6 +55,13 @@ AGENT_COLUMNS: dict[str, tuple[str, str]] = {
     "agent_type": ("int8", "0 car, 1 truck, 2 static (an obstacle: speed 0, never an ego)"),
     "lane_id": ("int32", "lane id in the scene's road, -1 if unknown"),
 }
+# columns a recorder may add after AGENT_COLUMNS (name -> (dtype, meaning)); absent: every row holds its default
+OPTIONAL_COLUMNS: dict[str, tuple[str, str]] = {
+    "refused_wish": ("int8", "lane change the agent wants and refuses as unsafe or blocked this frame: 0 none, "
+                             "1 left, 2 right"),
+}
+OPTIONAL_DEFAULTS: dict[str, int] = {"refused_wish": 0}
+REFUSED_NONE, REFUSED_LEFT, REFUSED_RIGHT = 0, 1, 2
 FLOAT_COLUMNS = [c for c, (dt, _) in AGENT_COLUMNS.items() if dt.startswith("float")]
 AGENT_TYPES = {"car": 0, "truck": 1, "static": 2}
 # physical ranges [low, high] a value must lie in (larger values are corrupt data, not driving)
@@ -60,6 +69,7 @@ VALUE_RANGES: dict[str, tuple[float, float]] = {
     "frame": (0, 2**31 - 1), "t": (-1e7, 1e7), "agent_id": (0, 2**31 - 1), "x": (-1e7, 1e7), "y": (-1e7, 1e7),
     "yaw": (-1e3, 1e3), "speed": (-1e3, 1e3), "vx": (-1e3, 1e3), "vy": (-1e3, 1e3), "length": (1e-3, 1e3),
     "width": (1e-3, 1e3), "agent_type": (0, max(AGENT_TYPES.values())), "lane_id": (-1, 2**31 - 1),
+    "refused_wish": (REFUSED_NONE, REFUSED_RIGHT),
 }
 
 
@@ -139,11 +149,19 @@ class SceneMeta:
         return out
 
 
+def table_columns(names: Any) -> dict[str, tuple[str, str]]:
+    """The columns a scene-log table with column ``names`` holds: every ``AGENT_COLUMNS`` entry, then the
+    ``OPTIONAL_COLUMNS`` among ``names``, in that order (name -> (dtype, meaning))."""
+    names = set(names)
+    return {**AGENT_COLUMNS, **{k: v for k, v in OPTIONAL_COLUMNS.items() if k in names}}
+
+
 def agents_frame(columns: dict[str, np.ndarray], scene_id: str) -> pd.DataFrame:
-    """A DataFrame with exactly AGENT_COLUMNS, in order and dtype, sorted by (frame, agent_id)."""
+    """A DataFrame with exactly AGENT_COLUMNS and the OPTIONAL_COLUMNS that ``columns`` holds, in order and
+    dtype, sorted by (frame, agent_id)."""
     n = len(next(iter(columns.values())))
     data = {}
-    for name, (dtype, _) in AGENT_COLUMNS.items():
+    for name, (dtype, _) in table_columns(columns).items():
         if name == "scene_id":
             data[name] = np.full(n, scene_id, dtype=object)
         else:
@@ -153,9 +171,10 @@ def agents_frame(columns: dict[str, np.ndarray], scene_id: str) -> pd.DataFrame:
 
 
 def write_scene_agents(folder: str | Path, scene_id: str, df: pd.DataFrame) -> Path:
-    """Write one scene's agent table to ``folder/agents/<scene_id>.parquet`` atomically."""
+    """Write one scene's agent table to ``folder/agents/<scene_id>.parquet`` atomically (``AGENT_COLUMNS`` and
+    the ``OPTIONAL_COLUMNS`` it holds; without any, the bytes of before they existed)."""
     path = Path(folder) / "agents" / f"{scene_id}.parquet"
-    table = pa.Table.from_pandas(df[list(AGENT_COLUMNS)], preserve_index=False)
+    table = pa.Table.from_pandas(df[list(table_columns(df.columns))], preserve_index=False)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return path
@@ -293,8 +312,9 @@ def validate_agents(df: pd.DataFrame, where: str, n_frames: int | None = None) -
     """Check a scene-log agent table; raise DataError naming ``where``, column and first bad row.
 
     Every value must be finite and inside ``VALUE_RANGES``; integer columns integral; frames below
-    ``n_frames`` when given."""
-    for name, (dtype, unit) in AGENT_COLUMNS.items():
+    ``n_frames`` when given. ``OPTIONAL_COLUMNS`` are checked where present (absent: their default)."""
+    columns = table_columns(df.columns)
+    for name, (dtype, unit) in columns.items():
         if name not in df.columns:
             raise DataError(f"{where}: missing column '{name}' ({unit})")
         col = df[name]
@@ -323,7 +343,7 @@ def validate_agents(df: pd.DataFrame, where: str, n_frames: int | None = None) -
         raise DataError(f"{where}: row {row} repeats (frame, agent_id) = "
                         f"({df['frame'].iloc[row]}, {df['agent_id'].iloc[row]})")
     dtypes = df.dtypes
-    cast = {k: v for k, (v, _) in AGENT_COLUMNS.items() if k != "scene_id" and dtypes[k] != np.dtype(v)}
+    cast = {k: v for k, (v, _) in columns.items() if k != "scene_id" and dtypes[k] != np.dtype(v)}
     return df.astype(cast) if cast else df.copy(deep=False)
 
 

@@ -24,7 +24,8 @@ CLASSES = {
 # files that are a variant of another's dataclass, not its defaults
 VARIANTS = {"highway-fast.yaml": "highway-fast-v0 recording (the defaults are highway.yaml's highway-v0)",
             "highway-diverse.yaml": "a recording over lane counts, densities, speeds and hazards (highway-fast-v0 based)",
-            "demo.yaml": "the demo's stages: data counts and configs of the whole pipeline run"}
+            "demo.yaml": "the demo's stages: data counts and configs of the whole pipeline run",
+            "samples-commands.yaml": "samples.yaml with refused-wish commands, for command-conditioned training"}
 # file -> {dotted key: the shipped value}, each differing from its dataclass default for the reason given
 DOCUMENTED = {
     "mlp.yaml": {"encoder.objects": "tokens", "train.steps": 4000, "train.lr": 0.001,    # the MLP's own tuning of

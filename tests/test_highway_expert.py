@@ -22,11 +22,12 @@ ALWAYS_WISHING = ExpertConfig(discretionary_rate=(1e6, 1e6), min_acc_gain=1e9, m
                               desired_speed=(25.0, 25.0))
 
 
-def _two_lane_road_with_expert(cfg):
+def _two_lane_road_with_expert(cfg, lane=0):
+    """A 2-lane road (highway-env lane 0 is the left one) with the expert alone in ``lane``, 200 m along it."""
     env = make_env("highway-fast-v0", {"lanes_count": 2, "vehicles_count": 0}, seed=0)
     ego = install_expert(env, np.random.default_rng(0), cfg)
     road = env.unwrapped.road
-    ego.position = road.network.get_lane(("0", "1", 0)).position(200.0, 0.0)
+    ego.position = road.network.get_lane(("0", "1", lane)).position(200.0, 0.0)
     ego.heading, ego.speed = 0.0, 25.0
     ego.on_state_update()
     ego.target_lane_index = ego.lane_index

@@ -41,7 +41,7 @@ def test_recorded_scene_log_reads_back_with_the_full_schema(recorded, tiny_cfg):
     n_vehicles = tiny_cfg.env_config["vehicles_count"] + 1
     for m in metas:
         df = tables[m.scene_id]
-        assert list(df.columns) == list(AGENT_COLUMNS)
+        assert list(df.columns) == [*AGENT_COLUMNS, "refused_wish"]  # the expert logs its refused lane changes
         assert m.source == "highway-env" and m.dt == pytest.approx(0.1)
         assert m.n_frames == df["frame"].max() + 1 == round(tiny_cfg.duration_s * 10) + 1
         assert len(df) == m.n_frames * n_vehicles  # every vehicle in every frame

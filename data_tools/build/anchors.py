@@ -72,7 +72,45 @@ def _select_anchors(meta: SceneMeta, dense: DenseScene, cfg: BuildConfig
 def commands(geom: RoadGeometry, dense: DenseScene, ego_cols: np.ndarray, ego_valid: np.ndarray,
               frame: np.ndarray, e_pos: np.ndarray, end_frame: np.ndarray, cfg: BuildConfig) -> np.ndarray:
     """(B,) int64 command: 1 left / 2 right when the ego's lane changes in (frame, end_frame]
-    sum to a net move left / right, else 0 keep.
+    sum to a net move left / right, else 0 keep (``label_commands`` without refused-wish labels)."""
+    return _lane_moves(geom, dense, ego_cols, ego_valid, frame, e_pos, end_frame, cfg)[0]
+
+
+def label_commands(geom: RoadGeometry, dense: DenseScene, ego_cols: np.ndarray, ego_valid: np.ndarray,
+                   frame: np.ndarray, e_pos: np.ndarray, end_frame: np.ndarray, cfg: BuildConfig
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) int64 command and (B,) int8 refused-wish label of each anchor.
+
+    The command is the hindsight one (``commands``). With ``cfg.refused_wish_commands`` an anchor whose
+    ego changes no lane in (frame, end_frame] but refuses a lane-change wish (the scene log's
+    ``refused_wish``) at the anchor frame or up to ``refused_wish_window_s`` after it takes that side's
+    command instead (1 left, 2 right; the target stays its keep future): "told to change, but the lane is
+    blocked, so keep". The label is that side (0 elsewhere, and everywhere with the option off).
+    """
+    command, moves = _lane_moves(geom, dense, ego_cols, ego_valid, frame, e_pos, end_frame, cfg)
+    refused = np.zeros(len(frame), np.int8)
+    if cfg.refused_wish_commands:
+        side = refused_sides(dense, ego_cols[e_pos], frame, cfg.refused_wish_frames)
+        refused = np.where(moves == 0, side, 0).astype(np.int8)
+        command = np.where(refused > 0, refused.astype(np.int64), command)
+    return command, refused
+
+
+def refused_sides(dense: DenseScene, ego: np.ndarray, frame: np.ndarray, window: int) -> np.ndarray:
+    """(B,) int8: the first nonzero ``refused_wish`` (1 left, 2 right) of ego column ``ego`` (B,) in frames
+    frame .. frame + ``window`` (inside the scene), 0 when there is none (or the log has no such column)."""
+    if dense.refused_wish is None or not len(frame):
+        return np.zeros(len(frame), np.int8)
+    F = dense.n_frames
+    f = frame[:, None] + np.arange(window + 1)                                # (B, W+1)
+    vals = np.where(f < F, dense.refused_wish[np.minimum(f, F - 1), ego[:, None]], 0)
+    return vals[np.arange(len(frame)), np.argmax(vals != 0, axis=1)].astype(np.int8)
+
+
+def _lane_moves(geom: RoadGeometry, dense: DenseScene, ego_cols: np.ndarray, ego_valid: np.ndarray,
+                frame: np.ndarray, e_pos: np.ndarray, end_frame: np.ndarray, cfg: BuildConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) int64 hindsight command and (B,) int64 number of lane changes (either way) in (frame, end_frame].
 
     Lane changes are detected on a grid of g frames (g = gcd of the anchor and waypoint
     strides, so every anchor and waypoint lies on it): a change shows as a jump of one lane
@@ -87,9 +125,12 @@ def commands(geom: RoadGeometry, dense: DenseScene, ego_cols: np.ndarray, ego_va
     need = np.cumsum(need, axis=0)[:-1] > 0
     st = dense.state[gf][:, ego_cols]
     steps = lane_changes(geom, st[..., 0:2], st[..., 2], ego_valid[gf] & need)  # (G-1, E)
-    cum = np.concatenate([np.zeros((1, len(ego_cols)), np.int64), np.cumsum(steps, axis=0)])
+    zero = np.zeros((1, len(ego_cols)), np.int64)
+    cum = np.concatenate([zero, np.cumsum(steps, axis=0)])
     net = cum[end_frame // g, e_pos] - cum[frame // g, e_pos]
-    return np.where(net > 0, 1, np.where(net < 0, 2, 0)).astype(np.int64)
+    command = np.where(net > 0, 1, np.where(net < 0, 2, 0)).astype(np.int64)
+    cum_abs = np.concatenate([zero, np.cumsum(np.abs(steps), axis=0)])
+    return command, cum_abs[end_frame // g, e_pos] - cum_abs[frame // g, e_pos]
 
 
 def scene_anchors(meta: SceneMeta, df: pd.DataFrame, cfg: BuildConfig, where: str

@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
     for split in SPLITS:
         info = manifest["splits"][split]
         cmds = ", ".join(f"{k} {v}" for k, v in info["commands"].items())
+        if "refused" in info:  # refused-wish commands (build.refused_wish_commands), counted among left / right
+            cmds += "; refused " + ", ".join(f"{k} {v}" for k, v in info["refused"].items())
         print(f"{split:<5} {info['n']:>8} samples from {len(info['scenes']):>4} scenes ({cmds})")
     print(f"wrote {args.out}")
     return 0

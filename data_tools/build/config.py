@@ -34,6 +34,12 @@ class BuildConfig:
     max_anchors_per_ego: int = 0      # 0 = all; else a seeded random subset per ego
     max_anchors_per_scene: int = 0    # 0 = all; else a seeded random subset per scene
     exclude_crash: bool = True        # no ego anchors whose future holds the recorded ego's crash
+    # true: an anchor whose ego changes no lane over its command window but refuses a lane-change wish (scene log
+    # column ``refused_wish``) at the anchor or up to ``refused_wish_window_s`` after it takes that side's command
+    # (its target stays the keep future): "told left, but the lane is blocked, so keep". false: hindsight commands
+    # only, the samples of before byte for byte (the manifest then stores neither key)
+    refused_wish_commands: bool = False
+    refused_wish_window_s: float = 1.0  # s after the anchor in which a refused wish counts
     splits: SplitConfig = field(default_factory=SplitConfig)
     seed: int = 0
     batch_size: int = 1024            # anchors per batch: small batches keep temporaries in cache
@@ -52,8 +58,16 @@ class BuildConfig:
         require(self.max_anchors_per_ego >= 0 and self.max_anchors_per_scene >= 0, "max_anchors_per_ego",
                 "caps must be >= 0 (0 = no cap)")
         require(self.batch_size >= 1, "batch_size", "must be >= 1")
+        window = self.refused_wish_window_s / o.dt
+        require(self.refused_wish_window_s >= 0 and abs(window - round(window)) < 1e-6, "refused_wish_window_s",
+                f"must be a multiple of observation.dt={o.dt} that is >= 0")
 
     @property
     def anchor_stride(self) -> int:
         return round(self.anchor_interval_s / self.observation.dt)
+
+    @property
+    def refused_wish_frames(self) -> int:
+        """Frames after the anchor in which a refused wish counts (``refused_wish_window_s``)."""
+        return round(self.refused_wish_window_s / self.observation.dt)
 

@@ -101,9 +101,10 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
         _require_samples(counts, cfg, log_dirs)
         scratch = make_temp_dir(Path(out).resolve().parent, prefix=f".{Path(out).name}.scratch-")
         writers: dict[str, SplitWriter] = {}
+        refused: dict[str, Counter] = {s: Counter() for s in SPLITS}
         try:
-            splits = _fill_pass(pool, tables, split_of, cfg, kept, counts, scratch, writers, progress)
-            manifest = _manifest(cfg, scenes, assignment, splits)
+            splits = _fill_pass(pool, tables, split_of, cfg, kept, counts, scratch, writers, progress, refused)
+            manifest = _manifest(cfg, scenes, assignment, splits, refused)
             commit_samples(scratch, out, splits, manifest)  # the scratch folder becomes ``out``
         finally:
             for w in writers.values():
@@ -162,10 +163,10 @@ def _require_samples(counts: Counter, cfg: BuildConfig, log_dirs: list[str | Pat
 
 def _fill_pass(pool: parallel.Pool, tables: list[SceneTable], split_of: dict[str, str], cfg: BuildConfig,
                kept: dict[str, tuple], counts: Counter, scratch: Path, writers: dict[str, SplitWriter],
-               progress: bool) -> dict[str, dict[str, np.ndarray]]:
+               progress: bool, refused: dict[str, Counter]) -> dict[str, dict[str, np.ndarray]]:
     """Pass 2: every scene's samples appended to its split's writer (added to ``writers``, which the caller
     discards) and its GT table to the split's table; returns each split's closed arrays with
-    ``gt_table`` and ``gt_table_valid``."""
+    ``gt_table`` and ``gt_table_valid``. ``refused[split]`` counts the refused-wish commands by side."""
     for s in SPLITS:
         writers[s] = SplitWriter(scratch, s, counts[s], row_shapes(cfg))
     rows: Counter = Counter()
@@ -180,6 +181,8 @@ def _fill_pass(pool: parallel.Pool, tables: list[SceneTable], split_of: dict[str
         for b in batches:
             b["gt_base"] = b["gt_base"] + rows[split]  # its GT table starts there (not +=: read-only on Ray)
             writers[split].append(b)  # STORED and the optional arrays built
+            refused[split].update(left=int((b["command_refused"] == 1).sum()),
+                                  right=int((b["command_refused"] == 2).sum()))
         rows[split] += len(valid)
     splits = {s: w.close() for s, w in writers.items()}
     for split, parts in gt_parts.items():
@@ -189,16 +192,21 @@ def _fill_pass(pool: parallel.Pool, tables: list[SceneTable], split_of: dict[str
 
 
 def stored_config(cfg: BuildConfig) -> dict[str, Any]:
-    """The build config as the manifest stores it; without the ``lane_ends`` keys while that is off, so a build
-    with it off writes the bytes of a build from before it existed (a stored config that lacks them reads off)."""
+    """The build config as the manifest stores it; without the ``lane_ends`` keys while that is off, nor the
+    ``refused_wish_*`` keys while ``refused_wish_commands`` is, so a build with them off writes the bytes of a build
+    from before they existed (a stored config that lacks them reads off)."""
     out = to_dict(cfg)
+    if not cfg.refused_wish_commands:
+        out = {k: v for k, v in out.items() if k not in ("refused_wish_commands", "refused_wish_window_s")}
     if not cfg.observation.lane_ends:
         out["observation"] = {k: v for k, v in out["observation"].items() if k not in ("lane_ends", "lane_ends_range")}
     return out
 
 
 def _manifest(cfg: BuildConfig, scenes: list[tuple[SceneMeta, Path]], assignment: dict[str, list[str]],
-              splits: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+              splits: dict[str, dict[str, np.ndarray]], refused: dict[str, Counter]) -> dict[str, Any]:
+    """The samples manifest; each split's ``refused`` (left / right refused-wish commands, counted among its
+    ``commands``) only with ``refused_wish_commands`` on."""
     return {
         "features": sample_features(cfg),
         "config": stored_config(cfg),
@@ -207,7 +215,9 @@ def _manifest(cfg: BuildConfig, scenes: list[tuple[SceneMeta, Path]], assignment
             cfg.observation)["ego_state"]])) if len(splits["train"]["command"]) else None,
         "gt_layout": GT_LAYOUT,
         "splits": {s: {"scenes": assignment[s], "gt_waypoints": cfg.observation.future_steps,
-                       "commands": {c: int((a["command"] == i).sum()) for i, c in enumerate(COMMANDS)}}
+                       "commands": {c: int((a["command"] == i).sum()) for i, c in enumerate(COMMANDS)},
+                       **({"refused": {side: refused[s][side] for side in ("left", "right")}}
+                          if cfg.refused_wish_commands else {})}
                    for s, a in splits.items()},
     }
 

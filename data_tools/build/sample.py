@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from data_tools.build.anchors import commands, scene_anchors
+from data_tools.build.anchors import label_commands, scene_anchors
 from data_tools.build.config import BuildConfig
 from data_tools.build.scene import DenseScene
 from drivebet.observation import (
@@ -131,7 +131,8 @@ def scene_batches(meta: SceneMeta, df: pd.DataFrame | None, scene_index: int, cf
                   ) -> tuple[np.ndarray, np.ndarray, Iterator[dict[str, np.ndarray]]]:
     """The samples of one scene: its GT table (``scene_gt_table``, placed at row ``row0`` of the
     split's table) and an iterator over batches of ``cfg.batch_size`` samples, each a dict with
-    every key of ``drivebet.samples.STORED`` (no batch when the scene has no anchor).
+    every key of ``drivebet.samples.STORED`` and ``command_refused`` (B,) int8, the side of a refused-wish
+    command (``label_commands``; not stored) (no batch when the scene has no anchor).
     ``prepared`` is the scene's ``scene_anchors`` result when the caller already has it (then
     ``df`` is unused)."""
     dense, geom, (frame, ego, e_pos, ego_valid) = prepared or scene_anchors(meta, df, cfg, where)
@@ -148,12 +149,13 @@ def _scene_batches(meta: SceneMeta, dense: DenseScene, geom: RoadGeometry, frame
     ego_ok = (wf < F) & ego_valid[np.minimum(wf, F - 1), e_pos[:, None]]       # (B, T)
     last = np.where(ego_ok.any(axis=1), T - np.argmax(ego_ok[:, ::-1], axis=1), 0)
     ego_cols = dense.columns_of(meta.ego_candidates)
-    command = commands(geom, dense, ego_cols, ego_valid, frame, e_pos, frame + last * o.future_stride, cfg)
+    command, refused = label_commands(geom, dense, ego_cols, ego_valid, frame, e_pos, frame + last * o.future_stride,
+                                      cfg)
     alive = dense.alive_columns()
     for i in range(0, len(frame), cfg.batch_size):
         sl = slice(i, i + cfg.batch_size)
         b = _batch_samples(dense, alive, geom, frame[sl], ego[sl], ego_ok[sl], gt, cfg)
-        b.update(command=command[sl], scene_index=np.full(len(frame[sl]), scene_index, np.int32),
+        b.update(command=command[sl], command_refused=refused[sl], scene_index=np.full(len(frame[sl]), scene_index, np.int32),
                  ego_id=dense.agent_ids[ego[sl]].astype(np.int32), anchor_t=frame[sl] * o.dt)
         yield b
 

@@ -20,7 +20,9 @@ class DenseScene:
     """A scene's agent table gathered into (frames F x agents N) arrays.
 
     state (F, N, 8) float64 in ``STATE_COLUMNS`` order (world frame), agent_type (F, N) int8,
-    lane_id (F, N) int32, valid (F, N) bool (agent present at that frame), agent_ids (N,).
+    lane_id (F, N) int32, valid (F, N) bool (agent present at that frame), agent_ids (N,);
+    refused_wish (F, N) int8 (the scene log's optional column: 0 none, 1 left, 2 right; None when the
+    table has no such column, i.e. 0 everywhere).
     """
 
     agent_ids: np.ndarray
@@ -28,6 +30,7 @@ class DenseScene:
     agent_type: np.ndarray
     lane_id: np.ndarray
     valid: np.ndarray
+    refused_wish: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -94,8 +97,13 @@ def dense_scene(df: pd.DataFrame, n_frames: int, where: str) -> DenseScene:
     lane_id[cell] = df["lane_id"].to_numpy(np.int32)
     valid = np.zeros(F * N, dtype=bool)
     valid[cell] = True
+    refused = None
+    if "refused_wish" in df.columns:
+        refused = np.zeros(F * N, dtype=np.int8)
+        refused[cell] = df["refused_wish"].to_numpy(np.int8)
+        refused = refused.reshape(F, N)
     return DenseScene(agent_ids, state.reshape(F, N, len(STATE_COLUMNS)), agent_type.reshape(F, N), lane_id.reshape(F, N),
-                      valid.reshape(F, N))
+                      valid.reshape(F, N), refused)
 
 
 def _unique_ids(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

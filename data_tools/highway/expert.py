@@ -7,6 +7,9 @@ random adjacent lane at a Poisson rate; a wish is executed only once MOBIL's saf
 criterion holds (nobody, the expert included, has to brake harder than ``safe_braking``
 and both bumper gaps exceed ``min_gap``), and is dropped after ``wish_patience_s``.
 Desired speed, politeness, IDM time headway and the wish rate are drawn per episode.
+Each decision also says which change it wanted and refused as unsafe (``refused_wish``, the scene
+log's column of that name): the side of an active wish whose lane is unsafe, else of the best MOBIL
+incentive (gain >= ``min_acc_gain``) into an unsafe lane, when no change starts.
 
 Lane changes themselves are highway-env's smooth ones: the steering controller of
 ``ControlledVehicle`` moves the car to the target lane's centre over a few seconds.
@@ -25,8 +28,10 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from drivebet.config import require
+from drivebet.scenelog import REFUSED_LEFT, REFUSED_NONE, REFUSED_RIGHT
 
 LEFT, RIGHT = -1, 1
+REFUSED_CODE = {LEFT: REFUSED_LEFT, RIGHT: REFUSED_RIGHT}  # side -> scene-log ``refused_wish`` value
 
 
 @dataclass
@@ -89,7 +94,9 @@ class ExpertVehicle(IDMVehicle):
 
     ``stats`` counts completed changes (``left``/``right``), started ones by reason
     (``mobil``/``discretionary``), ``aborted`` ones (target lane became unsafe mid-change)
-    and discretionary ``wishes`` (executed or not).
+    and discretionary ``wishes`` (executed or not). ``refused_wish`` is this step's refused change
+    (module docstring; scene-log code: 0 none, 1 left, 2 right): 0 while changing lanes, while the
+    timers hold decisions back, and on every step a change starts.
 
     Where its lane ends ahead (its leader is a static obstacle of ``road.objects`` within
     ``LANE_END_LOOKAHEAD`` m) it also keeps IDM distance to the leader of the lane beside it, as a
@@ -114,6 +121,7 @@ class ExpertVehicle(IDMVehicle):
         self.since_change = cfg.min_interval_s  # free to change from the start
         self.wish: tuple[int, float] | None = None  # (side, expiry time on self.clock)
         self.decided_at = -1.0  # self.clock of the last decision
+        self.refused_wish = REFUSED_NONE  # this step's refused lane change (class docstring)
         self.stats = {"left": 0, "right": 0, "mobil": 0, "discretionary": 0, "aborted": 0, "wishes": 0}
 
     def act(self, action: dict | str | None = None) -> None:
@@ -125,6 +133,7 @@ class ExpertVehicle(IDMVehicle):
         if self.decided_at == self.clock:
             return
         self.decided_at = self.clock
+        self.refused_wish = REFUSED_NONE
         super().act()
         self._merge_before_lane_end()
 
@@ -178,16 +187,25 @@ class ExpertVehicle(IDMVehicle):
             side = lanes[int(self.rng.integers(len(lanes)))][2] - self.lane_index[2]
             self.wish = (int(side), self.clock + self.cfg.wish_patience_s)
             self.stats["wishes"] += 1
+        refused = 0
+        safe = {ln: self.is_safe(ln) for ln in lanes}
         if self.wish is not None:
             wished = [ln for ln in lanes if ln[2] - self.lane_index[2] == self.wish[0]]
-            if wished and self.is_safe(wished[0]):
+            if wished and safe[wished[0]]:
                 self._start_change(wished[0], "discretionary")
                 return
-        gains = [(self.mobil_gain(ln), ln) for ln in lanes if self.is_safe(ln)]
+            refused = self.wish[0] if wished else 0
+        gains = [(self.mobil_gain(ln), ln) for ln in lanes if safe[ln]]
         if gains:
             gain, lane = max(gains, key=lambda g: g[0])
             if gain >= self.cfg.min_acc_gain:
                 self._start_change(lane, "mobil")
+                return
+        if not refused:  # the best incentive into an unsafe lane (mobil_gain reads the road, draws nothing)
+            wanted = [(self.mobil_gain(ln), ln) for ln in lanes if not safe[ln]]
+            gain, lane = max(wanted, key=lambda g: g[0], default=(-np.inf, None))
+            refused = lane[2] - self.lane_index[2] if gain >= self.cfg.min_acc_gain else 0
+        self.refused_wish = REFUSED_CODE.get(int(np.sign(refused)), REFUSED_NONE)
 
     def _start_change(self, lane: LaneIndex, reason: str) -> None:
         self.target_lane_index = lane

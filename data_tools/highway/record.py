@@ -3,7 +3,9 @@
 Each episode is one scene: a fresh env reset with a seed derived from (``--seed``,
 episode index), the expert installed as ego, then one frame per 10 Hz simulation step
 with every vehicle's world-frame box, speed and lane, and every static obstacle of ``road.objects``
-(``agent_type`` static, speed 0; never an ego candidate). Agent ids are given in order of
+(``agent_type`` static, speed 0; never an ego candidate), and each vehicle's refused lane-change wish
+(``refused_wish``: the expert's, ``ExpertVehicle.refused_wish``; 0 for highway-env's own traffic and the
+obstacles, which log none). Agent ids are given in order of
 first appearance (``road.vehicles`` order, then the objects, so the recorded ego is agent 0 on the
 shipped envs). An episode ends after ``duration_s``, when the expert crashes (recorded, with
 ``crashed``/``crash_frame``), or when the env's own termination fires (end of a merge).
@@ -32,14 +34,14 @@ import pandas as pd
 from data_tools.highway.convert import lane_keys, road_agents, road_from_env, static_objects, vehicle_rows
 from data_tools.highway.cut_ins import CutInConfig, CutInEvents, anticipate_cut_ins, make_cutting_in
 from data_tools.highway.env import SIM_DT, SIM_HZ, check_env_config, check_env_id, make_env, step_simulation
-from data_tools.highway.expert import ExpertConfig, install_expert
+from data_tools.highway.expert import ExpertConfig, ExpertVehicle, install_expert
 from data_tools.highway.noise import BurstInjector, NoiseConfig
 from drivebet import parallel
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import DataError
 from drivebet.io import atomic_path
-from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
+from drivebet.scenelog import REFUSED_NONE, SceneMeta, agents_frame, write_scenes_index
 
 SOURCE = "highway-env"
 # env config keys that count things: ``env_ranges`` draws them as integers
@@ -201,6 +203,7 @@ def _drive(env: Any, ego: Any, cfg: HighwayRecordConfig, bursts: BurstInjector, 
         cols = vehicle_rows(vehicles, lane_id_of)
         cols["agent_id"] = np.array([agent_of.setdefault(id(v), len(agent_of)) for v in vehicles], dtype=np.int32)
         cols["frame"] = np.full(len(vehicles), frame, dtype=np.int32)
+        cols["refused_wish"] = refused_wishes(vehicles) if frame > 0 else np.zeros(len(vehicles), np.int8)
         frames.append(cols)
         if ego.crashed:
             end, crash_frame = "crash", frame
@@ -209,6 +212,13 @@ def _drive(env: Any, ego: Any, cfg: HighwayRecordConfig, bursts: BurstInjector, 
             end = "terminated"
             break
     return frames, agent_of, end, crash_frame
+
+
+def refused_wishes(vehicles: list) -> np.ndarray:
+    """(N,) int8 scene-log ``refused_wish`` of road agents after a step: an ``ExpertVehicle``'s decision of that
+    step (0 none, 1 left, 2 right); 0 for any other vehicle or object."""
+    return np.array([getattr(v, "refused_wish", REFUSED_NONE) if isinstance(v, ExpertVehicle) else REFUSED_NONE
+                     for v in vehicles], dtype=np.int8)
 
 
 def _ego_candidates(cfg: HighwayRecordConfig, road: Any, ego: Any, agent_of: dict[int, int], cut_ids: list[int],

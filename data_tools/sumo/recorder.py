@@ -6,7 +6,10 @@ they appear; each step reads all results in one ``getAllSubscriptionResults`` ca
 appends them to flat lists, converted to numpy arrays once at the end. Lane changes are
 continuous (``--lanechange.duration``), so a lane change moves the box sideways over
 seconds instead of jumping a lane width in one step. Vehicles that teleport or collide
-while recorded are dropped whole: their tracks are not physical.
+while recorded are dropped whole: their tracks are not physical. Each recorded state also
+reads the vehicle's lane-change state towards both sides (``getLaneChangeState``, as its model
+computed it) and logs a change it wants for speed gain, strategy or keeping right but that is
+blocked as the scene log's ``refused_wish`` (``refused_wish_codes``).
 
 libsumo holds one simulation per process, so ``record_scene_task`` is meant to run in a
 fresh process per scene (``data_tools.sumo.record``); a SUMO crash then ends only that scene.
@@ -31,7 +34,36 @@ from data_tools.sumo.network import build_network, sample_network
 from data_tools.sumo.sumo_home import import_libsumo, sumo_binary
 from data_tools.sumo.traffic import routes_xml, sample_traffic
 from drivebet.config import to_dict
-from drivebet.scenelog import AGENT_TYPES, Road, SceneMeta, agents_frame
+from drivebet.scenelog import (
+    AGENT_TYPES,
+    REFUSED_LEFT,
+    REFUSED_NONE,
+    REFUSED_RIGHT,
+    Road,
+    SceneMeta,
+    agents_frame,
+)
+
+# SUMO lane-change state bits (``traci.constants`` LCA_*: MSLaneChanger's bitset, the same in every SUMO release)
+LCA_LEFT, LCA_RIGHT = 1 << 1, 1 << 2
+LCA_STRATEGIC, LCA_SPEEDGAIN, LCA_KEEPRIGHT = 1 << 3, 1 << 5, 1 << 6
+LCA_BLOCKED = (1 << 9) | (1 << 10) | (1 << 11) | (1 << 12) | (1 << 14) | (1 << 28)  # by leader / follower either
+# side, insufficient space or speed (traci.constants.LCA_BLOCKED)
+LCA_UNKNOWN = 1 << 30
+WISH_REASONS = LCA_STRATEGIC | LCA_SPEEDGAIN | LCA_KEEPRIGHT  # changes a driver wants (not cooperative ones)
+
+
+def refused_wish_codes(left_state: np.ndarray, right_state: np.ndarray) -> np.ndarray:
+    """(N,) int8 scene-log ``refused_wish`` from SUMO lane-change states towards the left (direction +1) and
+    the right (-1): 1 when the left state wants a change left (LCA_LEFT) for speed gain, strategy or keeping
+    right and is LCA_BLOCKED, else 2 when the right state wants one right and is blocked, else 0. A negative
+    or LCA_UNKNOWN state (not computed this step) wants nothing."""
+    def refused(state: np.ndarray, side: int) -> np.ndarray:
+        state = np.asarray(state, dtype=np.int64)
+        known = (state >= 0) & (state & LCA_UNKNOWN == 0)
+        return known & (state & side != 0) & (state & WISH_REASONS != 0) & (state & LCA_BLOCKED != 0)
+    return np.where(refused(left_state, LCA_LEFT), REFUSED_LEFT,
+                    np.where(refused(right_state, LCA_RIGHT), REFUSED_RIGHT, REFUSED_NONE)).astype(np.int8)
 
 
 @dataclass(frozen=True)
@@ -69,6 +101,8 @@ class _Tracks:
     angle: list[float] = field(default_factory=list)
     speed: list[float] = field(default_factory=list)
     lane: list[int] = field(default_factory=list)
+    lc_left: list[int] = field(default_factory=list)   # lane-change state towards the left (getLaneChangeState, +1)
+    lc_right: list[int] = field(default_factory=list)  # towards the right (-1)
     agent_of: dict[str, int] = field(default_factory=dict)
     length: list[float] = field(default_factory=list)
     width: list[float] = field(default_factory=list)
@@ -137,6 +171,9 @@ def _simulate(sumo: Any, cfg: SumoConfig, lane_id_of: dict[str, int]) -> tuple[_
         tracks.angle.extend(angle)
         tracks.speed.extend(speed)
         tracks.lane.extend(map(lane_id_of.get, lane, repeat(-1)))
+        lc_state = sumo.vehicle.getLaneChangeState
+        tracks.lc_left.extend(lc_state(v, 1)[0] for v in results)
+        tracks.lc_right.extend(lc_state(v, -1)[0] for v in results)
     return tracks, n_frames, time.perf_counter() - t0, time.process_time() - cpu0
 
 
@@ -156,7 +193,9 @@ def _columns(tracks: _Tracks, dt: float) -> dict[str, np.ndarray]:
             "speed": speed, "vx": speed * np.cos(yaw), "vy": speed * np.sin(yaw), "length": length,
             "width": np.asarray(tracks.width, dtype=np.float64)[agent],
             "agent_type": np.asarray(tracks.kind, dtype=np.int8)[agent],
-            "lane_id": np.asarray(tracks.lane, dtype=np.int32)[keep]}
+            "lane_id": np.asarray(tracks.lane, dtype=np.int32)[keep],
+            "refused_wish": refused_wish_codes(np.asarray(tracks.lc_left, dtype=np.int64)[keep],
+                                               np.asarray(tracks.lc_right, dtype=np.int64)[keep])}
 
 
 def lane_changes(agent: np.ndarray, frame: np.ndarray, lane_id: np.ndarray, road: Road) -> tuple[int, int]:
