@@ -55,6 +55,7 @@ from eval.open_loop import (  # noqa: E402
     write_open_loop_report,
 )
 from eval.planner_spec import parse_planner_specs, spec_help  # noqa: E402
+from eval.seeds import with_seed_figures, with_seed_rows  # noqa: E402
 
 FORMAT = "drivebet-compare"
 
@@ -183,7 +184,8 @@ def _fmt(v: Any, spec: str = ".3f") -> str:
 
 
 def markdown(result: dict[str, Any]) -> str:
-    """report.md: settings, the headline table, latency table, tokenizer figures, where the rest is."""
+    """report.md: settings, the headline table, latency table, tokenizer figures, where the rest is; a seed
+    group's spread rows (``eval.seeds``) under its runs' rows."""
     s = result["settings"]
     k = s["samples"]
     modes = sorted({m for r in result["rows"] for m in r["collision_pct"]})
@@ -223,7 +225,7 @@ def markdown(result: dict[str, Any]) -> str:
     lines += ["Full reports: `open_loop/report.md`"
               + (", `closed_loop/report.md`" if result["closed_loop"] is not None else "")
               + "; plot: `latency.png`; every figure: `metrics.json`.", ""]
-    return "\n".join(lines)
+    return with_seed_rows("\n".join(lines), [r["name"] for r in result["rows"]])
 
 
 def plot_latency(rows: list[dict[str, Any]], k: int, path: Path) -> None:
@@ -306,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
                   "closed_loop": None if closed is None else {"reference": closed["reference"], "drivers": {
                       label: d["aggregate"] for label, d in closed["drivers"].items()}}}
         plot_latency(rows, args.samples, tmp / "latency.png")
-        write_json(tmp / "metrics.json", result)
+        write_json(tmp / "metrics.json", with_seed_figures(result, {r["name"]: r for r in rows}))
         write_text(tmp / "report.md", markdown(result))
     print((out / "report.md").read_text())
     return 0

@@ -39,6 +39,7 @@ from eval.open_loop_scores import (
     rate_pct,
 )
 from eval.planner_spec import PlannerSpec, add_runtime_argument, parse_planner_specs, spec_help
+from eval.seeds import with_seed_figures
 
 CONVENTIONS = {
     "at_t": "L2 at t (UniAD convention): mean over samples of the x, y error at the waypoint at t",
@@ -166,7 +167,8 @@ def evaluate_open_loop(planners: dict[str, Any], data: str | Path, split: str = 
         raise DataError(f"{where}: split has no samples")
     gt, records, examples = _score_batches(planners, arrays, spec, cfg, SceneRoads(manifest, data), progress)
     metrics = _metrics(str(data), split, n, planners, gt, records, spec, cfg, descriptions or {})
-    return OpenLoopResult(metrics=_json_ready(metrics), examples=examples)
+    metrics = _json_ready(metrics)
+    return OpenLoopResult(metrics=with_seed_figures(metrics, metrics["planners"]), examples=examples)
 
 
 def _score_batches(planners: dict[str, Any], arrays: dict[str, Any], spec: SampleSpec, cfg: EvalConfig,

@@ -18,6 +18,12 @@ sample-and-select over K plans (kinds that sample: ``MODEL_KINDS[kind].samples``
 ``vqbet+select8=runs/vqbet``), ``NAME+route`` hands a command-conditioned run (``encoder.use_command``) the
 route's command at every replan instead of free (``eval.closed_loop.route``; ``vqcmd+route=runs/vqcmd``); both
 only where a command drives closed loop. The label is ``NAME[@STEPS][+selectK][+route]``.
+
+A seed group (a folder with ``seeds.json``, ``drivebet train --seeds``: ``drivebet.seed_group``) stands for its
+runs: ``NAME=GROUP`` (or ``GROUP``, named after its folder) expands into one spec per seed run, in the file's
+order, each with the options given, labelled ``NAME[@STEPS][+selectK][+route]#S`` (``vq#0``, ``vq+select8#2``).
+``#`` appears in no other label; ``eval.seeds`` groups the labels back (``vq+select8``) for the reports'
+spread rows. A command that takes one planner (``data dagger``) refuses a group.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from drivebet.checkpoint import CONFIG_FILE
 from drivebet.errors import ConfigError, DataError
 from drivebet.io import read_json_object
 from drivebet.model.registry import MODEL_KINDS, run_config_class
+from drivebet.seed_group import SEED_GROUP_FILE, is_seed_group, read_seed_group
 
 REFERENCES = ("cv", "expert", "expert-tracked")
 EXPERTS = ("expert", "expert-tracked")   # references that only a command driving highway-env can run
@@ -69,7 +76,8 @@ class PlannerSpec:
     """A planner as a command names it: ``name`` (the label's base), ``kind`` (a ``MODEL_KINDS`` kind, ``cv``
     or ``expert``), ``run`` (the run folder of a learned kind, else None), ``steps`` (integration steps, or
     None for the run's own), ``select_k`` (closed-loop sample-and-select plans; 0 = off) and ``route`` (the
-    route's commands handed over in closed loop). ``text`` is the spec as written, for error messages."""
+    route's commands handed over in closed loop), ``seed`` (the ``train.seed`` of a seed group's run, None
+    outside a group). ``text`` is the spec as written, for error messages."""
 
     name: str
     kind: str
@@ -78,6 +86,7 @@ class PlannerSpec:
     select_k: int = 0
     text: str = ""
     route: bool = False
+    seed: int | None = None
 
     def __post_init__(self) -> None:
         where = f"--planner {self.text or self.label!r}"
@@ -104,9 +113,10 @@ class PlannerSpec:
 
     @property
     def label(self) -> str:
-        """The planner's name in reports: ``NAME[@STEPS][+selectK][+route]``."""
+        """The planner's name in reports: ``NAME[@STEPS][+selectK][+route][#SEED]``."""
         return (self.name + ("" if self.steps is None else f"@{self.steps}")
-                + (f"+select{self.select_k}" if self.select_k else "") + ("+route" if self.route else ""))
+                + (f"+select{self.select_k}" if self.select_k else "") + ("+route" if self.route else "")
+                + ("" if self.seed is None else f"#{self.seed}"))
 
     @property
     def overrides(self) -> dict[str, Any]:
@@ -158,9 +168,7 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
     ``+selectK`` and ``+route`` mean something. Otherwise those are a ConfigError naming the spec, as are a
     malformed name, an option the kind cannot take and a run folder that does not exist."""
     where = f"--planner {text!r}"
-    head, sep, target = text.partition("=")
-    if not sep or "/" in head:
-        head, target = "", text
+    head, sep, target = _split(text)
     if not target or (sep and not head):
         raise ConfigError(f"{where}: expected NAME=RUN, RUN, or one of {list(REFERENCES)}")
     name, options = re.match(r"([^@+]*)(.*)", head).groups()
@@ -180,6 +188,9 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
         raise ConfigError(f"{where}: {option} is a closed-loop option (eval closed-loop, eval scenarios, "
                           f"eval replay, bench closed-loop, data dagger); this command does not drive")
     if _is_run(target):
+        if is_seed_group(target):
+            raise ConfigError(f"{where}: {target} is a seed group ({SEED_GROUP_FILE}); this command takes one run "
+                              f"(name one of its seed-S folders)")
         if not Path(target).is_dir():
             raise ConfigError(f"{where}: {target} is neither a run folder nor one of {list(REFERENCES)}")
         kind, run = run_kind(target), target
@@ -192,12 +203,40 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
                           f"bench closed-loop and eval probes do)")
     if head and not _NAME.fullmatch(name):
         raise ConfigError(f"{where}: name {name!r} must be letters, digits and _ . : - only")
+    if "#" in name:
+        raise ConfigError(f"{where}: folder name {name!r} holds '#', which marks a seed group's runs in labels; "
+                          f"name it with NAME=RUN")
     return PlannerSpec(name, kind, run, steps, select_k, text, route)
 
 
+def _split(text: str) -> tuple[str, str, str]:
+    """(NAME with its options, "=" or "", the target) of a spec; a ``/`` left of ``=`` makes it all target (and
+    malformed: a folder name holds no ``=``)."""
+    head, sep, target = text.partition("=")
+    return ("", sep, text) if not sep or "/" in head else (head, sep, target)
+
+
+def parse_planner_group(text: str, *, expert: bool = False, select: bool = False) -> list[PlannerSpec]:
+    """One ``--planner`` value -> its specs: one (``parse_planner_spec``), or for a seed group one per run,
+    labelled ``...#S`` (the module docstring); a DataError naming ``seeds.json`` when the group file is bad."""
+    head, sep, target = _split(text)
+    if not (target and _is_run(target) and is_seed_group(target)):
+        return [parse_planner_spec(text, expert=expert, select=select)]
+    name = head if sep else Path(os.path.abspath(target)).name
+    if not sep and not _NAME.fullmatch(name):
+        raise ConfigError(f"--planner {text!r}: folder name {name!r} must be letters, digits and _ . : - only to "
+                          f"be a label; name the group with NAME=GROUP")
+    specs = []
+    for seed, run in read_seed_group(target):
+        spec = parse_planner_spec(f"{name}={run}", expert=expert, select=select)
+        specs.append(dataclasses.replace(spec, seed=seed, text=text))
+    return specs
+
+
 def parse_planner_specs(texts: list[str] | None, *, expert: bool = False, select: bool = False) -> list[PlannerSpec]:
-    """Every ``--planner`` value, in order (``parse_planner_spec``); at least one, and no two with one label."""
-    specs = [parse_planner_spec(t, expert=expert, select=select) for t in texts or []]
+    """Every ``--planner`` value, in order, a seed group as its runs (``parse_planner_group``); at least one,
+    and no two with one label."""
+    specs = [s for t in texts or [] for s in parse_planner_group(t, expert=expert, select=select)]
     if not specs:
         raise ConfigError("--planner: give at least one planner (NAME=RUN, RUN, or cv)")
     check_labels(specs)

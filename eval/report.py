@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from eval.seeds import with_seed_rows
+
 TABLE_CAPTIONS = {
     "at_t": "L2 at t (UniAD convention); collision rate at t",
     "avg_up_to_t": "L2 averaged up to t (ST-P3 / VAD convention); collision rate averaged up to t",
@@ -104,11 +106,12 @@ def ground_truth_table(metrics: dict[str, Any]) -> str:
 
 
 def render_tables(metrics: dict[str, Any]) -> str:
-    """Every table of the report, separated by blank lines."""
+    """Every table of the report, separated by blank lines; a seed group's spread rows (``eval.seeds``) under
+    its runs' rows."""
     parts = [l2_collision_table(metrics, conv, ext) for ext in (False, True) for conv in ("at_t", "avg_up_to_t")]
     parts += [collision_rules_table(metrics, conv) for conv in ("at_t", "avg_up_to_t")]
     parts += [offroad_table(metrics), multimodal_table(metrics), ground_truth_table(metrics)]
-    return "\n\n".join(parts) + "\n"
+    return with_seed_rows("\n\n".join(parts) + "\n", metrics["planners"])
 
 
 def render_report(metrics: dict[str, Any], plots: list[str] = ()) -> str:

@@ -1,5 +1,5 @@
-"""``drivebet train``: its arguments, the config it trains with (``--config``, or a resumed run's own) and the
-summary it prints."""
+"""``drivebet train``: its arguments, the config it trains with (``--config``, or a resumed run's own), the
+summary it prints, and ``--seeds``: one run per seed into a seed group (``drivebet.seed_group``)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,19 @@ from pathlib import Path
 from typing import Any
 
 from drivebet import distributed
-from drivebet.checkpoint import CHECKPOINT_DIR, has_header, read_header
-from drivebet.cliargs import add_set_argument, positive_int
+from drivebet.checkpoint import CHECKPOINT_DIR, LOG_FILE, has_header, read_header
+from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import apply_overrides, default_config_path, from_dict, load_config, to_dict
-from drivebet.errors import ConfigError
+from drivebet.errors import ConfigError, DataError
+from drivebet.integrity import read_file_list
 from drivebet.model import kernels
+from drivebet.seed_group import (
+    SEED_GROUP_FILE,
+    is_seed_group,
+    read_seed_group,
+    seed_run_name,
+    write_seed_group,
+)
 from drivebet.train.run import train
 from drivebet.train_config import RunConfig
 
@@ -31,16 +39,76 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="data-parallel training in N processes on this machine (gloo on the CPU, NCCL on "
                              "CUDA; each takes 1/N of every batch of train.batch_size; rank 0 writes the run "
                              "folder). Several machines: torchrun --nnodes M --nproc-per-node N -m drivebet train ...")
+    parser.add_argument("--seeds", type=seed_arg, nargs="+", default=None, metavar="S",
+                        help="a seed group: one run per seed into OUT/seed-S, one after another, each as "
+                             "--out OUT/seed-S --set train.seed=S would train it, then OUT/seeds.json once all are "
+                             "complete; with --resume the unfinished runs continue and the finished ones are skipped")
     add_set_argument(parser, "train.steps=200")
 
 
 def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides) + ([f"train.init={args.init}"] if args.init else [])
+    if args.seeds is not None:
+        return run_seeds(args, overrides)
     cfg = resolve_config(args.config, args.out, args.resume, overrides)
     if args.ddp:
         return distributed.launch(args.ddp, train_and_report, cfg, args.data, args.out, args.resume)
     train_and_report(cfg, args.data, args.out, args.resume)
     return 0
+
+
+def run_seeds(args: argparse.Namespace, overrides: list[str]) -> int:
+    """``--seeds``: train the group's runs in order (skipping, with ``--resume``, those already finished), then
+    write ``OUT/seeds.json``. Every seed's config is resolved before the first run starts, so a bad ``--set``
+    fails before any training."""
+    seeds, out = check_seeds(args.seeds, overrides), Path(args.out)
+    if distributed.env_ranks()[1] > 1:
+        raise ConfigError("--seeds: under torchrun every process would train the whole group; start one torchrun "
+                          "per seed (--out OUT/seed-S --set train.seed=S), or use --seeds with --ddp N")
+    if not args.resume and out.exists() and any(out.iterdir()):
+        raise DataError(f"{out}: seed group folder exists and is not empty (pass --resume to continue it)")
+    if args.resume and is_seed_group(out):
+        have = [s for s, _ in read_seed_group(out)]
+        if have != seeds:
+            raise ConfigError(f"--seeds: {seeds} but {out / SEED_GROUP_FILE} holds seeds {have}")
+    folders = [out / seed_run_name(s) for s in seeds]
+    started = [f for f in folders if (f / CHECKPOINT_DIR).is_dir() or has_header(f)]
+    cfgs = [resolve_config(args.config, f if f in started or not started else started[0], args.resume,
+                           overrides + [f"train.seed={s}"]) for s, f in zip(seeds, folders, strict=True)]
+    for i, (seed, folder, cfg) in enumerate(zip(seeds, folders, cfgs, strict=True), 1):
+        if args.resume and finished(folder, cfg):
+            print(f"seed {seed} ({i}/{len(seeds)}): {folder} is finished, skipped")
+            continue
+        print(f"seed {seed} ({i}/{len(seeds)}): training {folder}")
+        if args.ddp:
+            rc = distributed.launch(args.ddp, train_and_report, cfg, args.data, folder, args.resume)
+            if rc:
+                return rc
+        else:
+            train_and_report(cfg, args.data, folder, args.resume)
+    path = write_seed_group(out, seeds)
+    print(f"wrote {path}: {len(seeds)} runs, seeds {' '.join(map(str, seeds))}")
+    return 0
+
+
+def check_seeds(seeds: list[int], overrides: list[str]) -> list[int]:
+    """``--seeds`` checked: no seed twice, and no ``--set train.seed`` beside it (each run's seed is its own)."""
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    if twice:
+        raise ConfigError(f"--seeds: seed {twice[0]} is given twice in {seeds}")
+    fixed = [o for o in overrides if o.partition("=")[0].strip() == "train.seed"]
+    if fixed:
+        raise ConfigError(f"--seeds: --set {fixed[0]} fixes the seed of every run; --seeds sets train.seed per run")
+    return list(seeds)
+
+
+def finished(folder: Path, cfg: RunConfig) -> bool:
+    """Whether the run in ``folder`` completed its training (its ``files.json`` lists ``log.jsonl``, which the
+    run writes last) for ``cfg``'s number of steps (a resumed group may raise ``train.steps``)."""
+    listing = read_file_list(folder)
+    if listing is None or LOG_FILE in listing["unlisted"] or not has_header(folder):
+        return False
+    return read_header(folder)[1].train.steps == cfg.train.steps
 
 
 def train_and_report(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool) -> None:

@@ -36,7 +36,7 @@ class DriverSpec:
     """What to drive: a ``--planner`` spec's ``kind`` (expert, cv or a model kind), ``run`` folder,
     ``select_k`` (sample-and-select with K plans; 0 = off), ``steps`` (integration steps; None = the
     run's own), ``route`` (the route's commands handed over: ``eval.closed_loop.route``) and ``name`` (the
-    label's base, default the kind), plus the samples folder ``data`` that
+    label's base, default the kind), ``seed`` (a seed group's run: its train.seed), plus the samples folder ``data`` that
     holds the run's observation config when the run folder lacks it, and the ``runtime`` running the
     network (``Planner.load``'s backend). ``DriverSpec.of`` makes one from a parsed ``PlannerSpec``."""
 
@@ -48,6 +48,7 @@ class DriverSpec:
     steps: int | None = None
     runtime: str = "torch"
     route: bool = False
+    seed: int | None = None
 
     def __post_init__(self) -> None:
         if self.runtime not in RUNTIMES:
@@ -61,17 +62,17 @@ class DriverSpec:
         if planner.is_reference:
             return cls(planner.kind, name="" if planner.name == planner.kind else planner.name)
         return cls(planner.kind, planner.run, data, planner.select_k, planner.name, planner.steps, runtime,
-                   planner.route)
+                   planner.route, planner.seed)
 
     @property
     def planner(self) -> PlannerSpec:
         """The planner spec this driver drives."""
         return PlannerSpec(self.name or self.kind, self.kind, self.run, self.steps, self.select_k,
-                           route=self.route)
+                           route=self.route, seed=self.seed)
 
     @property
     def label(self) -> str:
-        """The driver's name in reports: ``NAME[@STEPS][+selectK][+route]`` (NAME default the kind)."""
+        """The driver's name in reports: ``NAME[@STEPS][+selectK][+route][#SEED]`` (NAME default the kind)."""
         return self.planner.label
 
     def check(self) -> None:

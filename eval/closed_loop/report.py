@@ -1,7 +1,7 @@
 """Closed-loop report folder: ``metrics.json``, ``report.md`` and PNG plots, written atomically.
 
 ``metrics.json`` holds the run's settings, every driver's per-episode figures, aggregates
-and timings; ``report.md`` the side-by-side table; ``summary.png`` bars of collision rate
+and timings (and a seed group's spread: ``eval.seeds``); ``report.md`` the side-by-side table; ``summary.png`` bars of collision rate
 (with its Wilson interval), speed, progress and score; ``episodes.png`` every episode's
 progress against its mean speed (crashes marked).
 """
@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from drivebet.io import atomic_path, write_json, write_text  # noqa: E402
+from eval.seeds import with_seed_figures, with_seed_rows  # noqa: E402
 
 FORMAT = "drivebet-closed-loop"
 
@@ -30,7 +31,7 @@ def collision_text(aggregate: dict[str, Any], digits: int = 1) -> str:
 
 def markdown(result: dict[str, Any]) -> str:
     """The report's markdown: settings (``result["description"]`` where a world source words them), the
-    side-by-side table, timings and conventions."""
+    side-by-side table, timings and conventions; a seed group's spread rows (``eval.seeds``) under its runs'."""
     lines = [
         f"# Closed loop: {result['env_id']}",
         "",
@@ -82,7 +83,7 @@ def markdown(result: dict[str, Any]) -> str:
            else "") + ".",
         "",
     ]
-    return "\n".join(lines)
+    return with_seed_rows("\n".join(lines), result["drivers"])
 
 
 def plot_summary(result: dict[str, Any], path: Path) -> None:
@@ -147,7 +148,7 @@ def write_report(result: dict[str, Any], folder: str | Path) -> Path:
     """Write metrics.json, report.md, summary.png and episodes.png into ``folder``; return the report.md path."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    write_json(folder / "metrics.json", _json_ready({"format": FORMAT, **result}))
+    write_json(folder / "metrics.json", _json_ready({"format": FORMAT, **with_seed_figures(result, result["drivers"])}))
     plot_summary(result, folder / "summary.png")
     plot_episodes(result, folder / "episodes.png")
     write_text(folder / "report.md", markdown(result))

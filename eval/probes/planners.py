@@ -12,10 +12,11 @@ from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig, observation_features
 from drivebet.planner import planner_commands
 from drivebet.road import RoadGeometry
-from eval.planner_spec import check_labels, parse_planner_spec
+from eval.planner_spec import check_labels, parse_planner_group, parse_planner_spec
 from eval.probes.cases import ProbeCases, build_cases, probe_road
 from eval.probes.config import COMMAND_FAMILY, FAMILIES, FORMAT, ExpertProbeConfig, ProbesConfig
 from eval.probes.judge import family_seed, judge, plan_cases, summarise
+from eval.seeds import with_seed_figures
 
 NO_COMMAND = "no command input"   # a learned planner's command_following entry when its run reads no command
 
@@ -55,11 +56,11 @@ class ProbePlanner:
 
 def load_probe_planners(planners: list[str], data: str | None, with_cv: bool,
                         expert: ExpertProbeConfig | None = None, runtime: str = "torch") -> list[ProbePlanner]:
-    """The ``--planner`` specs (cv and expert allowed), then the expert reference (unless ``expert`` is None or
+    """The ``--planner`` specs (cv and expert allowed, a seed group as its runs), then the expert reference (unless ``expert`` is None or
     an expert spec is given) and the CV one (unless ``with_cv`` is false or a cv spec is given)."""
     from eval.closed_loop.evaluate import observation_config
 
-    specs = [parse_planner_spec(t, expert=True) for t in planners]
+    specs = [s for t in planners for s in parse_planner_group(t, expert=True)]
     kinds = {s.kind for s in specs}
     specs += [parse_planner_spec(k, expert=True) for k, on in (("expert", expert is not None), ("cv", with_cv))
               if on and k not in kinds]
@@ -106,5 +107,6 @@ def run_probes(planners: list[ProbePlanner], cfg: ProbesConfig,
     bar.close()
     metrics = {"format": FORMAT, "version": 1, "config": to_dict(cfg),
                "planners": {p.name: p.describe() for p in planners}, "families": families}
-    return metrics, drawings
+    figures = {p.name: {f: fam["planners"][p.name] for f, fam in families.items()} for p in planners}
+    return with_seed_figures(metrics, figures), drawings
 

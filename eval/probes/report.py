@@ -9,6 +9,7 @@ import numpy as np
 
 from drivebet.io import atomic_path, write_json, write_text
 from eval.probes.cases import ProbeCases, hazard_boxes
+from eval.seeds import with_seed_rows
 
 
 def _pct(x: float) -> str:
@@ -87,7 +88,8 @@ def _expert_note(metrics: dict[str, Any]) -> list[str]:
 
 
 def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
-    """report.md: the planner x family table (greedy / sampled pass rates), the criteria, the plots."""
+    """report.md: the planner x family table (greedy / sampled pass rates), the criteria, the plots; a seed
+    group's spread rows (``eval.seeds``) under its runs' rows."""
     fams = list(metrics["families"])
     names = list(metrics["planners"])
     lines = ["# Behaviour probes", "",
@@ -111,7 +113,7 @@ def render_report(metrics: dict[str, Any], plots: list[str]) -> str:
     lines += ["", "Greedy pass rate by ego speed (the families each planner was judged on, pooled):", "",
               *speed_table(metrics)]
     lines += ["", "## Plots", "", *[f"![{p}](plots/{p})" for p in plots], ""]
-    return "\n".join(lines)
+    return with_seed_rows("\n".join(lines), names)
 
 
 def plot_family(drawing: dict[str, Any], family: str, n_cases: int, path: Path) -> None:

@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 from drivebet.io import write_json, write_text  # noqa: E402
 from eval.closed_loop.report import collision_text  # noqa: E402
 from eval.scenarios.suite import CV_MIN, EXPERT_MAX  # noqa: E402
+from eval.seeds import with_seed_figures, with_seed_rows  # noqa: E402
 
 FORMAT = "drivebet-scenario-suite"
 
@@ -46,7 +47,8 @@ def overview(result: dict[str, Any], heading: str = "## ") -> list[str]:
 
 
 def markdown(result: dict[str, Any]) -> str:
-    """The report's markdown (see the module docstring)."""
+    """The report's markdown (see the module docstring); a seed group's spread rows (``eval.seeds``) under its
+    runs' rows."""
     names = result["order"]
     sc = result["scenarios"]
     lines = [f"# Scenario suite: {result['suite']}", "",
@@ -78,7 +80,7 @@ def markdown(result: dict[str, Any]) -> str:
               "", "Files: `metrics.json` (every episode's figures and hazard log), `suite.png`"
               + (", videos: " + ", ".join(f"`{v}`" for v in result["videos"]) if result.get("videos") else "")
               + ".", ""]
-    return "\n".join(lines)
+    return with_seed_rows("\n".join(lines), result["drivers"])
 
 
 def plot_suite(result: dict[str, Any], path: Path) -> None:
@@ -103,7 +105,10 @@ def plot_suite(result: dict[str, Any], path: Path) -> None:
 
 def write_report(result: dict[str, Any], folder: Path) -> Path:
     """Write metrics.json, report.md and suite.png into the (temporary) report folder; the path of report.md."""
-    write_json(folder / "metrics.json", {"format": FORMAT, **result})
+    sc = result["scenarios"]
+    figures = {lab: {n: sc[n]["drivers"][lab] for n in result["order"] if lab in sc[n]["drivers"]}
+               for lab in result["drivers"]}
+    write_json(folder / "metrics.json", {"format": FORMAT, **with_seed_figures(result, figures)})
     write_text(folder / "report.md", markdown(result))
     plot_suite(result, folder / "suite.png")
     return folder / "report.md"
