@@ -12,7 +12,7 @@ residual, lane frame: ``Normalizer.untarget``). Its inputs, batch axis ``batch``
   trained with them (an array the network never reads is not an input, e.g. command when off);
 - the kind's controls (its ``export_controls``): ``uniform`` (B, S, Nq) float32 in [0, 1), one draw
   per sample and codebook layer; ``temperature`` () float32; ``top_k`` () int64 in 1..K; ``greedy``
-  () bool; ``primary_bias`` (B, K) float32 (VQ-BeT); ``noise`` (B, S, T, 3) float32 (DiTFlow's x0).
+  () bool; ``primary_bias`` (B, K) float32 (VQ-BeT).
 
 Outputs: ``trajectories`` (B, S, T, 3) ego frame x, y (m), yaw (rad) - S = 1 for the MLP, whose one
 plan the caller repeats - and, per kind, ``codes`` (B, S, Nq) int64, ``probs`` (B, S),
@@ -22,6 +22,14 @@ cumulative probability exceeds it; ONNX's Multinomial cannot take a dynamic samp
 numpy step beside the graph (``drivebet.onnx_planner``) only draws the uniforms or the noise from a
 numpy Generator seeded by ``seed``. A kind whose ``MODEL_KINDS`` entry does not declare ``exports`` (ARBeT) is
 refused with its ``no_export`` reason.
+
+A flow kind (DiTFlow: ``drivebet.model.protocol.FlowExportable``) is three graphs and its ODE loop in numpy
+beside them, so that exporting takes seconds, a session builds in under one and the step count is chosen at
+plan time (config.json ``graph.flow``): ``model.onnx`` the observation arrays -> ``cond`` (B, D) (the
+standardisation and the encoder); ``velocity.onnx`` ``x`` (N, T, 3), ``t`` (N,), ``cond`` (N, D) -> ``velocity``
+(N, T, 3); ``decode.onnx`` ``chunks`` (B, S, T, 3) normalised, ``ego_state`` -> ``trajectories``. The loop
+(``drivebet.onnx_planner``): x0 = temperature * N(0, 1), zeros when greedy; ``steps`` Euler steps
+x <- x + dt * velocity(x, i * dt, cond), dt = 1 / steps, i = 0 .. steps - 1 (float32).
 
 A VQ-BeT export also holds ``greedy.onnx`` (``drivebet.export_greedy``; config.json ``graph.greedy``): the
 batch-1 greedy plan alone - the closed loop's call - in about half the nodes, which ``OnnxPlanner`` runs
@@ -48,6 +56,8 @@ from drivebet.export_greedy import GREEDY_FILE, greedy_graph, supports_greedy
 from drivebet.export_greedy import OUTPUTS as GREEDY_OUTPUTS
 from drivebet.io import atomic_path, write_json
 from drivebet.model import kernels
+from drivebet.model.config import CHANNELS
+from drivebet.model.protocol import FlowExportable
 from drivebet.model.registry import MODEL_KINDS
 from drivebet.normalize import Normalizer, cv_times, plan_frame
 from drivebet.samples import ALL_ARRAYS, OBS_KEYS
@@ -56,11 +66,11 @@ from drivebet.train_config import RunConfig
 FORMAT = "drivebet-export"
 VERSION = 1
 GRAPH_FILE = "model.onnx"
+VELOCITY_FILE, DECODE_FILE = "velocity.onnx", "decode.onnx"   # a flow kind's other graphs
 OPSET = 20  # the newest torch's TorchScript-based exporter writes (onnxruntime 1.31 runs up to 23)
 # control -> (dtype, leading axes before the kind's trailing shape)
 CONTROLS: dict[str, tuple[str, tuple[str, ...]]] = {
     "uniform": ("float32", ("batch", "samples")),
-    "noise": ("float32", ("batch", "samples")),
     "primary_bias": ("float32", ("batch",)),
     "temperature": ("float32", ()),
     "top_k": ("int64", ()),
@@ -113,6 +123,39 @@ class PlanGraph(nn.Module):
         return tuple(self.outputs(*inputs).values())
 
 
+class EncodeGraph(nn.Module):
+    """A flow kind's ``model.onnx``: raw observation arrays (``obs_keys`` order) -> ``cond`` (B, D)."""
+
+    def __init__(self, model: nn.Module, normalizer: Normalizer, obs_keys: list[str]):
+        super().__init__()
+        self.model, self.normalizer, self.obs_keys = model, normalizer, obs_keys
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.model.encode(self.normalizer.observation(dict(zip(self.obs_keys, inputs, strict=True))))
+
+
+class VelocityGraph(nn.Module):
+    """A flow kind's ``velocity.onnx``: x (N, T, 3), t (N,), cond (N, D) -> velocity (N, T, 3)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.model.velocity(x, t, cond)
+
+
+class DecodeGraph(nn.Module):
+    """A flow kind's ``decode.onnx``: normalised chunks (B, S, T, 3), ego_state (B, Fe) -> ego-frame plans."""
+
+    def __init__(self, normalizer: Normalizer):
+        super().__init__()
+        self.normalizer = normalizer
+
+    def forward(self, chunks: torch.Tensor, ego_state: torch.Tensor) -> torch.Tensor:
+        return self.normalizer.untarget(chunks, ego_state)
+
+
 def example_inputs(shapes: dict[str, list[int | str]], batch: int = 2, samples: int = 3, seed: int = 0,
                    stats: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
     """Random arrays of the given shapes and their dtypes (masks mostly True): what the graph is traced with
@@ -159,23 +202,20 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
         raise ConfigError(f"{where}: model {cfg.model!r} cannot be exported to ONNX: {reason}")
     model = model.eval()
     normalizer = Normalizer(stats, cv_times(cfg, dims, header.get("observation")), plan_frame(cfg))
-    obs_shapes, ctl_shapes = observation_shapes(dims), control_shapes(model)
+    obs_shapes = observation_shapes(dims)
+    if isinstance(model, FlowExportable):
+        return flow_graphs(model, normalizer, obs_shapes, stats)
+    ctl_shapes = control_shapes(model)
     graph = PlanGraph(model, normalizer, list(obs_shapes), list(ctl_shapes))
     example = example_inputs({**obs_shapes, **ctl_shapes})
     args = tuple(torch.from_numpy(example[k]) for k in (*obs_shapes, *ctl_shapes))
-    with torch.no_grad(), kernels.only(()), warnings.catch_warnings():   # the C kernels are ctypes calls: torch ops
-        # the trace fixes the model's static sizes (token count, widths), as meant; BeT's bin index is never negative
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.filterwarnings("ignore", "Exporting aten::index operator")
+    with torch.no_grad(), kernels.only(()):
         traced = graph.outputs(*args)
-        outputs = list(traced)
-        names = {**obs_shapes, **ctl_shapes}
-        axes = {k: {i: d for i, d in enumerate(shape) if isinstance(d, str)} for k, shape in names.items()}
-        axes.update({k: {0: "batch", 1: "samples"} for k in outputs})
-        buf = io.BytesIO()
-        torch.onnx.export(graph, args, buf, input_names=list(names), output_names=outputs, dynamic_axes=axes,
-                          opset_version=OPSET, dynamo=False, do_constant_folding=True)
-    data = buf.getvalue()
+    outputs = list(traced)
+    names = {**obs_shapes, **ctl_shapes}
+    axes = {k: {i: d for i, d in enumerate(shape) if isinstance(d, str)} for k, shape in names.items()}
+    axes.update({k: {0: "batch", 1: "samples"} for k in outputs})
+    data = onnx_bytes(graph, args, list(names), outputs, axes)
     kept = graph_input_names(data)                       # the exporter drops inputs the network never reads
     entry = {
         "file": GRAPH_FILE, "opset": OPSET,
@@ -191,6 +231,50 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
         files[GREEDY_FILE] = greedy_graph(model, normalizer, dims, {k: torch.from_numpy(v) for k, v in one.items()})
         entry["greedy"] = {"file": GREEDY_FILE, "inputs": graph_input_names(files[GREEDY_FILE]),
                            "outputs": list(GREEDY_OUTPUTS)}
+    return files, entry
+
+
+def onnx_bytes(module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str], outputs: list[str],
+               axes: dict[str, dict[int, str]]) -> bytes:
+    """``module`` traced on ``args`` into a serialised ONNX graph (opset ``OPSET``) with these input and output
+    names and dynamic axes; the C kernels off (they are ctypes calls, not torch operators)."""
+    buf = io.BytesIO()
+    with torch.no_grad(), kernels.only(()), warnings.catch_warnings():
+        # the trace fixes the model's static sizes (token count, widths), as meant; BeT's bin index is never negative
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", "Exporting aten::index operator")
+        torch.onnx.export(module, args, buf, input_names=inputs, output_names=outputs, dynamic_axes=axes,
+                          opset_version=OPSET, dynamo=False, do_constant_folding=True)
+    return buf.getvalue()
+
+
+def flow_graphs(model: nn.Module, normalizer: Normalizer, obs_shapes: dict[str, list[int | str]],
+                stats: dict[str, Any]) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """A flow kind's three graphs (module docstring) and its config.json ``graph`` entry: ``inputs`` the
+    observation arrays ``model.onnx`` reads, no ``controls``, ``flow``: the other two files, the run's
+    ``steps``, the chunk's ``shape`` (T, 3) and ``decode_inputs``."""
+    example = example_inputs(obs_shapes, stats=stats)
+    args = tuple(torch.from_numpy(example[k]) for k in obs_shapes)
+    encode = EncodeGraph(model, normalizer, list(obs_shapes))
+    with torch.no_grad(), kernels.only(()):
+        cond = encode(*args)
+    batch = {k: {i: d for i, d in enumerate(shape) if isinstance(d, str)} for k, shape in obs_shapes.items()}
+    files = {GRAPH_FILE: onnx_bytes(encode, args, list(obs_shapes), ["cond"], {**batch, "cond": {0: "batch"}})}
+    n, shape = 2 * cond.shape[0], (model.horizon, CHANNELS)
+    x, t = torch.randn(n, *shape, generator=torch.Generator().manual_seed(0)), torch.linspace(0.1, 0.9, n)
+    files[VELOCITY_FILE] = onnx_bytes(VelocityGraph(model), (x, t, cond.repeat(2, 1)), ["x", "t", "cond"],
+                                      ["velocity"], {k: {0: "n"} for k in ("x", "t", "cond", "velocity")})
+    chunks = x.view(cond.shape[0], 2, *shape)
+    files[DECODE_FILE] = onnx_bytes(DecodeGraph(normalizer), (chunks, args[list(obs_shapes).index("ego_state")]),
+                                    ["chunks", "ego_state"], ["trajectories"],
+                                    {"chunks": {0: "batch", 1: "samples"}, "ego_state": {0: "batch"},
+                                     "trajectories": {0: "batch", 1: "samples"}})
+    kept = graph_input_names(files[GRAPH_FILE])
+    entry = {"file": GRAPH_FILE, "opset": OPSET,
+             "inputs": {k: {"dtype": _dtype(k), "shape": v} for k, v in obs_shapes.items() if k in kept},
+             "controls": {}, "outputs": ["cond"],
+             "flow": {"velocity": VELOCITY_FILE, "decode": DECODE_FILE, "steps": int(model.steps),
+                      "shape": list(shape), "decode_inputs": graph_input_names(files[DECODE_FILE])}}
     return files, entry
 
 

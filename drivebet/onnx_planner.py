@@ -3,10 +3,11 @@
 Same interface as the torch ``Planner``: ``.plan(obs, num_samples, greedy, temperature, top_k, seed,
 primary_bias) -> Plan``, ``.name``, ``.cfg``, ``.dims``. The graph (``drivebet.export``) does all the
 maths; the numpy step here checks the observation against the feature layout, draws the graph's
-randomness - ``uniform`` (B, S, Nq) codes by inverse CDF, or DiTFlow's ``noise`` (B, S, T, 3) =
+randomness - ``uniform`` (B, S, Nq) codes by inverse CDF, or a flow kind's start noise (B, S, T, 3) =
 temperature * N(0, 1), zeros when greedy - from ``numpy.random.default_rng(seed)`` (the same seed,
 the same plans; the draws differ from the torch planner's, whose sampler is torch's), and repeats a
-regressor's one plan S times.
+regressor's one plan S times. For a flow kind (DiTFlow, config.json ``graph.flow``) it also runs the
+Euler loop over the velocity graph, ``steps`` steps (the export's, or ``steps=`` / ``NAME@STEPS``).
 
 Greedy plans equal the torch planner's to float rounding. The session runs on onnxruntime's CPU
 execution provider with ``threads`` intra-op threads (default: torch's current count, as the torch
@@ -51,7 +52,8 @@ class OnnxPlanner:
     """An exported plan graph in an onnxruntime session, with the numpy step around it (module docstring)."""
 
     def __init__(self, graph: bytes | str, config: dict[str, Any], where: str, device: str = "cpu",
-                 threads: int | None = None, greedy_graph: bytes | str | None = None):
+                 threads: int | None = None, greedy_graph: bytes | str | None = None,
+                 flow_graphs: dict[str, bytes | str] | None = None, steps: int | None = None):
         self.config = config
         self.name: str = config["model"]
         try:
@@ -70,6 +72,11 @@ class OnnxPlanner:
         check_graph(config, self.inputs, where)
         self.plan_outputs = [k for k in ("trajectories", "codes", "probs") if k in self.outputs]
         self.greedy = None if greedy_graph is None else self._greedy_session(greedy_graph)
+        self.flow = None if flow_graphs is None else self._flow_sessions(flow_graphs)
+        self.steps = None if self.flow is None else int(config["graph"]["flow"]["steps"] if steps is None else steps)
+        if steps is not None and (self.flow is None or self.steps < 1):
+            raise ConfigError(f"{where}: steps={steps}: " + ("a positive count of integration steps" if self.flow
+                                                           else f"{self.name!r} has no integration steps"))
 
     def _session_for(self, fixed: dict[str, int], graph: bytes | str | None = None, name: str = GRAPH_FILE) -> Any:
         """An onnxruntime session of the graph (or of ``graph``, the file ``name``), with the dynamic axes in
@@ -102,6 +109,41 @@ class OnnxPlanner:
         inputs = [(k, self.config["graph"]["inputs"][k]["dtype"]) for k in want]
         return session, inputs, [o.name for o in session.get_outputs()]
 
+    def _flow_sessions(self, graphs: dict[str, bytes | str]) -> dict[str, Any]:
+        """A flow kind's velocity and decode sessions (``velocity``, ``decode``; ``velocity1``: the velocity graph
+        with N = 1 fixed, the closed loop's greedy call) and the decode graph's inputs; DataError naming the
+        config.json field a graph does not match."""
+        entry = self.config["graph"]["flow"]
+        out = {"velocity": self._session_for({}, graphs["velocity"], entry["velocity"]),
+               "velocity1": self._session_for({"n": 1}, graphs["velocity"], entry["velocity"]),
+               "decode": self._session_for({}, graphs["decode"], entry["decode"])}
+        have = {"velocity": ["x", "t", "cond"], "decode": entry.get("decode_inputs")}
+        for key in ("velocity", "decode"):
+            names = [i.name for i in out[key].get_inputs()]
+            if names != have[key]:
+                raise DataError(f"{self.where}: field 'graph.flow.{key}': {entry[key]} reads {names}, "
+                                f"expected {have[key]}")
+        return out
+
+    def _plan_flow(self, feed: dict[str, np.ndarray], ego_state: np.ndarray, num_samples: int,
+                   rng: np.random.Generator | None, temperature: float) -> Plan:
+        """Encode, ``self.steps`` Euler steps of the velocity graph from x0 (zeros when ``rng`` is None, else
+        temperature * N(0, 1)), decode to the ego frame."""
+        (cond,) = self.session.run(["cond"], feed)
+        b, shape = cond.shape[0], self.config["graph"]["flow"]["shape"]
+        n = b * num_samples
+        x = np.zeros((n, *shape), np.float32) if rng is None else \
+            rng.standard_normal((n, *shape), dtype=np.float32) * np.float32(temperature)
+        cond = np.repeat(cond, num_samples, axis=0)
+        session, dt = self.flow["velocity1" if n == 1 else "velocity"], 1.0 / self.steps
+        for i in range(self.steps):
+            v = session.run(["velocity"], {"x": x, "t": np.full(n, i * dt, np.float32), "cond": cond})[0]
+            x = x + np.float32(dt) * v
+        decode = {"chunks": x.reshape(b, num_samples, *shape), "ego_state": np.asarray(ego_state, np.float32)}
+        (traj,) = self.flow["decode"].run(["trajectories"], {k: decode[k] for k in
+                                                             self.config["graph"]["flow"]["decode_inputs"]})
+        return Plan(trajectories=np.asarray(traj, np.float32), codes=None, probs=None)
+
     def session_for(self, b: int, s: int) -> Any:
         """The session a (B, S) call runs in: at B = 1 (the closed loop's call) one with the batch and sample
         axes fixed, made on first use (onnxruntime then folds the graph's shape arithmetic away: about a
@@ -113,9 +155,11 @@ class OnnxPlanner:
         return self._fixed.get(s, self.session)
 
     @classmethod
-    def load(cls, folder: str | Path, device: str = "cpu", threads: int | None = None) -> OnnxPlanner:
-        """Read an export folder (``config.json`` + ``model.onnx``); DataError naming a missing or damaged
-        file, or the config.json field the graph does not match."""
+    def load(cls, folder: str | Path, device: str = "cpu", threads: int | None = None,
+             steps: int | None = None) -> OnnxPlanner:
+        """Read an export folder (``config.json`` + ``model.onnx``, a flow kind's ``velocity.onnx`` and
+        ``decode.onnx``); DataError naming a missing or damaged file, or the config.json field the graph does not
+        match. ``steps``: a flow kind's integration steps instead of the export's."""
         folder = Path(folder)
         cpath, gpath = folder / CONFIG_FILE, folder / GRAPH_FILE
         for p in (cpath, gpath):
@@ -130,8 +174,15 @@ class OnnxPlanner:
         greedy = config["graph"].get("greedy")
         if greedy is not None and not (folder / str(greedy.get("file"))).is_file():
             raise DataError(f"{folder / str(greedy.get('file'))}: missing (config.json's 'graph.greedy' names it)")
+        flow = config["graph"].get("flow")
+        if flow is not None:
+            for key in ("velocity", "decode"):
+                if not (folder / str(flow.get(key))).is_file():
+                    raise DataError(f"{folder / str(flow.get(key))}: missing (config.json's 'graph.flow.{key}' "
+                                    f"names it)")
+            flow = {key: str(folder / flow[key]) for key in ("velocity", "decode")}
         return cls(str(gpath), config, str(cpath), device, threads,
-                   None if greedy is None else str(folder / greedy["file"]))
+                   None if greedy is None else str(folder / greedy["file"]), flow, steps)
 
     @classmethod
     def from_model(cls, model: torch.nn.Module, header: dict[str, Any], cfg: RunConfig, stats: dict[str, Any],
@@ -140,8 +191,10 @@ class OnnxPlanner:
         from drivebet.export import export_header
 
         files, graph = graph_bytes(model, header, cfg, stats, where)
+        flow = graph.get("flow")
         return cls(files[GRAPH_FILE], export_header(dict(header, model=cfg.model), stats, graph, None), where,
-                   device, threads, files.get(graph.get("greedy", {}).get("file", "")))
+                   device, threads, files.get(graph.get("greedy", {}).get("file", "")),
+                   None if flow is None else {key: files[flow[key]] for key in ("velocity", "decode")})
 
     def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1, greedy: bool = False,
              temperature: float = 1.0, top_k: int | None = None, seed: int | None = None,
@@ -157,6 +210,8 @@ class OnnxPlanner:
         if primary_bias is not None and "primary_bias" not in self.inputs:
             raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
         rng = None if greedy else np.random.default_rng(seed)
+        if self.flow is not None:
+            return self._plan_flow(feed, obs["ego_state"], num_samples, rng, temperature)
         for name, spec in self.config["graph"]["controls"].items():
             shape = [b if d == "batch" else num_samples if d == "samples" else int(d) for d in spec["shape"]]
             feed[name] = self._control(name, shape, rng, greedy, temperature, top_k, primary_bias)
@@ -184,9 +239,6 @@ class OnnxPlanner:
                  temperature: float, top_k: int | None, primary_bias: np.ndarray | None) -> np.ndarray:
         if name == "uniform":
             return np.zeros(shape, np.float32) if rng is None else rng.random(shape, dtype=np.float32)
-        if name == "noise":
-            return np.zeros(shape, np.float32) if rng is None else \
-                (rng.standard_normal(shape, dtype=np.float32) * np.float32(temperature))
         if name == "primary_bias":
             if primary_bias is None:
                 return np.zeros(shape, np.float32)

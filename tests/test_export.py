@@ -18,7 +18,7 @@ from tiny_pipeline import record_and_build
 from drivebet import Planner, load_samples
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
-from drivebet.errors import DataError
+from drivebet.errors import ConfigError, DataError
 from drivebet.model.heads import draw_with_uniforms
 from drivebet.onnx_planner import OnnxPlanner
 from drivebet.samples import OBS_KEYS
@@ -169,6 +169,45 @@ def test_sampled_plans_are_seeded_and_decode_the_drawn_codes_as_torch_does(runs,
     assert not np.array_equal(d1.trajectories[:, 0], d1.trajectories[:, 1])
 
 
+def test_a_flow_export_runs_its_euler_loop_beside_the_graphs_at_any_step_count(runs, exports):
+    folder = exports / "ditflow"
+    flow = json.loads((folder / "config.json").read_text())["graph"]["flow"]
+    assert (flow["steps"], flow["velocity"], flow["decode"]) == (4, "velocity.onnx", "decode.onnx")
+    assert (folder / "velocity.onnx").is_file() and (folder / "decode.onnx").is_file()
+    obs = load_samples(runs["data"], "test", keys=OBS_KEYS)
+    one = {k: v[:1] for k, v in obs.items()}
+    for steps in (1, 7):      # not the exported 4: the loop is outside the graphs
+        a = Planner.load(runs["ditflow"], overrides={"ditflow.steps": steps}).plan(obs, num_samples=2, greedy=True)
+        b = Planner.load(folder, overrides={"ditflow.steps": steps}).plan(obs, num_samples=2, greedy=True)
+        assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4
+        b1 = Planner.load(folder, overrides={"ditflow.steps": steps}).plan(one, greedy=True)   # the N = 1 session
+        assert np.abs(a.trajectories[:1, :1] - b1.trajectories).max() <= 1e-4
+    four, seven = (Planner.load(folder, overrides={"ditflow.steps": k}).plan(one, greedy=True) for k in (4, 7))
+    assert np.abs(four.trajectories - seven.trajectories).max() > 1e-3     # the step count reaches the plan
+    assert np.array_equal(four.trajectories, Planner.load(folder).plan(one, greedy=True).trajectories)
+    # sampled: temperature scales the start noise; temperature 0 is the greedy plan
+    cold = Planner.load(folder).plan(one, num_samples=3, temperature=1e-9, seed=3)
+    assert np.abs(cold.trajectories - four.trajectories).max() <= 1e-4
+    with pytest.raises(ConfigError, match="ditflow.steps=0"):
+        Planner.load(folder, overrides={"ditflow.steps": 0})
+    with pytest.raises(ConfigError, match="graph is fixed"):
+        Planner.load(folder, overrides={"ditflow.time_features": 8})
+    with pytest.raises(ConfigError, match="graph is fixed"):
+        Planner.load(exports / "bet", overrides={"ditflow.steps": 3})
+
+
+@pytest.mark.parametrize("name", ["velocity.onnx", "decode.onnx"])
+def test_a_flow_export_without_one_of_its_graphs_is_refused_naming_the_file(exports, tmp_path, name):
+    folder = tmp_path / "export"
+    shutil.copytree(exports / "ditflow", folder)
+    (folder / name).unlink()
+    with pytest.raises(DataError, match=re.escape(str(folder / name))):
+        Planner.load(folder)
+    (folder / name).write_bytes(b"not a graph")
+    with pytest.raises(DataError, match=f"{name} unreadable"):
+        Planner.load(folder)
+
+
 def test_draws_from_uniforms_follow_softmax_within_the_top_k():
     logits = torch.tensor([[2.0, 1.0, 0.0, -1.0]]).expand(40000, 4)
     u = torch.from_numpy(np.random.default_rng(0).random(40000, dtype=np.float32))
@@ -187,6 +226,9 @@ def test_export_repeats_the_same_bytes(runs, exports, tmp_path):
     assert main(["export", "--run", str(runs["vqbet"]), "--out", str(tmp_path / "again")]) == 0
     for name in ("model.onnx", "greedy.onnx", "config.json"):
         assert (tmp_path / "again" / name).read_bytes() == (exports / "vqbet" / name).read_bytes()
+    assert main(["export", "--run", str(runs["ditflow"]), "--out", str(tmp_path / "flow")]) == 0
+    for name in ("model.onnx", "velocity.onnx", "decode.onnx", "config.json"):
+        assert (tmp_path / "flow" / name).read_bytes() == (exports / "ditflow" / name).read_bytes()
 
 
 def test_arbet_does_not_export_and_says_why(runs, tmp_path, capsys):

@@ -80,6 +80,21 @@ class Exportable(Protocol):
 
 
 @runtime_checkable
+class FlowExportable(Protocol):
+    """``exports`` for a flow kind (DiTFlow): the observation vector and the velocity field as graphs of their
+    own, the ODE loop outside them (``drivebet.export``: any step count at plan time, not unrolled)."""
+
+    steps: int
+    horizon: int
+
+    def encode(self, obs: Obs) -> torch.Tensor:
+        """Normalised observation -> the (B, D) vector that conditions the velocity field."""
+
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (N, T, 3) at flow time t (N,), cond (N, D) -> dx/dt (N, T, 3); Euler from t = 0 (x0) to 1 plans."""
+
+
+@runtime_checkable
 class PrimaryBias(Protocol):
     """``primary_bias``: ``plan`` takes ``primary_bias`` (B, K), log-odds added to the primary code's logits."""
 

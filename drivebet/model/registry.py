@@ -11,7 +11,8 @@ trainer, the exporter and the planner call a hook only where its kind declares i
   ARBeT's BPE merges), kept in the module's buffers so that ``Planner.load`` needs nothing else;
 - ``policy_targets``: stage 2 reads fixed per-sample values of the frozen stage 1, computed once per train
   sample when stage 2 starts (``PolicyTargets``);
-- ``exports``: ``export_controls`` / ``traced_plan`` (``Exportable``: ``drivebet export``); where a kind has
+- ``exports``: ``export_controls`` / ``traced_plan`` (``Exportable``: ``drivebet export``), or for a flow kind
+  ``encode`` / ``velocity`` with the ODE loop outside the graphs (``FlowExportable``: DiTFlow); where a kind has
   none, ``no_export`` says why;
 - ``primary_bias``: ``plan`` takes log-odds added to the primary code's logits (``PrimaryBias``);
 - ``tokenizer``: plans are token strings whose round trip ``eval compare`` reports;

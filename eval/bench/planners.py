@@ -166,11 +166,12 @@ def format_table(result: dict[str, Any]) -> list[str]:
     for r in result["rows"]:
         def rel(key: str, r: dict[str, Any] = r) -> str:
             return f" ({r[key]:.2f}x {ref})" if ref is not None and key in r else ""
-        wall = r["train_wall_s_to_best"]
+        wall, best = r["train_wall_s_to_best"], r["best_step"]
         params = "n/a (export)" if r["parameters"] is None else f"{r['parameters']:,}"
         lines.append(f"| {r['name']} | {r['kind']} | {params} | {r['latency1_ms']:.2f}{rel('latency1_x_ref')} | "
                      f"{r['latency_k_ms']:.2f}{rel('latency_k_x_ref')} | {r['throughput_per_s']:,.0f}"
-                     f"{rel('throughput_x_ref')} | {r['best_step']} | {'n/a' if wall is None else f'{wall:.0f}'} |")
+                     f"{rel('throughput_x_ref')} | {'n/a' if best is None else best} | "
+                     f"{'n/a' if wall is None else f'{wall:.0f}'} |")
     lines.append(f"torch threads: {result['threads']}; medians of {result['repeats']} batch-1 calls and "
                  f"{result['batch_repeats']} batch-{result['batch']} calls; parameters exclude buffers "
                  f"(RVQ codebooks, k-means bins, BPE merges)")

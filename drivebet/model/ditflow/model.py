@@ -10,7 +10,8 @@ Planning: Euler integration of dx/dt = v(x, t) from t = 0 to 1 in ``steps`` equa
 K plans are K noise draws, integrated in one batch. Sampled x0 is N(0, temperature^2 I);
 ``greedy`` starts from x0 = 0, the prior's mode: deterministic, and for a state with two
 symmetric manoeuvres it can land between them (sample for multimodal plans). ``top_k`` has
-no meaning here and is ignored.
+no meaning here and is ignored. Export (``FlowExportable``): ``encode`` and ``velocity`` are graphs of their
+own and the Euler loop of ``integrate`` runs beside them in numpy (``drivebet.onnx_planner``).
 """
 
 from __future__ import annotations
@@ -95,16 +96,3 @@ class DiTFlow(nn.Module):
         for i in range(self.steps):
             x = x + dt * self.velocity(x, torch.full_like(x[:, 0, 0], i * dt), cond)
         return x
-
-    def export_controls(self) -> dict[str, tuple[int, ...]]:
-        """The input besides the observation ``traced_plan`` takes: the start noise (B, S, T, 3)."""
-        return {"noise": (self.horizon, CHANNELS)}
-
-    def traced_plan(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``plan`` from the given x0 = noise (B, S, T, 3): N(0, temperature^2) draws, or zeros for greedy;
-        the ``self.steps`` Euler steps unrolled -> chunks (B, S, T, 3) normalised."""
-        cond = self.encode(obs)                                                # (B, D)
-        b, s = noise.shape[:2]
-        cond = cond[:, None].expand(-1, s, -1).reshape(b * s, -1)              # (B*S, D)
-        x = self.integrate(noise.reshape(b * s, self.horizon, CHANNELS), cond)
-        return {"chunks": x.view(b, s, self.horizon, CHANNELS)}
