@@ -361,6 +361,26 @@ def test_the_latency_time_cap_stops_a_slow_planner_and_leaves_a_fast_one_all_its
     assert uncapped["slow"]["greedy_b1"]["calls"] == 2 * BLOCK
 
 
+class _ColdAfterOthers:
+    """A planner whose first call after another planner's call is slow (its caches cold: 20 ms), the rest fast."""
+
+    last = None
+
+    def plan(self, obs, **kwargs):
+        cold, _ColdAfterOthers.last = _ColdAfterOthers.last is not self, self
+        time.sleep(0.02 if cold else 0.0)
+
+
+def test_each_turn_starts_with_untimed_calls_so_no_timed_call_follows_another_planners():
+    obs = {"ego_state": np.zeros((4, 3), np.float32)}
+    out = compare_backends({"a": _ColdAfterOthers(), "b": _ColdAfterOthers()}, obs, k=2, calls=2 * BLOCK,
+                           batch_size=8, batch_calls=2, warmup=0)
+    for name in ("a", "b"):
+        for call in ("greedy_b1", "k2_b1"):
+            assert out[name][call]["calls"] == 2 * BLOCK
+            assert out[name][call]["p99_ms"] < 10.0, out[name]      # without the turn's warm-up: 2 of 100 calls 20 ms
+
+
 def test_latency_report_times_an_export_folder_on_onnx_only(runs, exports):
     specs = parse_planner_specs([f"vq={runs['vqbet']}", f"vqx={exports / 'vqbet'}"])
     result, lines = latency_report(specs, runs["data"], k=2, calls=2, batch_calls=1, budget=False, max_s=10.0)

@@ -9,7 +9,9 @@ B = 1), the plan (greedy) and the tracking reference (``ego_to_world`` + ``refer
 Planners take turns in blocks of consecutive calls (``BLOCK`` plans, or one live state's decisions),
 so a change in the machine's load hits all alike while no planner's call follows another planner's:
 interleaved call by call, each call would find the other planner's weights in the caches (on the
-2-core test machine that doubled onnxruntime's batch-1 VQ-BeT p50). Every figure is wall time of
+2-core test machine that doubled onnxruntime's batch-1 VQ-BeT p50). Each turn starts with
+``BLOCK_WARMUP`` untimed calls (decisions), so that a turn's first timed call does not follow another
+planner's either (it times a planner's steady state, as a control loop calling it alone sees). Every figure is wall time of
 this process at the torch / onnxruntime thread count set by the caller.
 """
 
@@ -35,6 +37,7 @@ from eval.planner_spec import RUNTIMES
 
 PARTS = ("observation", "plan", "reference")
 BLOCK = 50     # consecutive batch-1 calls of one planner before the next planner's turn
+BLOCK_WARMUP = 3   # untimed calls at the start of each turn (not for the batch-256 calls: one already fills the caches)
 
 
 def percentiles(seconds: list[float] | np.ndarray) -> dict[str, float]:
@@ -80,6 +83,9 @@ def compare_backends(planners: dict[str, Any], obs: dict[str, np.ndarray], k: in
             for call, (o, kw) in todo.items():
                 n = min(BLOCK, calls - start) if call != big else min(BLOCK, batch_calls - start)
                 spent = sum(times[name][call])
+                if n > 0 and call != big and (max_s is None or spent < max_s):
+                    for _ in range(BLOCK_WARMUP):
+                        p.plan(o, **kw)
                 for _ in range(max(n, 0)):
                     if max_s is not None and spent >= max_s:
                         break
@@ -139,6 +145,9 @@ def decision_budget(planners: dict[str, Any], obs_cfg: ObservationConfig, env_id
     for world, track in live_states(obs_cfg, env_id, seed, states):
         state = world.ego_state()
         for name, planner in planners.items():
+            if max_s is None or spent[name] < max_s:
+                for _ in range(BLOCK_WARMUP):
+                    planner.plan(build_observation(snapshot(world, track), world.geometry, obs_cfg), greedy=True)
             for _ in range(calls_per_state):
                 if max_s is not None and spent[name] >= max_s:
                     break
