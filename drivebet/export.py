@@ -57,7 +57,6 @@ from drivebet.export_greedy import OUTPUTS as GREEDY_OUTPUTS
 from drivebet.io import atomic_path, write_json
 from drivebet.model import kernels
 from drivebet.model.config import CHANNELS
-from drivebet.model.protocol import FlowExportable
 from drivebet.model.registry import MODEL_KINDS
 from drivebet.normalize import Normalizer, cv_times, plan_frame
 from drivebet.samples import ALL_ARRAYS, OBS_KEYS
@@ -203,7 +202,7 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
     model = model.eval()
     normalizer = Normalizer(stats, cv_times(cfg, dims, header.get("observation")), plan_frame(cfg))
     obs_shapes = observation_shapes(dims)
-    if isinstance(model, FlowExportable):
+    if MODEL_KINDS[cfg.model].flow_export:
         return flow_graphs(model, normalizer, obs_shapes, stats)
     ctl_shapes = control_shapes(model)
     graph = PlanGraph(model, normalizer, list(obs_shapes), list(ctl_shapes))

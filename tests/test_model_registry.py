@@ -8,7 +8,7 @@ import yaml
 
 from drivebet.config import CONFIG_DIR, default_config_path, load_config, to_dict
 from drivebet.errors import ConfigError
-from drivebet.model.protocol import Exportable, FitsData, PlannerModel, PolicyTargets, Stage1
+from drivebet.model.protocol import Exportable, FitsData, FlowExportable, PlannerModel, PolicyTargets, Stage1
 from drivebet.model.registry import MODEL_KINDS, build_model, stage1_steps
 from drivebet.train.resume import flatten as _flatten
 from drivebet.train_config import RunConfig
@@ -38,10 +38,11 @@ def test_every_kind_has_exactly_the_optional_hooks_its_registry_entry_declares(k
     entry = MODEL_KINDS[kind]
     model = build_model(load_config(default_config_path(f"tiny/{kind}.yaml"), RunConfig), DIMS)
     declared = {Stage1: entry.stage1, FitsData: entry.fits_data, PolicyTargets: entry.policy_targets,
-                Exportable: entry.exports}
+                Exportable: entry.exports and not entry.flow_export, FlowExportable: entry.flow_export}
     assert {p.__name__: isinstance(model, p) for p in declared} == {p.__name__: v for p, v in declared.items()}
     assert ("primary_bias" in inspect.signature(model.plan).parameters) == entry.primary_bias
     assert bool(entry.no_export) == (not entry.exports)
+    assert not entry.flow_export or entry.exports
     assert sum(e.reference for e in MODEL_KINDS.values()) == 1
 
 

@@ -11,9 +11,10 @@ trainer, the exporter and the planner call a hook only where its kind declares i
   ARBeT's BPE merges), kept in the module's buffers so that ``Planner.load`` needs nothing else;
 - ``policy_targets``: stage 2 reads fixed per-sample values of the frozen stage 1, computed once per train
   sample when stage 2 starts (``PolicyTargets``);
-- ``exports``: ``export_controls`` / ``traced_plan`` (``Exportable``: ``drivebet export``), or for a flow kind
-  ``encode`` / ``velocity`` with the ODE loop outside the graphs (``FlowExportable``: DiTFlow); where a kind has
+- ``exports``: ``export_controls`` / ``traced_plan`` (``Exportable``: ``drivebet export``); where a kind has
   none, ``no_export`` says why;
+- ``flow_export`` (with ``exports``): instead, ``encode`` / ``velocity`` as graphs of their own and the ODE loop
+  outside them (``FlowExportable``: DiTFlow);
 - ``primary_bias``: ``plan`` takes log-odds added to the primary code's logits (``PrimaryBias``);
 - ``tokenizer``: plans are token strings whose round trip ``eval compare`` reports;
 - ``reference``: the kind benchmarks quote other kinds' latency and speed against.
@@ -47,6 +48,7 @@ class ModelKind:
     policy_targets: bool = False
     exports: bool = True
     no_export: str = ""
+    flow_export: bool = False
     primary_bias: bool = False
     tokenizer: bool = False
     reference: bool = False
@@ -57,7 +59,8 @@ MODEL_KINDS: dict[str, ModelKind] = {
     "vqbet": ModelKind("VQBeT", "VQBeTRunConfig", "RVQ-VAE codes + MiniGPT code/offset heads",
                        stage1=True, policy_targets=True, primary_bias=True, reference=True),
     "mlp": ModelKind("MLPPlanner", "MLPRunConfig", "MLP regression baseline", samples=False),
-    "ditflow": ModelKind("DiTFlow", "DiTFlowRunConfig", "flow-matching diffusion transformer, Euler integration"),
+    "ditflow": ModelKind("DiTFlow", "DiTFlowRunConfig", "flow-matching diffusion transformer, Euler integration",
+                         flow_export=True),
     "bet": ModelKind("BeT", "BeTRunConfig", "k-means bins + MiniGPT bin/offset heads", fits_data=True),
     "arbet": ModelKind("ARBeT", "ARBeTRunConfig", "autoregressive transformer over directional-step BPE tokens",
                        fits_data=True, tokenizer=True, exports=False,
