@@ -212,8 +212,7 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
         traced = graph.outputs(*args)
     outputs = list(traced)
     names = {**obs_shapes, **ctl_shapes}
-    axes = {k: {i: d for i, d in enumerate(shape) if isinstance(d, str)} for k, shape in names.items()}
-    axes.update({k: {0: "batch", 1: "samples"} for k in outputs})
+    axes = {**dynamic_axes(names), **{k: {0: "batch", 1: "samples"} for k in outputs}}
     data = onnx_bytes(graph, args, list(names), outputs, axes)
     kept = graph_input_names(data)                       # the exporter drops inputs the network never reads
     entry = {
@@ -231,6 +230,11 @@ def graph_bytes(model: nn.Module, header: dict[str, Any], cfg: RunConfig, stats:
         entry["greedy"] = {"file": GREEDY_FILE, "inputs": graph_input_names(files[GREEDY_FILE]),
                            "outputs": list(GREEDY_OUTPUTS)}
     return files, entry
+
+
+def dynamic_axes(shapes: dict[str, list[int | str]]) -> dict[str, dict[int, str]]:
+    """Input name -> {axis: name} of every named (dynamic) axis of its shape (``"batch"``, ``"samples"``)."""
+    return {k: {i: d for i, d in enumerate(shape) if isinstance(d, str)} for k, shape in shapes.items()}
 
 
 def onnx_bytes(module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str], outputs: list[str],
@@ -257,8 +261,8 @@ def flow_graphs(model: nn.Module, normalizer: Normalizer, obs_shapes: dict[str, 
     encode = EncodeGraph(model, normalizer, list(obs_shapes))
     with torch.no_grad(), kernels.only(()):
         cond = encode(*args)
-    batch = {k: {i: d for i, d in enumerate(shape) if isinstance(d, str)} for k, shape in obs_shapes.items()}
-    files = {GRAPH_FILE: onnx_bytes(encode, args, list(obs_shapes), ["cond"], {**batch, "cond": {0: "batch"}})}
+    files = {GRAPH_FILE: onnx_bytes(encode, args, list(obs_shapes), ["cond"],
+                                    {**dynamic_axes(obs_shapes), "cond": {0: "batch"}})}
     n, shape = 2 * cond.shape[0], (model.horizon, CHANNELS)
     x, t = torch.randn(n, *shape, generator=torch.Generator().manual_seed(0)), torch.linspace(0.1, 0.9, n)
     files[VELOCITY_FILE] = onnx_bytes(VelocityGraph(model), (x, t, cond.repeat(2, 1)), ["x", "t", "cond"],

@@ -7,7 +7,7 @@ randomness - ``uniform`` (B, S, Nq) codes by inverse CDF, or a flow kind's start
 temperature * N(0, 1), zeros when greedy - from ``numpy.random.default_rng(seed)`` (the same seed,
 the same plans; the draws differ from the torch planner's, whose sampler is torch's), and repeats a
 regressor's one plan S times. For a flow kind (DiTFlow, config.json ``graph.flow``) it also runs the
-Euler loop over the velocity graph, ``steps`` steps (the export's, or ``steps=`` / ``NAME@STEPS``).
+Euler loop over the velocity graph, ``steps`` steps (the export's, or ``overrides`` / ``NAME@STEPS``).
 
 Greedy plans equal the torch planner's to float rounding. The session runs on onnxruntime's CPU
 execution provider with ``threads`` intra-op threads (default: torch's current count, as the torch
@@ -74,9 +74,6 @@ class OnnxPlanner:
         self.greedy = None if greedy_graph is None else self._greedy_session(greedy_graph)
         self.flow = None if flow_graphs is None else self._flow_sessions(flow_graphs)
         self.steps = None if self.flow is None else int(config["graph"]["flow"]["steps"] if steps is None else steps)
-        if steps is not None and (self.flow is None or self.steps < 1):
-            raise ConfigError(f"{where}: steps={steps}: " + ("a positive count of integration steps" if self.flow
-                                                           else f"{self.name!r} has no integration steps"))
 
     def _session_for(self, fixed: dict[str, int], graph: bytes | str | None = None, name: str = GRAPH_FILE) -> Any:
         """An onnxruntime session of the graph (or of ``graph``, the file ``name``), with the dynamic axes in
@@ -156,10 +153,11 @@ class OnnxPlanner:
 
     @classmethod
     def load(cls, folder: str | Path, device: str = "cpu", threads: int | None = None,
-             steps: int | None = None) -> OnnxPlanner:
+             overrides: dict[str, Any] | None = None) -> OnnxPlanner:
         """Read an export folder (``config.json`` + ``model.onnx``, a flow kind's ``velocity.onnx`` and
         ``decode.onnx``); DataError naming a missing or damaged file, or the config.json field the graph does not
-        match. ``steps``: a flow kind's integration steps instead of the export's."""
+        match. ``overrides``: ``{"<kind>.steps": N}``, a flow kind's integration steps instead of the export's;
+        any other override is a ConfigError (an export's graphs are fixed)."""
         folder = Path(folder)
         cpath, gpath = folder / CONFIG_FILE, folder / GRAPH_FILE
         for p in (cpath, gpath):
@@ -182,7 +180,7 @@ class OnnxPlanner:
                                     f"names it)")
             flow = {key: str(folder / flow[key]) for key in ("velocity", "decode")}
         return cls(str(gpath), config, str(cpath), device, threads,
-                   None if greedy is None else str(folder / greedy["file"]), flow, steps)
+                   None if greedy is None else str(folder / greedy["file"]), flow, override_steps(config, overrides, folder))
 
     @classmethod
     def from_model(cls, model: torch.nn.Module, header: dict[str, Any], cfg: RunConfig, stats: dict[str, Any],
@@ -254,6 +252,22 @@ class OnnxPlanner:
         if name == "greedy":
             return np.array(bool(greedy))
         raise DataError(f"graph input '{name}': not a control this planner knows ({sorted(CONTROLS)})")
+
+
+def override_steps(config: dict[str, Any], overrides: dict[str, Any] | None, folder: str | Path) -> int | None:
+    """The integration steps ``overrides`` set on the export of config.json ``config``: ``{"<kind>.steps": N}`` on a
+    flow kind's export (``graph.flow``: its ODE loop runs outside the graphs); None without overrides. Any other
+    override is a ConfigError naming ``folder``: an export's graphs are fixed."""
+    if not overrides:
+        return None
+    key = f"{config['model']}.steps"
+    if set(overrides) != {key} or "flow" not in config["graph"]:
+        raise ConfigError(f"{folder}: overrides {sorted(overrides)}: an export's graph is fixed (only a flow "
+                          "kind's integration steps may change); export the run again with them")
+    steps = overrides[key]
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ConfigError(f"{folder}: override {key}={steps!r}: must be an integer >= 1")
+    return steps
 
 
 def check_graph(config: dict[str, Any], inputs: dict[str, Any], where: str) -> None:

@@ -15,11 +15,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from drivebet.checkpoint import CONFIG_FILE, load_model
+from drivebet.checkpoint import load_model
 from drivebet.config import with_overrides
 from drivebet.device import resolve_device
 from drivebet.errors import ConfigError, DataError
-from drivebet.io import read_json_object
 from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
 from drivebet.model.registry import MODEL_KINDS, build_model
 from drivebet.normalize import Normalizer, cv_times, feature_dims, plan_frame
@@ -47,23 +46,6 @@ def rebuilt(model: nn.Module, cfg: RunConfig, dims: dict[str, int], where: str) 
         raise ConfigError(f"{where}: change the model's tensors, not only how it plans: "
                           f"{str(e).splitlines()[0]}") from None
     return fresh.eval()
-
-
-def export_steps(folder: str | Path, overrides: dict[str, Any] | None) -> int | None:
-    """The integration steps ``overrides`` set on an export folder: ``{"<kind>.steps": N}`` on a flow kind's
-    export (config.json ``graph.flow``: its ODE loop runs outside the graphs); None without overrides. Any
-    other override is a ConfigError: an export's graphs are fixed."""
-    if not overrides:
-        return None
-    config = read_json_object(Path(folder) / CONFIG_FILE)
-    key = f"{config.get('model')}.steps"
-    if set(overrides) != {key} or "flow" not in config.get("graph", {}):
-        raise ConfigError(f"{folder}: overrides {sorted(overrides)}: an export's graph is fixed (only a flow "
-                          "kind's integration steps may change); export the run again with them")
-    steps = overrides[key]
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ConfigError(f"{folder}: override {key}={steps!r}: must be an integer >= 1")
-    return steps
 
 
 def check_sampling(num_samples: int, temperature: float, top_k: int | None) -> None:
@@ -180,7 +162,7 @@ class Planner:
         from drivebet.export import is_export
         if is_export(run_dir):
             from drivebet.onnx_planner import OnnxPlanner
-            return OnnxPlanner.load(run_dir, str(device), steps=export_steps(run_dir, overrides))
+            return OnnxPlanner.load(run_dir, str(device), overrides=overrides)
         model, header, cfg, stats = load_model(run_dir)
         if overrides:
             cfg = with_overrides(cfg, overrides, f"{run_dir}: overrides")

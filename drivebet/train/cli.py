@@ -50,10 +50,14 @@ def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides) + ([f"train.init={args.init}"] if args.init else [])
     if args.seeds is not None:
         return run_seeds(args, overrides)
-    cfg = resolve_config(args.config, args.out, args.resume, overrides)
+    return train_one(args, resolve_config(args.config, args.out, args.resume, overrides), args.out)
+
+
+def train_one(args: argparse.Namespace, cfg: RunConfig, out: str | Path) -> int:
+    """Train ``cfg`` into ``out`` (data-parallel in ``--ddp`` processes when given); the exit status."""
     if args.ddp:
-        return distributed.launch(args.ddp, train_and_report, cfg, args.data, args.out, args.resume)
-    train_and_report(cfg, args.data, args.out, args.resume)
+        return distributed.launch(args.ddp, train_and_report, cfg, args.data, out, args.resume)
+    train_and_report(cfg, args.data, out, args.resume)
     return 0
 
 
@@ -80,12 +84,9 @@ def run_seeds(args: argparse.Namespace, overrides: list[str]) -> int:
             print(f"seed {seed} ({i}/{len(seeds)}): {folder} is finished, skipped")
             continue
         print(f"seed {seed} ({i}/{len(seeds)}): training {folder}")
-        if args.ddp:
-            rc = distributed.launch(args.ddp, train_and_report, cfg, args.data, folder, args.resume)
-            if rc:
-                return rc
-        else:
-            train_and_report(cfg, args.data, folder, args.resume)
+        rc = train_one(args, cfg, folder)
+        if rc:
+            return rc
     path = write_seed_group(out, seeds)
     print(f"wrote {path}: {len(seeds)} runs, seeds {' '.join(map(str, seeds))}")
     return 0
