@@ -4,6 +4,7 @@ the ego, left and right lane (``neighbours``); see ``drivebet.observation``."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -26,7 +27,7 @@ _DENSE_PAIRS = 1 << 14  # (object, chain point) pairs up to which ``_nearest_poi
 class LaneChain:
     """The ego's lane followed along its links, sampled at arc ``offsets`` (J,) m from the ego's projection
     (offset 0 at index ``j0``): world ``xy`` (B, J, 2), lane ``heading`` rad, ``width`` m, ``valid`` (B, J)
-    (``RoadGeometry.along``), and the points in the ego frame, ``x``, ``y`` (B, J) m."""
+    (``RoadGeometry.along``), and the points in the ego frame, ``x``, ``y`` (B, J) m (the rows of ``points``)."""
 
     offsets: np.ndarray
     j0: int
@@ -36,6 +37,7 @@ class LaneChain:
     valid: np.ndarray
     x: np.ndarray
     y: np.ndarray
+    points: np.ndarray      # (2, B, J): x, y as the rows of one array
 
 
 def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFrame,
@@ -45,13 +47,22 @@ def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFr
     or the range ahead."""
     back = math.ceil(cfg.perception_range / cfg.lanes_ahead_step) if cfg.neighbours else 0
     fwd = max(cfg.lanes_ahead_points if cfg.lanes_ahead else 0, back)
-    offsets = cfg.lanes_ahead_step * np.arange(-back, fwd + 1)
+    offsets = _offsets(cfg.lanes_ahead_step, back, fwd)
     B, J = len(lane["lane"]), len(offsets)
     w = geom.along(lane["lane"].repeat(J), (lane["s"][:, None] + offsets).ravel())
     xy = w["xy"].reshape(B, J, 2)
-    x, y = frame.xy(xy[..., 0], xy[..., 1])
+    points = np.empty((2, B, J))
+    points[0], points[1] = frame.xy(xy[..., 0], xy[..., 1])
     return LaneChain(offsets, back, xy, w["heading"].reshape(B, J), w["width"].reshape(B, J),
-                     w["valid"].reshape(B, J), x, y)
+                     w["valid"].reshape(B, J), points[0], points[1], points)
+
+
+@functools.lru_cache(maxsize=64, typed=True)
+def _offsets(step: float, back: int, fwd: int) -> np.ndarray:
+    """``step * np.arange(-back, fwd + 1)``, computed once per config (read-only)."""
+    offsets = step * np.arange(-back, fwd + 1)
+    offsets.flags.writeable = False
+    return offsets
 
 
 def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -74,36 +85,43 @@ def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: i
     return out, mask
 
 
-def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarray, yaw: np.ndarray
+def _place_on_chain(chain: LaneChain, xy: np.ndarray, b: np.ndarray, yaw: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Ego-frame points (x, y) (P,) of samples b (P,) along their chain (a polyline through the chain points,
+    """Ego-frame points xy (2, P) of samples b (P,) along their chain (a polyline through the chain points,
     its first and last segments extended; the nearer of the two segments at the point's nearest chain point):
     arc s from the ego's projection, signed offset d (left positive), the ego lane's width there and the lane
-    direction at the place (cos, sin; the chain points' lane headings interpolated, ego frame of ``yaw``)."""
-    cx, cy = chain.x, chain.y
-    J = cx.shape[1]
-    S = J - 1                                                                   # segments
-    dx, dy = cx[:, 1:] - cx[:, :-1], cy[:, 1:] - cy[:, :-1]
-    seg_len = np.maximum(np.hypot(dx, dy), 1e-9)                               # (B, S)
-    ux, uy = (dx / seg_len).ravel(), (dy / seg_len).ravel()
-    lenf, cxf, cyf = seg_len.ravel(), cx.ravel(), cy.ravel()  # (B, J) / (B, S) arrays read flat at rows b
-    near_pt = _nearest_point(x, y, cx, cy, b)                                   # (P,)
-    seg = np.empty((2, len(x)), np.int64)               # candidates: the segments ending / starting there
+    direction at the place (cos, sin; the chain points' lane headings interpolated, ego frame of ``yaw``).
+    x and y go through each step together as the rows of (2, ...) arrays."""
+    c = chain.points                                                            # (2, B, J)
+    B, J = chain.x.shape
+    S, P = J - 1, xy.shape[1]                                                   # segments, points
+    d = c[:, :, 1:] - c[:, :, :-1]
+    seg_len = np.maximum(np.hypot(d[0], d[1]), 1e-9)                           # (B, S)
+    u = (d / seg_len).reshape(2, B * S)         # (2, B, J) / (B, S) arrays read flat at rows b
+    lenf, cf = seg_len.ravel(), c.reshape(2, B * J)
+    near_pt = _nearest_point(xy[0], xy[1], chain.x, chain.y, b)                 # (P,)
+    seg = np.empty((2, P), np.int64)                    # candidates: the segments ending / starting there
     np.maximum(near_pt - 1, 0, out=seg[0])
     np.minimum(near_pt, S - 1, out=seg[1])
-    bj, bs = b * J, b * S
-    pj, ps = bj + seg, bs + seg                                                # (2, P)
-    rx, ry = x - cxf[pj], y - cyf[pj]
-    sx, sy = ux[ps], uy[ps]
-    lo, hi = np.where(seg == 0, -np.inf, 0.0), np.where(seg == S - 1, np.inf, lenf[ps])
-    tc = np.minimum(np.maximum(rx * sx + ry * sy, lo), hi)
-    e = (rx - tc * sx) ** 2 + (ry - tc * sy) ** 2
-    second = e[1] < np.where(e[0] < np.inf, e[0], np.inf)                      # the first nearer one wins ties
-    best, t = np.where(second, seg[1], seg[0]), np.where(second, tc[1], tc[0])
-    pj, ps = bj + best, bs + best
-    rx, ry = x - cxf[pj], y - cyf[pj]
+    if B == 1:                                          # rows b are all 0: the flat indices are the segments'
+        pj = ps = seg
+    else:
+        pj, ps = b * J + seg, b * S + seg                                      # (2, P)
+    r, su = xy[:, None, :] - cf[:, pj], u[:, ps]                               # (2 [x, y], 2, P)
+    lo, hi = np.zeros(seg.shape), lenf[ps]          # the first and last segments extended
+    lo[seg == 0] = -np.inf
+    hi[seg == S - 1] = np.inf
+    rs = r * su
+    tc = np.minimum(np.maximum(rs[0] + rs[1], lo), hi)
+    e = r - tc * su
+    e *= e
+    e = e[0] + e[1]
+    second = e[1] < np.fmin(e[0], np.inf)                                      # the first nearer one wins ties
+    pick = second * P + np.arange(P)                    # of the two candidates, into the flat (2 * P,) arrays
+    best, t, pj, ps = (a.ravel()[pick] for a in (seg, tc, pj, ps))
+    r, su = r.reshape(2, 2 * P)[:, pick], su.reshape(2, 2 * P)[:, pick]
     s = chain.offsets[best] + t
-    lat = ux[ps] * ry - uy[ps] * rx
+    lat = su[0] * r[1] - su[1] * r[0]
     hf = wrap_angle(chain.heading - yaw[:, None]).ravel()                       # (B * J,) ego frame
     h0 = hf[pj]
     hd = h0 + np.minimum(np.maximum(t / lenf[ps], 0.0), 1.0) * wrap_angle(hf[pj + 1] - h0)
@@ -128,36 +146,41 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     """
     B, K = present.shape
     idx = present.ravel().nonzero()[0]                                          # the present objects, (P,)
-    b, k = np.divmod(idx, K)
-    o = objects.reshape(B * K, -1)[idx]                                         # (P, Fo)
-    s, lat, w, lx, ly = _place_on_chain(chain, o[:, 0], o[:, 1], b, frame.yaw)
-    vx = o[:, 2] + speed[b]                                                     # relative velocity + ego's
-    across = -vx * ly + o[:, 3] * lx                                            # velocity on the lane's left normal
-    in_ego = np.abs(lat) <= 0.5 * w
+    b, k = (np.zeros(len(idx), np.int64), idx) if B == 1 else np.divmod(idx, K)
+    o = objects.reshape(B * K, -1)[idx].T                                       # (Fo, P)
+    s, lat, w, lx, ly = _place_on_chain(chain, o[:2], b, frame.yaw)
+    vx = o[2] + speed[b]                                                        # relative velocity + ego's
+    across = -vx * ly + o[3] * lx                                               # velocity on the lane's left normal
+    half, dist = 0.5 * w, np.abs(lat)
+    in_ego = dist <= half
     if lookahead_s > 0:
-        in_ego |= np.abs(lat + lookahead_s * across) <= 0.5 * w
-    aligned = o[:, 4] * lx + o[:, 5] * ly > align_cos
-    ahead = s > 0.0
-    slot = np.where(in_ego, 0, np.where(lat > 0, 2, 4)) + ~ahead               # (P,) into NEIGHBOUR_SLOTS
+        in_ego |= np.abs(lat + lookahead_s * across) <= half
+    aligned = o[4] * lx + o[5] * ly > align_cos
+    behind = s <= 0.0                                                           # not ahead (s > 0)
+    # (P,) into NEIGHBOUR_SLOTS: 0 ego lane, 2 left, 4 right, + 1 behind
+    slot = ~in_ego * (4 - 2 * (lat > 0)) + behind
     # the nearest (smallest |s|, then first slot k) object of each (sample, slot)
     n_slots = len(NEIGHBOUR_SLOTS)
-    key = np.full((B * n_slots, K), np.inf)
-    f = ((np.abs(lat) <= 1.5 * w) & aligned).nonzero()[0]
-    key[b[f] * n_slots + slot[f], k[f]] = np.abs(s[f])
+    key = np.empty((B * n_slots, K))
+    key.fill(np.inf)
+    f = ((dist <= 1.5 * w) & aligned).nonzero()[0]
+    key[(slot[f] if B == 1 else b[f] * n_slots + slot[f]), k[f]] = np.abs(s[f])
     pick = key.argmin(axis=1)                                                   # (B * 6,)
-    found = np.isfinite(key.min(axis=1)).reshape(B, n_slots)
+    found = np.isfinite(key.min(axis=1))
     n_feats = 4 if lateral else 2
     per_object = np.zeros((B * K, n_feats))
-    per_object[idx, 0] = np.where(ahead, s, -s) - 0.5 * (ego_length[b] + o[:, 6])             # gap
-    obj_along = vx * lx + (o[:, 3] + 0.0) * ly
-    per_object[idx, 1] = np.where(ahead, 1.0, -1.0) * ((speed * np.cos(wrap_angle(chain.heading[:, chain.j0]
-                                                                                  - frame.yaw)))[b] - obj_along)
+    gap = s.copy()                                                              # |s| as s ahead, -s behind
+    np.negative(s, out=gap, where=behind)
+    per_object[idx, 0] = gap - 0.5 * (ego_length[b] + o[6])                                   # gap
+    obj_along = vx * lx + (o[3] + 0.0) * ly
+    per_object[idx, 1] = (1.0 - 2.0 * behind) * ((speed * np.cos(wrap_angle(chain.heading[:, chain.j0]
+                                                                             - frame.yaw)))[b] - obj_along)
     if lateral:
         per_object[idx, 2], per_object[idx, 3] = lat, across                  # offset; velocity across
-    feats = per_object[pick + K * (np.arange(B * n_slots) // n_slots)].reshape(B, n_slots, n_feats)
-    out = np.zeros((B, n_slots, n_feats), np.float32)
-    out[found] = feats[found]
-    return out, found
+    out = np.zeros((B * n_slots, n_feats), np.float32)
+    np.copyto(out, per_object[pick if B == 1 else pick + K * (np.arange(B * n_slots) // n_slots)],
+              where=found[:, None])
+    return out.reshape(B, n_slots, n_feats), found.reshape(B, n_slots)
 
 
 def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -166,8 +189,9 @@ def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray,
     ``_DENSE_PAIRS`` pairs; beyond, testing only the points whose x lies within the distance to the
     nearest-in-x point (a point farther in x alone is farther), found by searching each row sorted by x."""
     B, J = cx.shape
-    if len(x) * J <= _DENSE_PAIRS:
-        return np.argmin((x[:, None] - cx[b]) ** 2 + (y[:, None] - cy[b]) ** 2, axis=1)
+    if len(x) * J <= _DENSE_PAIRS:      # one sample: its one row broadcast
+        cb, yb = (cx, cy) if B == 1 else (cx[b], cy[b])
+        return np.argmin((x[:, None] - cb) ** 2 + (y[:, None] - yb) ** 2, axis=1)
     order = np.argsort(cx, axis=1, kind="stable")
     span = 2.0 * (np.abs(cx).max(initial=0.0) + np.abs(x).max(initial=0.0) + 1.0)  # keeps the rows apart
     keys = (np.take_along_axis(cx, order, axis=1) + span * np.arange(B)[:, None]).ravel()

@@ -251,10 +251,12 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     m = mask[:, lo:Th - 1]
     has = m.any(axis=1)
     j = lo + m.argmax(axis=1)
-    then = track[np.arange(len(track)), j]                                     # (B, 4) the pose differenced from
+    then = track[0, j] if len(track) == 1 else track[np.arange(len(track)), j]  # (B, 4) the pose differenced from
     span = np.maximum(Th - 1 - j, 1) * cfg.dt
-    accel = np.where(has, (track[:, -1, 3] - then[:, 3]) / span, 0.0)
-    yaw_rate = np.where(has, wrap_angle(track[:, -1, 2] - then[:, 2]) / span, 0.0)
+    accel = (track[:, -1, 3] - then[:, 3]) / span
+    yaw_rate = wrap_angle(track[:, -1, 2] - then[:, 2]) / span
+    if not has.all():
+        accel, yaw_rate = np.where(has, accel, 0.0), np.where(has, yaw_rate, 0.0)
     return accel, yaw_rate
 
 

@@ -78,7 +78,7 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
     perceived = snap.agents_mask & (dist <= cfg.perception_range)
     C = min(N, cfg.occlusion_candidates if cfg.occlusion else K)
     order = np.where(perceived, dist, np.inf).argsort(axis=1, kind="stable")[:, :C]
-    rows = (order + N * np.arange(B)[:, None]).ravel()                         # into the flat (B * N, ...) arrays
+    rows = order.ravel() if B == 1 else (order + N * np.arange(B)[:, None]).ravel()   # into the flat (B * N, ...) arrays
     rx, ry, dist = np.array([rx, ry, dist]).reshape(3, B * N)[:, rows].reshape(3, B, C)
     present = perceived.reshape(B * N)[rows].reshape(B, C)
     ag = ag.reshape(B * N, 7)[rows].reshape(B, C, 7)

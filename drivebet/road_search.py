@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -48,6 +48,7 @@ class Buckets:
     origin: np.ndarray | None = None
     index: np.ndarray | None = None
     size: float = 0.0
+    _tables: tuple[np.ndarray, ...] | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def every(cls, n_seg: int) -> Buckets:
@@ -90,17 +91,19 @@ class Buckets:
         """(M,) bucket of each world point (M, 2), -1 outside every cell."""
         if self.index is None:
             return np.zeros(len(xy), np.int64)
-        nx, ny = self.index.shape
-        cx = np.floor(xy[:, 0] / self.size).astype(np.int64) - self.origin[0]
-        cy = np.floor(xy[:, 1] / self.size).astype(np.int64) - self.origin[1]
-        inside = (cx.astype(np.uint64) < nx) & (cy.astype(np.uint64) < ny)     # a negative cell wraps to a huge one
-        return np.where(inside, self.index.ravel()[np.where(inside, cx * ny + cy, 0)], -1)
+        padded, top, _, _ = self._lookup()
+        c = np.floor(xy / self.size).astype(np.int64)
+        np.subtract(c, self.origin - 1, out=c)         # cells of the padded index (a border of -1 around it)
+        np.maximum(c, 0, out=c)
+        np.minimum(c, top, out=c)
+        return padded[c[:, 0], c[:, 1]]
 
     def count(self, bucket: np.ndarray) -> np.ndarray:
         """(M,) segments in each bucket (0 for -1)."""
         if self.index is None:
             return self.ptr[1:].repeat(len(bucket))
-        return np.where(bucket >= 0, self.ptr[bucket + 1] - self.ptr[bucket], 0)
+        _, _, lo, hi = self._lookup()
+        return hi[bucket] - lo[bucket]
 
     def pairs(self, bucket: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(point, segment) pairs (P,) of points in ``bucket`` (M,) holding ``n`` (M,) segments,
@@ -108,9 +111,17 @@ class Buckets:
         if self.index is None:     # every point holds every segment
             return np.arange(len(bucket)).repeat(len(self.seg)), self.seg[None].repeat(len(bucket), axis=0).ravel()
         point = np.arange(len(bucket)).repeat(n)
-        pos = np.arange(len(point)) + (self.ptr[np.maximum(bucket, 0)] - (n.cumsum() - n)).repeat(n)
+        pos = np.arange(len(point)) + (self._lookup()[2][bucket] - (n.cumsum() - n)).repeat(n)
         return point, self.seg[pos]
 
+    def _lookup(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Tables of ``of``, ``count`` and ``pairs`` (a grid's, built on first use): the index padded by a border of
+        -1 cells, its last cell (2,), and the first and end entries of each bucket, bucket -1 (the last) empty."""
+        if self._tables is None:
+            padded = np.full((self.index.shape[0] + 2, self.index.shape[1] + 2), -1, np.int64)
+            padded[1:-1, 1:-1] = self.index
+            self._tables = (padded, np.array(padded.shape) - 1, np.append(self.ptr[:-1], 0), np.append(self.ptr[1:], 0))
+        return self._tables
 
 @dataclass
 class Near:
