@@ -10,7 +10,7 @@ from synthetic import known_scene, write_known_log, write_log
 
 from data_tools.build.config import BuildConfig, SplitConfig
 from data_tools.build.pipeline import build_samples
-from data_tools.build.split import split_scenes, train_only
+from data_tools.build.split import kept_splits, split_scenes, train_only
 from drivebet.cli import main
 from drivebet.config import default_config_path
 from drivebet.errors import DataError
@@ -70,6 +70,39 @@ def test_split_scenes_is_deterministic_disjoint_and_fills_every_split():
     assert split_scenes(ids[:1], SplitConfig(), seed=0) == {"train": ["s00"], "val": [], "test": []}
     two = split_scenes(ids[:2], SplitConfig(train=0.5, val=0.5, test=0.0), seed=0)
     assert [len(two[s]) for s in SPLITS] == [1, 1, 0]
+
+
+def test_kept_splits_keep_old_scenes_where_they_were(tmp_path):
+    old = [f"s{i:02d}" for i in range(20)]
+    a = split_scenes(old, SplitConfig(), seed=0)
+    grown = old + [f"n{i:02d}" for i in range(30)]
+    moved = split_scenes(grown, SplitConfig(), seed=0)          # ranks shift with n: old test scenes move
+    assert any(s not in moved["test"] for s in a["test"]) or any(s not in moved["val"] for s in a["val"])
+    (tmp_path / "manifest.json").write_text(json.dumps({"splits": {s: {"scenes": a[s]} for s in SPLITS}}))
+    kept = split_scenes(grown, SplitConfig(), seed=0, fixed=kept_splits(tmp_path))
+    for s in SPLITS:
+        assert [x for x in kept[s] if x.startswith("s")] == a[s]
+    new = split_scenes([f"n{i:02d}" for i in range(30)], SplitConfig(), seed=0)   # the new ones among themselves
+    assert [[x for x in kept[s] if x.startswith("n")] for s in SPLITS] == [new[s] for s in SPLITS]
+    assert [len(kept[s]) for s in SPLITS] == [16 + 24, 2 + 3, 2 + 3]
+    (tmp_path / "bad.json").write_text(json.dumps({"splits": {"test": {"scenes": "s00"}}}))
+    with pytest.raises(DataError, match=r"bad.json.*'splits.test.scenes'"):
+        kept_splits(tmp_path / "bad.json")
+    with pytest.raises(DataError, match=r"nothere.*missing"):
+        kept_splits(tmp_path / "nothere")
+
+
+def test_build_keep_splits_stores_the_key_only_when_set(known_log, tmp_path):
+    build_samples([known_log], tmp_path / "a", BuildConfig(), progress=False)
+    first = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert "keep_splits" not in first["config"]
+    ids = sorted(sum((first["splits"][s]["scenes"] for s in SPLITS), []))
+    assert split_scenes(ids, SplitConfig(), seed=5) != split_scenes(ids, SplitConfig(), seed=0)
+    cfg = BuildConfig(keep_splits=str(tmp_path / "a"), seed=5)      # seed 5 alone splits otherwise
+    build_samples([known_log], tmp_path / "b", cfg, progress=False)
+    second = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert second["config"]["keep_splits"] == str(tmp_path / "a")
+    assert {s: second["splits"][s]["scenes"] for s in SPLITS} == {s: first["splits"][s]["scenes"] for s in SPLITS}
 
 
 def test_partial_futures_are_kept_masked_when_allowed(known_log, tmp_path):

@@ -41,6 +41,10 @@ class BuildConfig:
     refused_wish_commands: bool = False
     refused_wish_window_s: float = 1.0  # s after the anchor in which a refused wish counts
     splits: SplitConfig = field(default_factory=SplitConfig)
+    # "": every scene split by ``splits`` / ``seed``. A samples folder (or its manifest.json): the scenes it holds
+    # keep its split, the others are split among themselves, so adding recordings to a build leaves its old
+    # test scenes in test (the manifest stores this key only when set)
+    keep_splits: str = ""
     seed: int = 0
     batch_size: int = 1024            # anchors per batch: small batches keep temporaries in cache
 

@@ -12,7 +12,7 @@ import numpy as np
 from data_tools.build.anchors import scene_anchors
 from data_tools.build.config import BuildConfig
 from data_tools.build.sample import row_shapes, scene_batches
-from data_tools.build.split import split_scenes, train_only
+from data_tools.build.split import kept_splits, split_scenes, train_only
 from data_tools.build.stats import ego_state_floor, train_stats
 from drivebet import parallel
 from drivebet.config import to_dict
@@ -86,7 +86,8 @@ def build_samples(log_dirs: list[str | Path], out: str | Path, cfg: BuildConfig,
     """
     scenes = _read_indexes(log_dirs)
     assignment = split_scenes([m.scene_id for m, _ in scenes], cfg.splits, cfg.seed,
-                              [m.scene_id for m, _ in scenes if train_only(m)])
+                              [m.scene_id for m, _ in scenes if train_only(m)],
+                              kept_splits(cfg.keep_splits) if cfg.keep_splits else None)
     split_of = {sid: split for split, ids in assignment.items() for sid in ids}
     tables = [(meta, folder, str(folder / "agents" / f"{meta.scene_id}.parquet")) for meta, folder in scenes]
     # pass 1 validates every table and counts anchors, so pass 2 can fill preallocated arrays; in
@@ -192,10 +193,12 @@ def _fill_pass(pool: parallel.Pool, tables: list[SceneTable], split_of: dict[str
 
 
 def stored_config(cfg: BuildConfig) -> dict[str, Any]:
-    """The build config as the manifest stores it; without the ``lane_ends`` keys while that is off, nor the
+    """The build config as the manifest stores it; without ``keep_splits`` while it is "", the ``lane_ends`` keys while that is off, nor the
     ``refused_wish_*`` keys while ``refused_wish_commands`` is, so a build with them off writes the bytes of a build
     from before they existed (a stored config that lacks them reads off)."""
     out = to_dict(cfg)
+    if not cfg.keep_splits:
+        out.pop("keep_splits", None)
     if not cfg.refused_wish_commands:
         out = {k: v for k, v in out.items() if k not in ("refused_wish_commands", "refused_wish_window_s")}
     if not cfg.observation.lane_ends:
