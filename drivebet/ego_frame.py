@@ -14,7 +14,7 @@ class EgoFrame:
         self.x, self.y, self.yaw = pose[:, 0], pose[:, 1], pose[:, 2]
         self.cos, self.sin = np.cos(self.yaw), np.sin(self.yaw)
         self._terms = np.array([self.x, self.y, self.cos, self.sin, -self.sin])   # (5, B) the terms of ``xy``
-        self._one = tuple(self._terms) if len(self.x) == 1 else None              # one pose: (1,) each, broadcast anywhere
+        self._one = tuple(self._terms[:, 0]) if len(self.x) == 1 else None        # one pose: scalars, broadcast anywhere
 
     def xy(self, x: np.ndarray, y: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Ego-frame x, y of world points given as components x, y (..., B, ...) with the sample axis at

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
 LANE_ROWS = ("ego", "left", "right")
 NEIGHBOUR_SLOTS = ("ego_ahead", "ego_behind", "left_ahead", "left_behind", "right_ahead", "right_behind")
+_SLOT = np.array([4, 2, 0, 0])  # slot of an object (in the ego lane, left of its centre): right, left, ego, ego
 _DENSE_PAIRS = 1 << 14  # (object, chain point) pairs up to which ``_nearest_point`` tests every pair
 
 
@@ -27,7 +28,7 @@ _DENSE_PAIRS = 1 << 14  # (object, chain point) pairs up to which ``_nearest_poi
 class LaneChain:
     """The ego's lane followed along its links, sampled at arc ``offsets`` (J,) m from the ego's projection
     (offset 0 at index ``j0``): world ``xy`` (B, J, 2), lane ``heading`` rad, ``width`` m, ``valid`` (B, J)
-    (``RoadGeometry.along``), and the points in the ego frame, ``x``, ``y`` (B, J) m (the rows of ``points``)."""
+    (``RoadGeometry.along``), and the points in the ego frame, ``x``, ``y`` (B, J) m."""
 
     offsets: np.ndarray
     j0: int
@@ -37,7 +38,6 @@ class LaneChain:
     valid: np.ndarray
     x: np.ndarray
     y: np.ndarray
-    points: np.ndarray      # (2, B, J): x, y as the rows of one array
 
 
 def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFrame,
@@ -51,10 +51,9 @@ def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFr
     B, J = len(lane["lane"]), len(offsets)
     w = geom.along(lane["lane"].repeat(J), (lane["s"][:, None] + offsets).ravel())
     xy = w["xy"].reshape(B, J, 2)
-    points = np.empty((2, B, J))
-    points[0], points[1] = frame.xy(xy[..., 0], xy[..., 1])
+    x, y = frame.xy(xy[..., 0], xy[..., 1])
     return LaneChain(offsets, back, xy, w["heading"].reshape(B, J), w["width"].reshape(B, J),
-                     w["valid"].reshape(B, J), points[0], points[1], points)
+                     w["valid"].reshape(B, J), x, y)
 
 
 @functools.lru_cache(maxsize=64, typed=True)
@@ -85,21 +84,20 @@ def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: i
     return out, mask
 
 
-def _place_on_chain(chain: LaneChain, xy: np.ndarray, b: np.ndarray, yaw: np.ndarray
+def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarray, yaw: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Ego-frame points xy (2, P) of samples b (P,) along their chain (a polyline through the chain points,
+    """Ego-frame points (x, y) (P,) of samples b (P,) along their chain (a polyline through the chain points,
     its first and last segments extended; the nearer of the two segments at the point's nearest chain point):
     arc s from the ego's projection, signed offset d (left positive), the ego lane's width there and the lane
-    direction at the place (cos, sin; the chain points' lane headings interpolated, ego frame of ``yaw``).
-    x and y go through each step together as the rows of (2, ...) arrays."""
-    c = chain.points                                                            # (2, B, J)
-    B, J = chain.x.shape
-    S, P = J - 1, xy.shape[1]                                                   # segments, points
-    d = c[:, :, 1:] - c[:, :, :-1]
-    seg_len = np.maximum(np.hypot(d[0], d[1]), 1e-9)                           # (B, S)
-    u = (d / seg_len).reshape(2, B * S)         # (2, B, J) / (B, S) arrays read flat at rows b
-    lenf, cf = seg_len.ravel(), c.reshape(2, B * J)
-    near_pt = _nearest_point(xy[0], xy[1], chain.x, chain.y, b)                 # (P,)
+    direction at the place (cos, sin; the chain points' lane headings interpolated, ego frame of ``yaw``)."""
+    cx, cy = chain.x, chain.y
+    B, J = cx.shape
+    S, P = J - 1, len(x)                                                        # segments, points
+    dx, dy = cx[:, 1:] - cx[:, :-1], cy[:, 1:] - cy[:, :-1]
+    seg_len = np.maximum(np.hypot(dx, dy), 1e-9)                               # (B, S)
+    ux, uy = (dx / seg_len).ravel(), (dy / seg_len).ravel()
+    lenf, cxf, cyf = seg_len.ravel(), cx.ravel(), cy.ravel()  # (B, J) / (B, S) arrays read flat at rows b
+    near_pt = _nearest_point(x, y, cx, cy, b)                                   # (P,)
     seg = np.empty((2, P), np.int64)                    # candidates: the segments ending / starting there
     np.maximum(near_pt - 1, 0, out=seg[0])
     np.minimum(near_pt, S - 1, out=seg[1])
@@ -107,22 +105,19 @@ def _place_on_chain(chain: LaneChain, xy: np.ndarray, b: np.ndarray, yaw: np.nda
         pj = ps = seg
     else:
         pj, ps = b * J + seg, b * S + seg                                      # (2, P)
-    r, su = xy[:, None, :] - cf[:, pj], u[:, ps]                               # (2 [x, y], 2, P)
+    rx, ry = x - cxf[pj], y - cyf[pj]
+    sx, sy = ux[ps], uy[ps]
     lo, hi = np.zeros(seg.shape), lenf[ps]          # the first and last segments extended
     lo[seg == 0] = -np.inf
     hi[seg == S - 1] = np.inf
-    rs = r * su
-    tc = np.minimum(np.maximum(rs[0] + rs[1], lo), hi)
-    e = r - tc * su
-    e *= e
-    e = e[0] + e[1]
+    tc = np.minimum(np.maximum(rx * sx + ry * sy, lo), hi)
+    e = (rx - tc * sx) ** 2 + (ry - tc * sy) ** 2
     second = e[1] < np.fmin(e[0], np.inf)                                      # the first nearer one wins ties
     pick = second * P + np.arange(P)                    # of the two candidates, into the flat (2 * P,) arrays
     best, t, pj, ps = (a.ravel()[pick] for a in (seg, tc, pj, ps))
-    r, su = r.reshape(2, 2 * P)[:, pick], su.reshape(2, 2 * P)[:, pick]
     s = chain.offsets[best] + t
-    lat = su[0] * r[1] - su[1] * r[0]
-    hf = wrap_angle(chain.heading - yaw[:, None]).ravel()                       # (B * J,) ego frame
+    lat = sx.ravel()[pick] * ry.ravel()[pick] - sy.ravel()[pick] * rx.ravel()[pick]
+    hf = wrap_angle(chain.heading - (yaw[0] if B == 1 else yaw[:, None])).ravel()  # (B * J,) ego frame
     h0 = hf[pj]
     hd = h0 + np.minimum(np.maximum(t / lenf[ps], 0.0), 1.0) * wrap_angle(hf[pj + 1] - h0)
     return s, lat, chain.width.ravel()[pj], np.cos(hd), np.sin(hd)
@@ -148,8 +143,10 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     idx = present.ravel().nonzero()[0]                                          # the present objects, (P,)
     b, k = (np.zeros(len(idx), np.int64), idx) if B == 1 else np.divmod(idx, K)
     o = objects.reshape(B * K, -1)[idx].T                                       # (Fo, P)
-    s, lat, w, lx, ly = _place_on_chain(chain, o[:2], b, frame.yaw)
-    vx = o[2] + speed[b]                                                        # relative velocity + ego's
+    s, lat, w, lx, ly = _place_on_chain(chain, o[0], o[1], b, frame.yaw)
+    # per-sample terms at each object (one sample's as scalars: the same sums and products)
+    at = (lambda a: a[0]) if B == 1 else (lambda a: a[b])
+    vx = o[2] + at(speed)                                                       # relative velocity + ego's
     across = -vx * ly + o[3] * lx                                               # velocity on the lane's left normal
     half, dist = 0.5 * w, np.abs(lat)
     in_ego = dist <= half
@@ -158,7 +155,7 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     aligned = o[4] * lx + o[5] * ly > align_cos
     behind = s <= 0.0                                                           # not ahead (s > 0)
     # (P,) into NEIGHBOUR_SLOTS: 0 ego lane, 2 left, 4 right, + 1 behind
-    slot = ~in_ego * (4 - 2 * (lat > 0)) + behind
+    slot = _SLOT[in_ego * 2 + (lat > 0)] + behind
     # the nearest (smallest |s|, then first slot k) object of each (sample, slot)
     n_slots = len(NEIGHBOUR_SLOTS)
     key = np.empty((B * n_slots, K))
@@ -166,20 +163,20 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     f = ((dist <= 1.5 * w) & aligned).nonzero()[0]
     key[(slot[f] if B == 1 else b[f] * n_slots + slot[f]), k[f]] = np.abs(s[f])
     pick = key.argmin(axis=1)                                                   # (B * 6,)
-    found = np.isfinite(key.min(axis=1))
+    rows = pick if B == 1 else pick + K * (np.arange(B * n_slots) // n_slots)   # into the flat (B * K,) objects
+    found = np.isfinite(key.ravel()[pick + K * np.arange(B * n_slots)])           # its key: the object's |s|
     n_feats = 4 if lateral else 2
     per_object = np.zeros((B * K, n_feats))
     gap = s.copy()                                                              # |s| as s ahead, -s behind
     np.negative(s, out=gap, where=behind)
-    per_object[idx, 0] = gap - 0.5 * (ego_length[b] + o[6])                                   # gap
+    per_object[idx, 0] = gap - 0.5 * (at(ego_length) + o[6])                                  # gap
     obj_along = vx * lx + (o[3] + 0.0) * ly
-    per_object[idx, 1] = (1.0 - 2.0 * behind) * ((speed * np.cos(wrap_angle(chain.heading[:, chain.j0]
-                                                                             - frame.yaw)))[b] - obj_along)
+    per_object[idx, 1] = (1.0 - 2.0 * behind) * (at(speed * np.cos(wrap_angle(chain.heading[:, chain.j0]
+                                                                              - frame.yaw))) - obj_along)
     if lateral:
         per_object[idx, 2], per_object[idx, 3] = lat, across                  # offset; velocity across
     out = np.zeros((B * n_slots, n_feats), np.float32)
-    np.copyto(out, per_object[pick if B == 1 else pick + K * (np.arange(B * n_slots) // n_slots)],
-              where=found[:, None])
+    np.copyto(out, per_object[rows], where=found[:, None])
     return out.reshape(B, n_slots, n_feats), found.reshape(B, n_slots)
 
 

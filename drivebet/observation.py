@@ -17,6 +17,7 @@ box holds the ego centre (a collision) does not hide anything.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -248,6 +249,13 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     """
     Th = track.shape[1]
     lo = Th - 1 - round(cfg.kinematics_window_s / cfg.dt)
+    if len(track) == 1:        # one track: the same differences on its scalars
+        first = int(mask[0, lo:Th - 1].argmax())
+        if not mask[0, lo + first]:
+            return np.zeros(1), np.zeros(1)
+        now, then = track[0, -1], track[0, lo + first]
+        span = max(Th - 1 - lo - first, 1) * cfg.dt
+        return np.array([(now[3] - then[3]) / span]), np.array([wrap_angle(now[2] - then[2]) / span])
     m = mask[:, lo:Th - 1]
     has = m.any(axis=1)
     j = lo + m.argmax(axis=1)
@@ -260,18 +268,26 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     return accel, yaw_rate
 
 
+@functools.lru_cache(maxsize=16)
+def _history_index(steps: int, stride: int) -> np.ndarray:
+    """Track poses of ``ego_history``: ``np.arange(steps) * stride`` (read-only, computed once per config)."""
+    idx = np.arange(steps) * stride
+    idx.flags.writeable = False
+    return idx
+
+
 def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig,
                 ends: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """ego_history (B, H, 4) float32, ego_history_mask (B, H) and ego_state (B, 11 [+ 3]) float32 of
     ``build_observation``; ``lane``: ``RoadGeometry.project`` of the ego poses; ``ends`` (B, 3) the lane-end
     columns (``lane_ends``) or None."""
     track, tmask = snap.ego_track, snap.ego_track_mask
-    idx = np.arange(cfg.history_steps) * cfg.history_stride
+    idx = _history_index(cfg.history_steps, cfg.history_stride)
     hist = track[:, idx]                                                       # (B, H, 4)
     hmask = tmask[:, idx].astype(bool, copy=False)
     ego_history = np.empty(hist.shape, np.float32)     # ego frame in float64, stored rounded to float32
     ego_history[..., 0], ego_history[..., 1] = frame.xy(hist[..., 0], hist[..., 1])
-    ego_history[..., 2] = wrap_angle(hist[..., 2] - frame.yaw[:, None])
+    ego_history[..., 2] = wrap_angle(hist[..., 2] - (frame.yaw[0] if len(hist) == 1 else frame.yaw[:, None]))
     ego_history[..., 3] = hist[..., 3]
     ego_history[~hmask] = 0.0
     accel, yaw_rate = _kinematics(track, tmask, cfg)

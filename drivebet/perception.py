@@ -79,11 +79,13 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
     C = min(N, cfg.occlusion_candidates if cfg.occlusion else K)
     order = np.where(perceived, dist, np.inf).argsort(axis=1, kind="stable")[:, :C]
     rows = order.ravel() if B == 1 else (order + N * np.arange(B)[:, None]).ravel()   # into the flat (B * N, ...) arrays
-    rx, ry, dist = np.array([rx, ry, dist]).reshape(3, B * N)[:, rows].reshape(3, B, C)
-    present = perceived.reshape(B * N)[rows].reshape(B, C)
+    rx, ry, dist, present = (a.reshape(B * N)[rows].reshape(B, C) for a in (rx, ry, dist, perceived))
     ag = ag.reshape(B * N, 7)[rows].reshape(B, C, 7)
     is_truck = snap.agents_type.reshape(B * N)[rows].reshape(B, C) == 1
-    ryaw = wrap_angle(ag[..., 2] - frame.yaw[:, None])
+    # per-sample terms (B, 1) broadcast along the objects; one sample's as scalars (the same products)
+    yaw, c, s, ego_vx, ego_vy = (x[0] if B == 1 else x[:, None]
+                                 for x in (frame.yaw, frame.cos, frame.sin, ego_speed * frame.cos, ego_speed * frame.sin))
+    ryaw = wrap_angle(ag[..., 2] - yaw)
     if cfg.occlusion and C > 1:
         rel = np.stack([rx, ry], axis=-1)
         present &= ~_occluded(rel, ryaw, ag[..., 5:7], dist, present)
@@ -91,8 +93,7 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
         keep = np.argsort(~present, axis=1, kind="stable")[:, :K]
         present, rx, ry, dist, ag, ryaw, is_truck = (
             _gather(x, keep) for x in (present, rx, ry, dist, ag, ryaw, is_truck))
-    c, s = frame.cos[:, None], frame.sin[:, None]
-    vx, vy = ag[..., 3] - (ego_speed * frame.cos)[:, None], ag[..., 4] - (ego_speed * frame.sin)[:, None]
+    vx, vy = ag[..., 3] - ego_vx, ag[..., 4] - ego_vy
     n = present.shape[1]
     feats = np.zeros((B, K, N_OBJECT_FEATURES))            # filled slot by slot; fewer agents than slots: zeros
     f = feats[:, :n]

@@ -40,6 +40,7 @@ from drivebet.scenelog import Road
 _PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
 _KEY_SPAN = 1e7  # m: longer than any lane, so (lane, arc) search keys of different lanes never mix
 _INT_MAX = np.iinfo(np.int64).max
+_FEW_PAIRS = 4096    # (point, segment) pairs up to which ``beside`` tests every segment of a road without a grid
 _SCALAR_LIMIT = 32  # segments up to which ``project`` of one point runs on Python floats
 _ZERO = np.zeros(1, np.int64)   # the run starts of one point's entries
 _NEAR_CELL = 2.0  # m: the fine grid of ``abreast`` (only lanes within half their width of a point count)
@@ -439,9 +440,14 @@ class RoadGeometry:
         offset = np.asarray(offset, dtype=np.float64).reshape(-1)
         q = np.empty(xy.shape)
         q[:, 0], q[:, 1] = xy[:, 0] + offset * -np.sin(heading), xy[:, 1] + offset * np.cos(heading)
-        if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
-            self._near = self._prune(Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
-        near = self._nearest(q, self._near, within=self._half2)
+        if self._grid is None and len(q) * len(self._len) <= _FEW_PAIRS:
+            # few points on a small road: every segment instead of the grid's (a superset of each bucket, which holds
+            # every segment within half its lane's width of the point and each lane's nearest: the same entries)
+            near = self._nearest(q, self._every, within=self._half2)
+        else:
+            if self._near is None:   # every segment within half its lane's width of a point is in the point's bucket
+                self._near = self._prune(Buckets.grid(*self._box, _NEAR_CELL, 0.5 * float(self.widths.max()) + 0.01))
+            near = self._nearest(q, self._near, within=self._half2)
         inside = ((near.dist < self._half_width[near.lane]) & (near.s >= -1e-6)
                   & (near.s <= self._lane_end[near.lane])
                    & (np.cos(near.heading - heading[near.point]) > self.align_cos)).nonzero()[0]
@@ -460,7 +466,8 @@ class RoadGeometry:
         q, near = self.beside(xy, heading, offset)
         centre, valid = q.copy(), np.zeros(len(q), dtype=bool)
         p = near.point
-        centre[p, 0], centre[p, 1] = q[p, 0] - near.lateral * -np.sin(near.heading), q[p, 1] - near.lateral * np.cos(near.heading)
+        cx, cy = centre[:, 0], centre[:, 1]                 # columns, then their takes (faster than (p, 0))
+        cx[p], cy[p] = q[:, 0][p] - near.lateral * -np.sin(near.heading), q[:, 1][p] - near.lateral * np.cos(near.heading)
         valid[near.point] = True
         return centre, valid
 

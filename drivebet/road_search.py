@@ -91,9 +91,9 @@ class Buckets:
         """(M,) bucket of each world point (M, 2), -1 outside every cell."""
         if self.index is None:
             return np.zeros(len(xy), np.int64)
-        padded, top, _, _ = self._lookup()
+        padded, corner, top, _, _ = self._lookup()
         c = np.floor(xy / self.size).astype(np.int64)
-        np.subtract(c, self.origin - 1, out=c)         # cells of the padded index (a border of -1 around it)
+        np.subtract(c, corner, out=c)                  # cells of the padded index (a border of -1 around it)
         np.maximum(c, 0, out=c)
         np.minimum(c, top, out=c)
         return padded[c[:, 0], c[:, 1]]
@@ -102,7 +102,7 @@ class Buckets:
         """(M,) segments in each bucket (0 for -1)."""
         if self.index is None:
             return self.ptr[1:].repeat(len(bucket))
-        _, _, lo, hi = self._lookup()
+        _, _, _, lo, hi = self._lookup()
         return hi[bucket] - lo[bucket]
 
     def pairs(self, bucket: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,17 +111,20 @@ class Buckets:
         if self.index is None:     # every point holds every segment
             return np.arange(len(bucket)).repeat(len(self.seg)), self.seg[None].repeat(len(bucket), axis=0).ravel()
         point = np.arange(len(bucket)).repeat(n)
-        pos = np.arange(len(point)) + (self._lookup()[2][bucket] - (n.cumsum() - n)).repeat(n)
+        pos = np.arange(len(point)) + (self._lookup()[3][bucket] - (n.cumsum() - n)).repeat(n)
         return point, self.seg[pos]
 
-    def _lookup(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _lookup(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Tables of ``of``, ``count`` and ``pairs`` (a grid's, built on first use): the index padded by a border of
-        -1 cells, its last cell (2,), and the first and end entries of each bucket, bucket -1 (the last) empty."""
+        -1 cells, the grid cell (2,) of the padded index's first cell and the padded index's last cell (2,), and the
+        first and end entries of each bucket, bucket -1 (the last) empty."""
         if self._tables is None:
             padded = np.full((self.index.shape[0] + 2, self.index.shape[1] + 2), -1, np.int64)
             padded[1:-1, 1:-1] = self.index
-            self._tables = (padded, np.array(padded.shape) - 1, np.append(self.ptr[:-1], 0), np.append(self.ptr[1:], 0))
+            self._tables = (padded, self.origin - 1, np.array(padded.shape) - 1, np.append(self.ptr[:-1], 0),
+                            np.append(self.ptr[1:], 0))
         return self._tables
+
 
 @dataclass
 class Near:
