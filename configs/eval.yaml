@@ -9,6 +9,7 @@ nuscenes_horizons_s: [1.0, 2.0, 3.0]   # the nuScenes table; Avg = their mean
 extended_horizons_s: [4.0, 5.0, 6.0]   # our extension to 6 s; Avg6 = mean of all six
 miss_threshold: 2.0         # m: minFDE_K above this is a miss
 n_examples: 4               # BEV example panels per planner
+command: label              # a command-conditioned run is told the samples' hindsight command (label) or free
 grid:                       # both grid collision rules: ST-P3's (stp3) and centre-in-box (idealised)
   cell: 0.5                 # m
   x_range: [-60.0, 240.0]   # m, ego frame; covers 6 s at 40 m/s; stp3 clips waypoints beyond onto the border

@@ -25,6 +25,7 @@ from drivebet.cliargs import add_set_argument
 from drivebet.config import default_config_path, load_config, require, to_dict
 from drivebet.errors import ConfigError, DataError, DrivebetError
 from drivebet.io import atomic_path, write_json, write_text
+from drivebet.planner import planner_commands
 from drivebet.samples import load_samples, observation_arrays, read_manifest
 from eval.metrics import Grid, SceneRoads
 from eval.open_loop_scores import (
@@ -106,6 +107,10 @@ class EvalConfig:
     extended_horizons_s: tuple[float, ...] = (4.0, 5.0, 6.0)
     miss_threshold: float = 2.0             # m, minFDE_K above this is a miss
     n_examples: int = 4                     # BEV example panels per planner
+    # what a command-conditioned run (encoder.use_command) is told: "label", the samples' hindsight command (the
+    # lane the ego is in 6 s later: the answer's lateral half); "free", plan as in the closed loop without a route
+    # (runs without a command token plan the same either way)
+    command: str = "label"
     grid: GridConfig = field(default_factory=GridConfig)
     exact: ExactConfig = field(default_factory=ExactConfig)
 
@@ -118,6 +123,7 @@ class EvalConfig:
         require(len(self.nuscenes_horizons_s) > 0, "nuscenes_horizons_s", "must not be empty")
         require(self.miss_threshold > 0, "miss_threshold", "must be > 0")
         require(self.n_examples >= 0, "n_examples", "must be >= 0")
+        require(self.command in ("label", "free"), "command", f"must be 'label' or 'free', not {self.command!r}")
 
     @property
     def horizons_s(self) -> tuple[float, ...]:
@@ -190,9 +196,10 @@ def _score_batches(planners: dict[str, Any], arrays: dict[str, Any], spec: Sampl
             gt_parts.append(ground_truth_records(batch, spec, cfg, roads))
             here = picks[(picks >= start) & (picks < stop)] - start
             for name, planner in planners.items():
-                greedy = planner.plan(obs, num_samples=1, greedy=True)
+                told = {"command": "free"} if cfg.command == "free" and planner_commands(planner) else {}
+                greedy = planner.plan(obs, num_samples=1, greedy=True, **told)
                 sampled = planner.plan(obs, num_samples=s, greedy=False, temperature=cfg.temperature,
-                                       top_k=cfg.top_k, seed=cfg.seed + start)
+                                       top_k=cfg.top_k, seed=cfg.seed + start, **told)
                 _check_plan(greedy, name, stop - start, 1, t)
                 _check_plan(sampled, name, stop - start, s, t)
                 parts[name].append(plan_records(greedy.trajectories[:, 0], sampled.trajectories, sampled.codes,

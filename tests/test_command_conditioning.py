@@ -156,3 +156,26 @@ def test_the_closed_loop_tells_a_command_conditioned_planner_free(runs, tmp_path
                  "--out", str(tmp_path / "cl")]) == 0
     free, three = np.concatenate(seen["True"]), np.concatenate(seen["False"])
     assert len(free) >= 4 and (free == FREE_COMMAND).all() and (three == 0).all()
+
+
+def test_open_loop_tells_a_command_run_the_label_or_free(runs):
+    """eval open-loop's ``command``: "label" plans under the samples' hindsight command (as before), "free" as the
+    closed loop does; both give the L2 of those very plans, and a run without a command plans the same in both."""
+    from eval.open_loop import EvalConfig, evaluate_open_loop
+
+    planner = Planner.load(runs / "free")
+    val = load_samples(runs / "samples", "val")
+    n = len(val["target"])
+    figures = {}
+    for command in ("label", "free"):
+        cfg = EvalConfig(num_samples=2, n_examples=0, command=command, batch_size=n)
+        res = evaluate_open_loop({"vq": planner}, runs / "samples", "val", cfg, progress=False)
+        figures[command] = res.metrics["planners"]["vq"]["l2_m"]["at_t"]["3s"]
+        told = None if command == "label" else "free"
+        plan = planner.plan(val, greedy=True, command=told).trajectories[:, 0, 5, :2]     # t = 3 s
+        valid = val["target_mask"][:, 5]
+        want = float(np.linalg.norm(plan - val["target"][:, 5, :2], axis=-1)[valid].mean())
+        assert figures[command] == pytest.approx(want, rel=1e-5)
+    assert figures["label"] != pytest.approx(figures["free"], rel=1e-6)
+    with pytest.raises(ConfigError, match="command: must be 'label' or 'free'"):
+        EvalConfig(command="exit")
