@@ -28,21 +28,18 @@ Definitions used by every caller (sample builder, open-loop metrics, closed-loop
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import shapely
 
 from drivebet.errors import DataError
-from drivebet.road_search import Buckets, Near, run_argmin, run_sizes, run_starts
+from drivebet.road_point import project_point, scalar_table
+from drivebet.road_search import Buckets, Near, lane_links, run_argmin, run_sizes, run_starts
 from drivebet.scenelog import Road
 
 _PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
 _KEY_SPAN = 1e7  # m: longer than any lane, so (lane, arc) search keys of different lanes never mix
 _INT_MAX = np.iinfo(np.int64).max
 _FEW_PAIRS = 4096    # (point, segment) pairs up to which ``beside`` tests every segment of a road without a grid
-_SCALAR_LIMIT = 32  # segments up to which ``project`` of one point runs on Python floats
-_ZERO = np.zeros(1, np.int64)   # the run starts of one point's entries
 _NEAR_CELL = 2.0  # m: the fine grid of ``abreast`` (only lanes within half their width of a point count)
 
 
@@ -84,8 +81,6 @@ class RoadGeometry:
         lanes = road.lanes
         self.lane_ids = np.array([ln.lane_id for ln in lanes], dtype=np.int64)
         self.widths = np.array([ln.width for ln in lanes], dtype=np.float64)
-        self._widths = self.widths.tolist()
-        self._lanes = np.arange(len(lanes))
         a, u, length, s0 = [], [], [], []
         for ln in lanes:
             pts = np.asarray(ln.centerline, dtype=np.float64).reshape(-1, 2)
@@ -111,6 +106,7 @@ class RoadGeometry:
         self._lane = np.repeat(np.arange(len(lanes)), nseg)
         self._first = np.cumsum(nseg) - nseg        # first segment of each lane
         self._nseg = nseg
+        self._one_segment = bool((nseg == 1).all())
         self._seg_key = self._lane * _KEY_SPAN + self._s0   # ascending: ``along``'s search keys
         # a pair farther than half its lane's width from a point cannot make the point lie inside that lane
         self._half2 = (0.5 * self.widths[self._lane]) ** 2 * (1.0 + 1e-9)
@@ -122,14 +118,9 @@ class RoadGeometry:
         if cell is not None and len(self._len) > self._FULL_LIMIT:
             self._grid = self._prune(Buckets.grid(*self._box, cell, reach))
         self._near: Buckets | None = None     # built on first use by ``abreast``
-        # a small road's segments as Python floats, lane by lane: ``_project_scalar``'s table (None: too many)
-        self._table = None if len(self._len) > _SCALAR_LIMIT or self._grid is not None else [
-            list(zip(*(x[f:f + n].tolist() for x in (self._ax, self._ay, self._ux, self._uy, self._len, self._s0,
-                                                      self._heading)), strict=True))
-            for f, n in zip(self._first.tolist(), nseg.tolist(), strict=True)]
-        self._lane_ends = self._lane_end.tolist()
+        self._table = scalar_table(self)    # ``project_point``'s Python floats (None: a grid or too many segments)
         self._area = None
-        self.successor, self.predecessor = _links(a, u, length, self.align_cos, float(link_tol))
+        self.successor, self.predecessor = lane_links(a, u, length, self.align_cos, float(link_tol))
 
     @property
     def drivable_area(self) -> shapely.Geometry:
@@ -169,7 +160,7 @@ class RoadGeometry:
         """
         bucket = buckets.of(xy)
         n = buckets.count(bucket)
-        total = int(n.sum())
+        total = len(xy) * len(buckets.seg) if buckets.index is None else int(n.sum())
         if total <= _PAIRS and len(xy):     # one block
             return self._nearest_pairs(xy, *buckets.pairs(bucket, n), within, 0)
         bounds = [0, len(xy)]
@@ -199,6 +190,10 @@ class RoadGeometry:
             keep = (d2 <= within[seg]).nonzero()[0]
             point, seg, d2 = point[keep], seg[keep], d2[keep]
         lane = self._lane[seg]
+        if self._one_segment:   # every lane one segment: each (point, lane) has one pair, its nearest
+            k = keep if within is not None else slice(None)
+            return Near(point + offset if offset else point, lane, np.sqrt(d2), ux[k] * ry[k] - uy[k] * rx[k],
+                        self._s0[seg] + t[k], self._heading[seg])
         b = run_argmin(d2, run_starts(point * len(self.lane_ids) + lane))  # nearest pair of each (point, lane)
         g, k = seg[b], (b if within is None else keep[b])                # k: into the pairs before ``within``
         return Near(point[b] + offset if offset else point[b], lane[b], np.sqrt(d2[b]), ux[k] * ry[k] - uy[k] * rx[k], self._s0[g] + t[k],
@@ -272,103 +267,9 @@ class RoadGeometry:
         """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if len(xy) == 1:       # one point (the closed loop's ego): the same operations, scalar where they run over lanes
-            return self._project_one(xy, yaw)
+            return project_point(self, xy, yaw)
         out, near, cand = self._assigned(xy, yaw)
         return {**out, **self._carriageway(near, cand, out["lane"])}
-
-    def _project_one(self, xy: np.ndarray, yaw: np.ndarray | None) -> dict[str, np.ndarray]:
-        """``project`` of one point (1, 2): on a road without a grid every segment is its candidate (``_nearest``'s
-        pairs are the segment table itself, its runs the lanes); the carriageway by ``_carriageway_one``."""
-        if self._grid is not None:
-            out, near, cand = self._assigned(xy, yaw)
-            return {**out, **self._carriageway_one(near.lane, near.lateral, cand, int(out["lane"][0]))}
-        if self._table is not None:
-            return self._project_scalar(float(xy[0, 0]), float(xy[0, 1]), yaw)
-        rx, ry = xy[0, 0] - self._ax, xy[0, 1] - self._ay
-        ux, uy = self._ux, self._uy
-        t = rx * ux + ry * uy
-        tc = np.minimum(np.maximum(t, 0.0), self._len)
-        px, py = rx - tc * ux, ry - tc * uy
-        d2 = px * px + py * py
-        b = run_argmin(d2, self._first)                     # every lane's nearest segment: entries (L,), lane order
-        dist, lateral = np.sqrt(d2[b]), ux[b] * ry[b] - uy[b] * rx[b]
-        s, heading = self._s0[b] + t[b], self._heading[b]
-        within = dist <= self.reach                         # ``_assign`` on the point's one run
-        if not within.any():
-            within[:] = True
-        overlap = within & (s >= -1e-6) & (s <= self._lane_end)
-        if yaw is None:
-            ref = heading[run_argmin(dist + 1e6 * ~overlap + 1e8 * ~within, _ZERO)[0]]
-        else:
-            ref = np.asarray(yaw, dtype=np.float64).reshape(-1)[0]
-        aligned = np.cos(heading - ref) > self.align_cos
-        pick = run_argmin(dist + 1e6 * ~overlap + 1e7 * ~aligned + 1e8 * ~within, _ZERO)
-        a = int(pick[0])
-        out = {"lane": pick, "lateral": lateral[pick], "s": s[pick], "heading": heading[pick],
-               "overlaps": overlap.any(keepdims=True), "lane_id": self.lane_ids[pick], "width": self.widths[pick]}
-        return {**out, **self._carriageway_one(self._lanes, lateral, overlap & aligned, a)}
-
-    def _project_scalar(self, x: float, y: float, yaw: np.ndarray | None) -> dict[str, np.ndarray]:
-        """``_project_one`` on a road of few segments (``_table``): the same float operations as Python scalars (the
-        cosines by ``np.cos``; Python's min / max pick as ``np.minimum`` / ``np.maximum``, the first of equals)."""
-        dist, lateral, s, heading = [], [], [], []
-        for lane in self._table:
-            best = near = None
-            for ax, ay, ux, uy, length, s0, h in lane:     # the first nearest segment of the lane
-                rx, ry = x - ax, y - ay
-                t = rx * ux + ry * uy
-                tc = min(max(t, 0.0), length)
-                px, py = rx - tc * ux, ry - tc * uy
-                d2 = px * px + py * py
-                if near is None or d2 < best:
-                    best, near = d2, (ux * ry - uy * rx, s0 + t, h)
-            dist.append(math.sqrt(best))
-            lateral.append(near[0])
-            s.append(near[1])
-            heading.append(near[2])
-        L = len(dist)
-        within = [d <= self.reach for d in dist]
-        if not any(within):
-            within = [True] * L
-        overlap = [w and si >= -1e-6 and si <= e for w, si, e in zip(within, s, self._lane_ends, strict=True)]
-        if yaw is None:
-            score = [d + 1e6 * (not o) + 1e8 * (not w) for d, o, w in zip(dist, overlap, within, strict=True)]
-            ref = heading[score.index(min(score))]
-        else:
-            ref = float(np.asarray(yaw, dtype=np.float64).reshape(-1)[0])
-        aligned = (np.cos(np.array(heading) - ref) > self.align_cos).tolist()
-        score = [d + 1e6 * (not o) + 1e7 * (not al) + 1e8 * (not w)
-                 for d, o, al, w in zip(dist, overlap, aligned, within, strict=True)]
-        a = score.index(min(score))
-        pick = np.array([a], np.int64)
-        out = {"lane": pick, "lateral": np.array([lateral[a]]), "s": np.array([s[a]]), "heading": np.array([heading[a]]),
-               "overlaps": np.array([any(overlap)]), "lane_id": self.lane_ids[pick], "width": self.widths[pick]}
-        cand = np.array([o and al for o, al in zip(overlap, aligned, strict=True)])
-        return {**out, **self._carriageway_one(self._lanes, np.array(lateral), cand, a)}
-
-    def _carriageway_one(self, lanes: np.ndarray, lateral: np.ndarray, cand: np.ndarray, a: int
-                         ) -> dict[str, np.ndarray]:
-        """``_carriageway`` of one point assigned to lane ``a``, whose entries are ``lanes`` (G,) with ``lateral``
-        and ``cand`` (G,): the same sort, spacings and runs as Python scalars over the L lanes."""
-        L = len(self.lane_ids)
-        lat, valid = [0.0] * L, [False] * L
-        for i, x, c in zip(lanes.tolist(), lateral.tolist(), cand.tolist(), strict=True):
-            lat[i], valid[i] = x, c
-        valid[a] = True
-        order = sorted(range(L), key=lambda i: lat[i] if valid[i] else np.inf)   # stable, as argsort's
-        v, w, ok = [lat[i] for i in order], [self._widths[i] for i in order], [valid[i] for i in order]
-        group, cluster = [0] * L, [1] * L
-        for i in range(1, L):
-            spacing = (v[i] - v[i - 1]) / (0.5 * (w[i] + w[i - 1])) if ok[i] else np.inf
-            group[i] = group[i - 1] + (spacing > self.gap_factor)
-            cluster[i] = cluster[i - 1] + (spacing >= 0.5)
-        pos_a = order.index(a)
-        mine = [i for i in range(L) if ok[i] and group[i] == group[pos_a]]
-        c_max, c_min = max(cluster[i] for i in mine), min(cluster[i] for i in mine)
-        return {"lane_index": np.array([c_max - cluster[pos_a]], np.int64),
-                "n_lanes": np.array([c_max - c_min + 1], np.int64),
-                "dist_left_edge": np.array([max(0.5 * w[i] - v[i] for i in mine)]),
-                "dist_right_edge": np.array([max(0.5 * w[i] + v[i] for i in mine)])}
 
     def _carriageway(self, near: Near, cand: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
         """Lane index, lane count and edge distances (M,) of points assigned to lanes ``a`` (M,): the
@@ -470,21 +371,6 @@ class RoadGeometry:
         cx[p], cy[p] = q[:, 0][p] - near.lateral * -np.sin(near.heading), q[:, 1][p] - near.lateral * np.cos(near.heading)
         valid[near.point] = True
         return centre, valid
-
-
-def _links(a: list[np.ndarray], u: list[np.ndarray], length: list[np.ndarray], align_cos: float,
-           tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Successor and predecessor (L,) int64 of each lane (-1: none): the lane whose first point
-    lies within ``tol`` m of this lane's last point (nearest such), with aligned directions."""
-    end = np.array([ai[-1] + ui[-1] * li[-1] for ai, ui, li in zip(a, u, length, strict=True)])
-    start = np.array([ai[0] for ai in a])
-    u_end, u_start = np.array([ui[-1] for ui in u]), np.array([ui[0] for ui in u])
-    d = np.hypot(*(end[:, None, :] - start[None, :, :]).transpose(2, 0, 1))    # (L, L) end i -> start j
-    ok = (d <= tol) & (u_end @ u_start.T > align_cos) & ~np.eye(len(a), dtype=bool)
-    d = np.where(ok, d, np.inf)
-    succ = np.where(ok.any(axis=1), np.argmin(d, axis=1), -1)
-    pred = np.where(ok.any(axis=0), np.argmin(d, axis=0), -1)
-    return succ.astype(np.int64), pred.astype(np.int64)
 
 
 def lane_changes(geom: RoadGeometry, xy: np.ndarray, yaw: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The search structures of ``drivebet.road.RoadGeometry``: runs of grouped arrays (``run_starts``,
-``run_argmin``), the road's segments bucketed on a grid (``Buckets``) and the nearest segment of each
-(point, lane) pair (``Near``)."""
+``run_argmin``), the road's segments bucketed on a grid (``Buckets``), the nearest segment of each
+(point, lane) pair (``Near``) and the links from lane ends to lane starts (``lane_links``)."""
 
 from __future__ import annotations
 
@@ -149,3 +149,18 @@ class Near:
     def take(self, idx: np.ndarray) -> Near:
         return Near(self.point[idx], self.lane[idx], self.dist[idx], self.lateral[idx], self.s[idx],
                      self.heading[idx])
+
+
+def lane_links(a: list[np.ndarray], u: list[np.ndarray], length: list[np.ndarray], align_cos: float,
+               tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Successor and predecessor (L,) int64 of each lane (-1: none): the lane whose first point
+    lies within ``tol`` m of this lane's last point (nearest such), with aligned directions."""
+    end = np.array([ai[-1] + ui[-1] * li[-1] for ai, ui, li in zip(a, u, length, strict=True)])
+    start = np.array([ai[0] for ai in a])
+    u_end, u_start = np.array([ui[-1] for ui in u]), np.array([ui[0] for ui in u])
+    d = np.hypot(*(end[:, None, :] - start[None, :, :]).transpose(2, 0, 1))    # (L, L) end i -> start j
+    ok = (d <= tol) & (u_end @ u_start.T > align_cos) & ~np.eye(len(a), dtype=bool)
+    d = np.where(ok, d, np.inf)
+    succ = np.where(ok.any(axis=1), np.argmin(d, axis=1), -1)
+    pred = np.where(ok.any(axis=0), np.argmin(d, axis=0), -1)
+    return succ.astype(np.int64), pred.astype(np.int64)

@@ -2,7 +2,7 @@
 ``EgoFrame``, ``lane_features`` and ``perception``) give the bytes the batched paths give: live highway-env states
 built one at a time against the same states built as one batch (the sample builder's way), under configs that
 switch every optional part on, and ``project`` of one point against the same point inside a many-point call on
-a small road (Python-float path), a 48-segment road and a bucketed one."""
+roads of 5 and 48 segments (``drivebet.road_point``'s Python floats) and of 358, bucketed and not."""
 
 from __future__ import annotations
 
@@ -73,14 +73,16 @@ def _roads() -> dict[str, Road]:
     th = np.linspace(0.0, np.pi / 2, 120)
     curved = [Lane(i, np.stack([(500 - 3.5 * i) * np.sin(th), 500 - (500 - 3.5 * i) * np.cos(th)], axis=1), 3.5)
               for i in range(3)] + [Lane(7, np.array([[100.0, -30.0], [400.0, 20.0]]), 3.5)]
-    return {"small": Road(straight), "arcs": Road(arcs), "bucketed": Road(curved)}
+    return {"small": Road(straight), "arcs": Road(arcs), "bucketed": Road(curved), "unbucketed": Road(curved)}
 
 
-@pytest.mark.parametrize("kind", ["small", "arcs", "bucketed"])
+@pytest.mark.parametrize("kind", ["small", "arcs", "bucketed", "unbucketed"])
 def test_project_of_one_point_equals_its_row_of_many(kind):
-    geom = RoadGeometry(_roads()[kind])
-    assert (geom._table is not None, geom._grid is not None) == {"small": (True, False), "arcs": (False, False),
-                                                                 "bucketed": (False, True)}[kind]
+    geom = RoadGeometry(_roads()[kind], cell=None if kind == "unbucketed" else 10.0)
+    # Python floats on roads of few segments, the many-point assignment elsewhere (with or without a grid)
+    assert (geom._table is not None, geom._grid is not None) == {"small": (True, False), "arcs": (True, False),
+                                                                 "bucketed": (False, True),
+                                                                 "unbucketed": (False, False)}[kind]
     rng = np.random.default_rng(3)
     pts = np.concatenate([ln.centerline for ln in geom.road.lanes])
     xy = np.concatenate([pts[rng.integers(0, len(pts), 300)] + rng.normal(0.0, 4.0, (300, 2)),
