@@ -4,7 +4,23 @@ observation moves into the frame."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
+
+
+def per_sample(a: np.ndarray) -> np.ndarray | np.floating:
+    """A per-sample array (B,) shaped to broadcast along each sample's row: (B, 1), or its one value as a scalar
+    when B = 1 (the closed loop's case: the same products, fewer numpy calls)."""
+    return a[0] if len(a) == 1 else a[:, None]
+
+
+@functools.lru_cache(maxsize=64, typed=True)
+def scaled_range(scale: float, start: int, stop: int) -> np.ndarray:
+    """``scale * np.arange(start, stop)``, computed once per arguments (read-only: shared between calls)."""
+    out = scale * np.arange(start, stop)
+    out.flags.writeable = False
+    return out
 
 
 class EgoFrame:

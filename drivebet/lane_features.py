@@ -4,14 +4,13 @@ the ego, left and right lane (``neighbours``); see ``drivebet.observation``."""
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivebet.ego_frame import EgoFrame
+from drivebet.ego_frame import EgoFrame, per_sample, scaled_range
 from drivebet.road import RoadGeometry, wrap_angle
 from drivebet.road_search import run_starts
 
@@ -47,21 +46,13 @@ def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFr
     or the range ahead."""
     back = math.ceil(cfg.perception_range / cfg.lanes_ahead_step) if cfg.neighbours else 0
     fwd = max(cfg.lanes_ahead_points if cfg.lanes_ahead else 0, back)
-    offsets = _offsets(cfg.lanes_ahead_step, back, fwd)
+    offsets = scaled_range(cfg.lanes_ahead_step, -back, fwd + 1)
     B, J = len(lane["lane"]), len(offsets)
     w = geom.along(lane["lane"].repeat(J), (lane["s"][:, None] + offsets).ravel())
     xy = w["xy"].reshape(B, J, 2)
     x, y = frame.xy(xy[..., 0], xy[..., 1])
     return LaneChain(offsets, back, xy, w["heading"].reshape(B, J), w["width"].reshape(B, J),
                      w["valid"].reshape(B, J), x, y)
-
-
-@functools.lru_cache(maxsize=64, typed=True)
-def _offsets(step: float, back: int, fwd: int) -> np.ndarray:
-    """``step * np.arange(-back, fwd + 1)``, computed once per config (read-only)."""
-    offsets = step * np.arange(-back, fwd + 1)
-    offsets.flags.writeable = False
-    return offsets
 
 
 def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -117,7 +108,7 @@ def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarra
     best, t, pj, ps = (a.ravel()[pick] for a in (seg, tc, pj, ps))
     s = chain.offsets[best] + t
     lat = sx.ravel()[pick] * ry.ravel()[pick] - sy.ravel()[pick] * rx.ravel()[pick]
-    hf = wrap_angle(chain.heading - (yaw[0] if B == 1 else yaw[:, None])).ravel()  # (B * J,) ego frame
+    hf = wrap_angle(chain.heading - per_sample(yaw)).ravel()                   # (B * J,) ego frame
     h0 = hf[pj]
     hd = h0 + np.minimum(np.maximum(t / lenf[ps], 0.0), 1.0) * wrap_angle(hf[pj + 1] - h0)
     return s, lat, chain.width.ravel()[pj], np.cos(hd), np.sin(hd)

@@ -17,13 +17,12 @@ box holds the ego centre (a collision) does not hide anything.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivebet.config import require
-from drivebet.ego_frame import EgoFrame, rotate_to_ego, to_ego_frame, to_world_frame
+from drivebet.ego_frame import EgoFrame, per_sample, rotate_to_ego, scaled_range, to_ego_frame, to_world_frame
 from drivebet.errors import DataError
 from drivebet.lane_ends import LANE_END_FEATURES, lane_ends
 from drivebet.lane_features import LANE_ROWS, NEIGHBOUR_SLOTS, ego_lane_chain, lanes_ahead, neighbours
@@ -259,7 +258,7 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     m = mask[:, lo:Th - 1]
     has = m.any(axis=1)
     j = lo + m.argmax(axis=1)
-    then = track[0, j] if len(track) == 1 else track[np.arange(len(track)), j]  # (B, 4) the pose differenced from
+    then = track[np.arange(len(track)), j]                                     # (B, 4) the pose differenced from
     span = np.maximum(Th - 1 - j, 1) * cfg.dt
     accel = (track[:, -1, 3] - then[:, 3]) / span
     yaw_rate = wrap_angle(track[:, -1, 2] - then[:, 2]) / span
@@ -268,26 +267,18 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     return accel, yaw_rate
 
 
-@functools.lru_cache(maxsize=16)
-def _history_index(steps: int, stride: int) -> np.ndarray:
-    """Track poses of ``ego_history``: ``np.arange(steps) * stride`` (read-only, computed once per config)."""
-    idx = np.arange(steps) * stride
-    idx.flags.writeable = False
-    return idx
-
-
 def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig,
                 ends: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """ego_history (B, H, 4) float32, ego_history_mask (B, H) and ego_state (B, 11 [+ 3]) float32 of
     ``build_observation``; ``lane``: ``RoadGeometry.project`` of the ego poses; ``ends`` (B, 3) the lane-end
     columns (``lane_ends``) or None."""
     track, tmask = snap.ego_track, snap.ego_track_mask
-    idx = _history_index(cfg.history_steps, cfg.history_stride)
+    idx = scaled_range(cfg.history_stride, 0, cfg.history_steps)   # the track poses of ego_history
     hist = track[:, idx]                                                       # (B, H, 4)
     hmask = tmask[:, idx].astype(bool, copy=False)
     ego_history = np.empty(hist.shape, np.float32)     # ego frame in float64, stored rounded to float32
     ego_history[..., 0], ego_history[..., 1] = frame.xy(hist[..., 0], hist[..., 1])
-    ego_history[..., 2] = wrap_angle(hist[..., 2] - (frame.yaw[0] if len(hist) == 1 else frame.yaw[:, None]))
+    ego_history[..., 2] = wrap_angle(hist[..., 2] - per_sample(frame.yaw))
     ego_history[..., 3] = hist[..., 3]
     ego_history[~hmask] = 0.0
     accel, yaw_rate = _kinematics(track, tmask, cfg)

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivebet.ego_frame import EgoFrame
+from drivebet.ego_frame import EgoFrame, per_sample
 from drivebet.road import wrap_angle
 
 if TYPE_CHECKING:
@@ -83,8 +83,8 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
     ag = ag.reshape(B * N, 7)[rows].reshape(B, C, 7)
     is_truck = snap.agents_type.reshape(B * N)[rows].reshape(B, C) == 1
     # per-sample terms (B, 1) broadcast along the objects; one sample's as scalars (the same products)
-    yaw, c, s, ego_vx, ego_vy = (x[0] if B == 1 else x[:, None]
-                                 for x in (frame.yaw, frame.cos, frame.sin, ego_speed * frame.cos, ego_speed * frame.sin))
+    yaw, c, s, ego_vx, ego_vy = map(per_sample, (frame.yaw, frame.cos, frame.sin, ego_speed * frame.cos,
+                                                 ego_speed * frame.sin))
     ryaw = wrap_angle(ag[..., 2] - yaw)
     if cfg.occlusion and C > 1:
         rel = np.stack([rx, ry], axis=-1)
