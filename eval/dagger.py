@@ -1,12 +1,15 @@
 """``drivebet data dagger``: expert labels at the states a learned planner visits (DAgger).
 
-The planner of ``--planner SPEC`` (a run, ``NAME=RUN`` or ``cv``) drives highway-env episodes through
+The planner of ``--planner SPEC`` (a run, ``NAME=RUN`` or ``cv``) drives highway-env episodes (of ``--env``,
+or of a scenario of the suite with ``--scenario``: its road, traffic and scripted hazards) through
 the closed-loop harness (``eval.closed_loop.harness.run_episode``, the same seeds, observation builder and plan
 tracker as ``eval closed-loop``). Every ``--label-every-s`` of driving, once the ego has
 ``history_s`` of track, the simulation is copied (``copy.deepcopy`` of the env: road, every
 vehicle, random state), the copy's ego is replaced by the IDM/MOBIL expert in the same pose
 and speed (``data_tools.highway.expert.install_expert``, the closed-loop config's ``expert``
-ranges) and the copy is driven ``future_s`` forward, every vehicle reacting to the expert.
+ranges) and the copy is driven ``future_s`` forward, every vehicle reacting to the expert; a scenario's
+hazards are copied with the road and go on acting in the branch (a cut-in still to come cuts in, a braking
+leader keeps braking), so the expert answers the hazard the planner faced.
 
 Each branch is one scene of a scene log in the existing format (source ``"dagger"``): the
 last ``history_s`` of the planner's own driving (frames 0 .. H, H = history_s / dt, the
@@ -19,6 +22,7 @@ recordings). Same ``--seed``, same bytes; episodes are independent tasks (``driv
 
     drivebet data dagger --planner runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
     drivebet data build --logs data/highway data/dagger1 --out data/samples_dagger1
+    drivebet data dagger --planner runs/vqbet --scenario hard-brake --episodes 40 --seed 2100 --out data/dagger_hb
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ import pandas as pd
 
 from data_tools.highway.convert import lane_keys, road_agents, road_from_env, vehicle_rows
 from data_tools.highway.cut_ins import anticipate_cut_ins
-from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS, step_simulation
+from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds
 from drivebet import parallel
@@ -44,8 +48,10 @@ from drivebet.io import atomic_path
 from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec, cached_driver
-from eval.closed_loop.harness import run_episode
+from eval.closed_loop.harness import run_episode, source_of
+from eval.closed_loop.world import HighwaySource
 from eval.planner_spec import parse_planner_spec, spec_help
+from eval.scenarios.config import load_scenario
 
 SOURCE = "dagger"
 
@@ -88,17 +94,21 @@ def since_lane_change(history: list[dict[str, np.ndarray]], ego_id: int, free_s:
     return free_s
 
 
-def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, expert_cfg: ExpertConfig,
+def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, expert_cfg: ExpertConfig,
                  rng: np.random.Generator, n_future: int, scene_id: str,
                  anticipate_s: float = 0.0) -> tuple[SceneMeta, pd.DataFrame]:
     """One labelled scene: ``history`` (the planner's last frames, the branch state last), then the expert
-    driving ``n_future`` steps from a deep copy of ``env``; the original env is not touched. With
+    driving ``n_future`` steps from a deep copy of ``world``'s env and its scripted events (copied together,
+    so an event's vehicles are the copy's and it acts on every step of the branch as in the episode); the
+    original world is not touched. With
     ``anticipate_s`` > 0 every vehicle of the copy, the expert included, also counts a car predicted in its
     lane within that many s (``record-highway``'s ``anticipate_s``: label with the rule the recordings' teacher
     drove by). The scene's ``seed`` and ``generator`` are left for the caller."""
-    base = env.unwrapped
+    base = world.env.unwrapped
     ego_id = frames.agent_of[id(base.vehicle)]
-    sim = copy.deepcopy(base)
+    branch = copy.copy(world)                   # the world's other fields (lane ids, duration) are read-only
+    branch.env, branch.events = copy.deepcopy((base, list(world.events)))
+    sim = branch.env
     if anticipate_s > 0:
         anticipate_cut_ins(sim.road, anticipate_s)
     # the copy's vehicles keep their agent ids: same list order as the original's at the branch
@@ -110,7 +120,7 @@ def branch_scene(env, history: list[dict[str, np.ndarray]], frames: _Frames, exp
     rows = list(history)
     end, crash_frame = "duration", -1
     for _ in range(n_future):
-        terminated = step_simulation(sim)
+        terminated = branch.step()
         rows.append(future.rows(road_agents(sim.road)))
         if expert.crashed:
             end, crash_frame = "crash", len(rows) - 1
@@ -151,44 +161,49 @@ class _Labeller:
         self.scenes: list[tuple[SceneMeta, pd.DataFrame]] = []
 
     def __call__(self, world, decision, anchor, plan) -> None:
-        env = base = world.env
+        base = world.env.unwrapped
         if self.frames is None:
             self.frames = _Frames(base.road, {})
         self.step += 1
         self.history.append(self.frames.rows(road_agents(base.road)))
         if base.vehicle.crashed or len(self.history) < self.history.maxlen or self.step % self.every:
             return
-        meta, df = branch_scene(env, list(self.history), self.frames, self.expert_cfg, self.rng, self.n_future,
+        meta, df = branch_scene(world, list(self.history), self.frames, self.expert_cfg, self.rng, self.n_future,
                                 f"{self.prefix}-{self.step:04d}", self.anticipate_s)
         meta.seed = self.generator["env_seed"]
         meta.generator = {**self.generator, "branch_step": self.step}
         self.scenes.append((meta, df))
 
 
-def dagger_episode(driver, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig,
+def dagger_episode(driver, source: str | HighwaySource, run_seed: int, episode: int, cfg: ClosedLoopConfig,
                    label_every_s: float, anticipate_s: float = 0.0) -> list[tuple[SceneMeta, pd.DataFrame]]:
-    """Drive one closed-loop episode with ``driver``; return a labelled scene every ``label_every_s`` s
-    once the ego has the observation's history (``driver.obs_cfg.history_s``) behind it (``branch_scene``
-    for ``anticipate_s``)."""
+    """Drive one closed-loop episode of ``source`` (a highway-env id, or a scenario's HighwaySource) with
+    ``driver``; return a labelled scene every ``label_every_s`` s once the ego has the observation's history
+    (``driver.obs_cfg.history_s``) behind it (``branch_scene`` for ``anticipate_s``). Scene ids and
+    ``generator.env_id`` name the source (a scenario by its name, ``generator.scenario``)."""
     every = round(label_every_s * SIM_HZ)
     if every < 1 or abs(label_every_s * SIM_HZ - every) > 1e-6:
         raise ConfigError(f"--label-every-s: {label_every_s} s is not a positive multiple of the {SIM_DT} s step")
-    labeller = _Labeller(env_id, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s)
-    run_episode(driver, env_id, run_seed, episode, cfg, on_step=labeller)
+    source = source_of(source, cfg)
+    labeller = _Labeller(source.name, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s)
+    if source.name != source.env_id:
+        labeller.generator.update(env_id=source.env_id, scenario=source.name)
+    run_episode(driver, source, run_seed, episode, cfg, on_step=labeller)
     return labeller.scenes
 
 
-def _dagger_task(spec: DriverSpec, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig,
+def _dagger_task(spec: DriverSpec, source: str | HighwaySource, run_seed: int, episode: int, cfg: ClosedLoopConfig,
                  label_every_s: float, anticipate_s: float) -> list[tuple[SceneMeta, pd.DataFrame]]:
     """Task: ``dagger_episode`` with this process's driver of ``spec`` (built once per process)."""
-    return dagger_episode(cached_driver(spec, cfg), env_id, run_seed, episode, cfg, label_every_s, anticipate_s)
+    return dagger_episode(cached_driver(spec, cfg), source, run_seed, episode, cfg, label_every_s, anticipate_s)
 
 
-def run_dagger(planner: str, env_id: str, episodes: int, seed: int, out: str | Path, cfg: ClosedLoopConfig,
+def run_dagger(planner: str, source: str | HighwaySource, episodes: int, seed: int, out: str | Path, cfg: ClosedLoopConfig,
                label_every_s: float = 1.0, data: str | None = None, progress: bool = True,
                backend: parallel.Backend | None = None, anticipate_s: float = 0.0) -> list[SceneMeta]:
-    """Label ``episodes`` closed-loop episodes of the ``--planner`` spec ``planner`` (not the expert);
-    write the scene log ``out`` atomically and return its scene metas.
+    """Label ``episodes`` closed-loop episodes of ``source`` (a highway-env id or a scenario's HighwaySource)
+    driven by the ``--planner`` spec ``planner`` (not the expert); write the scene log ``out`` atomically and
+    return its scene metas.
 
     One task per episode on ``backend`` (default: in this process); this process writes each
     episode's scenes as they come back, in episode order (same bytes for any backend). Episodes
@@ -200,8 +215,9 @@ def run_dagger(planner: str, env_id: str, episodes: int, seed: int, out: str | P
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
-    tasks = [parallel.Task(f"{env_id}-{seed}-{ep:04d}", _dagger_task,
-                           (spec, env_id, seed, ep, cfg, label_every_s, anticipate_s)) for ep in range(episodes)]
+    name = source if isinstance(source, str) else source.name
+    tasks = [parallel.Task(f"{name}-{seed}-{ep:04d}", _dagger_task,
+                           (spec, source, seed, ep, cfg, label_every_s, anticipate_s)) for ep in range(episodes)]
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         metas, failures = parallel.write_scene_outcomes(
@@ -219,7 +235,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the planner that drives: " + spec_help(select=True).removesuffix("; repeatable"))
     parser.add_argument("--data", default=None,
                         help="samples folder the run was trained on (only for a run folder without its observation config)")
-    parser.add_argument("--env", default="highway-fast-v0", choices=SUPPORTED_ENVS, help="highway-env id")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--env", default="highway-fast-v0", choices=SUPPORTED_ENVS,
+                       help="highway-env id, its stock traffic (default highway-fast-v0)")
+    where.add_argument("--scenario", default=None, metavar="NAME",
+                       help="a scenario of `eval scenarios` instead (configs/scenarios/NAME.yaml or a YAML path): "
+                            "its road, traffic, episode length and scripted hazards, which act in the labelling "
+                            "branches too")
     parser.add_argument("--episodes", type=positive_int, default=20, help="episodes driven (default 20)")
     parser.add_argument("--seed", type=seed_arg, default=0,
                         help="run seed; episode i starts from record-highway's traffic of (seed, i) (default 0): "
@@ -245,7 +267,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, ClosedLoopConfig, args.overrides)
-    metas = run_dagger(args.planner, args.env, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
+    source: str | HighwaySource = args.env
+    if args.scenario is not None:
+        scenario = load_scenario(args.scenario)
+        cfg, source = scenario.closed_loop_config(cfg), scenario.source(cfg)
+    metas = run_dagger(args.planner, source, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
                        progress=not args.no_progress, backend=parallel.backend_from_args(args),
                        anticipate_s=args.anticipate_s)
     crashes = sum(m.crashed for m in metas)

@@ -100,6 +100,7 @@ def test_an_anticipating_labeller_brakes_for_a_car_drifting_into_its_lane_before
 
     from data_tools.highway.env import make_env
     from data_tools.highway.expert import ExpertConfig
+    from eval.closed_loop.world import HighwayWorld
     from eval.dagger import _Frames, branch_scene
 
     env = make_env("highway-fast-v0", {"vehicles_count": 1}, seed=3)
@@ -121,7 +122,7 @@ def test_an_anticipating_labeller_brakes_for_a_car_drifting_into_its_lane_before
                        discretionary_rate=(0.0, 0.0))
     speeds = {}
     for anticipate in (0.0, 1.5):
-        meta, df = branch_scene(env, list(history), copy.deepcopy(frames), cfg, np.random.default_rng(0), 10,
+        meta, df = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), cfg, np.random.default_rng(0), 10,
                                 f"b{anticipate}", anticipate_s=anticipate)
         assert meta.extra["anticipate_s"] == anticipate
         speeds[anticipate] = df.query("agent_id == 0").sort_values("frame")["speed"].to_numpy()[21:]
@@ -137,3 +138,36 @@ def test_dagger_rejects_a_negative_anticipation(mlp_run, tmp_path, capsys):
                "-1", *DRIVE])
     assert rc == 2 and "--anticipate-s" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_dagger_in_a_scenario_labels_under_its_hazard_which_goes_on_acting_in_the_branches(mlp_run, tmp_path):
+    # cut-in scenario with the cut-in due at 3.0 s: the branch at 2.0 s (step 20 + history) starts before it;
+    # the scripted car must still cut into the ego's lane inside that branch (the hazard is copied with the
+    # road and acts there), which highway-env's own traffic (lane changes off for it) never would
+    import yaml
+
+    from drivebet.config import default_config_path as shipped
+    scenario = yaml.safe_load(open(shipped("scenarios/cut-in.yaml")))
+    scenario["cut_in"].update(start_s=[3.0, 3.0], time_gap_s=[0.8, 0.8], lateral_time_s=[0.6, 0.6])
+    path = tmp_path / "cut.yaml"
+    path.write_text(yaml.safe_dump(scenario))
+    out = tmp_path / "dagger"
+    assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(out), "--scenario", str(path),
+                 "--config", TINY_CL, "--set", "duration_s=3.0", "--episodes", "1", "--seed", "5",
+                 "--no-progress"]) == 0
+    metas, tables = read_scene_log(out)
+    assert [m.scene_id for m in metas] == ["dagger-cut-5-0000-0030"]
+    m = metas[0]
+    assert m.generator["scenario"] == "cut" and m.generator["env_id"] == "highway-fast-v0"
+    df = tables[m.scene_id]
+    ego = df[df.agent_id == m.recorded_ego].sort_values("frame")
+    # the cut-in car: the one vehicle that takes the ego's lane (at the branch) during the expert's future
+    at_branch = int(ego["lane_id"].to_numpy()[20])
+    others = df[(df.agent_id != m.recorded_ego) & (df.frame > 20)]
+    before = df[(df.agent_id != m.recorded_ego) & (df.frame == 20)].set_index("agent_id")["lane_id"]
+    movers = {int(a) for a, g in others.groupby("agent_id")
+              if a in before.index and before[a] != at_branch and (g["lane_id"] == at_branch).any()}
+    assert len(movers) == 1
+    # and in the planner's own 2 s before the branch nobody had moved into that lane yet
+    hist = df[(df.agent_id.isin(movers)) & (df.frame <= 20)]
+    assert (hist["lane_id"] != at_branch).all()
