@@ -50,6 +50,11 @@ select:                     # NAME+selectK=RUN: K sampled plans, scored, the bes
   consistency_weight: 5.0   # m of progress worth 1 m of lateral deviation from the previous plan (anti-weaving)
   lane_change_cost: 10.0    # m of progress a plan ending one lane away gives up (a lane change must pay for itself)
   brake_decel: 4.0          # m/s^2: every sampled path is also scored driven braking at this rate (0: off)
+route:                      # NAME+route=RUN: the navigation command handed to a command-conditioned run
+  lane_end_m: 150.0         # m: left / right where the ego's lane ends this near and the lane on that side goes on
+  horizon_s: null           # s of a replayed log's lane changes the route reads (null: the plan's horizon)
+  beside_end: keep          # keep | free: the command where the ego's lane goes on and a lane beside it ends within
+                            # lane_end_m (merge-v0's acceleration lane; a dropped lane just left)
 metrics:
   min_lon_accel: -4.05      # m/s^2 (nuPlan comfort bounds)
   max_lon_accel: 2.40

@@ -19,7 +19,7 @@ from drivebet.model.config import FREE_COMMAND
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec, make_driver
 from eval.closed_loop.harness import run_episode
-from eval.closed_loop.route import LEFT, RIGHT, RouteConfig, logged_route_command, route_command
+from eval.closed_loop.route import KEEP, LEFT, RIGHT, RouteConfig, logged_route_command, route_command
 from eval.closed_loop.world import HighwaySource
 from eval.planner_spec import parse_planner_spec
 from eval.replay.episodes import ReplayConfig, load_scene, replay_episodes
@@ -35,7 +35,7 @@ def put(world, lane: tuple, s: float) -> None:
     world.ego.position = np.asarray(world.env.road.network.get_lane(lane).position(s, 0.0), dtype=np.float64)
 
 
-def test_lane_drop_route_is_left_before_the_end_and_free_in_the_lane_that_goes_on():
+def test_lane_drop_route_is_left_before_the_end_and_keep_beside_it_in_the_lane_that_goes_on():
     """highway-env counts lanes from the left: lane 2 (the ego's, the right one) ends at x = 300 m, 200 m
     ahead of the ego's start; lanes 0 and 1 go on."""
     world, _, _ = HighwaySource(LANE_DROP, {"drop_distance": [200.0, 200.0], "vehicles_count": 0}).make(0, 0)
@@ -48,7 +48,10 @@ def test_lane_drop_route_is_left_before_the_end_and_free_in_the_lane_that_goes_o
         assert route_command(world, near, 6.0) == LEFT
         put(world, ("0", "1", 2), 299.0)                             # 1 m before it
         assert route_command(world, near, 6.0) == LEFT
-        put(world, ("0", "1", 1), 160.0)                             # in the lane that goes on: free
+        put(world, ("0", "1", 1), 160.0)                             # in the lane that goes on, beside the end: keep
+        assert route_command(world, near, 6.0) == KEEP
+        assert route_command(world, dataclasses.replace(near, beside_end="free"), 6.0) == FREE_COMMAND
+        put(world, ("0", "1", 1), 120.0)                             # the end beside 180 m ahead: not within 150 m
         assert route_command(world, near, 6.0) == FREE_COMMAND
         put(world, ("0", "1", 1), 320.0)                             # past the end
         assert route_command(world, far, 6.0) == FREE_COMMAND
@@ -57,17 +60,28 @@ def test_lane_drop_route_is_left_before_the_end_and_free_in_the_lane_that_goes_o
 
 
 def test_merge_route_is_free_on_the_main_road_and_left_in_the_acceleration_lane():
-    """merge-v0: the acceleration lane ("b", "c", 2) runs 80 m from x = 230 m, right of lane 1, and ends."""
+    """merge-v0: the acceleration lane ("b", "c", 2) runs 80 m from x = 230 m, right of lane 1, and ends at 310 m;
+    the main road runs to 460 m."""
     world, _, _ = HighwaySource("merge-v0").make(0, 0)
     try:
-        cfg = RouteConfig()
+        cfg, free = RouteConfig(), RouteConfig(beside_end="free")
         assert world.ego.lane_index == ("a", "b", 1) and route_command(world, cfg, 6.0) == FREE_COMMAND
         put(world, ("b", "c", 2), 20.0)                              # 60 m before its end
-        assert route_command(world, cfg, 6.0) == LEFT
+        assert route_command(world, cfg, 6.0) == LEFT and route_command(world, free, 6.0) == LEFT
+        # beside it on the main road: keep (the lane on the right ends 60 m ahead; under beside_end: free, free)
         put(world, ("b", "c", 1), 20.0)
+        assert route_command(world, cfg, 6.0) == KEEP and route_command(world, free, 6.0) == FREE_COMMAND
+        put(world, ("b", "c", 0), 20.0)                              # two lanes away: nothing beside ends
+        assert route_command(world, cfg, 6.0) == FREE_COMMAND
+        put(world, ("c", "d", 1), 20.0)                              # past the ramp's end: free again
         assert route_command(world, cfg, 6.0) == FREE_COMMAND
     finally:
         world.close()
+
+
+def test_route_beside_end_is_checked():
+    with pytest.raises(ConfigError, match="route.beside_end"):
+        RouteConfig(beside_end="left")
 
 
 def write_route_log(folder):

@@ -2,7 +2,7 @@
 
 Every value a user tunes is a key with a default here, validated on load: simulation and
 replanning rates, the environment overrides, the tracker gains, the fallback, the
-sample-and-select scorer and the episode metrics' thresholds (METRICS.md "Closed loop").
+sample-and-select scorer, the route commands and the episode metrics' thresholds (METRICS.md "Closed loop").
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any
 from data_tools.highway.env import SIM_HZ, SUPPORTED_ENVS, check_env_config
 from data_tools.highway.expert import ExpertConfig
 from drivebet.config import require
+from eval.closed_loop.route import RouteConfig
 
 
 @dataclass
@@ -170,7 +171,7 @@ class VideoConfig:
 
 @dataclass
 class ClosedLoopConfig:
-    """The whole closed-loop run: rates, env, expert, tracker, fallback, planner, select, metrics, video.
+    """The whole closed-loop run: rates, env, expert, tracker, fallback, planner, select, route, metrics, video.
 
     The simulation runs at ``data_tools.highway.env.SIM_HZ`` (10 Hz, the rate the data was
     recorded at), so the closed-loop dynamics are the recorded ones.
@@ -186,6 +187,7 @@ class ClosedLoopConfig:
     fallback: FallbackConfig = field(default_factory=FallbackConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     select: SelectConfig = field(default_factory=SelectConfig)
+    route: RouteConfig = field(default_factory=RouteConfig)    # NAME+route planners' navigation commands
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
 

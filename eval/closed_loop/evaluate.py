@@ -24,7 +24,7 @@ from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode, source_of
 from eval.closed_loop.metrics import aggregate, episode_metrics
-from eval.closed_loop.route import RouteConfig, free_command
+from eval.closed_loop.route import free_command
 from eval.closed_loop.world import WorldSource
 from eval.planner_spec import RUNTIMES, PlannerSpec
 
@@ -133,7 +133,7 @@ def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
         raise ConfigError(f"--planner {spec.label}: run {spec.run} holds a {planner.name!r} model, not {spec.kind!r}")
     obs_cfg, _ = observation_config(spec.run, spec.data)
     return PlannerDriver(planner, obs_cfg, cfg.planner, cfg.select, spec.select_k,
-                         RouteConfig() if spec.route else None, spec.label)
+                         cfg.route if spec.route else None, spec.label)
 
 
 # per process: drivers built so far, by spec and the config they were built with (a second evaluation

@@ -7,8 +7,11 @@ drives it with the command of the route, what a navigation system knows, instead
 - on a highway-env road (``eval closed-loop``, ``eval scenarios``) the route is the road's lane graph ahead:
   when the ego's lane ends within ``RouteConfig.lane_end_m`` m along the road (a lane drop, merge-v0's
   acceleration lane: ``drivebet.lane_ends``) and a lane beside it goes on further, the command is that side
-  (the side whose lane goes on further; left on a tie); otherwise free. Once the ego is in the lane that goes
-  on, its lane no longer ends: free.
+  (the side whose lane goes on further; left on a tie). Where the ego's lane goes on but a lane beside it ends
+  within ``lane_end_m`` (merge-v0's acceleration lane beside the main road, the dropped lane the ego has just
+  left), the command is ``RouteConfig.beside_end``: keep (default: a navigation system's "stay in the through
+  lane"; a planner under free drifted onto merge-v0's ramp, off the road where it joins) or free. Otherwise
+  free.
 - in log replay (``eval replay``; a world that replays a log, ``LoggedWorld``) the route is the logged ego's
   own lane sequence: when the logged ego's lane changes over the next ``horizon_s`` s of its log sum to a net
   move left / right (``drivebet.road.lane_changes``, counted as the hindsight labels are; a change into an
@@ -45,10 +48,13 @@ class RouteConfig:
 
     lane_end_m: float = 150.0       # a 6 s plan at 25 m/s
     horizon_s: float | None = None
+    beside_end: str = "keep"        # keep | free: the command where a lane beside the ego's ends within lane_end_m
 
     def __post_init__(self) -> None:
         if not self.lane_end_m > 0 or not (self.horizon_s is None or self.horizon_s > 0):
             raise ConfigError(f"route: lane_end_m ({self.lane_end_m}) and horizon_s ({self.horizon_s}) must be > 0")
+        if self.beside_end not in ("keep", "free"):
+            raise ConfigError(f"route.beside_end: {self.beside_end!r} is not keep or free")
 
 
 @runtime_checkable
@@ -75,13 +81,17 @@ def free_command(planner: Any, label: str) -> int:
     return FREE_COMMAND if "free" in commands else KEEP
 
 
-def lane_end_command(geometry: RoadGeometry, state: np.ndarray, lane_end_m: float) -> int:
-    """LEFT / RIGHT when the ego's lane ends within ``lane_end_m`` m and the lane on that side goes on further,
-    else FREE_COMMAND; ``state`` (>= 3,) the ego's world x, y, yaw."""
+def lane_end_command(geometry: RoadGeometry, state: np.ndarray, lane_end_m: float, beside_end: str = "free") -> int:
+    """LEFT / RIGHT when the ego's lane ends within ``lane_end_m`` m and the lane on that side goes on further;
+    KEEP when ``beside_end`` is keep, the ego's lane goes on that far and a lane beside it ends within it; else
+    FREE_COMMAND. ``state`` (>= 3,) the ego's world x, y, yaw."""
     xy = np.asarray(state[:2], dtype=np.float64)[None]
     lane = geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
     ego, left, right = lane_ends(geometry, lane, xy, lane_end_m)[0]      # m, clipped to [0, lane_end_m]
-    if ego >= lane_end_m or max(left, right) <= ego:
+    if ego >= lane_end_m:            # beside: 0 where no lane lies beside, lane_end_m where it goes on that far
+        ends_beside = any(0.0 < side < lane_end_m for side in (left, right))
+        return KEEP if beside_end == "keep" and ends_beside else FREE_COMMAND
+    if max(left, right) <= ego:
         return FREE_COMMAND
     return LEFT if left >= right else RIGHT
 
@@ -107,7 +117,7 @@ def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float) -> int:
     (None: ``plan_horizon_s``) s, else from the lane graph of the world's road."""
     state = world.ego_state()
     if not isinstance(world, LoggedWorld):
-        return lane_end_command(world.geometry, state, cfg.lane_end_m)
+        return lane_end_command(world.geometry, state, cfg.lane_end_m, cfg.beside_end)
     horizon = plan_horizon_s if cfg.horizon_s is None else cfg.horizon_s
     frames = min(round(horizon / SIM_DT), world.log_end - world.frame)     # the log's own frames, not extrapolated
     return logged_route_command(world.geometry, world.logged_future(np.arange(frames + 1) * SIM_DT), state)
