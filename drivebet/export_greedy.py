@@ -7,16 +7,20 @@ fixed to 1, in ~220 nodes, standard ONNX operators only:
 
 - standardisation: ``x - mean`` stays in the graph (a feature's mean can be hundreds of its std: folded
   into a bias it would cancel digits), the division by the std is folded into each encoder's first
-  Linear; an object slot is not masked before the object MLP (absent slots are masked after it);
+  Linear; an object slot is not masked before the object MLP (absent slots are masked after it); each
+  mask is cast to float once, for its product and as features;
 - the tokens and the action query are the rows of one (L, D) matrix, so each Linear is one Gemm with no
-  Reshape around it; the queries' 1/sqrt(E) is folded into the qkv weights and the causal mask is a
-  constant (the objects' presence joins it when they are tokens);
-- the codes are argmaxes and a code's probability its softmax's max (the primary code's: at its pick,
-  which ``primary_bias`` may move); the RVQ decoder, a pure function of the codes, is a table of its
-  K^Nq decoded chunks (``MAX_TABLE``; the decoder MLP beyond); the target's std and mean go into that
-  table and the offset head's last Linear, the constant-velocity residual and the lane frame's shift
-  into one product with the raw ego state, and the lane frame's rotation is one (T*3, T*3) product
-  built from the ego's lane yaw.
+  Reshape around it; the position embeddings are in the encoders' last biases (the command's in its
+  embedding table, an absent object's row is its embedding alone), the action query's row is a constant;
+  the queries' 1/sqrt(E) is folded into the qkv weights and the causal mask is a constant (the objects'
+  presence joins it when they are tokens);
+- the codes are argmaxes, their probability one softmax over the Nq layers' logits gathered at the codes
+  (the primary code's pick may be moved by ``primary_bias``); the RVQ decoder, a pure function of the
+  codes, is a (K, ..., K, T*3) table of its K^Nq decoded chunks read by one GatherND (``MAX_TABLE``; the
+  decoder MLP beyond); the target's std and mean and the offset head's last bias go into that table, the
+  std into that Linear's weights, the constant-velocity residual and the lane frame's shift into one
+  product with the raw ego state, and the lane frame's rotation is one (T*3, T*3) product built from
+  (cos, sin) of the ego's lane yaw (one Sin of yaw + (pi/2, 0)).
 
 Inputs: the observation arrays the general graph reads, at batch 1, and ``primary_bias`` (1, K);
 outputs ``trajectories`` (1, 1, T, 3), ``codes`` (1, 1, Nq) int64 and ``probs`` (1, 1): ``Planner.plan``'s
@@ -69,18 +73,38 @@ def _first_scaled(seq: nn.Sequential, scale: torch.Tensor) -> tuple[torch.Tensor
 
 def _masked_flat(x: torch.Tensor, mean: torch.Tensor, mask: torch.Tensor) -> list[torch.Tensor]:
     """(x - mean) zeroed where ``mask`` is False, flattened, then the mask as floats: (1, n), (1, m)."""
-    return [((x - mean) * mask.unsqueeze(-1).float()).reshape(1, -1), mask.reshape(1, -1).float()]
+    m = mask.float()
+    return [((x - mean) * m.unsqueeze(-1)).reshape(1, -1), m if m.dim() == 2 else m.reshape(1, -1)]
+
+
+def _last_shifted(seq: nn.Sequential, shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The last Linear of ``seq`` with ``shift`` (D,) or (rows, D) added to its bias: (weight, bias)."""
+    last = seq[-1]
+    return last.weight.detach(), (last.bias + shift).detach()
+
+
+class _GatherND(torch.autograd.Function):
+    """``data[i_0, ..., i_n-1]`` for ``index`` (n,) int64: ONNX GatherND (a table read in one node)."""
+
+    @staticmethod
+    def forward(ctx, data: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        return data[tuple(index.unbind(-1))]
+
+    @staticmethod
+    def symbolic(g, data, index):
+        return g.op("GatherND", data, index)
 
 
 def _apply_rest(seq: nn.Sequential, x: torch.Tensor, last: tuple[torch.Tensor, torch.Tensor] | None = None,
                 first: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-    """``seq(x)`` with its first Linear replaced by ``first`` and its last by ``last`` (weight, bias) where given."""
+    """``seq(x)`` with its first Linear replaced by ``first`` and its last by ``last`` (weight, bias; a (rows, D)
+    bias is one Gemm's C) where given."""
     layers = list(seq)
     for i, layer in enumerate(layers):
         if i == 0 and first is not None:
             x = F.linear(x, *first)
         elif i == len(layers) - 1 and last is not None:
-            x = F.linear(x, *last)
+            x = torch.addmm(last[1], x, last[0].t())
         else:
             x = layer(x)
     return x
@@ -106,26 +130,37 @@ class GreedyPlan(nn.Module):
         scale = torch.cat([torch.full((d,), 1.0 / math.sqrt(d // heads)), torch.ones(2 * d)])   # q's, then k, v
         self.qkv = [((b.attn.qkv.weight * scale[:, None]).detach(), (b.attn.qkv.bias * scale).detach())
                     for b in model.gpt.blocks]
-        self.rows = torch.cat([enc.pos, model.query[0]], dim=0).detach()             # (L, D)
-        n = len(self.rows)
+        pos = enc.pos.detach()                                               # (tokens, D)
+        row = iter(range(len(pos)))
+        self.ego_last = _last_shifted(enc.ego.net, pos[next(row)])
+        self.command_table = None if enc.command is None else (enc.command.weight + pos[next(row)]).detach()
+        self.lanes_last = None if enc.lanes is None else _last_shifted(enc.lanes.net, pos[next(row)])
+        self.objects_pos = pos[next(row):]                                   # (1 | K, D): an absent object's row
+        self.objects_last = _last_shifted(enc.objects.net, self.objects_pos)
+        self.query_row = model.query[0].detach()                             # (1, D)
+        n = len(pos) + 1
         self.causal = torch.zeros(n, n).masked_fill(~torch.ones(n, n, dtype=torch.bool).tril(), float("-inf"))
         self._decode_constants(normalizer, dims)
 
     @torch.no_grad()
     def _decode_constants(self, normalizer: Normalizer, dims: dict[str, int]) -> None:
-        """The decoded-chunk table (target std and mean folded in), the offset head's last Linear times the
-        std, the raw ego state's map to the chunk's additive terms (constant velocity, lane frame's shift)
-        and the lane frame's rotation basis."""
+        """The decoded-chunk table (target std and mean and the offset head's last bias folded in), that
+        Linear's weight times the std, the raw ego state's map to the chunk's additive terms (constant
+        velocity, lane frame's shift) and the lane frame's rotation basis."""
         heads, t = self.model.heads, dims["horizon"]
         self.std, self.target_mean = (v[normalizer.key].reshape(-1) for v in (normalizer.std, normalizer.mean))
+        self.offset_last = None
+        base = self.target_mean
+        if heads.offset_head is not None:
+            last = heads.offset_head[-1]
+            self.offset_last = last.weight * self.std[:, None]
+            base = base + last.bias * self.std
+        self.base = base                                                     # (T*3,) added to every chunk
         self.table = None
         if self.k ** self.nq <= MAX_TABLE:
             grid = torch.cartesian_prod(*[torch.arange(self.k)] * self.nq).reshape(-1, self.nq)
-            self.table = self.model.rvq.decode_codes(grid).reshape(len(grid), -1) * self.std + self.target_mean
-        self.offset_last = None
-        if heads.offset_head is not None:
-            last = heads.offset_head[-1]
-            self.offset_last = (last.weight * self.std[:, None], last.bias * self.std)
+            table = self.model.rvq.decode_codes(grid).reshape(len(grid), -1) * self.std + base
+            self.table = table.reshape(*[self.k] * self.nq, -1)             # (K, ..., K, T*3)
         ego = torch.zeros(dims["ego_features"], t, 3)
         if normalizer.cv_times is not None:
             ego[SPEED, :, 0] = normalizer.cv_times
@@ -137,35 +172,38 @@ class GreedyPlan(nn.Module):
             basis[0, 0, 0] = basis[0, 1, 1] = 1.0                  # cos yaw
             basis[1, 1, 0], basis[1, 0, 1] = 1.0, -1.0              # sin yaw
             basis[2, 2, 2] = 1.0                                    # the heading passes
-            self.rotate = [torch.kron(torch.eye(t), m) for m in basis]   # (T*3, T*3) each
+            r = torch.stack([torch.kron(torch.eye(t), m).reshape(-1) for m in basis])   # (3, (T*3)^2)
+            self.rotate = (r[:2], r[2], torch.tensor([math.pi / 2, 0.0]))   # (cos, sin) -> the (T*3, T*3) product
         self.ego_to_chunk = ego.reshape(dims["ego_features"], -1) if ego.any() else None
 
     def tokens(self, raw: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Raw batch-1 observation -> the token rows with the action query last (L, D) and each row's
-        presence (L,) bool (None when every row is always present: pooled objects)."""
+        """Raw batch-1 observation -> the token rows with the action query last (L, D), position embeddings
+        added, and each row's presence (L,) bool (None when every row is always present: pooled objects)."""
         enc, m = self.model.encoder, self.mean
         ego = [raw["ego_state"] - m["ego_state"], *_masked_flat(raw["ego_history"], m["ego_history"],
                                                                 raw["ego_history_mask"])]
         if enc.neighbours:
             ego += _masked_flat(raw["neighbours"], m["neighbours"], raw["neighbours_mask"])
-        rows = [_apply_rest(enc.ego.net, torch.cat(ego, dim=1), first=self.ego_first)]          # (1, D)
-        if enc.command is not None:
-            rows.append(enc.command(raw["command"]))
+        rows = [_apply_rest(enc.ego.net, torch.cat(ego, dim=1), self.ego_last, self.ego_first)]    # (1, D)
+        if self.command_table is not None:
+            rows.append(F.embedding(raw["command"], self.command_table))
         if enc.lanes is not None:
             lanes = _masked_flat(raw["lanes_ahead"], m["lanes_ahead"], raw["lanes_ahead_mask"])
-            rows.append(_apply_rest(enc.lanes.net, torch.cat(lanes, dim=1), first=self.lanes_first))
-        mask = raw["objects_mask"][0]                                                            # (K,)
-        tok = _apply_rest(enc.objects.net, raw["objects"][0] - m["objects"], first=self.objects_first)   # (K, D)
+            rows.append(_apply_rest(enc.lanes.net, torch.cat(lanes, dim=1), self.lanes_last, self.lanes_first))
+        objects = raw["objects"].reshape(-1, raw["objects"].shape[-1]) - m["objects"]                  # (K, Fo)
+        mask = raw["objects_mask"].reshape(-1, 1)                                                       # (K, 1)
+        tok = _apply_rest(enc.objects.net, objects, self.objects_last, self.objects_first)          # (K, D)
         present = None
         if enc.objects.pooled:
-            pooled = torch.where(mask[:, None], tok, torch.tensor(float("-inf"))).amax(dim=0, keepdim=True)
-            rows.append(torch.where(mask.any(), pooled, torch.zeros_like(pooled)))
+            # every token is finite, so the max is -inf exactly where no object is present
+            pooled = torch.where(mask, tok, torch.tensor(float("-inf"))).amax(dim=0, keepdim=True)
+            rows.append(torch.where(pooled == float("-inf"), self.objects_pos, pooled))
         else:
-            rows.append(tok * mask[:, None].float())
+            rows.append(torch.where(mask, tok, self.objects_pos))
             ones = torch.ones(len(rows) - 1, dtype=torch.bool)
-            present = torch.cat([ones, mask, ones[:1]])
-        rows.append(torch.zeros_like(rows[0]))                     # the action query's row (self.rows holds it)
-        return torch.cat(rows, dim=0) + self.rows, present
+            present = torch.cat([ones, mask[:, 0], ones[:1]])
+        rows.append(self.query_row)
+        return torch.cat(rows, dim=0), present
 
     def trunk(self, x: torch.Tensor, present: torch.Tensor | None) -> torch.Tensor:
         """MiniGPT over the rows (L, D), ``present`` (L,) bool or None (all) -> its output at the action query
@@ -181,48 +219,45 @@ class GreedyPlan(nn.Module):
             x = x + block.mlp(block.ln2(x))
         return self.model.gpt.ln_f(x)
 
-    def choose(self, h: torch.Tensor, bias: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
-        """h (1, D), primary_bias (1, K) -> the argmax codes layer by layer ((1,) each), their probability
-        (1,) and the sum of their embeddings (1, D)."""
+    def choose(self, h: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """h (1, D), primary_bias (1, K) -> the argmax codes layer by layer (Nq,), their probability (1, 1)
+        and the sum of their embeddings (1, D)."""
         heads = self.model.heads
-        picks, prob, embed = [], None, None
+        picks, logits, embed = [], [], None
         for i in range(self.nq):
-            logits = heads.logit_heads[i](h if i == 0 or not heads.cfg.sequential else torch.cat([h, embed], dim=1))
-            p = logits.softmax(dim=-1)
-            if i == 0:
-                pick = (logits + bias).argmax(dim=-1)
-                pi = p.gather(1, pick[:, None])[:, 0]
-            else:
-                pick, pi = logits.argmax(dim=-1), p.amax(dim=-1)
-            picks.append(pick)
-            prob = pi if prob is None else prob * pi
-            e = heads.code_embed[i](pick)
+            logits.append(heads.logit_heads[i](h if i == 0 or not heads.cfg.sequential else torch.cat([h, embed], dim=1)))
+            picks.append((logits[-1] + bias if i == 0 else logits[-1]).argmax(dim=-1))                 # (1,)
+            e = heads.code_embed[i](picks[-1])
             embed = e if embed is None else embed + e
-        return picks, prob, embed
+        codes = torch.cat(picks)                                                                       # (Nq,)
+        p = torch.cat(logits).softmax(dim=-1).gather(1, codes[:, None])                                # (Nq, 1)
+        return codes, p.prod(dim=0, keepdim=True), embed
 
-    def decode(self, h: torch.Tensor, picks: list[torch.Tensor], embed: torch.Tensor,
+    def decode(self, h: torch.Tensor, codes: torch.Tensor, embed: torch.Tensor,
                ego_state: torch.Tensor) -> torch.Tensor:
-        """The chosen codes -> the ego-frame plan flattened (1, T*3)."""
+        """The chosen codes (Nq,) -> the ego-frame plan flattened (1, T*3)."""
         heads = self.model.heads
         if self.table is not None:
-            chunk = self.table[sum(c * self.k ** (self.nq - 1 - i) for i, c in enumerate(picks))]   # (1, T*3)
+            chunk = _GatherND.apply(self.table, codes)                                  # (T*3,): broadcasts
         else:
-            chunk = self.model.rvq.decode_codes(torch.stack(picks, dim=1)).reshape(1, -1) * self.std + self.target_mean
-        if heads.offset_head is not None:
-            chunk = chunk + _apply_rest(heads.offset_head, torch.cat([h, embed], dim=1), last=self.offset_last)
+            chunk = self.model.rvq.decode_codes(codes[None]).reshape(1, -1) * self.std + self.base
+        if self.offset_last is not None:
+            x = _apply_rest(heads.offset_head[:-1], torch.cat([h, embed], dim=1))
+            chunk = torch.addmm(chunk, x, self.offset_last.t())
         if self.ego_to_chunk is not None:
-            chunk = chunk + ego_state @ self.ego_to_chunk
+            chunk = torch.addmm(chunk, ego_state, self.ego_to_chunk)
         if self.rotate is not None:
-            yaw = ego_state[:, LANE_YAW]
-            chunk = chunk @ (yaw.cos() * self.rotate[0] + yaw.sin() * self.rotate[1] + self.rotate[2])
+            basis, heading, shift = self.rotate
+            cs = torch.sin(ego_state[:, LANE_YAW:LANE_YAW + 1] + shift)                            # (1, 2): cos, sin
+            chunk = chunk @ torch.addmm(heading, cs, basis).reshape(chunk.shape[1], -1)
         return chunk
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         raw = dict(zip(self.obs_keys, inputs[:-1], strict=True))
         h = self.trunk(*self.tokens(raw))                                        # (1, D)
-        picks, prob, embed = self.choose(h, inputs[-1])
-        traj = self.decode(h, picks, embed, raw["ego_state"])
-        return traj.reshape(1, 1, -1, 3), torch.stack(picks, dim=1)[:, None], prob[:, None]
+        codes, prob, embed = self.choose(h, inputs[-1])
+        traj = self.decode(h, codes, embed, raw["ego_state"])
+        return traj.reshape(1, 1, -1, 3), codes.reshape(1, 1, -1), prob
 
 
 def greedy_graph(model: nn.Module, normalizer: Normalizer, dims: dict[str, int],

@@ -27,6 +27,7 @@ from drivebet.errors import ConfigError, DataError
 from drivebet.export import CONTROLS, FORMAT, GRAPH_FILE, graph_bytes, observation_shapes
 from drivebet.io import read_json_object
 from drivebet.planner import Plan, check_sampling, checked_observation, with_command
+from drivebet.samples import REQUIRED_OBS_KEYS
 from drivebet.train_config import RunConfig, run_config
 
 FIXED_SESSIONS = 4     # batch-1 sessions kept, one per sample count S
@@ -95,7 +96,8 @@ class OnnxPlanner:
 
     def _greedy_session(self, graph: bytes | str) -> tuple[Any, list[tuple[str, str]], list[str]]:
         """The batch-1 greedy graph's session (``drivebet.export_greedy``), its observation inputs (name, dtype)
-        and its outputs; DataError naming the config.json field it does not match."""
+        and its outputs; DataError naming the config.json field it does not match. Keeps the inputs' fixed
+        shapes (``_greedy_feed``) and the zero ``primary_bias``."""
         entry = self.config["graph"]["greedy"]
         session = self._session_for({}, graph, str(entry.get("file", "the greedy graph")))
         have = [i.name for i in session.get_inputs()]
@@ -104,6 +106,10 @@ class OnnxPlanner:
             raise DataError(f"{self.where}: field 'graph.greedy.inputs' is {entry.get('inputs')} but "
                             f"{entry.get('file')} reads {have}")
         inputs = [(k, self.config["graph"]["inputs"][k]["dtype"]) for k in want]
+        shapes = {i.name: tuple(i.shape) for i in session.get_inputs()}
+        self._greedy_arrays = [(k, shapes[k], np.dtype(dtype)) for k, dtype in inputs]
+        self._no_bias = np.zeros(shapes["primary_bias"], np.float32)
+        self._no_bias.flags.writeable = False
         return session, inputs, [o.name for o in session.get_outputs()]
 
     def _flow_sessions(self, graphs: dict[str, bytes | str]) -> dict[str, Any]:
@@ -200,10 +206,16 @@ class OnnxPlanner:
         """Plan S trajectories for each of B observations in one session run (``Planner.plan``'s arguments
         and result; sampled codes are drawn with ``numpy.random.default_rng(seed)``)."""
         check_sampling(num_samples, temperature, top_k)
-        obs = checked_observation(with_command(obs, command, self.cfg.encoder.commands), self.dims)
+        obs = with_command(obs, command, self.cfg.encoder.commands)
+        if greedy and self.greedy is not None:
+            feed = self._greedy_feed(obs, primary_bias)
+            if feed is not None:
+                return self._run_greedy(feed, num_samples)
+        obs = checked_observation(obs, self.dims)
         b = obs["ego_state"].shape[0]
         if b == 1 and greedy and self.greedy is not None:
-            return self._plan_greedy(obs, num_samples, primary_bias)
+            feed = {k: np.asarray(obs[k], dtype) for k, dtype in self.greedy[1]}
+            return self._run_greedy(feed | {"primary_bias": self._greedy_bias(primary_bias)}, num_samples)
         feed = {k: np.asarray(obs[k], self.config["graph"]["inputs"][k]["dtype"]) for k in self.config["graph"]["inputs"]}
         if primary_bias is not None and "primary_bias" not in self.inputs:
             raise ConfigError(f"primary_bias: only VQ-BeT has primary codes, not {self.name!r}")
@@ -222,12 +234,30 @@ class OnnxPlanner:
                     codes=None if "codes" not in out else out["codes"].astype(np.int64),
                     probs=None if "probs" not in out else out["probs"].astype(np.float32))
 
-    def _plan_greedy(self, obs: dict[str, np.ndarray], num_samples: int, primary_bias: np.ndarray | None) -> Plan:
+    def _greedy_feed(self, obs: dict[str, np.ndarray], primary_bias: np.ndarray | None) -> dict[str, Any] | None:
+        """The greedy graph's feed when ``obs`` holds every required array and those the graph reads have exactly
+        its (batch-1) shapes and dtypes - then ``checked_observation`` has nothing to refuse or convert, and the
+        hot path skips it; else None (the caller checks and converts)."""
+        if any(k not in obs for k in REQUIRED_OBS_KEYS):
+            return None
+        feed = {}
+        for key, shape, dtype in self._greedy_arrays:
+            a = obs.get(key)
+            if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dtype:
+                return None
+            feed[key] = a
+        feed["primary_bias"] = self._greedy_bias(primary_bias)
+        return feed
+
+    def _greedy_bias(self, primary_bias: np.ndarray | None) -> np.ndarray:
+        """The greedy graph's ``primary_bias`` input (1, K): zeros (one read-only array) or the caller's."""
+        if primary_bias is None:
+            return self._no_bias
+        return self._control("primary_bias", list(self._no_bias.shape), None, True, 1.0, None, primary_bias)
+
+    def _run_greedy(self, feed: dict[str, np.ndarray], num_samples: int) -> Plan:
         """A batch-1 greedy plan in one run of the greedy graph (S greedy plans are S copies of it)."""
-        session, inputs, outputs = self.greedy
-        feed = {k: np.asarray(obs[k], dtype) for k, dtype in inputs}
-        feed["primary_bias"] = self._control("primary_bias", [1, int(self.config["graph"]["choices"])], None,
-                                             True, 1.0, None, primary_bias)
+        session, _, outputs = self.greedy
         traj, codes, probs = session.run(outputs, feed)
         if num_samples > 1:
             traj, codes, probs = (np.repeat(a, num_samples, axis=1) for a in (traj, codes, probs))

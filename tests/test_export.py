@@ -109,6 +109,23 @@ def test_the_batch_1_greedy_graph_gives_the_torch_planners_plan_on_every_test_sa
     assert np.abs(a.trajectories - b.trajectories).max() <= 1e-4 and np.abs(a.probs - b.probs).max() <= 1e-5
 
 
+def test_the_greedy_hot_path_plans_as_the_checked_path_and_still_names_bad_input(exports, runs):
+    planner = Planner.load(exports / "vqbet")
+    one = _rows(load_samples(runs["data"], "test", limit=4, keys=OBS_KEYS), 2)
+    assert planner._greedy_feed(one, None) is not None              # the builder's dtypes: no check, no copy
+    wide = {k: v.astype(np.float64) if v.dtype == np.float32 else v for k, v in one.items()}
+    assert planner._greedy_feed(wide, None) is None                  # float64: checked and converted first
+    a, b = planner.plan(one, greedy=True), planner.plan(wide, greedy=True)
+    assert np.array_equal(a.trajectories, b.trajectories) and np.array_equal(a.codes, b.codes)
+    assert np.array_equal(a.probs, b.probs) and a.trajectories.shape == (1, 1, 12, 3)
+    with pytest.raises(DataError, match="'object_features' is 5 but the model was trained with"):
+        planner.plan(dict(one, objects=one["objects"][..., :5]), greedy=True)
+    with pytest.raises(DataError, match="missing array 'command'"):
+        planner.plan({k: v for k, v in one.items() if k != "command"}, greedy=True)
+    with pytest.raises(DataError, match="primary_bias: shape"):
+        planner.plan(one, greedy=True, primary_bias=np.zeros((1, 3), np.float32))
+
+
 def test_the_greedy_graph_runs_the_decoder_where_the_codes_are_too_many_to_tabulate(runs, monkeypatch):
     import drivebet.export_greedy
 
