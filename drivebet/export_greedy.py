@@ -3,7 +3,7 @@
 The closed loop's call - one observation, the argmax codes - costs in the general graph
 (``drivebet.export``) more in onnxruntime's per-node overhead than in arithmetic: ~400 nodes after
 onnxruntime's folding for ~5 MFLOP. This graph computes the same plan with the batch and sample axes
-fixed to 1, in ~220 nodes, standard ONNX operators only:
+fixed to 1, in ~200 nodes, standard ONNX operators only:
 
 - standardisation: ``x - mean`` stays in the graph (a feature's mean can be hundreds of its std: folded
   into a bias it would cancel digits), the division by the std is folded into each encoder's first

@@ -94,10 +94,10 @@ class OnnxPlanner:
             raise DataError(f"{self.where}: {name} unreadable (truncated or corrupt): "
                             f"{str(e).strip().splitlines()[0]}") from None
 
-    def _greedy_session(self, graph: bytes | str) -> tuple[Any, list[tuple[str, str]], list[str]]:
-        """The batch-1 greedy graph's session (``drivebet.export_greedy``), its observation inputs (name, dtype)
-        and its outputs; DataError naming the config.json field it does not match. Keeps the inputs' fixed
-        shapes (``_greedy_feed``) and the zero ``primary_bias``."""
+    def _greedy_session(self, graph: bytes | str) -> tuple[Any, list[tuple[str, tuple, np.dtype]], list[str]]:
+        """The batch-1 greedy graph's session (``drivebet.export_greedy``), its observation inputs (name, the
+        graph's fixed shape, dtype) and its outputs; DataError naming the config.json field it does not match.
+        Keeps the zero ``primary_bias``."""
         entry = self.config["graph"]["greedy"]
         session = self._session_for({}, graph, str(entry.get("file", "the greedy graph")))
         have = [i.name for i in session.get_inputs()]
@@ -105,9 +105,8 @@ class OnnxPlanner:
         if sorted(have) != sorted([*want, "primary_bias"]) or any(k not in self.config["graph"]["inputs"] for k in want):
             raise DataError(f"{self.where}: field 'graph.greedy.inputs' is {entry.get('inputs')} but "
                             f"{entry.get('file')} reads {have}")
-        inputs = [(k, self.config["graph"]["inputs"][k]["dtype"]) for k in want]
         shapes = {i.name: tuple(i.shape) for i in session.get_inputs()}
-        self._greedy_arrays = [(k, shapes[k], np.dtype(dtype)) for k, dtype in inputs]
+        inputs = [(k, shapes[k], np.dtype(self.config["graph"]["inputs"][k]["dtype"])) for k in want]
         self._no_bias = np.zeros(shapes["primary_bias"], np.float32)
         self._no_bias.flags.writeable = False
         return session, inputs, [o.name for o in session.get_outputs()]
@@ -214,7 +213,7 @@ class OnnxPlanner:
         obs = checked_observation(obs, self.dims)
         b = obs["ego_state"].shape[0]
         if b == 1 and greedy and self.greedy is not None:
-            feed = {k: np.asarray(obs[k], dtype) for k, dtype in self.greedy[1]}
+            feed = {k: np.asarray(obs[k], dtype) for k, _, dtype in self.greedy[1]}
             return self._run_greedy(feed | {"primary_bias": self._greedy_bias(primary_bias)}, num_samples)
         feed = {k: np.asarray(obs[k], self.config["graph"]["inputs"][k]["dtype"]) for k in self.config["graph"]["inputs"]}
         if primary_bias is not None and "primary_bias" not in self.inputs:
@@ -241,7 +240,7 @@ class OnnxPlanner:
         if any(k not in obs for k in REQUIRED_OBS_KEYS):
             return None
         feed = {}
-        for key, shape, dtype in self._greedy_arrays:
+        for key, shape, dtype in self.greedy[1]:
             a = obs.get(key)
             if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != dtype:
                 return None

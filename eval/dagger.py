@@ -28,7 +28,6 @@ recordings). Same ``--seed``, same bytes; episodes are independent tasks (``driv
 from __future__ import annotations
 
 import argparse
-import copy
 from collections import deque
 from pathlib import Path
 
@@ -104,10 +103,9 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
     ``anticipate_s`` > 0 every vehicle of the copy, the expert included, also counts a car predicted in its
     lane within that many s (``record-highway``'s ``anticipate_s``: label with the rule the recordings' teacher
     drove by). The scene's ``seed`` and ``generator`` are left for the caller."""
-    base = world.env.unwrapped
+    base = world.env
     ego_id = frames.agent_of[id(base.vehicle)]
-    branch = copy.copy(world)                   # the world's other fields (lane ids, duration) are read-only
-    branch.env, branch.events = copy.deepcopy((base, list(world.events)))
+    branch = world.branch()
     sim = branch.env
     if anticipate_s > 0:
         anticipate_cut_ins(sim.road, anticipate_s)
@@ -144,24 +142,26 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
 class _Labeller:
     """``run_episode``'s ``on_step``: keeps the last frames of the road and branches every ``every`` steps."""
 
-    def __init__(self, env_id: str, run_seed: int, episode: int, cfg: ClosedLoopConfig, obs_cfg, every: int,
-                 driver_name: str, anticipate_s: float = 0.0):
+    def __init__(self, source: HighwaySource, run_seed: int, episode: int, cfg: ClosedLoopConfig, obs_cfg,
+                 every: int, driver_name: str, anticipate_s: float = 0.0):
         self.every, self.n_future = every, obs_cfg.future_stride * obs_cfg.future_steps
         self.anticipate_s = anticipate_s
         self.history: deque[dict[str, np.ndarray]] = deque(maxlen=obs_cfg.track_len)
         self.expert_cfg = cfg.expert
         self.rng = np.random.default_rng(dagger_seed(run_seed, episode))
-        self.prefix = f"dagger-{env_id}-{run_seed}-{episode:04d}"
+        self.prefix = f"dagger-{source.name}-{run_seed}-{episode:04d}"
         env_seed, _ = episode_seeds(run_seed, episode)
-        self.generator = {"driver": driver_name, "env_id": env_id, "run_seed": run_seed, "episode": episode,
+        self.generator = {"driver": driver_name, "env_id": source.env_id, "run_seed": run_seed, "episode": episode,
                           "env_seed": env_seed, "dagger_seed": dagger_seed(run_seed, episode),
                           "label_every_s": every * SIM_DT, "anticipate_s": anticipate_s}
+        if source.name != source.env_id:                 # a scenario: named by its name
+            self.generator["scenario"] = source.name
         self.frames: _Frames | None = None
         self.step = 0
         self.scenes: list[tuple[SceneMeta, pd.DataFrame]] = []
 
     def __call__(self, world, decision, anchor, plan) -> None:
-        base = world.env.unwrapped
+        base = world.env
         if self.frames is None:
             self.frames = _Frames(base.road, {})
         self.step += 1
@@ -185,9 +185,7 @@ def dagger_episode(driver, source: str | HighwaySource, run_seed: int, episode: 
     if every < 1 or abs(label_every_s * SIM_HZ - every) > 1e-6:
         raise ConfigError(f"--label-every-s: {label_every_s} s is not a positive multiple of the {SIM_DT} s step")
     source = source_of(source, cfg)
-    labeller = _Labeller(source.name, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s)
-    if source.name != source.env_id:
-        labeller.generator.update(env_id=source.env_id, scenario=source.name)
+    labeller = _Labeller(source, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s)
     run_episode(driver, source, run_seed, episode, cfg, on_step=labeller)
     return labeller.scenes
 
@@ -215,8 +213,8 @@ def run_dagger(planner: str, source: str | HighwaySource, episodes: int, seed: i
     out = Path(out)
     if out.exists() and not (out.is_dir() and ((out / "scenes.json").is_file() or not any(out.iterdir()))):
         raise DataError(f"{out}: exists and is not a scene-log folder; refusing to replace it")
-    name = source if isinstance(source, str) else source.name
-    tasks = [parallel.Task(f"{name}-{seed}-{ep:04d}", _dagger_task,
+    source = source_of(source, cfg)
+    tasks = [parallel.Task(f"{source.name}-{seed}-{ep:04d}", _dagger_task,
                            (spec, source, seed, ep, cfg, label_every_s, anticipate_s)) for ep in range(episodes)]
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)

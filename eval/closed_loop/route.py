@@ -81,16 +81,17 @@ def free_command(planner: Any, label: str) -> int:
     return FREE_COMMAND if "free" in commands else KEEP
 
 
-def lane_end_command(geometry: RoadGeometry, state: np.ndarray, lane_end_m: float, beside_end: str = "free") -> int:
-    """LEFT / RIGHT when the ego's lane ends within ``lane_end_m`` m and the lane on that side goes on further;
-    KEEP when ``beside_end`` is keep, the ego's lane goes on that far and a lane beside it ends within it; else
-    FREE_COMMAND. ``state`` (>= 3,) the ego's world x, y, yaw."""
+def lane_end_command(geometry: RoadGeometry, state: np.ndarray, cfg: RouteConfig) -> int:
+    """LEFT / RIGHT when the ego's lane ends within ``cfg.lane_end_m`` m and the lane on that side goes on
+    further; KEEP when ``cfg.beside_end`` is keep, the ego's lane goes on that far and a lane beside it ends
+    within it; else FREE_COMMAND. ``state`` (>= 3,) the ego's world x, y, yaw."""
+    reach = cfg.lane_end_m
     xy = np.asarray(state[:2], dtype=np.float64)[None]
     lane = geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
-    ego, left, right = lane_ends(geometry, lane, xy, lane_end_m)[0]      # m, clipped to [0, lane_end_m]
-    if ego >= lane_end_m:            # beside: 0 where no lane lies beside, lane_end_m where it goes on that far
-        ends_beside = any(0.0 < side < lane_end_m for side in (left, right))
-        return KEEP if beside_end == "keep" and ends_beside else FREE_COMMAND
+    ego, left, right = lane_ends(geometry, lane, xy, reach)[0]           # m, clipped to [0, reach]
+    if ego >= reach:                 # beside: 0 where no lane lies beside, reach where it goes on that far
+        ends_beside = any(0.0 < side < reach for side in (left, right))
+        return KEEP if cfg.beside_end == "keep" and ends_beside else FREE_COMMAND
     if max(left, right) <= ego:
         return FREE_COMMAND
     return LEFT if left >= right else RIGHT
@@ -117,7 +118,7 @@ def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float) -> int:
     (None: ``plan_horizon_s``) s, else from the lane graph of the world's road."""
     state = world.ego_state()
     if not isinstance(world, LoggedWorld):
-        return lane_end_command(world.geometry, state, cfg.lane_end_m, cfg.beside_end)
+        return lane_end_command(world.geometry, state, cfg)
     horizon = plan_horizon_s if cfg.horizon_s is None else cfg.horizon_s
     frames = min(round(horizon / SIM_DT), world.log_end - world.frame)     # the log's own frames, not extrapolated
     return logged_route_command(world.geometry, world.logged_future(np.arange(frames + 1) * SIM_DT), state)

@@ -239,6 +239,14 @@ class HighwayWorld:
         """Replace the ego by the recorder's IDM/MOBIL expert with parameters drawn from ``rng``."""
         install_expert(self.env, rng, cfg)
 
+    def branch(self) -> HighwayWorld:
+        """A copy of this world whose env and events are deep copies, copied together (an event's vehicles are
+        the copy's, so ``step`` runs the events there as here); this world is left untouched. The road
+        geometry and lane ids are shared (read-only)."""
+        copied = copy.copy(self)
+        copied.env, copied.events = copy.deepcopy((self.env, self.events))
+        return copied
+
     def expert_rollout(self, cfg: ExpertConfig, seed: int, since_change_s: float, times: np.ndarray,
                        reach_m: float = 100.0) -> np.ndarray:
         """The recorder's expert (parameters from ``seed``) in place of the ego in a deep copy of the env
