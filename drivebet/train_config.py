@@ -64,6 +64,10 @@ class TrainConfig:
     # with ``observation.neighbours``
     repeat_closing: int = 1
     closing_ttc_s: float = 6.0
+    # samples told left / right whose target keeps the ego's lane (refused-wish commands: the asked lane is blocked)
+    # are drawn repeat_refused times per epoch: they are ~2 % of the samples and ~20 % of the told ones, and a
+    # planner that sees few of them changes into a blocked lane when told to; needs samples with lanes_ahead
+    repeat_refused: int = 1
     # encoder.use_command with command_free: each stage-2 sample's hindsight command (from the ego's future lane) is
     # replaced by "free" with this probability, a pure function of (seed, step) as the batches: one model that
     # plans freely under free and follows keep / left / right when given them
@@ -87,6 +91,7 @@ class TrainConfig:
         require(self.val_every >= 0, "val_every", f"must be >= 0, got {self.val_every}")
         require(self.val_limit >= 1, "val_limit", f"must be >= 1, got {self.val_limit}")
         require(_is_count(self.repeat_closing), "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
+        require(_is_count(self.repeat_refused), "repeat_refused", f"must be an integer >= 1, got {self.repeat_refused}")
         require(0.0 <= self.command_dropout <= 1.0, "command_dropout", f"must be in [0, 1], got {self.command_dropout}")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}

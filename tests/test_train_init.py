@@ -10,7 +10,14 @@ from safetensors.torch import load_file
 
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
-from drivebet.train import closing_leader, closing_repeats, sample_pool, train
+from drivebet.train import (
+    closing_leader,
+    closing_repeats,
+    refused_command,
+    refused_repeats,
+    sample_pool,
+    train,
+)
 from drivebet.train_config import RunConfig
 from eval.bench.model import synthetic_samples
 
@@ -94,3 +101,42 @@ def test_closing_leaders_are_drawn_more_often():
         _cfg("train.repeat_closing=0")
     with pytest.raises(ConfigError, match="closing_ttc_s"):
         _cfg("train.closing_ttc_s=0")
+
+
+def _told(command, ends, lane_y, valid_to=12):
+    """Samples told ``command`` whose 12-waypoint target runs straight to ``ends`` (x, y) - valid up to
+    waypoint ``valid_to`` - with the ego lane's centre ahead at x = 10 .. 200 m, y = lane_y(x)."""
+    n = len(command)
+    t = np.linspace(1 / 12, 1.0, 12)
+    target = np.zeros((n, 12, 3), np.float32)
+    target[..., :2] = t[None, :, None] * np.asarray(ends, np.float32)[:, None]
+    mask = np.zeros((n, 12), bool)
+    mask[:, :valid_to] = True
+    target[:, valid_to:] = 99.0                       # beyond the mask: must not be read
+    x = np.arange(1, 21) * 10.0
+    lanes = np.zeros((n, 3, 20, 2), np.float32)
+    lanes[:, 0, :, 0], lanes[:, 0, :, 1] = x, lane_y(x)
+    return {"command": np.asarray(command, np.int64), "target": target, "target_mask": mask,
+            "lanes_ahead": lanes, "lanes_ahead_mask": np.ones((n, 3, 20), bool)}
+
+
+def test_refused_commands_are_told_samples_that_keep_their_lane():
+    straight = _told([1, 1, 2, 2, 0], [[150, 0.3], [150, 4.0], [150, -1.4], [150, -3.8], [150, 0.0]], lambda x: 0 * x)
+    # told left and kept (0.3 m off), changed (4 m), told right and kept (1.4 m), changed, not told at all
+    assert refused_command(straight).tolist() == [True, False, True, False, False]
+    # a lane curving left, 150 m ahead it is 11.25 m to the left (y = x^2 / 2000): a target that follows it keeps
+    # its lane though its ego-frame y is 11 m; one that runs straight on left the lane (to the right of it)
+    curve = _told([1, 2, 1], [[150, 11.25], [150, 0.0], [150, 15.2]], lambda x: x * x / 2000.0)
+    assert refused_command(curve).tolist() == [True, False, False]
+    # only the valid waypoints count: the last valid one (waypoint 6 of 12) is what is judged
+    short = _told([1], [[150, 0.2]], lambda x: 0 * x, valid_to=6)
+    short["target"][0, 5, :2] = [80.0, 4.0]
+    assert refused_command(short).tolist() == [False]
+    assert refused_repeats(straight, 1, "S") is None
+    assert refused_repeats(straight, 5, "S").tolist() == [5, 1, 5, 1, 1]
+    missing = dict(straight)
+    del missing["lanes_ahead"]
+    with pytest.raises(ConfigError, match="train.repeat_refused: S has no lanes_ahead array"):
+        refused_repeats(missing, 5, "S")
+    with pytest.raises(ConfigError, match="repeat_refused"):
+        _cfg("train.repeat_refused=0")

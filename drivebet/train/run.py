@@ -28,7 +28,7 @@ from drivebet.normalize import (
 from drivebet.samples import ALL_ARRAYS, OBS_KEYS, TARGET_KEYS, load_samples, read_manifest, train_stats_of
 from drivebet.train.loop import Trainer
 from drivebet.train.resume import resume_state, warm_start
-from drivebet.train.sampling import closing_repeats, sample_pool
+from drivebet.train.sampling import closing_repeats, refused_repeats, sample_pool
 from drivebet.train_config import RunConfig
 
 
@@ -123,11 +123,14 @@ def run_stats(cfg: RunConfig, samples: Samples, times: np.ndarray | None, frame:
 
 
 def train_pool(cfg: RunConfig, samples: Samples, data: Path, world: int) -> np.ndarray:
-    """The sample indices an epoch draws from (``sample_pool`` with ``train.repeat`` and ``train.repeat_closing``);
+    """The sample indices an epoch draws from (``sample_pool`` with ``train.repeat``, ``train.repeat_closing`` and
+    ``train.repeat_refused``, per-sample factors multiplied);
     a ConfigError when a step's batch cannot be split over the ``world`` processes."""
     tc = cfg.train
+    per_sample = [r for r in (closing_repeats(samples.train, tc.repeat_closing, tc.closing_ttc_s, str(data)),
+                              refused_repeats(samples.train, tc.repeat_refused, str(data))) if r is not None]
     pool = sample_pool(samples.manifest, load_samples(data, "train", keys=["scene_index"])["scene_index"], tc.repeat,
-                       str(data), closing_repeats(samples.train, tc.repeat_closing, tc.closing_ttc_s, str(data)))
+                       str(data), np.prod(per_sample, axis=0) if per_sample else None)
     if min(tc.batch_size, len(pool)) < world:
         raise ConfigError(f"train.batch_size: {min(tc.batch_size, len(pool))} samples per step cannot be "
                           f"split over {world} processes")

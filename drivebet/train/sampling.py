@@ -12,6 +12,8 @@ from drivebet.errors import ConfigError
 from drivebet.observation import NEIGHBOUR_SLOTS
 
 CLOSING_MIN_MPS = 0.5  # m/s: a leader closing in slower than this is no closing leader
+REFUSED_MAX_OFFSET_M = 1.5  # m: a told-left / right target whose 6 s point lies this near the ego lane's centre line
+                            # kept its lane (a lane change ends one lane width, 3.5 - 4 m, off it)
 COMMAND_STREAM = 7     # the command-dropout draws' own stream, apart from the batches' permutations
 
 
@@ -31,6 +33,43 @@ def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, whe
         raise ConfigError(f"train.repeat_closing: {where} has no neighbours array (build the samples with "
                           "observation.neighbours: true)")
     return np.where(closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s), times, 1)
+
+
+def refused_command(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """(B,) bool: the sample is told left / right (``command`` 1 / 2) and its target keeps the ego's lane - a
+    refused-wish command (``data build``'s ``refused_wish_commands``: "told to change, the lane is blocked, so
+    keep"). Kept = the target's last valid waypoint lies within ``REFUSED_MAX_OFFSET_M`` of the ego lane's centre
+    line ahead (``lanes_ahead`` slot 0, from the ego's own position, segments between valid points only)."""
+    command = np.asarray(arrays["command"])
+    told = np.flatnonzero(command != 0)
+    out = np.zeros(len(command), bool)
+    if len(told) == 0:
+        return out
+    target = np.asarray(arrays["target"][told], np.float64)
+    tmask = np.asarray(arrays["target_mask"][told], bool)
+    last = target[np.arange(len(told)), np.where(tmask.any(1), tmask.shape[1] - 1 - np.argmax(tmask[:, ::-1], 1), 0),
+                  :2]
+    ahead = np.asarray(arrays["lanes_ahead"][told, 0], np.float64)
+    amask = np.asarray(arrays["lanes_ahead_mask"][told, 0], bool)
+    pts = np.concatenate([np.zeros((len(told), 1, 2)), ahead], 1)
+    valid = np.concatenate([np.ones((len(told), 1), bool), amask], 1)
+    a, ab = pts[:, :-1], pts[:, 1:] - pts[:, :-1]
+    u = np.clip(((last[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0.0, 1.0)
+    dist = np.linalg.norm(last[:, None] - (a + u[..., None] * ab), axis=-1)
+    dist[~(valid[:, :-1] & valid[:, 1:])] = np.inf
+    out[told] = tmask.any(1) & (dist.min(1) <= REFUSED_MAX_OFFSET_M)
+    return out
+
+
+def refused_repeats(arrays: dict[str, np.ndarray], times: int, where: str) -> np.ndarray | None:
+    """Per-sample draw counts from ``train.repeat_refused`` (None when 1: every sample once)."""
+    if times == 1:
+        return None
+    missing = [k for k in ("command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask") if k not in arrays]
+    if missing:
+        raise ConfigError(f"train.repeat_refused: {where} has no {missing[0]} array (build the samples with "
+                          "observation.lanes_ahead: true and refused_wish_commands: true)")
+    return np.where(refused_command(arrays), times, 1)
 
 
 def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str,
