@@ -68,6 +68,10 @@ class TrainConfig:
     # are drawn repeat_refused times per epoch: they are ~2 % of the samples and ~20 % of the told ones, and a
     # planner that sees few of them changes into a blocked lane when told to; needs samples with lanes_ahead
     repeat_refused: int = 1
+    # with encoder.use_command: each stage-2 refused-wish sample trains under "keep" instead of its told side with
+    # this probability (before command_dropout, which may still make it free): its keep target answers both, and
+    # refused-wish labelling takes exactly the stay-behind-a-slow-leader states away from "keep"
+    refused_keep: float = 0.0
     # encoder.use_command with command_free: each stage-2 sample's hindsight command (from the ego's future lane) is
     # replaced by "free" with this probability, a pure function of (seed, step) as the batches: one model that
     # plans freely under free and follows keep / left / right when given them
@@ -92,6 +96,7 @@ class TrainConfig:
         require(self.val_limit >= 1, "val_limit", f"must be >= 1, got {self.val_limit}")
         require(_is_count(self.repeat_closing), "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
         require(_is_count(self.repeat_refused), "repeat_refused", f"must be an integer >= 1, got {self.repeat_refused}")
+        require(0.0 <= self.refused_keep <= 1.0, "refused_keep", f"must be in [0, 1], got {self.refused_keep}")
         require(0.0 <= self.command_dropout <= 1.0, "command_dropout", f"must be in [0, 1], got {self.command_dropout}")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
@@ -114,6 +119,8 @@ class RunConfig:
         require(self.model in MODEL_KINDS, "model", f"{self.model!r} is not one of {list(MODEL_KINDS)}")
         require(type(self) is run_config_class(self.model), "model",
                 f"{self.model!r} is configured by {MODEL_KINDS[self.model].config}, not {type(self).__name__}")
+        require(self.encoder.use_command or self.train.refused_keep == 0, "train.refused_keep",
+                f"is {self.train.refused_keep}, but encoder.use_command is false: the model reads no command")
         require(not (self.encoder.use_command and not self.encoder.command_free and self.train.command_dropout > 0),
                 "train.command_dropout", f"is {self.train.command_dropout}, but encoder.command_free is false: there "
                 "is no free command to drop to (set train.command_dropout=0 or encoder.command_free=true)")

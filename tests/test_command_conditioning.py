@@ -17,7 +17,7 @@ from drivebet.errors import ConfigError
 from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
 from drivebet.model.vqbet.model import VQBeT
 from drivebet.planner import planner_commands
-from drivebet.train.sampling import command_drops
+from drivebet.train.sampling import command_drops, refused_keeps
 from drivebet.train_config import RUN_VERSION, RunConfig, migrate_run, run_config
 
 TINY = default_config_path("tiny/vqbet.yaml")
@@ -64,6 +64,41 @@ def test_training_feeds_free_at_the_configured_rate(known_log, tmp_path, monkeyp
     assert len(seen) == 60 and abs((got == FREE_COMMAND).mean() - 0.25) < 0.03
     labels = load_samples(tmp_path / "s", "train")["command"]
     assert set(np.unique(got[got != FREE_COMMAND])) <= set(np.unique(labels)) and (got == 1).any()
+
+
+def test_refused_keep_draws_keep_for_refused_samples_only():
+    refused = np.arange(256) % 3 == 0
+    keeps = np.stack([refused_keeps(0, step, refused, 0.4) for step in range(300)])
+    assert not keeps[:, ~refused].any() and abs(keeps[:, refused].mean() - 0.4) < 0.01
+    assert np.array_equal(keeps, np.stack([refused_keeps(0, step, refused, 0.4) for step in range(300)]))
+    assert not np.array_equal(refused_keeps(1, 0, refused, 0.4), keeps[0])
+    assert refused_keeps(0, 0, refused, 0.0) is None and np.array_equal(refused_keeps(0, 0, refused, 1.0), refused)
+    with pytest.raises(ConfigError, match="refused_keep"):
+        load_config(TINY, RunConfig, ["encoder.use_command=true", "train.refused_keep=1.5"])
+    with pytest.raises(ConfigError, match="train.refused_keep.*reads no command"):
+        load_config(TINY, RunConfig, ["train.refused_keep=0.5"])
+
+
+def test_training_feeds_keep_to_refused_samples(known_log, tmp_path, monkeypatch):
+    """train.refused_keep reaches the model: with every sample taken as refused and no dropout, refused_keep 1
+    feeds keep everywhere; 0 feeds the labels (some of them left / right)."""
+    known_samples(known_log, tmp_path / "s")
+    seen = []
+    real = VQBeT.policy_loss
+
+    def spy(self, obs, *args, **kwargs):
+        if self.training:
+            seen.append(obs["command"].clone())
+        return real(self, obs, *args, **kwargs)
+
+    monkeypatch.setattr(VQBeT, "policy_loss", spy)
+    monkeypatch.setattr("drivebet.train.run.refused_command", lambda arrays: np.ones(len(arrays["command"]), bool))
+    tiny_vqbet(tmp_path / "s", tmp_path / "all", 20, "encoder.use_command=true", "train.command_dropout=0",
+               "train.refused_keep=1.0")
+    assert len(seen) == 20 and all((s == COMMAND_NAMES.index("keep")).all() for s in seen)
+    seen.clear()
+    tiny_vqbet(tmp_path / "s", tmp_path / "none", 20, "encoder.use_command=true", "train.command_dropout=0")
+    assert len(seen) == 20 and any((s != COMMAND_NAMES.index("keep")).any() for s in seen)
 
 
 def test_a_command_conditioned_run_reloads_to_identical_plans_that_follow_the_command(runs):

@@ -19,12 +19,12 @@ from drivebet.checkpoint import CHECKPOINT_DIR, LOG_FILE, write_best, write_chec
 from drivebet.cpu import SlowdownWatch, ThreadGovernor
 from drivebet.device import autocast
 from drivebet.io import write_text
-from drivebet.model.config import FREE_COMMAND
+from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
 from drivebet.model.protocol import FitsData, PlannerModel, PolicyTargets, Stage1
 from drivebet.model.registry import MODEL_KINDS, stage1_steps
 from drivebet.normalize import Normalizer
 from drivebet.samples import OBS_KEYS, observation_arrays
-from drivebet.train.sampling import batch_indices, command_drops
+from drivebet.train.sampling import batch_indices, command_drops, refused_keeps
 from drivebet.train_config import RunConfig
 
 
@@ -86,10 +86,13 @@ class Trainer:
         self.best: dict[str, Any] = {}
 
     def fit(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
-            state: dict[str, Any] | None, pool: np.ndarray | None = None) -> dict[str, Any]:
+            state: dict[str, Any] | None, pool: np.ndarray | None = None,
+            refused: np.ndarray | None = None) -> dict[str, Any]:
         """Run the steps from ``state``'s (None: step 0) to the end; ``pool``: the sample indices an epoch
-        draws from (see ``sample_pool``; default each once). Returns ``train``'s summary."""
+        draws from (see ``sample_pool``; default each once); ``refused``: (N,) bool, the refused-wish train
+        samples (``refused_command``; needed for ``train.refused_keep``). Returns ``train``'s summary."""
         self.pool = np.arange(train["target"].shape[0]) if pool is None else pool
+        self.refused = refused
         self.bs = min(self.tc.batch_size, len(self.pool))
         self.val_interval = self.tc.val_every or max(1, len(self.pool) // self.bs)
         self.t0 = time.perf_counter()
@@ -159,9 +162,12 @@ class Trainer:
         t_step, c_step = time.perf_counter(), time.process_time()
         idx = self.pool[batch_indices(self.tc.seed, stage, local, len(self.pool), self.bs)]
         drops = self._command_drops(local, len(idx)) if stage == 2 else None
+        keeps = (refused_keeps(self.tc.seed, local, self.refused[idx], self.tc.refused_keep)
+                 if stage == 2 and self.refused is not None else None)
         if stage == 2:                     # stage 1 runs on the whole batch everywhere (class docstring)
             idx = self.group.shard(idx)
-            drops = None if drops is None else torch.from_numpy(self.group.shard(drops)).to(self.device)
+            drops, keeps = (None if m is None else torch.from_numpy(self.group.shard(m)).to(self.device)
+                            for m in (drops, keeps))
         weight = len(idx) / self.bs        # this process's share of the batch
         idx = torch.from_numpy(idx).to(self.device)
         scaler = self.scaler if stage == 2 else self.no_scaler
@@ -171,6 +177,8 @@ class Trainer:
             with autocast(self.device, self.precision):
                 extra = {"targets": {k: v[idx] for k, v in self.targets.items()}} if self.targets else {}
                 obs = {k: train[k][idx] for k in OBS_KEYS if k in train}
+                if keeps is not None:      # a refused-wish command -> keep (train.refused_keep)
+                    obs["command"] = obs["command"].masked_fill(keeps, COMMAND_NAMES.index("keep"))
                 if drops is not None:      # the hindsight command -> free (train.command_dropout)
                     obs["command"] = obs["command"].masked_fill(drops, FREE_COMMAND)
                 loss, logs = self.model.policy_loss(obs, train["target"][idx], train["target_mask"][idx], **extra)

@@ -28,7 +28,7 @@ from drivebet.normalize import (
 from drivebet.samples import ALL_ARRAYS, OBS_KEYS, TARGET_KEYS, load_samples, read_manifest, train_stats_of
 from drivebet.train.loop import Trainer
 from drivebet.train.resume import resume_state, warm_start
-from drivebet.train.sampling import closing_repeats, refused_repeats, sample_pool
+from drivebet.train.sampling import closing_repeats, refused_command, refused_repeats, sample_pool
 from drivebet.train_config import RunConfig
 
 
@@ -77,7 +77,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
                       device, precision, group)
     try:
         summary = trainer.fit(split_tensors(samples.train, normalizer), split_tensors(samples.val, normalizer),
-                              state, pool)
+                              state, pool, refused_command(samples.train) if cfg.train.refused_keep > 0 else None)
         if group.main:
             write_run_list(out, finished=True)
     except BaseException:

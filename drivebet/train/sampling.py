@@ -15,6 +15,7 @@ CLOSING_MIN_MPS = 0.5  # m/s: a leader closing in slower than this is no closing
 REFUSED_MAX_OFFSET_M = 1.5  # m: a told-left / right target whose 6 s point lies this near the ego lane's centre line
                             # kept its lane (a lane change ends one lane width, 3.5 - 4 m, off it)
 COMMAND_STREAM = 7     # the command-dropout draws' own stream, apart from the batches' permutations
+REFUSED_STREAM = 8     # the refused-keep draws' own stream (train.refused_keep)
 
 
 def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
@@ -114,3 +115,14 @@ def command_drops(seed: int, step: int, batch_size: int, rate: float) -> np.ndar
     if rate <= 0.0:
         return None
     return np.random.default_rng([seed, COMMAND_STREAM, step]).random(batch_size) < rate
+
+
+def refused_keeps(seed: int, step: int, refused: np.ndarray, rate: float) -> np.ndarray | None:
+    """(batch,) bool: which of stage-2 ``step``'s batch positions, refused-wish samples (``refused``, per
+    position), train under "keep" instead of their told side (``train.refused_keep`` = ``rate``): the same
+    target is the answer to both, and without it the keep command loses exactly the states where the expert
+    stayed behind a slow leader because the lane beside was blocked. A pure function of (seed, step); None when
+    ``rate`` is 0 (nothing drawn)."""
+    if rate <= 0.0:
+        return None
+    return refused & (np.random.default_rng([seed, REFUSED_STREAM, step]).random(len(refused)) < rate)
