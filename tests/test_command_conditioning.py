@@ -39,6 +39,20 @@ def _obs(root, n=16):
     return {k: v[:n] for k, v in val.items()}
 
 
+def _fed_commands(monkeypatch) -> list:
+    """The list every training step's commands, as the model gets them, are appended to."""
+    seen = []
+    real = VQBeT.policy_loss
+
+    def spy(self, obs, *args, **kwargs):
+        if self.training:
+            seen.append(obs["command"].clone())
+        return real(self, obs, *args, **kwargs)
+
+    monkeypatch.setattr(VQBeT, "policy_loss", spy)
+    return seen
+
+
 def test_command_dropout_draws_its_rate_per_seed_and_step():
     drops = np.stack([command_drops(0, step, 256, 0.3) for step in range(400)])        # (steps, batch)
     assert abs(drops.mean() - 0.3) < 0.005 and 0.2 < drops.mean(axis=1).min()
@@ -50,15 +64,7 @@ def test_command_dropout_draws_its_rate_per_seed_and_step():
 def test_training_feeds_free_at_the_configured_rate(known_log, tmp_path, monkeypatch):
     """Every stage-2 batch's commands as the model gets them: free at train.command_dropout, the rest the labels."""
     known_samples(known_log, tmp_path / "s")
-    seen = []
-    real = VQBeT.policy_loss
-
-    def spy(self, obs, *args, **kwargs):
-        if self.training:
-            seen.append(obs["command"].clone())
-        return real(self, obs, *args, **kwargs)
-
-    monkeypatch.setattr(VQBeT, "policy_loss", spy)
+    seen = _fed_commands(monkeypatch)
     tiny_vqbet(tmp_path / "s", tmp_path / "r", 60, "encoder.use_command=true", "train.command_dropout=0.25")
     got = np.concatenate([s.numpy() for s in seen])
     assert len(seen) == 60 and abs((got == FREE_COMMAND).mean() - 0.25) < 0.03
@@ -83,15 +89,7 @@ def test_training_feeds_keep_to_refused_samples(known_log, tmp_path, monkeypatch
     """train.refused_keep reaches the model: with every sample taken as refused and no dropout, refused_keep 1
     feeds keep everywhere; 0 feeds the labels (some of them left / right)."""
     known_samples(known_log, tmp_path / "s")
-    seen = []
-    real = VQBeT.policy_loss
-
-    def spy(self, obs, *args, **kwargs):
-        if self.training:
-            seen.append(obs["command"].clone())
-        return real(self, obs, *args, **kwargs)
-
-    monkeypatch.setattr(VQBeT, "policy_loss", spy)
+    seen = _fed_commands(monkeypatch)
     monkeypatch.setattr("drivebet.train.run.refused_command", lambda arrays: np.ones(len(arrays["command"]), bool))
     tiny_vqbet(tmp_path / "s", tmp_path / "all", 20, "encoder.use_command=true", "train.command_dropout=0",
                "train.refused_keep=1.0")
