@@ -15,6 +15,12 @@ def per_sample(a: np.ndarray) -> np.ndarray | np.floating:
     return a[0] if len(a) == 1 else a[:, None]
 
 
+def wrap_one(a: float) -> float:
+    """``road.wrap_angle`` of one angle on a Python float: the same bits (Python's float % is numpy's remainder: fmod,
+    then the divisor's sign), without a numpy call."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
 @functools.lru_cache(maxsize=64, typed=True)
 def scaled_range(scale: float, start: int, stop: int) -> np.ndarray:
     """``scale * np.arange(start, stop)``, computed once per arguments (read-only: shared between calls)."""
@@ -29,8 +35,10 @@ class EgoFrame:
     def __init__(self, pose: np.ndarray):
         self.x, self.y, self.yaw = pose[:, 0], pose[:, 1], pose[:, 2]
         self.cos, self.sin = np.cos(self.yaw), np.sin(self.yaw)
-        self._terms = np.array([self.x, self.y, self.cos, self.sin, -self.sin])   # (5, B) the terms of ``xy``
-        self._one = tuple(self._terms[:, 0]) if len(self.x) == 1 else None        # one pose: scalars, broadcast anywhere
+        if len(self.x) == 1:    # one pose: the terms of ``xy`` as scalars, broadcast anywhere
+            self._one, self._terms = (self.x[0], self.y[0], self.cos[0], self.sin[0], -self.sin[0]), None
+        else:                   # (5, B)
+            self._one, self._terms = None, np.array([self.x, self.y, self.cos, self.sin, -self.sin])
 
     def xy(self, x: np.ndarray, y: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Ego-frame x, y of world points given as components x, y (..., B, ...) with the sample axis at

@@ -10,8 +10,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivebet.ego_frame import EgoFrame, per_sample, scaled_range
+from drivebet.ego_frame import EgoFrame, scaled_range, wrap_one
 from drivebet.road import RoadGeometry, wrap_angle
+from drivebet.road_abreast import chain_abreast
+from drivebet.road_point import along_lane
 from drivebet.road_search import run_starts
 
 if TYPE_CHECKING:
@@ -20,13 +22,14 @@ if TYPE_CHECKING:
 LANE_ROWS = ("ego", "left", "right")
 NEIGHBOUR_SLOTS = ("ego_ahead", "ego_behind", "left_ahead", "left_behind", "right_ahead", "right_behind")
 _SLOT = np.array([4, 2, 0, 0])  # slot of an object (in the ego lane, left of its centre): right, left, ego, ego
+_SLOT_LIST = _SLOT.tolist()
 _DENSE_PAIRS = 1 << 14  # (object, chain point) pairs up to which ``_nearest_point`` tests every pair
 
 
 @dataclass
 class LaneChain:
     """The ego's lane followed along its links, sampled at arc ``offsets`` (J,) m from the ego's projection
-    (offset 0 at index ``j0``): world ``xy`` (B, J, 2), lane ``heading`` rad, ``width`` m, ``valid`` (B, J)
+    (offset 0 at index ``j0``): world ``xy`` (B, J, 2), lane ``heading`` rad, ``width`` m, ``valid``, ``seg`` (B, J)
     (``RoadGeometry.along``), and the points in the ego frame, ``x``, ``y`` (B, J) m."""
 
     offsets: np.ndarray
@@ -35,6 +38,7 @@ class LaneChain:
     heading: np.ndarray
     width: np.ndarray
     valid: np.ndarray
+    seg: np.ndarray
     x: np.ndarray
     y: np.ndarray
 
@@ -48,17 +52,22 @@ def ego_lane_chain(geom: RoadGeometry, lane: dict[str, np.ndarray], frame: EgoFr
     fwd = max(cfg.lanes_ahead_points if cfg.lanes_ahead else 0, back)
     offsets = scaled_range(cfg.lanes_ahead_step, -back, fwd + 1)
     B, J = len(lane["lane"]), len(offsets)
-    w = geom.along(lane["lane"].repeat(J), (lane["s"][:, None] + offsets).ravel())
+    if B == 1:      # one chain: the walk along one lane
+        w = along_lane(geom, int(lane["lane"][0]), lane["s"][0] + offsets)
+    else:
+        w = geom.along(lane["lane"].repeat(J), (lane["s"][:, None] + offsets).ravel())
     xy = w["xy"].reshape(B, J, 2)
     x, y = frame.xy(xy[..., 0], xy[..., 1])
     return LaneChain(offsets, back, xy, w["heading"].reshape(B, J), w["width"].reshape(B, J),
-                     w["valid"].reshape(B, J), x, y)
+                     w["valid"].reshape(B, J), w["seg"].reshape(B, J), x, y)
 
 
 def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: int) -> tuple[np.ndarray, np.ndarray]:
     """Lane centre points ahead (B, 3, P = ``points``, 2) float32 ego frame (rows ``LANE_ROWS``; zeros where not
     valid) and valid (B, 3, P): the ego lane at the chain points, its neighbours abreast of them."""
     sl = slice(chain.j0 + 1, chain.j0 + 1 + points)
+    if len(chain.x) == 1 and chain.valid[0, sl].all():    # one chain on the road: the road's candidates beside it
+        return _lanes_ahead_one(geom, chain, frame, sl)
     xy, heading, width = chain.xy[:, sl].reshape(-1, 2), chain.heading[:, sl].ravel(), chain.width[:, sl].ravel()
     B, P = len(chain.x), points
     # one query for both sides: the points one lane width to the left, then to the right
@@ -72,6 +81,19 @@ def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: i
     sx, sy = frame.xy(side[..., 0], side[..., 1], axis=1)                     # (2, B, P)
     out[:, 1:, :, 0], out[:, 1:, :, 1] = sx.transpose(1, 0, 2), sy.transpose(1, 0, 2)
     out[~mask] = 0.0
+    return out, mask
+
+
+def _lanes_ahead_one(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, sl: slice) -> tuple[np.ndarray, np.ndarray]:
+    """``lanes_ahead`` of one chain whose points ``sl`` all lie on the road (``road_abreast.chain_abreast``)."""
+    P = sl.stop - sl.start
+    cx, cy, valid = chain_abreast(geom, chain.xy[0, sl], chain.heading[0, sl], chain.width[0, sl], chain.seg[0, sl])
+    mask = np.empty((1, 3, P), bool)
+    mask[0, 0], mask[0, 1:] = chain.valid[0, sl], valid.reshape(2, P)
+    out = np.empty((1, 3, P, 2), np.float32)    # ego frame in float64, stored rounded to float32
+    out[0, 0, :, 0], out[0, 0, :, 1] = chain.x[0, sl], chain.y[0, sl]
+    sx, sy = frame.xy(cx, cy)
+    out[0, 1:, :, 0], out[0, 1:, :, 1] = np.where(valid, sx, 0.0).reshape(2, P), np.where(valid, sy, 0.0).reshape(2, P)
     return out, mask
 
 
@@ -108,7 +130,7 @@ def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarra
     best, t, pj, ps = (a.ravel()[pick] for a in (seg, tc, pj, ps))
     s = chain.offsets[best] + t
     lat = sx.ravel()[pick] * ry.ravel()[pick] - sy.ravel()[pick] * rx.ravel()[pick]
-    hf = wrap_angle(chain.heading - per_sample(yaw)).ravel()                   # (B * J,) ego frame
+    hf = wrap_angle(chain.heading[0] - yaw[0] if B == 1 else chain.heading - yaw[:, None]).ravel()   # (B * J,) ego frame
     h0 = hf[pj]
     hd = h0 + np.minimum(np.maximum(t / lenf[ps], 0.0), 1.0) * wrap_angle(hf[pj + 1] - h0)
     return s, lat, chain.width.ravel()[pj], np.cos(hd), np.sin(hd)
@@ -135,6 +157,19 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     b, k = (np.zeros(len(idx), np.int64), idx) if B == 1 else np.divmod(idx, K)
     o = objects.reshape(B * K, -1)[idx].T                                       # (Fo, P)
     s, lat, w, lx, ly = _place_on_chain(chain, o[0], o[1], b, frame.yaw)
+    placed = (chain, o, k, s, lat, w, lx, ly)
+    if B == 1:
+        return _slots_one(placed, frame, ego_length, speed, align_cos, lateral, lookahead_s)
+    return _slots(placed, b, K, frame, ego_length, speed, align_cos, lateral, lookahead_s)
+
+
+def _slots(placed: tuple, b: np.ndarray, K: int, frame: EgoFrame, ego_length: np.ndarray, speed: np.ndarray,
+           align_cos: float, lateral: bool, lookahead_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``neighbours``' slots and features of the placed objects (``_place_on_chain`` of the present objects o (Fo, P),
+    slots k, samples b (P,)) of B = len(speed) samples."""
+    chain, o, k, s, lat, w, lx, ly = placed
+    B = len(speed)
+    idx = b * K + k
     # per-sample terms at each object (one sample's as scalars: the same sums and products)
     at = (lambda a: a[0]) if B == 1 else (lambda a: a[b])
     vx = o[2] + at(speed)                                                       # relative velocity + ego's
@@ -155,7 +190,7 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     key[(slot[f] if B == 1 else b[f] * n_slots + slot[f]), k[f]] = np.abs(s[f])
     pick = key.argmin(axis=1)                                                   # (B * 6,)
     rows = pick if B == 1 else pick + K * (np.arange(B * n_slots) // n_slots)   # into the flat (B * K,) objects
-    found = np.isfinite(key.ravel()[pick + K * np.arange(B * n_slots)])           # its key: the object's |s|
+    found = np.isfinite(key.min(axis=1))                                        # its key: the object's |s|
     n_feats = 4 if lateral else 2
     per_object = np.zeros((B * K, n_feats))
     gap = s.copy()                                                              # |s| as s ahead, -s behind
@@ -169,6 +204,40 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     out = np.zeros((B * n_slots, n_feats), np.float32)
     np.copyto(out, per_object[rows], where=found[:, None])
     return out.reshape(B, n_slots, n_feats), found.reshape(B, n_slots)
+
+
+def _slots_one(placed: tuple, frame: EgoFrame, ego_length: np.ndarray, speed: np.ndarray, align_cos: float,
+               lateral: bool, lookahead_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``_slots`` of one sample on Python floats, object by object (the same sums, products and comparisons, in the
+    same order; a few objects cost less this way than ~35 numpy calls)."""
+    chain, o, k, s, lat, w, lx, ly = placed
+    v0 = float(speed[0])
+    ego_along = float(v0 * np.cos(wrap_one(float(chain.heading[0, chain.j0] - frame.yaw[0]))))
+    half_len = float(ego_length[0])
+    n_feats = 4 if lateral else 2
+    best: list[tuple | None] = [None] * len(NEIGHBOUR_SLOTS)      # per slot: (|s|, features) of its nearest
+    for si, di, wi, xi, yi, (_, _, rvx, rvy, c, sn, length) in zip(
+            s.tolist(), lat.tolist(), w.tolist(), lx.tolist(), ly.tolist(), o[:7].T.tolist(), strict=True):
+        vx = rvx + v0
+        across = -vx * yi + rvy * xi
+        dist = abs(di)
+        if not (dist <= 1.5 * wi and c * xi + sn * yi > align_cos):
+            continue
+        half = 0.5 * wi
+        in_ego = dist <= half or (lookahead_s > 0 and abs(di + lookahead_s * across) <= half)
+        behind = si <= 0.0
+        slot = _SLOT_LIST[in_ego * 2 + (di > 0)] + behind
+        if best[slot] is not None and not abs(si) < best[slot][0]:     # the first of equals (lowest slot k)
+            continue
+        sign = 1.0 - 2.0 * behind
+        feats = [(-si if behind else si) - 0.5 * (half_len + length),
+                 sign * (ego_along - (vx * xi + (rvy + 0.0) * yi))]
+        if lateral:
+            feats += [di, across]
+        best[slot] = (abs(si), feats)
+    found = np.array([[b is not None for b in best]])
+    out = np.array([b[1] if b is not None else [0.0] * n_feats for b in best], dtype=np.float32)
+    return out.reshape(1, len(best), n_feats), found
 
 
 def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -22,7 +22,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivebet.config import require
-from drivebet.ego_frame import EgoFrame, per_sample, rotate_to_ego, scaled_range, to_ego_frame, to_world_frame
+from drivebet.ego_frame import (
+    EgoFrame,
+    per_sample,
+    rotate_to_ego,
+    scaled_range,
+    to_ego_frame,
+    to_world_frame,
+    wrap_one,
+)
 from drivebet.errors import DataError
 from drivebet.lane_ends import LANE_END_FEATURES, lane_ends
 from drivebet.lane_features import LANE_ROWS, NEIGHBOUR_SLOTS, ego_lane_chain, lanes_ahead, neighbours
@@ -248,13 +256,8 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     """
     Th = track.shape[1]
     lo = Th - 1 - round(cfg.kinematics_window_s / cfg.dt)
-    if len(track) == 1:        # one track: the same differences on its scalars
-        first = int(mask[0, lo:Th - 1].argmax())
-        if not mask[0, lo + first]:
-            return np.zeros(1), np.zeros(1)
-        now, then = track[0, -1], track[0, lo + first]
-        span = max(Th - 1 - lo - first, 1) * cfg.dt
-        return np.array([(now[3] - then[3]) / span]), np.array([wrap_angle(now[2] - then[2]) / span])
+    if len(track) == 1:
+        return tuple(np.array([v]) for v in _kinematics_one(track[0], mask[0], cfg))
     m = mask[:, lo:Th - 1]
     has = m.any(axis=1)
     j = lo + m.argmax(axis=1)
@@ -267,6 +270,18 @@ def _kinematics(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> 
     return accel, yaw_rate
 
 
+def _kinematics_one(track: np.ndarray, mask: np.ndarray, cfg: ObservationConfig) -> tuple[float, float]:
+    """``_kinematics`` of one track (Th, 4) / mask (Th,): the same differences on its scalars."""
+    Th = len(track)
+    lo = Th - 1 - round(cfg.kinematics_window_s / cfg.dt)
+    first = int(mask[lo:Th - 1].argmax())
+    if not mask[lo + first]:
+        return 0.0, 0.0
+    now, then = track[-1], track[lo + first]
+    span = max(Th - 1 - lo - first, 1) * cfg.dt
+    return float((now[3] - then[3]) / span), wrap_one(float(now[2] - then[2])) / span
+
+
 def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig,
                 ends: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """ego_history (B, H, 4) float32, ego_history_mask (B, H) and ego_state (B, 11 [+ 3]) float32 of
@@ -274,13 +289,16 @@ def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray
     columns (``lane_ends``) or None."""
     track, tmask = snap.ego_track, snap.ego_track_mask
     idx = scaled_range(cfg.history_stride, 0, cfg.history_steps)   # the track poses of ego_history
+    if len(track) == 1:
+        return _ego_arrays_one(snap, frame, lane, cfg, idx, ends)
     hist = track[:, idx]                                                       # (B, H, 4)
     hmask = tmask[:, idx].astype(bool, copy=False)
     ego_history = np.empty(hist.shape, np.float32)     # ego frame in float64, stored rounded to float32
     ego_history[..., 0], ego_history[..., 1] = frame.xy(hist[..., 0], hist[..., 1])
     ego_history[..., 2] = wrap_angle(hist[..., 2] - per_sample(frame.yaw))
     ego_history[..., 3] = hist[..., 3]
-    ego_history[~hmask] = 0.0
+    if not hmask.all():
+        ego_history[~hmask] = 0.0
     accel, yaw_rate = _kinematics(track, tmask, cfg)
     ego_state = np.array([
         track[:, -1, 3], accel, yaw_rate, lane["lateral"], wrap_angle(frame.yaw - lane["heading"]),
@@ -290,6 +308,25 @@ def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray
         ego_state = np.concatenate([ego_state, ends.T])                         # (14, B)
     return {"ego_history": ego_history, "ego_history_mask": hmask,
             "ego_state": ego_state.T.astype(np.float32, order="C")}
+
+
+def _ego_arrays_one(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig,
+                    idx: np.ndarray, ends: np.ndarray | None) -> dict[str, np.ndarray]:
+    """``_ego_arrays`` of one sample: the history poses ``idx`` as contiguous rows, the state as one row of scalars
+    (the same float64 values, rounded to float32 once)."""
+    track, tmask = snap.ego_track[0], snap.ego_track_mask[0]
+    x, y, yaw, speed = track.T[:, idx]                                         # (H,) rows
+    ex, ey = frame.xy(x, y)
+    hist = np.array([ex, ey, wrap_angle(yaw - frame.yaw[0]), speed]).T.astype(np.float32, order="C")[None]
+    hmask = tmask[None, idx].astype(bool, copy=False)
+    if not hmask.all():
+        hist[~hmask] = 0.0
+    accel, yaw_rate = _kinematics_one(track, tmask, cfg)
+    state = [track[-1, 3], accel, yaw_rate, lane["lateral"][0], wrap_one(float(frame.yaw[0] - lane["heading"][0])),
+             lane["lane_index"][0], lane["n_lanes"][0], lane["dist_left_edge"][0], lane["dist_right_edge"][0],
+             snap.ego_size[0, 0], snap.ego_size[0, 1]]
+    row = np.array([state if ends is None else state + ends[0].tolist()], dtype=np.float64)
+    return {"ego_history": hist, "ego_history_mask": hmask, "ego_state": row.astype(np.float32)}
 
 
 def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: ObservationConfig,

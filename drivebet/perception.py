@@ -72,6 +72,8 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
     frames of ``frame``; zeros in empty slots), and their mask (B, K)."""
     B, N = snap.agents_mask.shape
     K = cfg.max_objects
+    if B == 1 and not cfg.occlusion:
+        return _perceived_one(snap, frame, ego_speed, K, cfg.perception_range)
     ag = snap.agents
     rx, ry = frame.xy(ag[..., 0], ag[..., 1])                                  # (B, N)
     dist = np.hypot(rx, ry)
@@ -102,4 +104,27 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
     f[~present] = 0.0
     out = np.zeros((B, K), dtype=bool)
     out[:, :n] = present
+    return feats, out
+
+
+def _perceived_one(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarray, K: int, reach: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``perceived_objects`` of one sample without occlusion: the features of every agent as contiguous rows, then
+    the columns of the nearest K (one take instead of one per feature; the same numbers, each computed as there)."""
+    x, y, yaw, avx, avy, length, width = snap.agents[0].T.copy()               # (N,) rows
+    rx, ry = frame.xy(x, y)
+    dist = np.hypot(rx, ry)
+    perceived = snap.agents_mask[0] & (dist <= reach)
+    order = np.where(perceived, dist, np.inf).argsort(kind="stable")[:K]
+    c, s, vx, vy = frame.cos[0], frame.sin[0], avx - (ego_speed * frame.cos)[0], avy - (ego_speed * frame.sin)[0]
+    ryaw = wrap_angle(yaw - frame.yaw[0])
+    f = np.array([rx, ry, c * vx + s * vy, -s * vx + c * vy, np.cos(ryaw), np.sin(ryaw), length, width,
+                  snap.agents_type[0] == 1, dist])                              # (10, N)
+    present = perceived[order]
+    rows = f[:, order]
+    rows[:, ~present] = 0.0
+    feats = np.zeros((1, K, N_OBJECT_FEATURES))     # fewer agents than slots: zeros
+    feats[0, :len(order)] = rows.T
+    out = np.zeros((1, K), dtype=bool)
+    out[0, :len(order)] = present
     return feats, out

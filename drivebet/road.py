@@ -32,12 +32,11 @@ import numpy as np
 import shapely
 
 from drivebet.errors import DataError
-from drivebet.road_point import project_point, scalar_table
+from drivebet.road_point import KEY_SPAN, along_tail, project_point, scalar_table
 from drivebet.road_search import Buckets, Near, lane_links, run_argmin, run_sizes, run_starts
 from drivebet.scenelog import Road
 
 _PAIRS = 1 << 16  # (point, segment) pairs per block: bounds the temporaries to a few MB
-_KEY_SPAN = 1e7  # m: longer than any lane, so (lane, arc) search keys of different lanes never mix
 _INT_MAX = np.iinfo(np.int64).max
 _FEW_PAIRS = 4096    # (point, segment) pairs up to which ``beside`` tests every segment of a road without a grid
 _NEAR_CELL = 2.0  # m: the fine grid of ``abreast`` (only lanes within half their width of a point count)
@@ -107,7 +106,7 @@ class RoadGeometry:
         self._first = np.cumsum(nseg) - nseg        # first segment of each lane
         self._nseg = nseg
         self._one_segment = bool((nseg == 1).all())
-        self._seg_key = self._lane * _KEY_SPAN + self._s0   # ascending: ``along``'s search keys
+        self._seg_key = self._lane * KEY_SPAN + self._s0   # ascending: ``along``'s search keys
         # a pair farther than half its lane's width from a point cannot make the point lie inside that lane
         self._half2 = (0.5 * self.widths[self._lane]) ** 2 * (1.0 + 1e-9)
         self._reach2 = np.full(len(self._len), self.reach ** 2 * (1.0 + 1e-9))
@@ -309,7 +308,7 @@ class RoadGeometry:
 
         Returns (M,) arrays: ``xy`` (M, 2) world, ``heading`` rad, ``width`` m, ``lane`` (the lane
         reached), ``s`` (arc length on it), ``valid`` (the point lies on a lane; False past a lane
-        end without a link, where ``xy`` is extrapolated along the last / first segment).
+        end without a link, where ``xy`` is extrapolated along the last / first segment), ``seg`` (its segment).
         """
         lane = np.asarray(lane, dtype=np.int64).reshape(-1).copy()
         s = np.asarray(s, dtype=np.float64).reshape(-1).copy()
@@ -323,15 +322,7 @@ class RoadGeometry:
             prev = self.predecessor[lane[back]]
             s[back] += self.lane_len[prev]
             lane[back] = prev
-        first = self._first[lane]
-        j = first + np.minimum(np.maximum(self._seg_key.searchsorted(lane * _KEY_SPAN + s, side="right") - 1 - first,
-                                          0), self._nseg[lane] - 1)
-        d = s - self._s0[j]
-        xy = np.empty((len(s), 2))
-        xy[:, 0], xy[:, 1] = self._ax[j] + self._ux[j] * d, self._ay[j] + self._uy[j] * d
-        valid = (s >= -1e-6) & (s <= self._lane_end[lane])
-        return {"xy": xy, "heading": self._heading[j], "width": self.widths[lane], "lane": lane, "s": s,
-                "valid": valid}
+        return along_tail(self, lane, s)
 
     def beside(self, xy: np.ndarray, heading: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, Near]:
         """``abreast``'s offset points (M, 2) and the lane it finds at each (one ``Near`` entry per point that has one:

@@ -72,27 +72,37 @@ def agent_type_of(v) -> int:
     return AGENT_TYPES["truck"] if "Truck" in type(v).__name__ else AGENT_TYPES["car"]
 
 
-def vehicle_rows(vehicles, lane_id_of: dict[tuple, int]) -> dict[str, np.ndarray]:
+ROW_COLUMNS = ("x", "y", "yaw", "speed", "vx", "vy", "length", "width", "agent_type", "lane_id")
+
+
+def vehicle_rows(vehicles, lane_id_of: dict[tuple, int] | None,
+                 columns: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     """World-frame boxes of highway-env vehicles or static objects as scene-log columns (no scene/frame/t/agent_id).
 
-    ``lane_id_of`` maps highway-env lane indices to drivebet lane ids (see ``lane_keys``).
+    ``lane_id_of`` maps highway-env lane indices to drivebet lane ids (see ``lane_keys``). ``columns``: only these of
+    ``ROW_COLUMNS`` (in that order; default all), computed alone - the same numbers, less work (the closed loop's
+    ``HighwayWorld.agents`` reads the boxes every replan); ``lane_id_of`` is not read without ``lane_id``.
     """
+    want = ROW_COLUMNS if columns is None else columns
     n = len(vehicles)
-    pos = np.array([v.position for v in vehicles], dtype=np.float64).reshape(n, 2)
-    heading = np.array([v.heading for v in vehicles], dtype=np.float64)
-    speed = np.array([v.speed for v in vehicles], dtype=np.float64)
-    world = env_to_world_xy(pos)
-    yaw = np.arctan2(np.sin(-heading), np.cos(-heading))
-    return {
-        "x": world[:, 0],
-        "y": world[:, 1],
-        "yaw": yaw,
-        "speed": speed,
-        "vx": speed * np.cos(yaw),
-        "vy": speed * np.sin(yaw),
-        "length": np.array([v.LENGTH for v in vehicles], dtype=np.float64),
-        "width": np.array([v.WIDTH for v in vehicles], dtype=np.float64),
-        "agent_type": np.array([agent_type_of(v) for v in vehicles], dtype=np.int8),
-        "lane_id": np.array([lane_id_of.get(tuple(v.lane_index), -1) if v.lane_index is not None else -1
-                             for v in vehicles], dtype=np.int32),
-    }
+    out: dict[str, np.ndarray] = {}
+    if "x" in want or "y" in want:
+        world = env_to_world_xy(np.array([v.position for v in vehicles], dtype=np.float64).reshape(n, 2))
+        out["x"], out["y"] = world[:, 0], world[:, 1]
+    if "yaw" in want or "vx" in want or "vy" in want:
+        heading = np.array([v.heading for v in vehicles], dtype=np.float64)
+        out["yaw"] = np.arctan2(np.sin(-heading), np.cos(-heading))
+    if "speed" in want or "vx" in want or "vy" in want:
+        out["speed"] = np.array([v.speed for v in vehicles], dtype=np.float64)
+    if "vx" in want or "vy" in want:
+        out["vx"], out["vy"] = out["speed"] * np.cos(out["yaw"]), out["speed"] * np.sin(out["yaw"])
+    if "length" in want:
+        out["length"] = np.array([v.LENGTH for v in vehicles], dtype=np.float64)
+    if "width" in want:
+        out["width"] = np.array([v.WIDTH for v in vehicles], dtype=np.float64)
+    if "agent_type" in want:
+        out["agent_type"] = np.array([agent_type_of(v) for v in vehicles], dtype=np.int8)
+    if "lane_id" in want:
+        out["lane_id"] = np.array([lane_id_of.get(tuple(v.lane_index), -1) if v.lane_index is not None else -1
+                                   for v in vehicles], dtype=np.int32)
+    return {k: out[k] for k in ROW_COLUMNS if k in want}
