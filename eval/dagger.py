@@ -23,12 +23,14 @@ recordings). Same ``--seed``, same bytes; episodes are independent tasks (``driv
     drivebet data dagger --planner runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
     drivebet data build --logs data/highway data/dagger1 --out data/samples_dagger1
     drivebet data dagger --planner runs/vqbet --scenario hard-brake --episodes 40 --seed 2100 --out data/dagger_hb
+    drivebet data dagger --planner runs/vqbet --scenario stopped-car --keep-lane --episodes 30 --seed 2200 --out data/dagger_keep
 """
 
 from __future__ import annotations
 
 import argparse
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -255,6 +257,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "predicted in its lane within this long, as record-highway's anticipate_s: give the "
                              "recordings' value to label by the rule their teacher drove by (default 0: highway-env's "
                              "own rule)")
+    parser.add_argument("--keep-lane", action="store_true",
+                        help="the labelling expert keeps its lane (no random wishes, no MOBIL lane changes; it still "
+                             "leaves a lane that ends): it brakes behind a slow or stopped car instead of passing, "
+                             "so the labels are hindsight `keep` answers to states where passing was possible")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="episodes driven in parallel (processes, or local Ray CPUs); output is identical for "
                              "any value (default 1)")
@@ -269,6 +275,8 @@ def run(args: argparse.Namespace) -> int:
     if args.scenario is not None:
         scenario = load_scenario(args.scenario)
         cfg, source = scenario.closed_loop_config(cfg), scenario.source(cfg)
+    if args.keep_lane:
+        cfg = replace(cfg, expert=cfg.expert.keeping_lane())
     metas = run_dagger(args.planner, source, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
                        progress=not args.no_progress, backend=parallel.backend_from_args(args),
                        anticipate_s=args.anticipate_s)

@@ -171,3 +171,45 @@ def test_dagger_in_a_scenario_labels_under_its_hazard_which_goes_on_acting_in_th
     # and in the planner's own 2 s before the branch nobody had moved into that lane yet
     hist = df[(df.agent_id.isin(movers)) & (df.frame <= 20)]
     assert (hist["lane_id"] != at_branch).all()
+
+
+def test_a_keep_lane_labeller_brakes_behind_a_slow_car_the_default_one_passes(mlp_run, tmp_path):
+    # 30 m behind a car 10 m/s slower, the lane beside free: the default expert (MOBIL) changes lanes within the
+    # 6 s branch; --keep-lane's (ExpertConfig.keeping_lane) stays in its lane and slows to the car's speed
+    import copy
+
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from data_tools.highway.env import make_env
+    from data_tools.highway.expert import ExpertConfig
+    from eval.closed_loop.world import HighwayWorld
+    from eval.dagger import _Frames, branch_scene
+
+    env = make_env("highway-fast-v0", {"vehicles_count": 1}, seed=3)
+    base = env.unwrapped
+    ego, road = base.vehicle, base.road
+    lane = road.network.get_lane(ego.lane_index)
+    s0 = lane.local_coordinates(ego.position)[0]
+    ego.speed = 25.0
+    road.vehicles = [ego, Vehicle(road, lane.position(s0 + 30.0, 0.0), lane.heading_at(s0), 15.0)]
+    frames = _Frames(road, {})
+    history = [frames.rows(road.vehicles)] * 21
+    cfg = ExpertConfig(desired_speed=(25.0, 25.0), time_headway=(1.5, 1.5), politeness=(0.0, 0.0),
+                       discretionary_rate=(0.0, 0.0))
+    keep = cfg.keeping_lane()
+    assert keep.discretionary_rate == (0.0, 0.0) and keep.min_acc_gain == float("inf") and cfg.min_acc_gain == 0.2
+    ego_rows = {}
+    for name, c in (("default", cfg), ("keep", keep)):
+        _, df = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), c, np.random.default_rng(0),
+                             60, name)
+        ego_rows[name] = df.query("agent_id == 0").sort_values("frame").iloc[21:]
+    start_lane = int(ego_rows["keep"]["lane_id"].iloc[0])
+    assert (ego_rows["default"]["lane_id"] != start_lane).any()
+    assert (ego_rows["keep"]["lane_id"] == start_lane).all()
+    assert ego_rows["keep"]["speed"].iloc[-1] < 17.0 < ego_rows["default"]["speed"].iloc[-1]
+    env.close()
+    # the CLI flag: no wishes in the labels' expert parameters, the run otherwise as without it
+    out = tmp_path / "keep"
+    assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(out), *DRIVE, "--keep-lane"]) == 0
+    metas, _ = read_scene_log(out)
+    assert len(metas) == 2 and all(m.extra["expert"]["discretionary_rate"] == 0.0 for m in metas)

@@ -19,7 +19,7 @@ Lane indices follow highway-env: ``(from, to, i)`` with ``i = 0`` the leftmost l
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import gymnasium as gym
 import numpy as np
@@ -58,6 +58,12 @@ class ExpertConfig:
         require(self.politeness[1] <= 1, "politeness", "must lie in [0, 1]")
         for name in ("wish_patience_s", "min_acc_gain", "safe_braking", "min_gap", "min_interval_s", "min_speed"):
             require(getattr(self, name) >= 0, name, "must be >= 0")
+
+    def keeping_lane(self) -> ExpertConfig:
+        """The same expert without discretionary lane changes: no random wishes and no MOBIL incentive large
+        enough (so no refused wish either); it follows, brakes and stops in its lane, and still leaves a lane
+        that ends (``_merge_before_lane_end``). ``data dagger --keep-lane``'s labeller: "told keep" answers."""
+        return replace(self, discretionary_rate=(0.0, 0.0), min_acc_gain=float("inf"))
 
 
 @dataclass
