@@ -90,7 +90,8 @@ def test_training_feeds_keep_to_refused_samples(known_log, tmp_path, monkeypatch
     feeds keep everywhere; 0 feeds the labels (some of them left / right)."""
     known_samples(known_log, tmp_path / "s")
     seen = _fed_commands(monkeypatch)
-    monkeypatch.setattr("drivebet.train.run.refused_command", lambda arrays: np.ones(len(arrays["command"]), bool))
+    monkeypatch.setattr("drivebet.train.run.refused_samples",
+                        lambda arrays, where, option: np.ones(len(arrays["command"]), bool))
     tiny_vqbet(tmp_path / "s", tmp_path / "all", 20, "encoder.use_command=true", "train.command_dropout=0",
                "train.refused_keep=1.0")
     assert len(seen) == 20 and all((s == COMMAND_NAMES.index("keep")).all() for s in seen)

@@ -10,13 +10,14 @@ from safetensors.torch import load_file
 
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
-from drivebet.train import (
+from drivebet.train import train
+from drivebet.train.sampling import (
     closing_leader,
     closing_repeats,
     refused_command,
     refused_repeats,
+    refused_samples,
     sample_pool,
-    train,
 )
 from drivebet.train_config import RunConfig
 from eval.bench.model import synthetic_samples
@@ -138,5 +139,8 @@ def test_refused_commands_are_told_samples_that_keep_their_lane():
     del missing["lanes_ahead"]
     with pytest.raises(ConfigError, match="train.repeat_refused: S has no lanes_ahead array"):
         refused_repeats(missing, 5, "S")
+    with pytest.raises(ConfigError, match="train.refused_keep: S has no lanes_ahead array"):
+        refused_samples(missing, "S", "train.refused_keep")     # refused_keep needs them too, checked the same way
+    assert refused_repeats(missing, 5, "S", np.array([True, False])).tolist() == [5, 1]   # given: not recomputed
     with pytest.raises(ConfigError, match="repeat_refused"):
         _cfg("train.repeat_refused=0")

@@ -27,14 +27,7 @@ global batch over the processes; see ``Trainer`` (``loop``) for what runs where.
 from drivebet.train.cli import threads_text, train_and_report
 from drivebet.train.loop import policy_targets
 from drivebet.train.run import train
-from drivebet.train.sampling import (
-                                     batch_indices,
-                                     closing_leader,
-                                     closing_repeats,
-                                     refused_command,
-                                     refused_repeats,
-                                     sample_pool,
-)
+from drivebet.train.sampling import batch_indices, closing_leader, closing_repeats, sample_pool
 
-__all__ = ["batch_indices", "closing_leader", "closing_repeats", "policy_targets", "refused_command", "refused_repeats",
-           "sample_pool", "threads_text", "train", "train_and_report"]
+__all__ = ["batch_indices", "closing_leader", "closing_repeats", "policy_targets", "sample_pool", "threads_text",
+           "train", "train_and_report"]

@@ -62,15 +62,25 @@ def refused_command(arrays: dict[str, np.ndarray]) -> np.ndarray:
     return out
 
 
-def refused_repeats(arrays: dict[str, np.ndarray], times: int, where: str) -> np.ndarray | None:
-    """Per-sample draw counts from ``train.repeat_refused`` (None when 1: every sample once)."""
-    if times == 1:
-        return None
+def refused_samples(arrays: dict[str, np.ndarray], where: str, option: str) -> np.ndarray:
+    """``refused_command`` of a split, or a ConfigError naming ``option`` (the setting that needs it) and the
+    first array the samples at ``where`` lack."""
     missing = [k for k in ("command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask") if k not in arrays]
     if missing:
-        raise ConfigError(f"train.repeat_refused: {where} has no {missing[0]} array (build the samples with "
+        raise ConfigError(f"{option}: {where} has no {missing[0]} array (build the samples with "
                           "observation.lanes_ahead: true and refused_wish_commands: true)")
-    return np.where(refused_command(arrays), times, 1)
+    return refused_command(arrays)
+
+
+def refused_repeats(arrays: dict[str, np.ndarray], times: int, where: str,
+                    refused: np.ndarray | None = None) -> np.ndarray | None:
+    """Per-sample draw counts from ``train.repeat_refused`` (None when 1: every sample once); ``refused``: the
+    split's ``refused_samples`` where the caller has them already."""
+    if times == 1:
+        return None
+    if refused is None:
+        refused = refused_samples(arrays, where, "train.repeat_refused")
+    return np.where(refused, times, 1)
 
 
 def sample_pool(manifest: dict[str, Any], scene_index: np.ndarray, repeat: dict[str, int], where: str,
