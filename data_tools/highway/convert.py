@@ -13,6 +13,8 @@ its acceleration lane) are agents too: boxes at speed 0 with ``agent_type`` stat
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
@@ -66,10 +68,16 @@ def road_agents(env_road) -> list:
 
 def agent_type_of(v) -> int:
     """Scene-log agent type of a highway-env vehicle or object: static (not a Vehicle), truck (a class name
-    with "Truck"), car."""
-    if not isinstance(v, Vehicle):
+    with "Truck"), car. It reads the class alone, so each class is worked out once (``_type_of_class``): a call
+    per vehicle was a third of the closed loop's ``HighwayWorld.agents``."""
+    return _type_of_class(type(v))
+
+
+@functools.cache
+def _type_of_class(cls: type) -> int:
+    if not issubclass(cls, Vehicle):
         return AGENT_TYPES["static"]
-    return AGENT_TYPES["truck"] if "Truck" in type(v).__name__ else AGENT_TYPES["car"]
+    return AGENT_TYPES["truck"] if "Truck" in cls.__name__ else AGENT_TYPES["car"]
 
 
 ROW_COLUMNS = ("x", "y", "yaw", "speed", "vx", "vy", "length", "width", "agent_type", "lane_id")

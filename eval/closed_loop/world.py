@@ -29,7 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from data_tools.highway.convert import agent_type_of, lane_keys, road_from_env, static_objects, vehicle_rows
+from data_tools.highway.convert import lane_keys, road_from_env, static_objects, vehicle_rows
 from data_tools.highway.env import SIM_HZ, make_env, step_simulation
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds
@@ -41,16 +41,6 @@ from eval.closed_loop.lane_plan import lane_plan
 from eval.closed_loop.tracker import Reference
 
 AGENT_COLUMNS = ("x", "y", "yaw", "vx", "vy", "length", "width")
-_TYPE_OF_CLASS: dict[type, int] = {}   # agent_type_of by vehicle class (it reads the class alone: isinstance, name)
-
-
-def _agent_types(vehicles: list) -> np.ndarray:
-    """(N,) int8 ``agent_type_of`` of each vehicle or object, one call per class (a call per vehicle was a third of
-    ``HighwayWorld.agents``' time)."""
-    for v in vehicles:
-        if type(v) not in _TYPE_OF_CLASS:
-            _TYPE_OF_CLASS[type(v)] = agent_type_of(v)
-    return np.array([_TYPE_OF_CLASS[type(v)] for v in vehicles], dtype=np.int8)
 
 
 class EgoTrack:
@@ -234,8 +224,8 @@ class HighwayWorld:
         others = self.others() + self.statics()
         if not others:
             return np.zeros((0, 7)), np.zeros(0, dtype=np.int8)
-        r = vehicle_rows(others, None, AGENT_COLUMNS)    # no lane ids (a snapshot has none), the types by class
-        return np.array([r[k] for k in AGENT_COLUMNS]).T.copy(), _agent_types(others)   # np.stack's bytes, faster
+        r = vehicle_rows(others, None, (*AGENT_COLUMNS, "agent_type"))    # no lane ids: a snapshot has none
+        return np.array([r[k] for k in AGENT_COLUMNS]).T.copy(), r["agent_type"]   # np.stack's bytes, faster
 
     def lane_plan(self, distances: np.ndarray) -> np.ndarray:
         """(T, 3) ego-frame plan along the centre of highway-env's current lane of the ego."""
