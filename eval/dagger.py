@@ -17,7 +17,10 @@ observation's history), then the expert's ``future_s`` (frames H+1 .., the targe
 its ``perturbed`` frames (driving that is not the expert's), so ``data build`` keeps exactly
 the anchor at frame H: the planner's state as observation, the expert's recovery as target.
 A branch whose expert crashes is kept with ``crashed`` / ``crash_frame`` (no sample, as in
-recordings). Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
+recordings). The expert's frames carry its ``refused_wish`` (a lane change it wants and refuses as unsafe; 0 in
+the planner's frames), as the recordings do, so a build with ``refused_wish_commands`` turns a labelling
+expert's refused wish at the branch into a told-left / right sample whose target keeps the lane - on the
+planner's own states. Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
 ``--workers`` local processes or ``--backend ray``), written in episode order by this process.
 
     drivebet data dagger --planner runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
@@ -40,7 +43,7 @@ from data_tools.highway.convert import lane_keys, road_agents, road_from_env, ve
 from data_tools.highway.cut_ins import anticipate_cut_ins
 from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS
 from data_tools.highway.expert import ExpertConfig, install_expert
-from data_tools.highway.record import episode_seeds
+from data_tools.highway.record import episode_seeds, refused_wishes
 from drivebet import parallel
 from drivebet.cliargs import add_set_argument, positive_int, seed_arg
 from drivebet.config import default_config_path, load_config
@@ -117,11 +120,12 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
     expert.since_change = timer = since_lane_change(history, ego_id, expert_cfg.min_interval_s)
     ids[id(expert)] = ego_id
     future = _Frames(sim.road, ids)
-    rows = list(history)
+    rows = [dict(r, refused_wish=np.zeros(len(r["agent_id"]), np.int8)) for r in history]  # the planner wishes nothing
     end, crash_frame = "duration", -1
     for _ in range(n_future):
         terminated = branch.step()
-        rows.append(future.rows(road_agents(sim.road)))
+        agents = road_agents(sim.road)
+        rows.append(dict(future.rows(agents), refused_wish=refused_wishes(agents)))
         if expert.crashed:
             end, crash_frame = "crash", len(rows) - 1
             break

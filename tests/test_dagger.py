@@ -213,3 +213,50 @@ def test_a_keep_lane_labeller_brakes_behind_a_slow_car_the_default_one_passes(ml
     assert main(["data", "dagger", "--planner", str(mlp_run / "mlp"), "--out", str(out), *DRIVE, "--keep-lane"]) == 0
     metas, _ = read_scene_log(out)
     assert len(metas) == 2 and all(m.extra["expert"]["discretionary_rate"] == 0.0 for m in metas)
+
+
+def test_a_labelling_experts_refused_wish_reaches_the_log_and_the_build_reads_it():
+    # middle lane, 20 m behind a car 10 m/s slower, a car alongside in each lane beside at the ego's speed: MOBIL
+    # wants out of the lane and may not (until the braking ego falls behind the cars beside), so the expert's
+    # frames carry its refused wish, the planner's and the other vehicles' carry 0, and refused_sides - what a
+    # build with refused_wish_commands reads - finds it
+    import copy
+
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from data_tools.build.anchors import refused_sides
+    from data_tools.build.scene import dense_scene
+    from data_tools.highway.env import make_env
+    from data_tools.highway.expert import ExpertConfig
+    from eval.closed_loop.world import HighwayWorld
+    from eval.dagger import _Frames, branch_scene
+
+    env = make_env("highway-fast-v0", {"vehicles_count": 1}, seed=3)
+    base = env.unwrapped
+    ego, road = base.vehicle, base.road
+    ego.lane_index = ego.lane_index[:2] + (1,)
+    lane = road.network.get_lane(ego.lane_index)
+    s0 = 100.0
+    ego.position, ego.heading, ego.speed = lane.position(s0, 0.0), lane.heading_at(s0), 25.0
+    side_lanes = [road.network.get_lane(ego.lane_index[:2] + (i,)) for i in (0, 2)]
+    road.vehicles = [ego, Vehicle(road, lane.position(s0 + 20.0, 0.0), lane.heading_at(s0), 15.0),
+                     *(Vehicle(road, sl.position(s0, 0.0), sl.heading_at(s0), 25.0) for sl in side_lanes)]
+    frames = _Frames(road, {})
+    history = [frames.rows(road.vehicles)] * 21
+    cfg = ExpertConfig(desired_speed=(25.0, 25.0), time_headway=(1.5, 1.5), politeness=(0.0, 0.0),
+                       discretionary_rate=(0.0, 0.0))
+    meta, df = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), cfg, np.random.default_rng(0),
+                            30, "refused")
+    env.close()
+    assert "frame" not in history[0]  # the caller's rows are not written to
+    wish = df.pivot(index="frame", columns="agent_id", values="refused_wish").to_numpy()
+    assert (wish[:21] == 0).all() and (wish[:, 1:] == 0).all()  # the planner's frames; the other vehicles
+    refused = np.flatnonzero(wish[:, 0])
+    assert len(refused) and set(wish[refused, 0].tolist()) <= {1, 2}
+    lanes = df.query("agent_id == 0").sort_values("frame")["lane_id"].to_numpy()
+    assert (lanes[:refused[-1] + 1] == lanes[0]).all()  # refused while it stays; it changes once free
+    dense = dense_scene(df, meta.n_frames, "refused")
+    col = np.array([list(dense.agent_ids).index(0)])
+    first = refused[0]
+    assert refused_sides(dense, col, np.array([first - 5]), 10)[0] == wish[first, 0]
+    assert refused_sides(dense, col, np.array([first - 5]), 4)[0] == 0  # outside the window
