@@ -55,6 +55,7 @@ route:                      # NAME+route=RUN: the navigation command handed to a
   horizon_s: null           # s of a replayed log's lane changes the route reads (null: the plan's horizon)
   beside_end: keep          # keep | free: the command where the ego's lane goes on and a lane beside it ends within
                             # lane_end_m (merge-v0's acceleration lane; a dropped lane just left)
+  otherwise: free           # free | keep: the command where the route says nothing (keep: drive told keep)
 metrics:
   min_lon_accel: -4.05      # m/s^2 (nuPlan comfort bounds)
   max_lon_accel: 2.40

@@ -75,13 +75,20 @@ def test_merge_route_is_free_on_the_main_road_and_left_in_the_acceleration_lane(
         assert route_command(world, cfg, 6.0) == FREE_COMMAND
         put(world, ("c", "d", 1), 20.0)                              # past the ramp's end: free again
         assert route_command(world, cfg, 6.0) == FREE_COMMAND
+        # otherwise: keep turns only the route's silence into keep; its left stays left
+        keep = RouteConfig(otherwise="keep")
+        assert route_command(world, keep, 6.0) == KEEP
+        put(world, ("b", "c", 2), 20.0)
+        assert route_command(world, keep, 6.0) == LEFT
     finally:
         world.close()
 
 
-def test_route_beside_end_is_checked():
+def test_route_beside_end_and_otherwise_are_checked():
     with pytest.raises(ConfigError, match="route.beside_end"):
         RouteConfig(beside_end="left")
+    with pytest.raises(ConfigError, match="route.otherwise"):
+        RouteConfig(otherwise="right")
 
 
 def write_route_log(folder):
@@ -107,6 +114,9 @@ def test_replay_route_is_the_side_of_the_logged_lane_change_within_the_horizon(r
     assert route_command(world, cfg, 6.0) == RIGHT                           # frames 20-80 cross at 70
     assert route_command(world, RouteConfig(horizon_s=3.0), 6.0) == FREE_COMMAND    # frames 20-50: not yet
     assert route_command(replay_world(route_log, 1, 20), cfg, 6.0) == FREE_COMMAND  # agent 1 keeps its lane
+    keep = RouteConfig(otherwise="keep")
+    assert route_command(replay_world(route_log, 1, 20), keep, 6.0) == KEEP
+    assert route_command(world, keep, 6.0) == RIGHT
     world.replay_log()
     while world.frame < 75:          # the logged ego is across: the change is behind it
         world.step()

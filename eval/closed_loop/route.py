@@ -20,8 +20,11 @@ drives it with the command of the route, what a navigation system knows, instead
   its lane gives free, also where the ego has left the logged lane: the route says where to go, not where the
   log drove.
 
-A run that reads only keep / left / right (``encoder.command_free`` false) gets keep where the route says free,
-as it does without a route.
+Where the route says nothing (free above), ``RouteConfig.otherwise`` decides: free (default, the planner chooses
+its lane) or keep (a navigation that says "stay in lane" unless the route needs a change: the planner drives told
+keep, e.g. ``data dagger --set route.otherwise=keep`` visits the states of a planner that brakes in its lane behind
+a stopped car where under free it would pass). A run that reads only keep / left / right
+(``encoder.command_free`` false) gets keep where the route says free, as it does without a route.
 """
 
 from __future__ import annotations
@@ -49,12 +52,14 @@ class RouteConfig:
     lane_end_m: float = 150.0       # a 6 s plan at 25 m/s
     horizon_s: float | None = None
     beside_end: str = "keep"        # keep | free: the command where a lane beside the ego's ends within lane_end_m
+    otherwise: str = "free"         # free | keep: the command where the route says nothing
 
     def __post_init__(self) -> None:
         if not self.lane_end_m > 0 or not (self.horizon_s is None or self.horizon_s > 0):
             raise ConfigError(f"route: lane_end_m ({self.lane_end_m}) and horizon_s ({self.horizon_s}) must be > 0")
-        if self.beside_end not in ("keep", "free"):
-            raise ConfigError(f"route.beside_end: {self.beside_end!r} is not keep or free")
+        for key in ("beside_end", "otherwise"):
+            if getattr(self, key) not in ("keep", "free"):
+                raise ConfigError(f"route.{key}: {getattr(self, key)!r} is not keep or free")
 
 
 @runtime_checkable
@@ -115,10 +120,13 @@ def logged_route_command(geometry: RoadGeometry, logged: np.ndarray, ego: np.nda
 
 def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float) -> int:
     """The route's command id now (module docstring): from the log of a ``LoggedWorld`` over ``cfg.horizon_s``
-    (None: ``plan_horizon_s``) s, else from the lane graph of the world's road."""
+    (None: ``plan_horizon_s``) s, else from the lane graph of the world's road; where that is free,
+    ``cfg.otherwise``'s."""
     state = world.ego_state()
     if not isinstance(world, LoggedWorld):
-        return lane_end_command(world.geometry, state, cfg)
-    horizon = plan_horizon_s if cfg.horizon_s is None else cfg.horizon_s
-    frames = min(round(horizon / SIM_DT), world.log_end - world.frame)     # the log's own frames, not extrapolated
-    return logged_route_command(world.geometry, world.logged_future(np.arange(frames + 1) * SIM_DT), state)
+        command = lane_end_command(world.geometry, state, cfg)
+    else:
+        horizon = plan_horizon_s if cfg.horizon_s is None else cfg.horizon_s
+        frames = min(round(horizon / SIM_DT), world.log_end - world.frame)  # the log's own frames, not extrapolated
+        command = logged_route_command(world.geometry, world.logged_future(np.arange(frames + 1) * SIM_DT), state)
+    return KEEP if command == FREE_COMMAND and cfg.otherwise == "keep" else command
