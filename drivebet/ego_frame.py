@@ -35,8 +35,9 @@ class EgoFrame:
     def __init__(self, pose: np.ndarray):
         self.x, self.y, self.yaw = pose[:, 0], pose[:, 1], pose[:, 2]
         self.cos, self.sin = np.cos(self.yaw), np.sin(self.yaw)
-        if len(self.x) == 1:    # one pose: the terms of ``xy`` as scalars, broadcast anywhere
-            self._one, self._terms = (self.x[0], self.y[0], self.cos[0], self.sin[0], -self.sin[0]), None
+        if len(self.x) == 1:    # one pose: the terms of ``xy`` as 0-d arrays, broadcast anywhere (cheaper than scalars)
+            self._one = (self.x[0, ...], self.y[0, ...], self.cos[0, ...], self.sin[0, ...], (-self.sin)[0, ...])
+            self._terms = None
         else:                   # (5, B)
             self._one, self._terms = None, np.array([self.x, self.y, self.cos, self.sin, -self.sin])
 

@@ -87,13 +87,14 @@ def lanes_ahead(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, points: i
 def _lanes_ahead_one(geom: RoadGeometry, chain: LaneChain, frame: EgoFrame, sl: slice) -> tuple[np.ndarray, np.ndarray]:
     """``lanes_ahead`` of one chain whose points ``sl`` all lie on the road (``road_abreast.chain_abreast``)."""
     P = sl.stop - sl.start
-    cx, cy, valid = chain_abreast(geom, chain.xy[0, sl], chain.heading[0, sl], chain.width[0, sl], chain.seg[0, sl])
+    cx, cy, valid = chain_abreast(geom, chain.xy[0, sl], chain.seg[0, sl])
     mask = np.empty((1, 3, P), bool)
-    mask[0, 0], mask[0, 1:] = chain.valid[0, sl], valid.reshape(2, P)
-    out = np.empty((1, 3, P, 2), np.float32)    # ego frame in float64, stored rounded to float32
+    mask[0, 0], mask[0, 1:] = True, valid.reshape(2, P)     # the ego lane's points all valid
+    out = np.zeros((1, 3, P, 2), np.float32)    # ego frame in float64, stored rounded to float32
     out[0, 0, :, 0], out[0, 0, :, 1] = chain.x[0, sl], chain.y[0, sl]
     sx, sy = frame.xy(cx, cy)
-    out[0, 1:, :, 0], out[0, 1:, :, 1] = np.where(valid, sx, 0.0).reshape(2, P), np.where(valid, sy, 0.0).reshape(2, P)
+    np.copyto(out[0, 1:, :, 0], sx.reshape(2, P), where=mask[0, 1:])
+    np.copyto(out[0, 1:, :, 1], sy.reshape(2, P), where=mask[0, 1:])
     return out, mask
 
 
@@ -114,10 +115,7 @@ def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarra
     seg = np.empty((2, P), np.int64)                    # candidates: the segments ending / starting there
     np.maximum(near_pt - 1, 0, out=seg[0])
     np.minimum(near_pt, S - 1, out=seg[1])
-    if B == 1:                                          # rows b are all 0: the flat indices are the segments'
-        pj = ps = seg
-    else:
-        pj, ps = b * J + seg, b * S + seg                                      # (2, P)
+    pj, ps = b * J + seg, b * S + seg                                          # (2, P)
     rx, ry = x - cxf[pj], y - cyf[pj]
     sx, sy = ux[ps], uy[ps]
     lo, hi = np.zeros(seg.shape), lenf[ps]          # the first and last segments extended
@@ -130,7 +128,7 @@ def _place_on_chain(chain: LaneChain, x: np.ndarray, y: np.ndarray, b: np.ndarra
     best, t, pj, ps = (a.ravel()[pick] for a in (seg, tc, pj, ps))
     s = chain.offsets[best] + t
     lat = sx.ravel()[pick] * ry.ravel()[pick] - sy.ravel()[pick] * rx.ravel()[pick]
-    hf = wrap_angle(chain.heading[0] - yaw[0] if B == 1 else chain.heading - yaw[:, None]).ravel()   # (B * J,) ego frame
+    hf = wrap_angle(chain.heading - yaw[:, None]).ravel()                      # (B * J,) ego frame
     h0 = hf[pj]
     hd = h0 + np.minimum(np.maximum(t / lenf[ps], 0.0), 1.0) * wrap_angle(hf[pj + 1] - h0)
     return s, lat, chain.width.ravel()[pj], np.cos(hd), np.sin(hd)
@@ -153,14 +151,14 @@ def neighbours(chain: LaneChain, objects: np.ndarray, present: np.ndarray, frame
     and present (B, 6).
     """
     B, K = present.shape
+    if B == 1:
+        return _neighbours_one(chain, objects[0, present[0]], frame, float(ego_length[0]), float(speed[0]), align_cos,
+                               lateral, lookahead_s)
     idx = present.ravel().nonzero()[0]                                          # the present objects, (P,)
-    b, k = (np.zeros(len(idx), np.int64), idx) if B == 1 else np.divmod(idx, K)
+    b, k = np.divmod(idx, K)
     o = objects.reshape(B * K, -1)[idx].T                                       # (Fo, P)
     s, lat, w, lx, ly = _place_on_chain(chain, o[0], o[1], b, frame.yaw)
-    placed = (chain, o, k, s, lat, w, lx, ly)
-    if B == 1:
-        return _slots_one(placed, frame, ego_length, speed, align_cos, lateral, lookahead_s)
-    return _slots(placed, b, K, frame, ego_length, speed, align_cos, lateral, lookahead_s)
+    return _slots((chain, o, k, s, lat, w, lx, ly), b, K, frame, ego_length, speed, align_cos, lateral, lookahead_s)
 
 
 def _slots(placed: tuple, b: np.ndarray, K: int, frame: EgoFrame, ego_length: np.ndarray, speed: np.ndarray,
@@ -170,9 +168,7 @@ def _slots(placed: tuple, b: np.ndarray, K: int, frame: EgoFrame, ego_length: np
     chain, o, k, s, lat, w, lx, ly = placed
     B = len(speed)
     idx = b * K + k
-    # per-sample terms at each object (one sample's as scalars: the same sums and products)
-    at = (lambda a: a[0]) if B == 1 else (lambda a: a[b])
-    vx = o[2] + at(speed)                                                       # relative velocity + ego's
+    vx = o[2] + speed[b]                                                        # relative velocity + ego's
     across = -vx * ly + o[3] * lx                                               # velocity on the lane's left normal
     half, dist = 0.5 * w, np.abs(lat)
     in_ego = dist <= half
@@ -187,18 +183,18 @@ def _slots(placed: tuple, b: np.ndarray, K: int, frame: EgoFrame, ego_length: np
     key = np.empty((B * n_slots, K))
     key.fill(np.inf)
     f = ((dist <= 1.5 * w) & aligned).nonzero()[0]
-    key[(slot[f] if B == 1 else b[f] * n_slots + slot[f]), k[f]] = np.abs(s[f])
+    key[b[f] * n_slots + slot[f], k[f]] = np.abs(s[f])
     pick = key.argmin(axis=1)                                                   # (B * 6,)
-    rows = pick if B == 1 else pick + K * (np.arange(B * n_slots) // n_slots)   # into the flat (B * K,) objects
+    rows = pick + K * (np.arange(B * n_slots) // n_slots)                       # into the flat (B * K,) objects
     found = np.isfinite(key.min(axis=1))                                        # its key: the object's |s|
     n_feats = 4 if lateral else 2
     per_object = np.zeros((B * K, n_feats))
     gap = s.copy()                                                              # |s| as s ahead, -s behind
     np.negative(s, out=gap, where=behind)
-    per_object[idx, 0] = gap - 0.5 * (at(ego_length) + o[6])                                  # gap
+    per_object[idx, 0] = gap - 0.5 * (ego_length[b] + o[6])                    # gap
     obj_along = vx * lx + (o[3] + 0.0) * ly
-    per_object[idx, 1] = (1.0 - 2.0 * behind) * (at(speed * np.cos(wrap_angle(chain.heading[:, chain.j0]
-                                                                              - frame.yaw))) - obj_along)
+    per_object[idx, 1] = (1.0 - 2.0 * behind) * ((speed * np.cos(wrap_angle(chain.heading[:, chain.j0] - frame.yaw)))[b]
+                                                 - obj_along)
     if lateral:
         per_object[idx, 2], per_object[idx, 3] = lat, across                  # offset; velocity across
     out = np.zeros((B * n_slots, n_feats), np.float32)
@@ -206,19 +202,20 @@ def _slots(placed: tuple, b: np.ndarray, K: int, frame: EgoFrame, ego_length: np
     return out.reshape(B, n_slots, n_feats), found.reshape(B, n_slots)
 
 
-def _slots_one(placed: tuple, frame: EgoFrame, ego_length: np.ndarray, speed: np.ndarray, align_cos: float,
-               lateral: bool, lookahead_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """``_slots`` of one sample on Python floats, object by object (the same sums, products and comparisons, in the
-    same order; a few objects cost less this way than ~35 numpy calls)."""
-    chain, o, k, s, lat, w, lx, ly = placed
-    v0 = float(speed[0])
-    ego_along = float(v0 * np.cos(wrap_one(float(chain.heading[0, chain.j0] - frame.yaw[0]))))
-    half_len = float(ego_length[0])
+def _neighbours_one(chain: LaneChain, o: np.ndarray, frame: EgoFrame, ego_length: float, speed: float,
+                    align_cos: float, lateral: bool, lookahead_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``neighbours`` of one sample, o (P, Fo) its present objects in slot order, on Python floats object by object:
+    ``_place_on_chain``'s and ``_slots``' sums, products and comparisons in the same order (a few objects cost less
+    this way than ~70 numpy calls), the nearest chain point and the cosines and sines through numpy as there."""
+    yaw = float(frame.yaw[0])
+    s, lat, w, hd = _place_one(chain, o[:, 0], o[:, 1], yaw)
+    angles = np.array([*hd, wrap_one(float(chain.heading[0, chain.j0]) - yaw)])   # + the lane's way at the ego
+    lx, ly = np.cos(angles).tolist(), np.sin(angles[:-1]).tolist()
+    ego_along = speed * lx.pop()
     n_feats = 4 if lateral else 2
     best: list[tuple | None] = [None] * len(NEIGHBOUR_SLOTS)      # per slot: (|s|, features) of its nearest
-    for si, di, wi, xi, yi, (_, _, rvx, rvy, c, sn, length) in zip(
-            s.tolist(), lat.tolist(), w.tolist(), lx.tolist(), ly.tolist(), o[:7].T.tolist(), strict=True):
-        vx = rvx + v0
+    for si, di, wi, xi, yi, (_, _, rvx, rvy, c, sn, length) in zip(s, lat, w, lx, ly, o[:, :7].tolist(), strict=True):
+        vx = rvx + speed
         across = -vx * yi + rvy * xi
         dist = abs(di)
         if not (dist <= 1.5 * wi and c * xi + sn * yi > align_cos):
@@ -229,15 +226,61 @@ def _slots_one(placed: tuple, frame: EgoFrame, ego_length: np.ndarray, speed: np
         slot = _SLOT_LIST[in_ego * 2 + (di > 0)] + behind
         if best[slot] is not None and not abs(si) < best[slot][0]:     # the first of equals (lowest slot k)
             continue
-        sign = 1.0 - 2.0 * behind
-        feats = [(-si if behind else si) - 0.5 * (half_len + length),
-                 sign * (ego_along - (vx * xi + (rvy + 0.0) * yi))]
+        feats = [(-si if behind else si) - 0.5 * (ego_length + length),
+                 (1.0 - 2.0 * behind) * (ego_along - (vx * xi + (rvy + 0.0) * yi))]
         if lateral:
             feats += [di, across]
         best[slot] = (abs(si), feats)
-    found = np.array([[b is not None for b in best]])
-    out = np.array([b[1] if b is not None else [0.0] * n_feats for b in best], dtype=np.float32)
-    return out.reshape(1, len(best), n_feats), found
+    flat = []
+    for b in best:
+        flat += b[1] if b is not None else [0.0] * n_feats
+    return (np.array(flat, np.float32).reshape(1, len(best), n_feats),
+            np.array([b is not None for b in best]).reshape(1, len(best)))
+
+
+def _place_one(chain: LaneChain, x: np.ndarray, y: np.ndarray, yaw: float
+               ) -> tuple[list[float], list[float], list[float], list[float]]:
+    """``_place_on_chain`` of points (x, y) (P,) on a one-sample chain, point by point on Python floats: s, d, the
+    width and the lane direction's angle (ego frame of ``yaw``; its cosine and sine are the caller's) as lists. The
+    chain's segments are numpy rows as there; for finite points each clamp is ``np.maximum`` / ``np.minimum``'s
+    (``t if t > lo else lo``: the second of equals, -0.0 or 0.0 as numpy gives it; a bound of -inf / inf keeps t),
+    the squares are products as numpy's, and one candidate segment (the nearest point at a chain end) is itself."""
+    cx, cy = chain.x[0], chain.y[0]                                             # (J,)
+    S = len(cx) - 1
+    dx, dy = cx[1:] - cx[:-1], cy[1:] - cy[:-1]
+    seg_len = np.maximum(np.hypot(dx, dy), 1e-9)                              # (S,)
+    ux, uy, length = (dx / seg_len).tolist(), (dy / seg_len).tolist(), seg_len.tolist()
+    cx, cy, heading, width = cx.tolist(), cy.tolist(), chain.heading[0].tolist(), chain.width[0].tolist()
+    offsets = chain.offsets.tolist()
+    near = _nearest_point(x, y, chain.x, chain.y, np.zeros(len(x), np.int64)).tolist()
+    s, lat, w, hd = [], [], [], []
+    for px, py, n in zip(x.tolist(), y.tolist(), near, strict=True):
+        # of the segments ending (g) and starting (n) at the nearest point, the nearer; the end segments extended
+        g = n - 1 if n > 0 else 0
+        rx, ry, sx, sy = px - cx[g], py - cy[g], ux[g], uy[g]
+        t = rx * sx + ry * sy
+        if g > 0:
+            t = t if t > 0.0 else 0.0
+        if g < S - 1:
+            t = t if t < length[g] else length[g]
+        if 0 < n < S:
+            rx1, ry1, sx1, sy1 = px - cx[n], py - cy[n], ux[n], uy[n]
+            t1 = rx1 * sx1 + ry1 * sy1
+            t1 = t1 if t1 > 0.0 else 0.0
+            if n < S - 1:
+                t1 = t1 if t1 < length[n] else length[n]
+            ex, ey, ex1, ey1 = rx - t * sx, ry - t * sy, rx1 - t1 * sx1, ry1 - t1 * sy1
+            if ex1 * ex1 + ey1 * ey1 < ex * ex + ey * ey:                     # ties: the first
+                g, t, rx, ry, sx, sy = n, t1, rx1, ry1, sx1, sy1
+        s.append(offsets[g] + t)
+        lat.append(sx * ry - sy * rx)
+        w.append(width[g])
+        f = t / length[g]
+        f = f if f > 0.0 else 0.0
+        f = f if f < 1.0 else 1.0
+        h0 = wrap_one(heading[g] - yaw)             # the lane's way at both ends of the segment, ego frame
+        hd.append(h0 + f * wrap_one(wrap_one(heading[g + 1] - yaw) - h0))
+    return s, lat, w, hd
 
 
 def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -248,7 +291,11 @@ def _nearest_point(x: np.ndarray, y: np.ndarray, cx: np.ndarray, cy: np.ndarray,
     B, J = cx.shape
     if len(x) * J <= _DENSE_PAIRS:      # one sample: its one row broadcast
         cb, yb = (cx, cy) if B == 1 else (cx[b], cy[b])
-        return np.argmin((x[:, None] - cb) ** 2 + (y[:, None] - yb) ** 2, axis=1)
+        d2, ey = x[:, None] - cb, y[:, None] - yb                               # that formula, in place
+        d2 *= d2
+        ey *= ey
+        d2 += ey
+        return d2.argmin(axis=1)
     order = np.argsort(cx, axis=1, kind="stable")
     span = 2.0 * (np.abs(cx).max(initial=0.0) + np.abs(x).max(initial=0.0) + 1.0)  # keeps the rows apart
     keys = (np.take_along_axis(cx, order, axis=1) + span * np.arange(B)[:, None]).ravel()

@@ -312,21 +312,22 @@ def _ego_arrays(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray
 
 def _ego_arrays_one(snap: WorldSnapshot, frame: EgoFrame, lane: dict[str, np.ndarray], cfg: ObservationConfig,
                     idx: np.ndarray, ends: np.ndarray | None) -> dict[str, np.ndarray]:
-    """``_ego_arrays`` of one sample: the history poses ``idx`` as contiguous rows, the state as one row of scalars
-    (the same float64 values, rounded to float32 once)."""
+    """``_ego_arrays`` of one sample on Python floats: each history pose moved into the ego frame by the products and
+    sums of ``EgoFrame.xy`` and ``wrap_angle`` (``wrap_one``), the state as one row of scalars (the same float64
+    values, rounded to float32 once)."""
     track, tmask = snap.ego_track[0], snap.ego_track_mask[0]
-    x, y, yaw, speed = track.T[:, idx]                                         # (H,) rows
-    ex, ey = frame.xy(x, y)
-    hist = np.array([ex, ey, wrap_angle(yaw - frame.yaw[0]), speed]).T.astype(np.float32, order="C")[None]
-    hmask = tmask[None, idx].astype(bool, copy=False)
-    if not hmask.all():
-        hist[~hmask] = 0.0
+    px, py, yaw0, c, s = (float(a[0]) for a in (frame.x, frame.y, frame.yaw, frame.cos, frame.sin))
+    hmask = tmask[idx]
+    hist = []
+    for (x, y, yaw, speed), valid in zip(track[idx].tolist(), hmask.tolist(), strict=True):
+        dx, dy = x - px, y - py
+        hist.append((c * dx + s * dy, -s * dx + c * dy, wrap_one(yaw - yaw0), speed) if valid else (0.0,) * 4)
     accel, yaw_rate = _kinematics_one(track, tmask, cfg)
-    state = [track[-1, 3], accel, yaw_rate, lane["lateral"][0], wrap_one(float(frame.yaw[0] - lane["heading"][0])),
+    state = [track[-1, 3], accel, yaw_rate, lane["lateral"][0], wrap_one(yaw0 - float(lane["heading"][0])),
              lane["lane_index"][0], lane["n_lanes"][0], lane["dist_left_edge"][0], lane["dist_right_edge"][0],
              snap.ego_size[0, 0], snap.ego_size[0, 1]]
-    row = np.array([state if ends is None else state + ends[0].tolist()], dtype=np.float64)
-    return {"ego_history": hist, "ego_history_mask": hmask, "ego_state": row.astype(np.float32)}
+    return {"ego_history": np.array([hist], np.float32), "ego_history_mask": hmask.astype(bool, copy=False)[None],
+            "ego_state": np.array([state if ends is None else state + ends[0].tolist()], np.float32)}
 
 
 def build_observation(snap: WorldSnapshot, road: Road | RoadGeometry, cfg: ObservationConfig,

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivebet.ego_frame import EgoFrame, per_sample
+from drivebet.ego_frame import EgoFrame, per_sample, wrap_one
 from drivebet.road import wrap_angle
 
 if TYPE_CHECKING:
@@ -109,22 +109,28 @@ def perceived_objects(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarra
 
 def _perceived_one(snap: WorldSnapshot, frame: EgoFrame, ego_speed: np.ndarray, K: int, reach: float
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """``perceived_objects`` of one sample without occlusion: the features of every agent as contiguous rows, then
-    the columns of the nearest K (one take instead of one per feature; the same numbers, each computed as there)."""
-    x, y, yaw, avx, avy, length, width = snap.agents[0].T.copy()               # (N,) rows
-    rx, ry = frame.xy(x, y)
+    """``perceived_objects`` of one sample without occlusion: every agent's distance, then the features of the nearest
+    K perceived ones object by object on Python floats (the same products and sums, ``wrap_one`` for ``wrap_angle``,
+    the cosines and sines through numpy). Sorted by distance, the perceived come first: the slots after them are the
+    empty ones."""
+    agents = snap.agents[0]
+    rx, ry = frame.xy(agents[:, 0], agents[:, 1])
     dist = np.hypot(rx, ry)
     perceived = snap.agents_mask[0] & (dist <= reach)
-    order = np.where(perceived, dist, np.inf).argsort(kind="stable")[:K]
-    c, s, vx, vy = frame.cos[0], frame.sin[0], avx - (ego_speed * frame.cos)[0], avy - (ego_speed * frame.sin)[0]
-    ryaw = wrap_angle(yaw - frame.yaw[0])
-    f = np.array([rx, ry, c * vx + s * vy, -s * vx + c * vy, np.cos(ryaw), np.sin(ryaw), length, width,
-                  snap.agents_type[0] == 1, dist])                              # (10, N)
-    present = perceived[order]
-    rows = f[:, order]
-    rows[:, ~present] = 0.0
-    feats = np.zeros((1, K, N_OBJECT_FEATURES))     # fewer agents than slots: zeros
-    feats[0, :len(order)] = rows.T
+    order = np.where(perceived, dist, np.inf).argsort(kind="stable")[:min(np.count_nonzero(perceived), K)]
+    yaw0, c, s, v = (float(a[0]) for a in (frame.yaw, frame.cos, frame.sin, ego_speed))
+    ego_vx, ego_vy = v * c, v * s
+    rows = agents[order].tolist()
+    ryaw = np.array([wrap_one(r[2] - yaw0) for r in rows])
+    slots = []
+    for x, y, d, (_, _, _, avx, avy, length, width), kind, cos, sin in zip(
+            rx[order].tolist(), ry[order].tolist(), dist[order].tolist(), rows, snap.agents_type[0, order].tolist(),
+            np.cos(ryaw).tolist(), np.sin(ryaw).tolist(), strict=True):
+        vx, vy = avx - ego_vx, avy - ego_vy                                     # relative velocity, world frame
+        slots.append((x, y, c * vx + s * vy, -s * vx + c * vy, cos, sin, length, width, kind == 1, d))
+    feats = np.zeros((1, K, N_OBJECT_FEATURES))     # fewer perceived agents than slots: zeros
+    if slots:
+        feats[0, :len(slots)] = slots
     out = np.zeros((1, K), dtype=bool)
-    out[0, :len(order)] = present
+    out[0, :len(slots)] = True
     return feats, out

@@ -28,18 +28,22 @@ class BesideTable:
     """Per side (0: one lane width left, 1: right) and segment g of a road's S segments, its C candidate segments:
     ``cand`` (2 * S * C,) flat, row (side * S + g) * C + c - the segments (ascending; padding repeats g) that g's copy
     shifted to that side by its lane's width passes within half their lane's width (+ ``MARGIN``) of; ``ok`` which
-    entries are candidates."""
+    entries are candidates; ``aligned`` which head g's way (``beside``'s cosine test of g's heading). ``shift`` (2,
+    2 * S): per row the move of a point on g, its lane's width (negated on the right) times -sin and cos of g's
+    heading, the products ``abreast`` forms."""
 
     cand: np.ndarray
     ok: np.ndarray
+    aligned: np.ndarray
     C: int
+    shift: np.ndarray
     neg_sin: np.ndarray     # (S,) -sin and cos of each segment's heading
     cos: np.ndarray
     queries: dict = field(default_factory=dict)    # P -> ``_queries(P)``
 
     def _queries(self, P: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Of 2P queries (P points left, then the same right): the point of each, the side offset of its table row
-        (0 or S * C) and, with C > 1, the query of each (query, candidate) entry; computed once per P."""
+        (0 or S) and, with C > 1, the query of each (query, candidate) entry; computed once per P."""
         out = self.queries.get(P)
         if out is None:
             S = len(self.neg_sin)
@@ -78,27 +82,29 @@ def _build(geom: RoadGeometry) -> BesideTable:
     for i, r in enumerate(rows):
         cand[i, :len(r)] = sorted(r)
         ok[i, :len(r)] = True
-    return BesideTable(cand.ravel(), ok.ravel(), C, -np.sin(geom._heading), np.cos(geom._heading))
+    neg_sin, cos, width = -np.sin(geom._heading), np.cos(geom._heading), geom.widths[geom._lane]
+    off = np.concatenate([width, width * -1.0])                                 # (2S,) per row
+    own = np.arange(2 * S).repeat(C) % S                                        # each entry's row's segment
+    aligned = np.cos(geom._heading[cand.ravel()] - geom._heading[own]) > geom.align_cos
+    return BesideTable(cand.ravel(), ok.ravel(), aligned, C, np.array([off * np.tile(neg_sin, 2), off * np.tile(cos, 2)]),
+                       neg_sin, cos)
 
 
-def chain_abreast(geom: RoadGeometry, xy: np.ndarray, heading: np.ndarray, width: np.ndarray, seg: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def chain_abreast(geom: RoadGeometry, xy: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``geom.abreast(concat([xy, xy]), concat([heading, heading]), concat([width, -width]))`` (its bytes) of P points
-    on lane centres, xy (P, 2) on segments ``seg`` (P,) (``along``'s, the points valid) with their lane's ``heading``
-    and ``width`` (P,): the centre points x, y (2P,) and valid (2P,), the left ones first."""
+    xy (P, 2) on the centre lines of segments ``seg`` (P,) (``along``'s, the points valid; heading: each segment's,
+    width: its lane's): the centre points x, y (2P,) and valid (2P,), the left ones first."""
     table = beside_table(geom)
     C, P = table.C, len(seg)
     two, side, q = table._queries(P)                                          # each point twice: left, then right
-    h, off = heading[two], width[two]
-    np.negative(off[P:], out=off[P:])
-    qx = xy[:, 0][two] + off * -np.sin(h)
-    qy = xy[:, 1][two] + off * np.cos(h)
     row = seg[two] + side                                                      # (side * S + g) of each query
+    qx = xy[:, 0][two] + table.shift[0][row]
+    qy = xy[:, 1][two] + table.shift[1][row]
     if C > 1:   # flat (query, candidate) entries
         ent = (row[:, None] * C + np.arange(C)).ravel()
-        qx_e, qy_e, h_e = qx[q], qy[q], h[q]
+        qx_e, qy_e = qx[q], qy[q]
     else:
-        ent, qx_e, qy_e, h_e = row, qx, qy, h
+        ent, qx_e, qy_e = row, qx, qy
     g, ok = table.cand[ent], table.ok[ent]
     # ``_nearest_pairs`` on the candidates
     rx, ry = qx_e - geom._ax[g], qy_e - geom._ay[g]
@@ -115,9 +121,9 @@ def chain_abreast(geom: RoadGeometry, xy: np.ndarray, heading: np.ndarray, width
                  & ((D2[:, None, :] < D2[:, :, None]) | ((D2[:, None, :] == D2[:, :, None]) & np.tri(C, C, -1, bool))))
         kept &= ~rival.any(axis=2).ravel()
     # ``beside``'s test of those entries, then the one nearest its lane's centre (the first of equals)
-    lateral, s, hg = ux * ry - uy * rx, geom._s0[g] + t, geom._heading[g]
+    lateral, s = ux * ry - uy * rx, geom._s0[g] + t
     inside = (kept & (np.sqrt(d2) < geom._half_width[lane]) & (s >= -1e-6) & (s <= geom._lane_end[lane])
-              & (np.cos(hg - h_e) > geom.align_cos))
+              & table.aligned[ent])
     if C > 1:
         key = np.where(inside, np.abs(lateral), np.inf).reshape(-1, C)
         pick = key.argmin(axis=1) + C * np.arange(2 * P)

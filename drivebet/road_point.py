@@ -112,9 +112,9 @@ def _carriageway(geom: RoadGeometry, lanes, lateral: list[float], cand: list[boo
         cluster[i] = cluster[i - 1] + (spacing >= 0.5)
     pos_a = order.index(a)
     mine = [i for i in range(L) if ok[i] and group[i] == group[pos_a]]
-    c_max, c_min = max(cluster[i] for i in mine), min(cluster[i] for i in mine)
-    return (c_max - cluster[pos_a], c_max - c_min + 1, max(0.5 * w[i] - v[i] for i in mine),
-            max(0.5 * w[i] + v[i] for i in mine))
+    c_max, c_min = cluster[mine[-1]], cluster[mine[0]]      # cluster never falls along the order
+    return (c_max - cluster[pos_a], c_max - c_min + 1, max([0.5 * w[i] - v[i] for i in mine]),
+            max([0.5 * w[i] + v[i] for i in mine]))
 
 
 def along_tail(geom: RoadGeometry, lane: np.ndarray, s: np.ndarray) -> dict[str, np.ndarray]:
@@ -169,6 +169,14 @@ def along_lane(geom: RoadGeometry, a: int, s: np.ndarray) -> dict[str, np.ndarra
     d = s - geom._s0[j]
     xy = np.empty((M, 2))
     xy[:, 0], xy[:, 1] = geom._ax[j] + geom._ux[j] * d, geom._ay[j] + geom._uy[j] * d
-    heading = np.full(M, geom._heading[j]) if n == 1 else geom._heading[j]
-    return {"xy": xy, "heading": heading, "width": np.full(M, geom.widths[a]), "lane": np.full(M, a, np.int64),
-            "s": s, "valid": (s >= -1e-6) & (s <= geom._lane_end[a]), "seg": np.full(M, j) if n == 1 else j}
+    heading = _filled(M, geom._heading[j], np.float64) if n == 1 else geom._heading[j]
+    return {"xy": xy, "heading": heading, "width": _filled(M, geom.widths[a], np.float64),
+            "lane": _filled(M, a, np.int64), "s": s, "valid": (s >= -1e-6) & (s <= geom._lane_end[a]),
+            "seg": _filled(M, j, np.int64) if n == 1 else j}
+
+
+def _filled(n: int, value, dtype: type) -> np.ndarray:
+    """``np.full(n, value, dtype)`` at half its cost (a chain on one lane segment: its constant columns)."""
+    out = np.empty(n, dtype)
+    out.fill(value)
+    return out
