@@ -52,7 +52,8 @@ def project_point(geom: RoadGeometry, xy: np.ndarray, yaw: np.ndarray | None) ->
         for ax, ay, ux, uy, length, s0, h in lane:
             rx, ry = x - ax, y - ay
             t = rx * ux + ry * uy
-            tc = min(max(t, 0.0), length)
+            tc = 0.0 if 0.0 > t else t              # min(max(t, 0.0), length): the first of equals
+            tc = length if length < tc else tc
             px, py = rx - tc * ux, ry - tc * uy
             d2 = px * px + py * py
             if near is None or d2 < best:
@@ -103,11 +104,11 @@ def _carriageway(geom: RoadGeometry, lanes, lateral: list[float], cand: list[boo
     for i, x, c in zip(lanes, lateral, cand, strict=True):
         lat[i], valid[i] = x, c
     valid[a] = True
-    order = sorted(range(L), key=lambda i: lat[i] if valid[i] else np.inf)   # stable, as argsort's
+    order = sorted(range(L), key=lambda i: lat[i] if valid[i] else math.inf)   # stable, as argsort's
     v, w, ok = [lat[i] for i in order], [widths[i] for i in order], [valid[i] for i in order]
     group, cluster = [0] * L, [1] * L
     for i in range(1, L):
-        spacing = (v[i] - v[i - 1]) / (0.5 * (w[i] + w[i - 1])) if ok[i] else np.inf
+        spacing = (v[i] - v[i - 1]) / (0.5 * (w[i] + w[i - 1])) if ok[i] else math.inf
         group[i] = group[i - 1] + (spacing > geom.gap_factor)
         cluster[i] = cluster[i - 1] + (spacing >= 0.5)
     pos_a = order.index(a)
