@@ -75,6 +75,24 @@ def test_reference_speed_profile_from_waypoint_spacing():
     assert speed_target(ref, 99.0) == pytest.approx(20.0)
 
 
+def test_a_backward_segment_is_a_stop_not_a_forward_speed():
+    # a standstill plan whose waypoints jitter 0.3 m back and forth along x: the backward segments ask 0 m/s,
+    # the forward ones 0.3 / 0.5 = 0.6 m/s (before: every segment |0.3| / 0.5 m/s forwards)
+    x = 0.3 * (np.arange(1, 13) % 2)
+    wp = np.stack([x, np.zeros(12), np.zeros(12)], axis=1)
+    ref = reference_from_plan(wp, np.zeros(3), 0.0, 0.5)
+    np.testing.assert_allclose(ref.profile_v, [0.0] + [0.6, 0.0] * 6)
+    # a plan curling back behind a stopped ego (heading 0), its poses turned round: every segment runs against the
+    # ego's heading -> 0 m/s throughout (the anchor's own speed first)
+    back = np.stack([-0.2 * np.arange(1, 13), 0.05 * np.arange(1, 13), np.full(12, np.pi - 0.2)], axis=1)
+    ref = reference_from_plan(back, np.zeros(3), 0.5, 0.5)
+    assert ref.profile_v[0] == 0.5 and (ref.profile_v[1:] == 0.0).all()
+    # forwards is the ego's heading: a plan driving along yaw pi (a road run right to left) keeps its speed
+    west = np.stack([-10.0 * np.arange(1, 13), np.zeros(12), np.full(12, np.pi)], axis=1)
+    ref = reference_from_plan(west, np.array([0.0, 0.0, np.pi]), 20.0, 0.5)
+    np.testing.assert_allclose(ref.profile_v[1:], 20.0)
+
+
 def test_tracking_ego_replaces_the_env_ego_in_place():
     env = make_env("highway-fast-v0", {"vehicles_count": 3}, seed=1)
     old = env.unwrapped.vehicle
