@@ -206,3 +206,15 @@ def test_expert_tracked_is_a_reference_where_the_expert_is_and_refused_elsewhere
     assert (spec.kind, spec.run, spec.label, spec.is_reference) == ("expert-tracked", None, "expert-tracked", True)
     with pytest.raises(ConfigError, match="cannot drive the highway-env expert"):
         parse_planner_spec("expert-tracked")
+
+
+def test_the_dagger_only_stopped_approach_loads_by_path_and_is_not_in_the_suite():
+    from eval.scenarios.config import load_scenario
+
+    path = default_config_path("dagger/stopped-approach.yaml")
+    scenario = load_scenario(str(path))
+    cfg = scenario.cfg
+    assert cfg.duration_s == 10.0 and tuple(cfg.stopped_car.ahead_m) == (110.0, 170.0)
+    assert tuple(cfg.traffic_speed.speed_mps) == (20.0, 32.0) and cfg.traffic_speed.ego
+    assert [type(h).__name__ for h in cfg.hazards()] == ["TrafficSpeedHazard", "StoppedCarHazard"]
+    assert scenario.name not in {s.name for s in load_suite("hard")[1]}
