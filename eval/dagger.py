@@ -75,13 +75,15 @@ class _Frames:
         self.next_id = max(agent_of.values(), default=-1) + 1
 
     def rows(self, vehicles: list) -> dict[str, np.ndarray]:
-        """``vehicle_rows`` of ``vehicles`` plus their agent ids (a vehicle seen first gets the next id)."""
+        """``vehicle_rows`` of ``vehicles`` plus their agent ids (a vehicle seen first gets the next id) and
+        refused wishes (``refused_wishes``: the labelling expert's in a branch; 0 for the planner and traffic)."""
         for v in vehicles:
             if id(v) not in self.agent_of:
                 self.agent_of[id(v)] = self.next_id
                 self.next_id += 1
         cols = vehicle_rows(vehicles, self.lane_id_of)
         cols["agent_id"] = np.array([self.agent_of[id(v)] for v in vehicles], dtype=np.int32)
+        cols["refused_wish"] = refused_wishes(vehicles)
         return cols
 
 
@@ -120,12 +122,11 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
     expert.since_change = timer = since_lane_change(history, ego_id, expert_cfg.min_interval_s)
     ids[id(expert)] = ego_id
     future = _Frames(sim.road, ids)
-    rows = [dict(r, refused_wish=np.zeros(len(r["agent_id"]), np.int8)) for r in history]  # the planner wishes nothing
+    rows = [dict(r) for r in history]      # copies: the frame numbers below are this branch's, not the caller's
     end, crash_frame = "duration", -1
     for _ in range(n_future):
         terminated = branch.step()
-        agents = road_agents(sim.road)
-        rows.append(dict(future.rows(agents), refused_wish=refused_wishes(agents)))
+        rows.append(future.rows(road_agents(sim.road)))
         if expert.crashed:
             end, crash_frame = "crash", len(rows) - 1
             break

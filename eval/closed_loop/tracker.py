@@ -45,7 +45,8 @@ def reference_from_plan(waypoints: np.ndarray, anchor_pose: np.ndarray, anchor_s
     last = waypoints[-1]
     tail = last[:2] + extension * np.array([np.cos(last[2]), np.sin(last[2])])
     path = np.vstack([anchor_pose[None, :2], waypoints[:, :2], tail[None]])
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    step = np.diff(path, axis=0)
+    seg = np.linalg.norm(step, axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     # Segment k (waypoint k-1 -> k) is driven at its mean speed, best placed at its mid time. A segment that points
     # backwards (against the ego's heading at the anchor: a plan at standstill whose waypoints jitter or curl back)
@@ -53,8 +54,7 @@ def reference_from_plan(waypoints: np.ndarray, anchor_pose: np.ndarray, anchor_s
     # forwards at full lock turned a stopped ego into the car it stood behind. A 6 s highway plan never turns by
     # 90 degrees, so every other plan keeps its profile exactly.
     n = len(waypoints)
-    ahead = np.diff(path[:n + 1], axis=0)
-    forward = ahead[:, 0] * np.cos(anchor_pose[2]) + ahead[:, 1] * np.sin(anchor_pose[2]) >= 0.0
+    forward = step[:n, 0] * np.cos(anchor_pose[2]) + step[:n, 1] * np.sin(anchor_pose[2]) >= 0.0
     seg_speed = np.where(forward, seg[:n], 0.0) / dt
     profile_t = np.concatenate([[0.0], (np.arange(n) + 0.5) * dt])
     profile_v = np.concatenate([[float(anchor_speed)], seg_speed])
