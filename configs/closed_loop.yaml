@@ -56,6 +56,9 @@ route:                      # NAME+route=RUN: the navigation command handed to a
   beside_end: keep          # keep | free: the command where the ego's lane goes on and a lane beside it ends within
                             # lane_end_m (merge-v0's acceleration lane; a dropped lane just left)
   otherwise: free           # free | keep: the command where the route says nothing (keep: drive told keep)
+  draw_rate: 0.0            # 1/s: where the route says nothing, draw a left / right command of its own at this Poisson rate
+                            # (a side with a lane beside; 0: never) - data dagger's told-left / right states
+  draw_hold_s: 6.0          # s a drawn command lasts at most; it ends once the ego is a lane to that side
 metrics:
   min_lon_accel: -4.05      # m/s^2 (nuPlan comfort bounds)
   max_lon_accel: 2.40

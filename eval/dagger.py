@@ -20,7 +20,11 @@ A branch whose expert crashes is kept with ``crashed`` / ``crash_frame`` (no sam
 recordings). The expert's frames carry its ``refused_wish`` (a lane change it wants and refuses as unsafe; 0 in
 the planner's frames), as the recordings do, so a build with ``refused_wish_commands`` turns a labelling
 expert's refused wish at the branch into a told-left / right sample whose target keeps the lane - on the
-planner's own states. Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
+planner's own states. With drawn route commands (``--set route.draw_rate=R`` and a ``+route`` planner:
+``eval.closed_loop.route``) the planner is told left / right of its own accord, beside a free lane or a blocked
+one, and a branch taken while it is told one starts its expert with a wish to that side (``wish_patience_s``):
+it changes lanes where MOBIL's safety rule lets it - a told-left / right sample that changes - and refuses where
+not - a refused wish, so a told-left / right sample that keeps its lane. Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
 ``--workers`` local processes or ``--backend ray``), written in episode order by this process.
 
     drivebet data dagger --planner runs/vqbet --episodes 20 --seed 2000 --out data/dagger1
@@ -42,6 +46,8 @@ import pandas as pd
 from data_tools.highway.convert import lane_keys, road_agents, road_from_env, vehicle_rows
 from data_tools.highway.cut_ins import anticipate_cut_ins
 from data_tools.highway.env import SIM_DT, SIM_HZ, SUPPORTED_ENVS
+from data_tools.highway.expert import LEFT as EXPERT_LEFT
+from data_tools.highway.expert import RIGHT as EXPERT_RIGHT
 from data_tools.highway.expert import ExpertConfig, install_expert
 from data_tools.highway.record import episode_seeds, refused_wishes
 from drivebet import parallel
@@ -53,11 +59,13 @@ from drivebet.scenelog import SceneMeta, agents_frame, write_scenes_index
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec, cached_driver
 from eval.closed_loop.harness import run_episode, source_of
+from eval.closed_loop.route import LEFT, RIGHT
 from eval.closed_loop.world import HighwaySource
 from eval.planner_spec import parse_planner_spec, spec_help
 from eval.scenarios.config import load_scenario
 
 SOURCE = "dagger"
+WISH_OF_COMMAND = {LEFT: EXPERT_LEFT, RIGHT: EXPERT_RIGHT}      # a drawn command -> the labelling expert's wish
 
 
 def dagger_seed(run_seed: int, episode: int) -> int:
@@ -102,14 +110,15 @@ def since_lane_change(history: list[dict[str, np.ndarray]], ego_id: int, free_s:
 
 def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, expert_cfg: ExpertConfig,
                  rng: np.random.Generator, n_future: int, scene_id: str,
-                 anticipate_s: float = 0.0) -> tuple[SceneMeta, pd.DataFrame]:
+                 anticipate_s: float = 0.0, wish: int = 0) -> tuple[SceneMeta, pd.DataFrame]:
     """One labelled scene: ``history`` (the planner's last frames, the branch state last), then the expert
     driving ``n_future`` steps from a deep copy of ``world``'s env and its scripted events (copied together,
     so an event's vehicles are the copy's and it acts on every step of the branch as in the episode); the
     original world is not touched. With
     ``anticipate_s`` > 0 every vehicle of the copy, the expert included, also counts a car predicted in its
     lane within that many s (``record-highway``'s ``anticipate_s``: label with the rule the recordings' teacher
-    drove by). The scene's ``seed`` and ``generator`` are left for the caller."""
+    drove by). ``wish`` (the expert's LEFT / RIGHT, 0 none): the expert starts wishing that lane change, as if it
+    had drawn it (module docstring). The scene's ``seed`` and ``generator`` are left for the caller."""
     base = world.env
     ego_id = frames.agent_of[id(base.vehicle)]
     branch = world.branch()
@@ -120,6 +129,9 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
     ids = {id(c): frames.agent_of[id(v)] for c, v in zip(road_agents(sim.road), road_agents(base.road), strict=True)}
     expert = install_expert(sim, rng, expert_cfg)
     expert.since_change = timer = since_lane_change(history, ego_id, expert_cfg.min_interval_s)
+    if wish:
+        expert.wish = (int(wish), expert.clock + expert_cfg.wish_patience_s)
+        expert.stats["wishes"] += 1
     ids[id(expert)] = ego_id
     future = _Frames(sim.road, ids)
     rows = [dict(r) for r in history]      # copies: the frame numbers below are this branch's, not the caller's
@@ -142,7 +154,7 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
                      ego_candidates=[ego_id], recorded_ego=ego_id, crashed=bool(expert.crashed),
                      crash_frame=crash_frame, perturbed={ego_id: [[0, len(history) - 1]]},
                      extra={"expert": expert.params.to_json(), "end": end, "since_change_s": timer,
-                            "anticipate_s": anticipate_s})
+                            "anticipate_s": anticipate_s, **({"wish": int(wish)} if wish else {})})
     return meta, agents_frame(columns, scene_id)
 
 
@@ -150,9 +162,10 @@ class _Labeller:
     """``run_episode``'s ``on_step``: keeps the last frames of the road and branches every ``every`` steps."""
 
     def __init__(self, source: HighwaySource, run_seed: int, episode: int, cfg: ClosedLoopConfig, obs_cfg,
-                 every: int, driver_name: str, anticipate_s: float = 0.0):
+                 every: int, driver_name: str, anticipate_s: float = 0.0, driver=None):
         self.every, self.n_future = every, obs_cfg.future_stride * obs_cfg.future_steps
         self.anticipate_s = anticipate_s
+        self.driver = driver            # read for its drawn route command at a branch (``draws``), if any
         self.history: deque[dict[str, np.ndarray]] = deque(maxlen=obs_cfg.track_len)
         self.expert_cfg = cfg.expert
         self.rng = np.random.default_rng(dagger_seed(run_seed, episode))
@@ -175,8 +188,10 @@ class _Labeller:
         self.history.append(self.frames.rows(road_agents(base.road)))
         if base.vehicle.crashed or len(self.history) < self.history.maxlen or self.step % self.every:
             return
+        draws = getattr(self.driver, "draws", None)
+        wish = WISH_OF_COMMAND.get(draws.side, 0) if draws is not None else 0
         meta, df = branch_scene(world, list(self.history), self.frames, self.expert_cfg, self.rng, self.n_future,
-                                f"{self.prefix}-{self.step:04d}", self.anticipate_s)
+                                f"{self.prefix}-{self.step:04d}", self.anticipate_s, wish)
         meta.seed = self.generator["env_seed"]
         meta.generator = {**self.generator, "branch_step": self.step}
         self.scenes.append((meta, df))
@@ -192,7 +207,7 @@ def dagger_episode(driver, source: str | HighwaySource, run_seed: int, episode: 
     if every < 1 or abs(label_every_s * SIM_HZ - every) > 1e-6:
         raise ConfigError(f"--label-every-s: {label_every_s} s is not a positive multiple of the {SIM_DT} s step")
     source = source_of(source, cfg)
-    labeller = _Labeller(source, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s)
+    labeller = _Labeller(source, run_seed, episode, cfg, driver.obs_cfg, every, driver.name, anticipate_s, driver)
     run_episode(driver, source, run_seed, episode, cfg, on_step=labeller)
     return labeller.scenes
 
@@ -213,7 +228,11 @@ def run_dagger(planner: str, source: str | HighwaySource, episodes: int, seed: i
     One task per episode on ``backend`` (default: in this process); this process writes each
     episode's scenes as they come back, in episode order (same bytes for any backend). Episodes
     that fail twice are left out, then ``drivebet.parallel.TasksFailed`` names them."""
-    spec = DriverSpec.of(parse_planner_spec(planner, select=True), data)
+    parsed = parse_planner_spec(planner, select=True)
+    if cfg.route.draw_rate > 0 and not parsed.route:
+        raise ConfigError(f"route.draw_rate: {cfg.route.draw_rate} draws commands for a +route planner; "
+                          f"--planner {planner} has no +route")
+    spec = DriverSpec.of(parsed, data)
     spec.check()
     if not anticipate_s >= 0:
         raise ConfigError(f"--anticipate-s: {anticipate_s} s must be >= 0")
@@ -281,6 +300,9 @@ def run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         cfg, source = scenario.closed_loop_config(cfg), scenario.source(cfg)
     if args.keep_lane:
+        if cfg.route.draw_rate > 0:
+            raise ConfigError(f"--keep-lane with route.draw_rate {cfg.route.draw_rate}: the labelling expert wishes "
+                              f"the drawn side, a keep-lane one wishes nothing; give one of them")
         cfg = replace(cfg, expert=cfg.expert.keeping_lane())
     metas = run_dagger(args.planner, source, args.episodes, args.seed, args.out, cfg, args.label_every_s, args.data,
                        progress=not args.no_progress, backend=parallel.backend_from_args(args),

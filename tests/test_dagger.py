@@ -215,17 +215,15 @@ def test_a_keep_lane_labeller_brakes_behind_a_slow_car_the_default_one_passes(ml
     assert len(metas) == 2 and all(m.extra["expert"]["discretionary_rate"] == 0.0 for m in metas)
 
 
-def test_a_labelling_experts_refused_wish_reaches_the_log_and_the_build_reads_it():
-    # middle lane, 20 m behind a car 10 m/s slower, a car alongside in each lane beside at the ego's speed: MOBIL
-    # wants out of the lane and may not (until the braking ego falls behind the cars beside), so the expert's
-    # frames carry its refused wish, the planner's and the other vehicles' carry 0, and refused_sides - what a
-    # build with refused_wish_commands reads - finds it
+def _middle_lane_branch(others: list[tuple[int, float, float]], wishes: dict[str, int], steps: int = 60):
+    """The expert's branch of a highway-fast-v0 ego in the middle lane (1) at 100 m, 25 m/s, with ``others``
+    (lane, m ahead, speed) the only other vehicles, ``steps`` long, once per ``wishes`` name -> wish; 21 planner
+    frames of the start as its history and an expert of desired speed 25 m/s, no wishes or politeness of its own.
+    Returns {name: (meta, the branch's scene-log rows)}."""
     import copy
 
     from highway_env.vehicle.kinematics import Vehicle
 
-    from data_tools.build.anchors import refused_sides
-    from data_tools.build.scene import dense_scene
     from data_tools.highway.env import make_env
     from data_tools.highway.expert import ExpertConfig
     from eval.closed_loop.world import HighwayWorld
@@ -234,21 +232,36 @@ def test_a_labelling_experts_refused_wish_reaches_the_log_and_the_build_reads_it
     env = make_env("highway-fast-v0", {"vehicles_count": 1}, seed=3)
     base = env.unwrapped
     ego, road = base.vehicle, base.road
-    ego.lane_index = ego.lane_index[:2] + (1,)
+    ego.lane_index = ego.target_lane_index = ego.lane_index[:2] + (1,)
     lane = road.network.get_lane(ego.lane_index)
     s0 = 100.0
     ego.position, ego.heading, ego.speed = lane.position(s0, 0.0), lane.heading_at(s0), 25.0
-    side_lanes = [road.network.get_lane(ego.lane_index[:2] + (i,)) for i in (0, 2)]
-    road.vehicles = [ego, Vehicle(road, lane.position(s0 + 20.0, 0.0), lane.heading_at(s0), 15.0),
-                     *(Vehicle(road, sl.position(s0, 0.0), sl.heading_at(s0), 25.0) for sl in side_lanes)]
+    road.vehicles = [ego]
+    for index, ahead, speed in others:
+        other = road.network.get_lane(ego.lane_index[:2] + (index,))
+        road.vehicles.append(Vehicle(road, other.position(s0 + ahead, 0.0), other.heading_at(s0), speed))
     frames = _Frames(road, {})
     history = [frames.rows(road.vehicles)] * 21
     cfg = ExpertConfig(desired_speed=(25.0, 25.0), time_headway=(1.5, 1.5), politeness=(0.0, 0.0),
                        discretionary_rate=(0.0, 0.0))
-    meta, df = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), cfg, np.random.default_rng(0),
-                            30, "refused")
-    env.close()
+    out = {}
+    for name, wish in wishes.items():
+        out[name] = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), cfg,
+                                 np.random.default_rng(0), steps, name, wish=wish)
     assert "frame" not in history[0]  # the caller's rows are not written to
+    env.close()
+    return out
+
+
+def test_a_labelling_experts_refused_wish_reaches_the_log_and_the_build_reads_it():
+    # middle lane, 20 m behind a car 10 m/s slower, a car alongside in each lane beside at the ego's speed: MOBIL
+    # wants out of the lane and may not (until the braking ego falls behind the cars beside), so the expert's
+    # frames carry its refused wish, the planner's and the other vehicles' carry 0, and refused_sides - what a
+    # build with refused_wish_commands reads - finds it
+    from data_tools.build.anchors import refused_sides
+    from data_tools.build.scene import dense_scene
+
+    meta, df = _middle_lane_branch([(1, 20.0, 15.0), (0, 0.0, 25.0), (2, 0.0, 25.0)], {"refused": 0}, 30)["refused"]
     wish = df.pivot(index="frame", columns="agent_id", values="refused_wish").to_numpy()
     assert (wish[:21] == 0).all() and (wish[:, 1:] == 0).all()  # the planner's frames; the other vehicles
     refused = np.flatnonzero(wish[:, 0])
@@ -260,3 +273,21 @@ def test_a_labelling_experts_refused_wish_reaches_the_log_and_the_build_reads_it
     first = refused[0]
     assert refused_sides(dense, col, np.array([first - 5]), 10)[0] == wish[first, 0]
     assert refused_sides(dense, col, np.array([first - 5]), 4)[0] == 0  # outside the window
+
+
+def test_a_labelling_expert_told_a_drawn_side_changes_into_a_free_lane_and_refuses_a_blocked_one():
+    # middle lane at 25 m/s, nothing ahead, a car alongside in the left lane, the right lane free; an expert
+    # without wishes or incentive keeps its lane; wishing right (a drawn right command) it changes right within
+    # the 6 s branch; wishing left it refuses (REFUSED_LEFT in its frames) and keeps its lane
+    from data_tools.highway.expert import LEFT, RIGHT
+    from drivebet.scenelog import REFUSED_LEFT
+
+    out = {}
+    for name, (meta, df) in _middle_lane_branch([(0, 0.0, 25.0)], {"none": 0, "right": RIGHT, "left": LEFT}).items():
+        rows = df.query("agent_id == 0").sort_values("frame").iloc[21:]
+        out[name] = (meta, rows["lane_id"].to_numpy(), rows["refused_wish"].to_numpy())
+    start = out["none"][1][0]
+    assert (out["none"][1] == start).all() and not out["none"][2].any() and "wish" not in out["none"][0].extra
+    assert (out["right"][1] != start).any() and out["right"][0].extra["wish"] == RIGHT
+    assert (out["left"][1] == start).all() and out["left"][0].extra["wish"] == LEFT
+    assert (out["left"][2][:10] == REFUSED_LEFT).all()            # refused at once, while the car is alongside

@@ -16,10 +16,19 @@ from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
 from drivebet.model.config import FREE_COMMAND
+from drivebet.scenelog import read_scene_log
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.evaluate import DriverSpec, make_driver
 from eval.closed_loop.harness import run_episode
-from eval.closed_loop.route import KEEP, LEFT, RIGHT, RouteConfig, logged_route_command, route_command
+from eval.closed_loop.route import (
+    KEEP,
+    LEFT,
+    RIGHT,
+    DrawnCommands,
+    RouteConfig,
+    logged_route_command,
+    route_command,
+)
 from eval.closed_loop.world import HighwaySource
 from eval.planner_spec import parse_planner_spec
 from eval.replay.episodes import ReplayConfig, load_scene, replay_episodes
@@ -200,3 +209,102 @@ def test_route_is_a_closed_loop_option_of_a_command_conditioned_run(cmd_run, pip
     assert "--planner m+route: +route hands the planner the route's commands, but it reads none" \
         in capsys.readouterr().err
     assert not (tmp_path / "cl").exists()
+
+
+class _Clocked:
+    """The draws read a world's clock, ego pose and road: a highway world's road and ego, a clock set here."""
+
+    def __init__(self, world):
+        self.world, self.geometry, self.time = world, world.geometry, 0.0
+
+    def ego_state(self):
+        return self.world.ego_state()
+
+
+def _first_draw(draws, clock, step=0.1, limit=200):
+    for _ in range(limit):
+        clock.time += step
+        side = draws(clock)
+        if side != FREE_COMMAND:
+            return side
+    raise AssertionError("nothing drawn")
+
+
+def test_drawn_commands_take_a_side_with_a_lane_hold_it_until_the_ego_is_there_and_repeat_by_seed():
+    """highway-fast-v0, no traffic: lane 0 is the leftmost, so only right may be drawn there; from the middle lane
+    both sides are; a drawn side holds while the ego stays, ends once the ego is a lane to that side or after
+    draw_hold_s, and the same episode seed draws the same sequence."""
+    world, _, _ = HighwaySource("highway-fast-v0", {"vehicles_count": 0, "lanes_count": 3}).make(0, 0)
+    try:
+        road = world.ego.lane_index[:2]
+        cfg = RouteConfig(draw_rate=2.0, draw_hold_s=3.0)
+        with pytest.raises(ConfigError, match="route: draw_rate"):
+            RouteConfig(draw_rate=-1.0)
+        assert route_command(world, RouteConfig(), 6.0, DrawnCommands(RouteConfig(), 0)) == FREE_COMMAND
+        put(world, road + (0,), 50.0)
+        clock = _Clocked(world)
+        sides = []
+        for seed in range(12):
+            draws, clock.time = DrawnCommands(cfg, seed), 0.0
+            assert draws(clock) == FREE_COMMAND                      # no time elapsed: nothing drawn yet
+            sides.append(_first_draw(draws, clock))
+        assert set(sides) == {RIGHT}
+        put(world, road + (1,), 50.0)
+        sides, times = [], []
+        for seed in range(12):
+            draws, clock.time = DrawnCommands(cfg, seed), 0.0
+            sides.append(_first_draw(draws, clock))
+            times.append(clock.time)
+        assert set(sides) == {LEFT, RIGHT}
+        again = DrawnCommands(cfg, 3)
+        clock.time = 0.0
+        assert _first_draw(again, clock) == sides[3] and clock.time == times[3]
+        # held while the ego stays (2.9 s on), over after draw_hold_s (nothing new within the same instant)
+        told = clock.time
+        clock.time = told + 2.9
+        assert again(clock) == sides[3]
+        clock.time, again.rate = told + 3.05, 0.0                    # rate 0: no new draw after it
+        assert again(clock) == FREE_COMMAND and again.side is None
+        # ends once the ego is a lane to the drawn side: lane 0 is left of lane 1, lane 2 right of it
+        for seed, side in enumerate(sides):
+            draws, clock.time = DrawnCommands(cfg, seed), 0.0
+            put(world, road + (1,), 50.0)
+            assert _first_draw(draws, clock) == side
+            put(world, road + ((0,) if side == LEFT else (2,)), 60.0)
+            assert draws(clock) == FREE_COMMAND and draws.side is None  # same instant: no new draw
+        # otherwise: keep applies where nothing is drawn; a drawn side is handed over as it is
+        keep = dataclasses.replace(cfg, otherwise="keep")
+        draws, clock.time = DrawnCommands(keep, 0), 0.0
+        put(world, road + (1,), 50.0)
+        assert route_command(clock, keep, 6.0, draws) == KEEP
+        commands = set()
+        for _ in range(100):
+            clock.time += 0.1
+            commands.add(route_command(clock, keep, 6.0, draws))
+        assert KEEP in commands and commands & {LEFT, RIGHT} and FREE_COMMAND not in commands
+    finally:
+        world.close()
+
+
+def test_dagger_with_drawn_commands_tells_the_planner_a_side_and_its_labeller_wishes_it(cmd_run, commands_seen,
+                                                                                         tmp_path, capsys):
+    out = tmp_path / "drawn"
+    args = ["data", "dagger", "--planner", f"cmd+route={cmd_run}", "--config", str(TINY_CL), "--episodes", "2",
+            "--seed", "3", "--label-every-s", "0.5", "--set", "duration_s=6.0", "--no-progress"]
+    assert main([*args, "--out", str(out), "--set", "route.draw_rate=1.0"]) == 0
+    told = [int(c[0]) for c in commands_seen]
+    assert {LEFT, RIGHT} & set(told) and FREE_COMMAND in told
+    metas, _ = read_scene_log(out)
+    wishes = [m.extra.get("wish", 0) for m in metas]
+    assert {-1, 1} & set(wishes) and set(wishes) <= {-1, 0, 1}   # the expert's LEFT (-1) / RIGHT (+1), or none
+    commands_seen.clear()
+    assert main([*args, "--out", str(tmp_path / "plain")]) == 0     # no draws: free throughout, no wishes
+    assert {int(c[0]) for c in commands_seen} == {FREE_COMMAND}
+    assert all("wish" not in m.extra for m in read_scene_log(tmp_path / "plain")[0])
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "k"), "--set", "route.draw_rate=1.0", "--keep-lane"]) == 2
+    assert "--keep-lane with route.draw_rate 1.0" in capsys.readouterr().err
+    assert main(["data", "dagger", "--planner", f"cmd={cmd_run}", *args[4:], "--out", str(tmp_path / "n"),
+                 "--set", "route.draw_rate=1.0"]) == 2
+    assert "route.draw_rate: 1.0 draws commands for a +route planner" in capsys.readouterr().err
+    assert not (tmp_path / "k").exists() and not (tmp_path / "n").exists()

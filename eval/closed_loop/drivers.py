@@ -22,7 +22,7 @@ from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
 from eval.closed_loop.ensemble import blend_with_previous
 from eval.closed_loop.frames import ego_to_world, world_to_ego
 from eval.closed_loop.lane_plan import distances_at
-from eval.closed_loop.route import RouteConfig, free_command, route_command
+from eval.closed_loop.route import DrawnCommands, RouteConfig, free_command, route_command
 from eval.closed_loop.select import (
     brake_along,
     check_times,
@@ -147,7 +147,7 @@ class PlannerDriver(TrackingDriver):
     (keep: it has no future to derive one from), which would forbid every lane change; a run with only the 3
     hindsight commands still gets it, as before. With ``route`` (``--planner NAME+route``) the command comes
     from the route at every replan instead (``eval.closed_loop.route``: left / right where the route changes
-    lanes, else that free or keep).
+    lanes, or drawn ones with ``route.draw_rate``, else that free or keep).
     """
 
     def __init__(self, planner, obs_cfg: ObservationConfig, planner_cfg: PlannerConfig,
@@ -169,6 +169,7 @@ class PlannerDriver(TrackingDriver):
         self.route = route
         # what the route's free is for this run (a ConfigError naming the planner when it reads no command)
         self._free = None if route is None else free_command(planner, label or self.name)
+        self.draws: DrawnCommands | None = None   # this episode's drawn commands (route.draw_rate > 0)
 
     def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """Observation from the world -> the planner's plan (or the best of K sampled ones).
@@ -177,6 +178,8 @@ class PlannerDriver(TrackingDriver):
         together they seed the sampling, so an episode repeats exactly.
         """
         snap = snapshot(world, track)
+        if replan == 0 and self.route is not None and self.route.draw_rate > 0:
+            self.draws = DrawnCommands(self.route, seed)
         obs = build_observation(snap, world.geometry, self.obs_cfg, self.command_now(world))
         sample_seed = plan_seed(seed, replan)
         if self.select_k <= 0:
@@ -221,7 +224,7 @@ class PlannerDriver(TrackingDriver):
         takes it) with a route, else the fixed one (None: the observation builder's keep)."""
         if self.route is None:
             return self.command
-        command = route_command(world, self.route, float(self.times[-1]))
+        command = route_command(world, self.route, float(self.times[-1]), self.draws)
         return np.array([self._free if command == FREE_COMMAND else command])
 
     def _own_plan(self, obs: dict[str, np.ndarray], pose: np.ndarray, replan: int, seed: int,

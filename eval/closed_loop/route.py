@@ -25,6 +25,14 @@ its lane) or keep (a navigation that says "stay in lane" unless the route needs 
 keep, e.g. ``data dagger --set route.otherwise=keep`` visits the states of a planner that brakes in its lane behind
 a stopped car where under free it would pass). A run that reads only keep / left / right
 (``encoder.command_free`` false) gets keep where the route says free, as it does without a route.
+
+Drawn commands (``RouteConfig.draw_rate`` > 0, default 0: none): where the route says nothing, a navigation that
+also asks for lane changes of its own - at a Poisson rate of ``draw_rate`` per s it draws a side that has a lane
+beside the ego and commands it until the ego is a lane to that side of where it was told (or ``draw_hold_s`` s
+have passed); a drawn command is never keep or free, and ``otherwise`` applies only where nothing is drawn.
+``data dagger`` with drawn commands visits the states of a planner told left / right, beside a free lane or a
+blocked one, and its labelling expert wishes the drawn side (eval/dagger.py). The draws are seeded by the
+episode (``DrawnCommands``), so an episode repeats exactly.
 """
 
 from __future__ import annotations
@@ -53,10 +61,15 @@ class RouteConfig:
     horizon_s: float | None = None
     beside_end: str = "keep"        # keep | free: the command where a lane beside the ego's ends within lane_end_m
     otherwise: str = "free"         # free | keep: the command where the route says nothing
+    draw_rate: float = 0.0          # 1/s: drawn left / right commands where the route says nothing (0: none)
+    draw_hold_s: float = 6.0        # s a drawn command lasts at most (it ends once the ego is in that lane)
 
     def __post_init__(self) -> None:
         if not self.lane_end_m > 0 or not (self.horizon_s is None or self.horizon_s > 0):
             raise ConfigError(f"route: lane_end_m ({self.lane_end_m}) and horizon_s ({self.horizon_s}) must be > 0")
+        if not (np.isfinite(self.draw_rate) and self.draw_rate >= 0 and self.draw_hold_s > 0):
+            raise ConfigError(f"route: draw_rate ({self.draw_rate}) must be >= 0 and draw_hold_s "
+                              f"({self.draw_hold_s}) > 0")
         for key in ("beside_end", "otherwise"):
             if getattr(self, key) not in ("keep", "free"):
                 raise ConfigError(f"route.{key}: {getattr(self, key)!r} is not keep or free")
@@ -118,10 +131,51 @@ def logged_route_command(geometry: RoadGeometry, logged: np.ndarray, ego: np.nda
     return LEFT if net > 0 else RIGHT
 
 
-def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float) -> int:
+class DrawnCommands:
+    """One episode's drawn left / right commands (module docstring), seeded by the episode's ``seed``.
+    ``side`` is the command drawn now (LEFT / RIGHT) or None."""
+
+    STREAM = 0x64726177            # the draws' own random stream of the episode seed
+
+    def __init__(self, cfg: RouteConfig, seed: int):
+        self.rate, self.hold_s, self.reach = cfg.draw_rate, cfg.draw_hold_s, cfg.lane_end_m
+        self.rng = np.random.default_rng([int(seed), self.STREAM])
+        self.side: int | None = None
+        self._until = 0.0
+        self._told_at = np.zeros(3)                # the ego's pose when the command was drawn
+        self._last: float | None = None            # world time of the last call
+
+    def __call__(self, world: Any) -> int:
+        """The drawn command now: the one held (until the ego is a lane to its side of where it was told, or
+        ``hold_s`` has passed), else a new one at the Poisson rate, else FREE_COMMAND."""
+        now, state = float(world.time), world.ego_state()
+        elapsed = 0.0 if self._last is None else max(now - self._last, 0.0)
+        self._last = now
+        if self.side is not None:
+            pair = np.stack([self._told_at, np.asarray(state[:3], dtype=np.float64)])
+            ones = np.ones((2, 1), dtype=bool)
+            moved = int(lane_changes(world.geometry, pair[:, None, :2], pair[:, None, 2], ones)[0, 0])
+            there = moved > 0 if self.side == LEFT else moved < 0
+            if now <= self._until and not there:
+                return self.side
+            self.side = None
+        if self.rng.random() >= 1.0 - np.exp(-self.rate * elapsed):
+            return FREE_COMMAND
+        xy = np.asarray(state[:2], dtype=np.float64)[None]
+        lane = world.geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
+        _, left, right = lane_ends(world.geometry, lane, xy, self.reach)[0]     # 0: no lane on that side
+        sides = [side for side, length in ((LEFT, left), (RIGHT, right)) if length > 0]
+        if not sides:
+            return FREE_COMMAND
+        self.side = sides[int(self.rng.integers(len(sides)))]
+        self._until, self._told_at = now + self.hold_s, np.asarray(state[:3], dtype=np.float64).copy()
+        return self.side
+
+
+def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float, draws: DrawnCommands | None = None) -> int:
     """The route's command id now (module docstring): from the log of a ``LoggedWorld`` over ``cfg.horizon_s``
-    (None: ``plan_horizon_s``) s, else from the lane graph of the world's road; where that is free,
-    ``cfg.otherwise``'s."""
+    (None: ``plan_horizon_s``) s, else from the lane graph of the world's road; where that is free, the one
+    ``draws`` draws (if any), and where nothing is drawn ``cfg.otherwise``'s."""
     state = world.ego_state()
     if not isinstance(world, LoggedWorld):
         command = lane_end_command(world.geometry, state, cfg)
@@ -129,4 +183,8 @@ def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float) -> int:
         horizon = plan_horizon_s if cfg.horizon_s is None else cfg.horizon_s
         frames = min(round(horizon / SIM_DT), world.log_end - world.frame)  # the log's own frames, not extrapolated
         command = logged_route_command(world.geometry, world.logged_future(np.arange(frames + 1) * SIM_DT), state)
+    if command == FREE_COMMAND and draws is not None:
+        command = draws(world)
+    elif draws is not None:
+        draws.side = None            # the route's own command ends a drawn one
     return KEEP if command == FREE_COMMAND and cfg.otherwise == "keep" else command
