@@ -20,7 +20,10 @@ A branch whose expert crashes is kept with ``crashed`` / ``crash_frame`` (no sam
 recordings). The expert's frames carry its ``refused_wish`` (a lane change it wants and refuses as unsafe; 0 in
 the planner's frames), as the recordings do, so a build with ``refused_wish_commands`` turns a labelling
 expert's refused wish at the branch into a told-left / right sample whose target keeps the lane - on the
-planner's own states. With drawn route commands (``--set route.draw_rate=R`` and a ``+route`` planner:
+planner's own states. A labeller that may change lanes (not ``--keep-lane``) gives no label where its expert
+stands (< ``STANDING_MPS``) in its lane the whole branch: highway-env's IDM / MOBIL does not pull out from a
+standstill (no lane change below 1 m/s), so behind a stopped car it would teach standing where passing is the
+answer; a keep-lane labeller's standing is its answer and is kept. With drawn route commands (``--set route.draw_rate=R`` and a ``+route`` planner:
 ``eval.closed_loop.route``) the planner is told left / right of its own accord, beside a free lane or a blocked
 one, and a branch taken while it is told one starts its expert with a wish to that side (``wish_patience_s``):
 it changes lanes where MOBIL's safety rule lets it - a told-left / right sample that changes - and refuses where
@@ -66,6 +69,13 @@ from eval.scenarios.config import load_scenario
 
 SOURCE = "dagger"
 WISH_OF_COMMAND = {LEFT: EXPERT_LEFT, RIGHT: EXPERT_RIGHT}      # a drawn command -> the labelling expert's wish
+STANDING_MPS = 1.0          # m/s: highway-env's vehicles change lanes only above this speed
+
+
+def stands(df: pd.DataFrame, ego_id: int, first: int) -> bool:
+    """Whether the ego of a branch scene ``df`` stands (< ``STANDING_MPS``) in one lane from frame ``first`` on."""
+    ego = df[(df["agent_id"] == ego_id) & (df["frame"] >= first)]
+    return bool(len(ego)) and bool((ego["speed"] < STANDING_MPS).all()) and ego["lane_id"].nunique() == 1
 
 
 def dagger_seed(run_seed: int, episode: int) -> int:
@@ -166,6 +176,7 @@ class _Labeller:
         self.every, self.n_future = every, obs_cfg.future_stride * obs_cfg.future_steps
         self.anticipate_s = anticipate_s
         self.driver = driver            # read for its drawn route command at a branch (``draws``), if any
+        self.keep_standing = not cfg.expert.min_acc_gain < float("inf")   # a keep-lane labeller (module docstring)
         self.history: deque[dict[str, np.ndarray]] = deque(maxlen=obs_cfg.track_len)
         self.expert_cfg = cfg.expert
         self.rng = np.random.default_rng(dagger_seed(run_seed, episode))
@@ -192,6 +203,8 @@ class _Labeller:
         wish = WISH_OF_COMMAND.get(draws.side, 0) if draws is not None else 0
         meta, df = branch_scene(world, list(self.history), self.frames, self.expert_cfg, self.rng, self.n_future,
                                 f"{self.prefix}-{self.step:04d}", self.anticipate_s, wish)
+        if not self.keep_standing and stands(df, meta.recorded_ego, len(self.history)):
+            return
         meta.seed = self.generator["env_seed"]
         meta.generator = {**self.generator, "branch_step": self.step}
         self.scenes.append((meta, df))

@@ -215,8 +215,9 @@ def test_a_keep_lane_labeller_brakes_behind_a_slow_car_the_default_one_passes(ml
     assert len(metas) == 2 and all(m.extra["expert"]["discretionary_rate"] == 0.0 for m in metas)
 
 
-def _middle_lane_branch(others: list[tuple[int, float, float]], wishes: dict[str, int], steps: int = 60):
-    """The expert's branch of a highway-fast-v0 ego in the middle lane (1) at 100 m, 25 m/s, with ``others``
+def _middle_lane_branch(others: list[tuple[int, float, float]], wishes: dict[str, int], steps: int = 60,
+                        speed: float = 25.0):
+    """The expert's branch of a highway-fast-v0 ego in the middle lane (1) at 100 m, ``speed``, with ``others``
     (lane, m ahead, speed) the only other vehicles, ``steps`` long, once per ``wishes`` name -> wish; 21 planner
     frames of the start as its history and an expert of desired speed 25 m/s, no wishes or politeness of its own.
     Returns {name: (meta, the branch's scene-log rows)}."""
@@ -235,7 +236,7 @@ def _middle_lane_branch(others: list[tuple[int, float, float]], wishes: dict[str
     ego.lane_index = ego.target_lane_index = ego.lane_index[:2] + (1,)
     lane = road.network.get_lane(ego.lane_index)
     s0 = 100.0
-    ego.position, ego.heading, ego.speed = lane.position(s0, 0.0), lane.heading_at(s0), 25.0
+    ego.position, ego.heading, ego.speed = lane.position(s0, 0.0), lane.heading_at(s0), speed
     road.vehicles = [ego]
     for index, ahead, speed in others:
         other = road.network.get_lane(ego.lane_index[:2] + (index,))
@@ -291,3 +292,16 @@ def test_a_labelling_expert_told_a_drawn_side_changes_into_a_free_lane_and_refus
     assert (out["right"][1] != start).any() and out["right"][0].extra["wish"] == RIGHT
     assert (out["left"][1] == start).all() and out["left"][0].extra["wish"] == LEFT
     assert (out["left"][2][:10] == REFUSED_LEFT).all()            # refused at once, while the car is alongside
+
+
+def test_an_expert_standing_behind_a_stopped_car_is_no_label_for_a_labeller_that_may_pass():
+    # standing 8 m behind a stopped car, the lanes beside free: highway-env's MOBIL does not pull out below
+    # 1 m/s, so the expert stands the whole branch - `stands` finds it (the labeller then drops the branch unless
+    # it keeps its lane); rolling at 25 m/s behind the same car it changes lanes and does not stand
+    from eval.dagger import stands
+
+    standing = _middle_lane_branch([(1, 8.0, 0.0)], {"standing": 0}, speed=0.0)["standing"][1]
+    rolling = _middle_lane_branch([(1, 60.0, 0.0)], {"rolling": 0})["rolling"][1]
+    assert stands(standing, 0, 21) and not stands(rolling, 0, 21)
+    assert standing.query("agent_id == 0 and frame > 20")["speed"].max() < 1.0
+    assert rolling.query("agent_id == 0")["lane_id"].nunique() == 2
