@@ -23,11 +23,12 @@ expert's refused wish at the branch into a told-left / right sample whose target
 planner's own states. A labeller that may change lanes (not ``--keep-lane``) gives no label where its expert
 stands (< ``STANDING_MPS``) in its lane the whole branch: highway-env's IDM / MOBIL does not pull out from a
 standstill (no lane change below 1 m/s), so behind a stopped car it would teach standing where passing is the
-answer; a keep-lane labeller's standing is its answer and is kept. With drawn route commands (``--set route.draw_rate=R`` and a ``+route`` planner:
-``eval.closed_loop.route``) the planner is told left / right of its own accord, beside a free lane or a blocked
-one, and a branch taken while it is told one starts its expert with a wish to that side (``wish_patience_s``):
-it changes lanes where MOBIL's safety rule lets it - a told-left / right sample that changes - and refuses where
-not - a refused wish, so a told-left / right sample that keeps its lane. Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
+answer; a keep-lane labeller's standing is its answer and is kept. With drawn route commands (``--set
+route.draw_rate=R`` and a ``+route`` planner: ``eval.closed_loop.route``) the planner is told left / right of its
+own accord, beside a free lane or a blocked one, and a branch taken while it is told one starts its expert with a
+wish to that side (``wish_patience_s``): it changes lanes where MOBIL's safety rule lets it - a told-left / right
+sample that changes - and refuses where not - a refused wish, so a told-left / right sample that keeps its lane.
+Same ``--seed``, same bytes; episodes are independent tasks (``drivebet.parallel``:
 ``--workers`` local processes or ``--backend ray``), written in episode order by this process.
 
     drivebet data dagger --planner runs/vqbet --episodes 20 --seed 2000 --out data/dagger1

@@ -305,3 +305,33 @@ def test_an_expert_standing_behind_a_stopped_car_is_no_label_for_a_labeller_that
     assert stands(standing, 0, 21) and not stands(rolling, 0, 21)
     assert standing.query("agent_id == 0 and frame > 20")["speed"].max() < 1.0
     assert rolling.query("agent_id == 0")["lane_id"].nunique() == 2
+
+
+def test_the_labeller_drops_a_standing_branch_unless_it_keeps_its_lane():
+    # the ego stands 8 m behind a stopped car: the default labeller's branch stands (no label), the keep-lane
+    # labeller's standing is its answer (one label)
+    from dataclasses import replace
+
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from data_tools.highway.env import make_env
+    from drivebet.observation import ObservationConfig
+    from eval.closed_loop.world import HighwaySource, HighwayWorld
+    from eval.dagger import _Labeller
+
+    cfg = load_config(TINY_CL, ClosedLoopConfig)
+    obs_cfg = ObservationConfig()
+    labels = {}
+    for name, c in (("default", cfg), ("keep", replace(cfg, expert=cfg.expert.keeping_lane()))):
+        env = make_env("highway-fast-v0", {"vehicles_count": 1}, seed=3)
+        ego, road = env.unwrapped.vehicle, env.unwrapped.road
+        lane = road.network.get_lane(ego.lane_index)
+        ego.position, ego.heading, ego.speed = lane.position(100.0, 0.0), lane.heading_at(100.0), 0.0
+        road.vehicles = [ego, Vehicle(road, lane.position(108.0, 0.0), lane.heading_at(100.0), 0.0)]
+        labeller = _Labeller(HighwaySource("highway-fast-v0"), 0, 0, c, obs_cfg, obs_cfg.track_len, "standing")
+        world = HighwayWorld(env)
+        for _ in range(obs_cfg.track_len):
+            labeller(world, None, None, None)
+        labels[name] = len(labeller.scenes)
+        env.close()
+    assert labels == {"default": 0, "keep": 1}
