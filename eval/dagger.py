@@ -177,7 +177,7 @@ class _Labeller:
         self.every, self.n_future = every, obs_cfg.future_stride * obs_cfg.future_steps
         self.anticipate_s = anticipate_s
         self.driver = driver            # read for its drawn route command at a branch (``draws``), if any
-        self.keep_standing = not cfg.expert.min_acc_gain < float("inf")   # a keep-lane labeller (module docstring)
+        self.keep_standing = cfg.expert.keeps_lane       # a keep-lane labeller's standing is its answer (docstring)
         self.history: deque[dict[str, np.ndarray]] = deque(maxlen=obs_cfg.track_len)
         self.expert_cfg = cfg.expert
         self.rng = np.random.default_rng(dagger_seed(run_seed, episode))

@@ -65,6 +65,12 @@ class ExpertConfig:
         that ends (``_merge_before_lane_end``). ``data dagger --keep-lane``'s labeller: "told keep" answers."""
         return replace(self, discretionary_rate=(0.0, 0.0), min_acc_gain=float("inf"))
 
+    @property
+    def keeps_lane(self) -> bool:
+        """Whether this expert never changes lanes of its own accord (``keeping_lane``'s: no MOBIL incentive is
+        large enough)."""
+        return self.min_acc_gain == float("inf")
+
 
 @dataclass
 class ExpertParams:

@@ -99,14 +99,27 @@ def free_command(planner: Any, label: str) -> int:
     return FREE_COMMAND if "free" in commands else KEEP
 
 
+def _lane_ends_at(geometry: RoadGeometry, state: np.ndarray, reach: float) -> np.ndarray:
+    """(3,) m to the end of the ego's, the left and the right lane at pose ``state`` (>= 3,: x, y, yaw), clipped
+    to [0, ``reach``]; 0 where no lane lies beside (``drivebet.lane_ends``)."""
+    xy = np.asarray(state[:2], dtype=np.float64)[None]
+    lane = geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
+    return lane_ends(geometry, lane, xy, reach)[0]
+
+
+def lanes_moved(geometry: RoadGeometry, before: np.ndarray, after: np.ndarray) -> int:
+    """Net lane changes from pose ``before`` to pose ``after`` (>= 3,: x, y, yaw): > 0 left, < 0 right
+    (``drivebet.road.lane_changes`` over the two poses)."""
+    pair = np.stack([np.asarray(before[:3], dtype=np.float64), np.asarray(after[:3], dtype=np.float64)])
+    return int(lane_changes(geometry, pair[:, None, :2], pair[:, None, 2], np.ones((2, 1), dtype=bool))[0, 0])
+
+
 def lane_end_command(geometry: RoadGeometry, state: np.ndarray, cfg: RouteConfig) -> int:
     """LEFT / RIGHT when the ego's lane ends within ``cfg.lane_end_m`` m and the lane on that side goes on
     further; KEEP when ``cfg.beside_end`` is keep, the ego's lane goes on that far and a lane beside it ends
     within it; else FREE_COMMAND. ``state`` (>= 3,) the ego's world x, y, yaw."""
     reach = cfg.lane_end_m
-    xy = np.asarray(state[:2], dtype=np.float64)[None]
-    lane = geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
-    ego, left, right = lane_ends(geometry, lane, xy, reach)[0]           # m, clipped to [0, reach]
+    ego, left, right = _lane_ends_at(geometry, state, reach)
     if ego >= reach:                 # beside: 0 where no lane lies beside, reach where it goes on that far
         ends_beside = any(0.0 < side < reach for side in (left, right))
         return KEEP if cfg.beside_end == "keep" and ends_beside else FREE_COMMAND
@@ -124,8 +137,7 @@ def logged_route_command(geometry: RoadGeometry, logged: np.ndarray, ego: np.nda
     net = int(lane_changes(geometry, logged[:, None, :2], logged[:, None, 2], ones).sum())
     if net == 0:
         return FREE_COMMAND
-    pair = np.stack([logged[0, :3], np.asarray(ego[:3], dtype=np.float64)])     # the logged ego now, the ego now
-    beside = int(lane_changes(geometry, pair[:, None, :2], pair[:, None, 2], ones[:2])[0, 0])
+    beside = lanes_moved(geometry, logged[0], ego)             # lanes from the logged ego now to the ego now
     if (net - beside) * np.sign(net) <= 0:
         return FREE_COMMAND
     return LEFT if net > 0 else RIGHT
@@ -152,18 +164,14 @@ class DrawnCommands:
         elapsed = 0.0 if self._last is None else max(now - self._last, 0.0)
         self._last = now
         if self.side is not None:
-            pair = np.stack([self._told_at, np.asarray(state[:3], dtype=np.float64)])
-            ones = np.ones((2, 1), dtype=bool)
-            moved = int(lane_changes(world.geometry, pair[:, None, :2], pair[:, None, 2], ones)[0, 0])
+            moved = lanes_moved(world.geometry, self._told_at, state)
             there = moved > 0 if self.side == LEFT else moved < 0
             if now <= self._until and not there:
                 return self.side
             self.side = None
         if self.rng.random() >= 1.0 - np.exp(-self.rate * elapsed):
             return FREE_COMMAND
-        xy = np.asarray(state[:2], dtype=np.float64)[None]
-        lane = world.geometry.project(xy, np.asarray([state[2]], dtype=np.float64))
-        _, left, right = lane_ends(world.geometry, lane, xy, self.reach)[0]     # 0: no lane on that side
+        _, left, right = _lane_ends_at(world.geometry, state, self.reach)     # 0: no lane on that side
         sides = [side for side, length in ((LEFT, left), (RIGHT, right)) if length > 0]
         if not sides:
             return FREE_COMMAND
