@@ -36,6 +36,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "closed-loop"): ("eval.bench.closed_loop", "benchmark: closed-loop steps/s and planner share"),
     ("bench", "planners"): ("eval.bench.planners", "benchmark: latency, throughput, size and training time of planners"),
     ("demo",): ("eval.demo.cli", "the whole pipeline end to end: data, training, open- and closed-loop report"),
+    ("pipeline",): ("eval.pipeline", "a YAML list of drivebet commands run once each, in order, resumable"),
 }
 
 

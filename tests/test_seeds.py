@@ -76,6 +76,26 @@ def test_resume_skips_a_finished_seed_and_continues_an_interrupted_one(pipeline,
     assert json.loads((tmp_path / "g" / "seeds.json").read_text())["seeds"] == [0, 1]
 
 
+def test_init_from_a_seed_group_starts_each_seed_from_its_own_run(pipeline, trained, tmp_path, capsys):
+    """``--seeds 0 1 --init GROUP`` (a DAgger round's fine-tune of a whole group): seed S starts from GROUP/seed-S,
+    byte for byte the run ``--init GROUP/seed-S --set train.seed=S`` trains; a seed the group lacks is refused."""
+    group = trained / "group"
+    assert _train(pipeline / "samples", tmp_path / "ft", "--seeds", "0", "1", "--init", str(group)) == 0
+    assert _train(pipeline / "samples", tmp_path / "one", "--init", str(group / "seed-1"),
+                  "--set", "train.seed=1") == 0
+    for s in (0, 1):
+        cfg = json.loads((tmp_path / "ft" / f"seed-{s}" / "config.json").read_text())["run"]["train"]
+        assert cfg["init"] == str(group / f"seed-{s}")
+    for name in ("model.safetensors", "stats.json"):
+        assert (tmp_path / "ft" / "seed-1" / name).read_bytes() == (tmp_path / "one" / name).read_bytes(), name
+    assert (tmp_path / "ft" / "seed-1" / "model.safetensors").read_bytes() != \
+        (group / "seed-1" / "model.safetensors").read_bytes()              # it trained on from there
+    capsys.readouterr()
+    assert _train(pipeline / "samples", tmp_path / "bad", "--seeds", "0", "2", "--init", str(group)) == 2
+    assert f"--init {group}: the seed group holds seeds [0, 1], not seed 2" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 @pytest.mark.parametrize("extra,message", [
     (["--seeds", "0", "1", "0"], "--seeds: seed 0 is given twice"),
     (["--seeds", "0", "1", "--set", "train.seed=3"], "--set train.seed=3 fixes the seed of every run"),

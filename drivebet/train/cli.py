@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue the run in --out from its latest checkpoint")
     parser.add_argument("--init", default=None, metavar="RUN",
                         help="warm start from a trained run of the same model (e.g. a DAgger round): its weights "
-                             "and normalisation stats, no stage 1; the same as --set train.init=RUN")
+                             "and normalisation stats, no stage 1; the same as --set train.init=RUN. With --seeds, a "
+                             "seed group: each seed's run starts from the group's run of the same seed")
     parser.add_argument("--ddp", type=positive_int, default=None, metavar="N",
                         help="data-parallel training in N processes on this machine (gloo on the CPU, NCCL on "
                              "CUDA; each takes 1/N of every batch of train.batch_size; rank 0 writes the run "
@@ -78,7 +79,7 @@ def run_seeds(args: argparse.Namespace, overrides: list[str]) -> int:
     folders = [out / seed_run_name(s) for s in seeds]
     started = [f for f in folders if (f / CHECKPOINT_DIR).is_dir() or has_header(f)]
     cfgs = [resolve_config(args.config, f if f in started or not started else started[0], args.resume,
-                           overrides + [f"train.seed={s}"]) for s, f in zip(seeds, folders, strict=True)]
+                           init_per_seed(overrides, s) + [f"train.seed={s}"]) for s, f in zip(seeds, folders, strict=True)]
     for i, (seed, folder, cfg) in enumerate(zip(seeds, folders, cfgs, strict=True), 1):
         if args.resume and finished(folder, cfg):
             print(f"seed {seed} ({i}/{len(seeds)}): {folder} is finished, skipped")
@@ -90,6 +91,21 @@ def run_seeds(args: argparse.Namespace, overrides: list[str]) -> int:
     path = write_seed_group(out, seeds)
     print(f"wrote {path}: {len(seeds)} runs, seeds {' '.join(map(str, seeds))}")
     return 0
+
+
+def init_per_seed(overrides: list[str], seed: int) -> list[str]:
+    """``overrides`` for seed ``seed``'s run of a group: a ``train.init`` that names a seed group becomes that
+    group's run of the same seed (a ConfigError when the group has none); a single run stays as it is."""
+    inits = [i for i, o in enumerate(overrides) if o.partition("=")[0].strip() == "train.init"]
+    if not inits:
+        return list(overrides)
+    init = overrides[inits[-1]].partition("=")[2].strip()
+    if not init or not is_seed_group(init):
+        return list(overrides)
+    runs = dict(read_seed_group(init))
+    if seed not in runs:
+        raise ConfigError(f"--init {init}: the seed group holds seeds {sorted(runs)}, not seed {seed}")
+    return [o for i, o in enumerate(overrides) if i not in inits] + [f"train.init={runs[seed]}"]
 
 
 def check_seeds(seeds: list[int], overrides: list[str]) -> list[int]:

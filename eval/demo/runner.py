@@ -40,8 +40,8 @@ class StageRunner:
     the time the demo waited for it, and its own wall time goes to ``own``, so the sum of ``times`` is the
     demo's wall time."""
 
-    def __init__(self, out: Path):
-        self.out = out
+    def __init__(self, out: Path, tag: str = "demo"):
+        self.out, self.tag = out, tag
         self.path = out / STAGES_FILE
         saved = json.loads(self.path.read_text()) if self.path.is_file() else {}
         self.times: dict[str, float] = saved.get("added_s", saved)
@@ -55,7 +55,7 @@ class StageRunner:
             for path in stage.inputs:
                 if path in jobs:
                     self._finish(jobs.pop(path))
-            if _skip(stage):
+            if _skip(stage, self.tag):
                 continue
             if stage.background:
                 jobs[stage.output] = self._start(stage)
@@ -68,7 +68,7 @@ class StageRunner:
         write_json(self.path, {"added_s": self.times, "own_s": self.own})
 
     def _run(self, stage: Stage) -> None:
-        print(f"[demo] {stage.name} ...", flush=True)
+        print(f"[{self.tag}] {stage.name} ...", flush=True)
         t0 = time.perf_counter()
         argv = _command(stage)
         print(f"\n$ drivebet {' '.join(argv)}", flush=True)
@@ -77,7 +77,8 @@ class StageRunner:
         with _environment(stage.env):
             rc = main(argv)
         if rc != 0:
-            raise DrivebetError(f"demo stage `drivebet {' '.join(argv[:2])}` failed with exit code {rc}")
+            raise DrivebetError(f"{self.tag} stage `{stage.name}` (drivebet {' '.join(argv[:2])}) failed with exit "
+                                f"code {rc}")
         _mark_trained(stage)
         self.times[stage.name] = time.perf_counter() - t0
         self.own.pop(stage.name, None)
@@ -88,7 +89,7 @@ class StageRunner:
         log = self.out / "stage_logs" / (stage.name.replace(" ", "_").replace(":", "") + ".log")
         log.parent.mkdir(parents=True, exist_ok=True)
         argv = _command(stage)
-        print(f"[demo] {stage.name} in the background (output: {log}) ...\n$ drivebet {' '.join(argv)}", flush=True)
+        print(f"[{self.tag}] {stage.name} in the background (output: {log}) ...\n$ drivebet {' '.join(argv)}", flush=True)
         t0 = time.perf_counter()
         with log.open("w") as f, _environment(stage.env):
             proc = subprocess.Popen([sys.executable, "-m", "drivebet.cli", *argv], stdout=f, stderr=subprocess.STDOUT)
@@ -104,7 +105,7 @@ class StageRunner:
         rc = job.process.returncode
         if rc != 0:
             tail = "".join(job.log.read_text().splitlines(keepends=True)[-5:])
-            raise DrivebetError(f"demo stage `{job.stage.name}` failed with exit code {rc} (output: {job.log}):\n{tail}")
+            raise DrivebetError(f"{self.tag} stage `{job.stage.name}` failed with exit code {rc} (output: {job.log}):\n{tail}")
         _mark_trained(job.stage)
         self.times[job.stage.name] = max(0.0, job.ended[0] - t_wait)
         self.own[job.stage.name] = job.ended[0] - job.start
@@ -124,20 +125,20 @@ def _environment(env: dict[str, str] | None) -> Iterator[None]:
             os.environ.pop(k, None)
 
 
-def _skip(stage: Stage) -> bool:
+def _skip(stage: Stage, tag: str) -> bool:
     """True (and says so) when the stage's output is complete."""
     done = stage.output / stage.done
     if done.exists():
-        print(f"[demo] {stage.name}: done already ({done}), skipped", flush=True)
+        print(f"[{tag}] {stage.name}: done already ({done}), skipped", flush=True)
     return done.exists()
 
 
 def _command(stage: Stage) -> list[str]:
-    """The stage's command now: a training run with a checkpoint resumes; one interrupted before its first
-    checkpoint is removed and starts afresh."""
+    """The stage's command now: a training run (or seed group, ``seed-S/``) with a checkpoint resumes; one
+    interrupted before its first checkpoint is removed and starts afresh."""
     if stage.resume is None:
         return stage.command
-    if (stage.output / "checkpoint").exists():
+    if (stage.output / "checkpoint").exists() or any(stage.output.glob("seed-*/checkpoint")):
         return stage.resume
     if stage.output.exists():
         shutil.rmtree(stage.output)  # nothing to keep

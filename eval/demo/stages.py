@@ -15,7 +15,7 @@ TRAIN_DONE = "train_done.json"
 class Stage:
     """One step of the demo: ``drivebet COMMAND`` writes ``output`` from the ``inputs`` folders.
 
-    Complete when ``output / done`` exists (then skipped on a rerun). ``background``: run in a second
+    Complete when ``output / done`` exists (then skipped on a rerun; ``done`` may be an absolute path). ``background``: run in a second
     process, waited for before the first stage whose ``inputs`` hold its ``output``. ``resume``: a
     training run's command when ``output`` holds a checkpoint (the run's own config; continue from the
     last checkpoint); a training stage is marked complete with ``train_done.json`` when it ends.
