@@ -194,8 +194,8 @@ def _neighbours_anticipating(road: Any, horizon_s: float, vehicle: Any, lane_ind
 
 def _near_lane(vehicles: list, lane: Any, lo: float, hi: float) -> list:
     """Those of ``vehicles`` (in order) that may lie between ``lo`` and ``hi`` m along ``lane`` and within 1.5 widths
-    of its centre: on a StraightLane (not a SineLane) one projection of all positions at once, kept with 1 mm to spare (the caller
-    tests each exactly, with the lane's own ``local_coordinates``); on any other lane all of them."""
+    of its centre: on a StraightLane (not a SineLane) one projection of all positions at once, kept with 1 mm to
+    spare (the caller tests each exactly, with the lane's own ``local_coordinates``); on any other lane all of them."""
     if type(lane) is not StraightLane or not vehicles:  # a SineLane: another lateral coordinate
         return vehicles
     d = np.array([v.position for v in vehicles]) - lane.start
