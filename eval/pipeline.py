@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import re
 import shlex
 from dataclasses import dataclass
@@ -31,8 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from drivebet.config import default_config_path, read_yaml
-from drivebet.errors import ConfigError
-from drivebet.io import write_json
+from drivebet.errors import ConfigError, DrivebetError
+from drivebet.io import read_json_object, write_json
 from eval.demo.runner import StageRunner
 from eval.demo.stages import Stage
 
@@ -160,12 +159,15 @@ def _out_of(argv: list[str], out: Path, path: Path, where: str) -> Path:
 
 
 def _distinct(path: Path, stages: list[PipelineStage]) -> None:
-    seen_names: set[str] = set()
+    seen_names: dict[str, str] = {}      # record file name -> stage name
     seen_out: dict[Path, str] = {}
     for s in stages:
-        if s.name in seen_names:
-            raise ConfigError(f"{path}: two stages are named {s.name!r}")
-        seen_names.add(s.name)
+        key = s.record(Path()).name
+        if key in seen_names:
+            raise ConfigError(f"{path}: two stages are named {s.name!r}" if seen_names[key] == s.name else
+                              f"{path}: stages {seen_names[key]!r} and {s.name!r} differ only in punctuation "
+                              f"(both recorded as {key})")
+        seen_names[key] = s.name
         key = s.out.resolve()
         if key in seen_out:
             raise ConfigError(f"{path}: stages {seen_out[key]!r} and {s.name!r} both write {s.out}")
@@ -192,7 +194,7 @@ def is_done(stage: PipelineStage, root: Path) -> bool:
     record = stage.record(root)
     if not record.is_file():
         return False
-    recorded = json.loads(record.read_text()).get("pipeline_command")
+    recorded = read_json_object(record).get("pipeline_command")
     if recorded != stage.text:
         raise ConfigError(f"stage {stage.name!r} was done with another command ({record}: "
                           f"`{shlex.join(recorded or [])}`, the file now says `{shlex.join(stage.text)}`); remove "
@@ -236,8 +238,12 @@ def stage_table(stages: list[PipelineStage], root: Path) -> str:
     rows = ["| # | stage | state | seconds | command |", "|---|---|---|---|---|"]
     for i, s in enumerate(stages, 1):
         done = s.record(root).is_file()
+        try:
+            state = "to do" if not done else "done" if is_done(s, root) else "to do"
+        except DrivebetError:
+            state = "done with another command"
         sec = f"{times[s.name]:.0f}" if done and s.name in times else ""
-        rows.append(f"| {i} | {s.name} | {'done' if done else 'to do'} | {sec} | `drivebet {shlex.join(s.argv)}` |")
+        rows.append(f"| {i} | {s.name} | {state} | {sec} | `drivebet {shlex.join(s.argv)}` |")
     return "\n".join(rows)
 
 

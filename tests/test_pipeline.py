@@ -78,6 +78,7 @@ def test_a_pipeline_runs_every_stage_once_and_a_rerun_skips_them(tmp_path, capsy
     assert main(["pipeline", str(path), "--out", str(out), "--var", "episodes=3", "--list"]) == 0
     listing = capsys.readouterr().out
     assert "| 3 | build | done |" in listing and "--episodes 3" in listing
+    assert "| 1 | record a | done with another command |" in listing
     assert main(["pipeline", str(path), "--out", str(out), "--var", "episodes=3"]) == 2
     err = capsys.readouterr().err
     assert "stage 'record a' was done with another command" in err and "record_a.json" in err
@@ -112,6 +113,7 @@ def test_an_interrupted_seed_group_resumes_and_one_without_a_checkpoint_starts_a
     (("each: sources\n", "each: others\n"), "stages[0].each names list 'others'"),
     (("  - name: fine-tune\n", "  - name: train\n"), "two stages are named 'train'"),
     (("--out ${out}/runs/ft", "--out ${out}/runs/base"), "stages 'train' and 'fine-tune' both write"),
+    (("  - name: fine-tune\n", "  - name: 'train:'\n"), "stages 'train' and 'train:' differ only in punctuation"),
 ])
 def test_a_bad_pipeline_file_is_a_config_error_naming_file_and_field(tmp_path, capsys, change, message):
     path = _write(tmp_path, PIPELINE.replace(*change))
@@ -120,6 +122,16 @@ def test_a_bad_pipeline_file_is_a_config_error_naming_file_and_field(tmp_path, c
     assert str(path) in err or "stage" in err
     assert message in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_corrupt_stage_record_is_a_data_error_naming_it(tmp_path, capsys):
+    path, out = _write(tmp_path), tmp_path / "out"
+    record = out / "pipeline" / "stages" / "record_a.json"
+    record.parent.mkdir(parents=True)
+    record.write_text('{"stage": "record a", "pipeline_comm')
+    assert main(["pipeline", str(path), "--out", str(out)]) == 2
+    assert f"{record}: unreadable JSON" in capsys.readouterr().err
+    assert not (out / "logs").exists()                                         # refused before anything ran
 
 
 def test_a_glob_that_matches_nothing_names_the_stage(tmp_path):
