@@ -5,8 +5,8 @@
 # (probes, the suite, open loop on the demo's test scenes, log replay). Sessions 15-19 ran these commands by hand
 # (docs/results/2026-12-24-*.md, every figure there); this file is that chain with the same seeds and options.
 # Cost on a 2-core AMD EPYC without AVX-512 (2026-12-24, `--list` gives each stage's seconds once run):
-# recordings and builds about 45 min, the three base trainings about 60 min, each DAgger round 45-70 min
-# (driving 30-50, build 4, three fine-tunes 8), the report about 60 min at 100 suite episodes: ~6 h in all.
+# recordings and builds about 32 min, the MLP and the three base trainings about 45 min, each DAgger round 40-60
+# min (driving 30-50, build 1-4, three fine-tunes 8), the report about 60 min at 100 suite episodes: 5-6 h in all.
 # It resumes where it stopped; `--until TEXT` stops after a stage, `--var suite_episodes=30` sizes the report.
 description: issue 27's VQ-BeT planner (diverse data, four DAgger rounds, three seeds) and its report
 vars:
