@@ -25,20 +25,47 @@ import argparse
 import glob
 import re
 import shlex
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivebet.config import default_config_path, read_yaml
+from drivebet.config import load_config, require
 from drivebet.errors import ConfigError, DrivebetError
 from drivebet.io import read_json_object, write_json
 from eval.demo.runner import StageRunner
-from eval.demo.stages import Stage
+from eval.demo.stages import Stage, resolve_config_name
 
 RECORDS = Path("pipeline") / "stages"
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?:([+-])(\d+))?\}")
-_TOP = {"description", "vars", "lists", "stages"}
-_STAGE = {"name", "run", "each", "env"}
+
+
+@dataclass
+class StageSpec:
+    """One ``stages`` entry of a pipeline file, as written."""
+
+    name: str = ""
+    run: str = ""
+    each: list[dict[str, Any]] | str | None = None   # variable mappings, or the name of one of the file's lists
+    env: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        require(bool(self.name), "name", "missing (every stage has a name)")
+        require(bool(self.run), "run", "missing (every stage runs one drivebet command)")
+
+
+@dataclass
+class PipelineFile:
+    """A pipeline file (the module docstring): ``vars`` scalars, ``lists`` of variable mappings, ``stages``."""
+
+    description: str = ""
+    vars: dict[str, Any] = field(default_factory=dict)
+    lists: dict[str, Any] = field(default_factory=dict)
+    stages: list[StageSpec] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        require(bool(self.stages), "stages", "must be a non-empty list")
+        for k, v in self.vars.items():
+            require(isinstance(v, (str, int, float)), f"vars.{k}", f"must be a string or number, got {v!r}")
 
 
 @dataclass
@@ -62,61 +89,30 @@ def load_pipeline(path: str | Path, out: Path, overrides: dict[str, str] | None 
     name or command, an unknown variable, a command without ``--out`` or writing outside ``out``, two stages of
     one name or one folder."""
     path = Path(path)
-    data = read_yaml(path)
-    _keys(path, "top level", data, _TOP, {"stages"})
-    base_vars = {"out": str(out)}
-    file_vars = data.get("vars") or {}
-    if not isinstance(file_vars, dict):
-        raise ConfigError(f"{path}: vars must be a mapping of name -> value")
-    unknown = sorted(set(overrides or {}) - set(file_vars))
+    spec_file = load_config(path, PipelineFile)          # unknown keys, wrong types, missing name / run
+    unknown = sorted(set(overrides or {}) - set(spec_file.vars))
     if unknown:
-        raise ConfigError(f"--var {unknown[0]}: {path} has no such variable (vars: {', '.join(map(str, file_vars))})")
-    for k, v in file_vars.items():
-        if not isinstance(v, (str, int, float)):
-            raise ConfigError(f"{path}: vars.{k} must be a string or number, got {type(v).__name__}")
-        v = (overrides or {}).get(str(k), v)
-        base_vars[str(k)] = _subst(str(v), base_vars, path, f"vars.{k}")
-    lists = data.get("lists") or {}
-    if not isinstance(lists, dict):
-        raise ConfigError(f"{path}: lists must be a mapping of name -> list of variable mappings")
-    stages_in = data["stages"]
-    if not isinstance(stages_in, list) or not stages_in:
-        raise ConfigError(f"{path}: stages must be a non-empty list")
+        raise ConfigError(f"--var {unknown[0]}: {path} has no such variable (vars: {', '.join(spec_file.vars)})")
+    base_vars = {"out": str(out)}
+    for k, v in spec_file.vars.items():
+        base_vars[k] = _subst(str((overrides or {}).get(k, v)), base_vars, path, f"vars.{k}")
     stages: list[PipelineStage] = []
-    for i, spec in enumerate(stages_in):
+    for i, spec in enumerate(spec_file.stages):
         where = f"stages[{i}]"
-        if not isinstance(spec, dict):
-            raise ConfigError(f"{path}: {where} must be a mapping with name and run")
-        _keys(path, where, spec, _STAGE, {"name", "run"})
-        each = spec.get("each", [{}])
-        if isinstance(each, str):
-            if each not in lists:
-                raise ConfigError(f"{path}: {where}.each names list {each!r}, which lists does not hold")
-            each = lists[each]
+        each = spec_file.lists.get(spec.each) if isinstance(spec.each, str) else spec.each or [{}]
+        if each is None:
+            raise ConfigError(f"{path}: {where}.each names list {spec.each!r}, which lists does not hold")
         if not isinstance(each, list) or not each or not all(isinstance(e, dict) for e in each):
             raise ConfigError(f"{path}: {where}.each must be a non-empty list of variable mappings")
-        env = spec.get("env") or {}
-        if not isinstance(env, dict):
-            raise ConfigError(f"{path}: {where}.env must be a mapping of variable -> value")
         for j, local in enumerate(each):
             names = {**base_vars, **{str(k): str(v) for k, v in local.items()}}
-            at = f"{where}" + (f" (each[{j}])" if "each" in spec else "")
-            name = _subst(str(spec["name"]), names, path, f"{at}.name")
-            text = shlex.split(_subst(str(spec["run"]), names, path, f"{at}.run"))
+            at = where + (f" (each[{j}])" if spec.each is not None else "")
+            text = shlex.split(_subst(spec.run, names, path, f"{at}.run"))
             argv = [_config_token(t, path.parent) for t in text]
-            stages.append(PipelineStage(name, argv, text, _out_of(argv, out, path, at),
-                                        {str(k): str(v) for k, v in env.items()}))
+            stages.append(PipelineStage(_subst(spec.name, names, path, f"{at}.name"), argv, text,
+                                        _out_of(argv, out, path, at), {str(k): str(v) for k, v in spec.env.items()}))
     _distinct(path, stages)
     return stages
-
-
-def _keys(path: Path, where: str, data: dict[str, Any], known: set[str], required: set[str]) -> None:
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"{path}: {where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
-    missing = sorted(required - set(data))
-    if missing:
-        raise ConfigError(f"{path}: {where}: missing key {missing[0]!r}")
 
 
 def _subst(text: str, names: dict[str, str], path: Path, where: str) -> str:
@@ -136,13 +132,10 @@ def _subst(text: str, names: dict[str, str], path: Path, where: str) -> str:
 
 
 def _config_token(token: str, base: Path) -> str:
-    """A config file named by its name (no such path here): beside the pipeline file, else in configs/."""
-    if not token.endswith((".yaml", ".yml")) or Path(token).exists() or "=" in token:
+    """A YAML file named by its name (``vqbet.yaml``): as the demo resolves one (``resolve_config_name``)."""
+    if not token.endswith((".yaml", ".yml")) or "=" in token:
         return token
-    for folder in (base, default_config_path("")):
-        if (folder / token).is_file():
-            return str(folder / token)
-    return token
+    return resolve_config_name(token, base)
 
 
 def _out_of(argv: list[str], out: Path, path: Path, where: str) -> Path:
@@ -217,8 +210,7 @@ def run_pipeline(stages: list[PipelineStage], root: Path, until: str | None = No
         train = argv[:1] == ["train"]
         runner.run_all([Stage(stage.name, argv, stage.out, str(stage.record(root)),
                               resume=[*argv, "--resume"] if train else None, env=stage.env or None)])
-        write_json(stage.record(root), {"stage": stage.name, "pipeline_command": stage.text, "command": argv,
-                                        "seconds": round(runner.times.get(stage.name, 0.0), 1)})
+        write_json(stage.record(root), {"stage": stage.name, "pipeline_command": stage.text, "command": argv})
         ran += 1
     return ran
 
@@ -237,12 +229,11 @@ def stage_table(stages: list[PipelineStage], root: Path) -> str:
     times = StageRunner(root, tag="pipeline").times
     rows = ["| # | stage | state | seconds | command |", "|---|---|---|---|---|"]
     for i, s in enumerate(stages, 1):
-        done = s.record(root).is_file()
         try:
-            state = "to do" if not done else "done" if is_done(s, root) else "to do"
+            state = "done" if is_done(s, root) else "to do"
         except DrivebetError:
             state = "done with another command"
-        sec = f"{times[s.name]:.0f}" if done and s.name in times else ""
+        sec = f"{times[s.name]:.0f}" if state != "to do" and s.name in times else ""
         rows.append(f"| {i} | {s.name} | {state} | {sec} | `drivebet {shlex.join(s.argv)}` |")
     return "\n".join(rows)
 
@@ -275,7 +266,6 @@ def run(args: argparse.Namespace) -> int:
     if args.list:
         print(stage_table(stages, out))
         return 0
-    _stop_index(stages, args.until)
     ran = run_pipeline(stages, out, args.until)
     print(f"[pipeline] {ran} stage(s) run; {sum(s.record(out).is_file() for s in stages)} of {len(stages)} done")
     print(stage_table(stages, out))

@@ -105,7 +105,7 @@ def test_an_interrupted_seed_group_resumes_and_one_without_a_checkpoint_starts_a
 
 
 @pytest.mark.parametrize("change,message", [
-    (("  - name: build\n", "  - name: build\n    retry: 2\n"), "stages[1]: unknown key 'retry'"),
+    (("  - name: build\n", "  - name: build\n    retry: 2\n"), "unknown config key stages[1].retry"),
     (("--episodes ${episodes}", "--episodes ${laps}"), "stages[0] (each[0]).run: unknown variable ${laps}"),
     (("--seed ${seed+1}", "--seed ${part+1}"), "${part+1} needs an integer, part is 'a'"),
     (("--out ${out}/samples", "--out /elsewhere/samples"), "writes --out /elsewhere/samples, outside"),

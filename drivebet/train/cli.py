@@ -93,10 +93,15 @@ def run_seeds(args: argparse.Namespace, overrides: list[str]) -> int:
     return 0
 
 
+def _override_key(override: str) -> str:
+    """The key of a ``--set KEY=VALUE`` override."""
+    return override.partition("=")[0].strip()
+
+
 def init_per_seed(overrides: list[str], seed: int) -> list[str]:
     """``overrides`` for seed ``seed``'s run of a group: a ``train.init`` that names a seed group becomes that
     group's run of the same seed (a ConfigError when the group has none); a single run stays as it is."""
-    inits = [i for i, o in enumerate(overrides) if o.partition("=")[0].strip() == "train.init"]
+    inits = [i for i, o in enumerate(overrides) if _override_key(o) == "train.init"]
     if not inits:
         return list(overrides)
     init = overrides[inits[-1]].partition("=")[2].strip()
@@ -113,7 +118,7 @@ def check_seeds(seeds: list[int], overrides: list[str]) -> list[int]:
     twice = sorted({s for s in seeds if seeds.count(s) > 1})
     if twice:
         raise ConfigError(f"--seeds: seed {twice[0]} is given twice in {seeds}")
-    fixed = [o for o in overrides if o.partition("=")[0].strip() == "train.seed"]
+    fixed = [o for o in overrides if _override_key(o) == "train.seed"]
     if fixed:
         raise ConfigError(f"--seeds: --set {fixed[0]} fixes the seed of every run; --seeds sets train.seed per run")
     return list(seeds)

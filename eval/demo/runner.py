@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivebet.checkpoint import CHECKPOINT_DIR
 from drivebet.errors import DrivebetError
 from drivebet.io import write_json
 from eval.demo.stages import TRAIN_DONE, Stage
@@ -138,7 +139,7 @@ def _command(stage: Stage) -> list[str]:
     interrupted before its first checkpoint is removed and starts afresh."""
     if stage.resume is None:
         return stage.command
-    if (stage.output / "checkpoint").exists() or any(stage.output.glob("seed-*/checkpoint")):
+    if (stage.output / CHECKPOINT_DIR).exists() or any(stage.output.glob(f"seed-*/{CHECKPOINT_DIR}")):
         return stage.resume
     if stage.output.exists():
         shutil.rmtree(stage.output)  # nothing to keep

@@ -40,13 +40,13 @@ def demo_stages(cfg: DemoConfig, out: Path, base: Path) -> list[Stage]:
     runs = {"vqbet": out / "runs" / "vqbet", "mlp": out / "runs" / "mlp"}
     stages = [
         *recordings,
-        Stage("build samples", ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs),
+        Stage("build samples", ["data", "build", "--config", resolve_config_name(cfg.samples, base), "--logs", *map(str, logs),
                                 "--out", str(samples)], samples, "manifest.json", logs),
         # every training runs at a fixed thread count (train.threads: the configs' 1, the demo's 2), so its bits
         # do not depend on the machine's cores or on the job beside it (the C kernels: on the CPU's instruction set)
-        _train_stage("train mlp", runs["mlp"], samples, _resolve(cfg.mlp.config, base), cfg.mlp.overrides,
+        _train_stage("train mlp", runs["mlp"], samples, resolve_config_name(cfg.mlp.config, base), cfg.mlp.overrides,
                      background=cfg.side_by_side, kernels=cfg.mlp.kernels),
-        _train_stage("train vqbet", runs["vqbet"], samples, _resolve(cfg.vqbet.config, base), cfg.vqbet.overrides,
+        _train_stage("train vqbet", runs["vqbet"], samples, resolve_config_name(cfg.vqbet.config, base), cfg.vqbet.overrides,
                      kernels=cfg.vqbet.kernels),
     ]
     if cfg.dagger.episodes:
@@ -79,11 +79,11 @@ def _dagger_stages(cfg: DemoConfig, out: Path, base: Path, logs: tuple[Path, ...
     drive = ["data", "dagger", "--planner", f"vqbet={runs['vqbet']}", "--env", cfg.closed_loop.env, "--episodes",
              str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s),
              "--anticipate-s", str(d.anticipate_s), "--out",
-             str(dagger_logs), "--config", _resolve(cfg.closed_loop.config, base), "--workers", str(d.workers),
+             str(dagger_logs), "--config", resolve_config_name(cfg.closed_loop.config, base), "--workers", str(d.workers),
              "--no-progress", *_set_args(d.label_overrides)]
-    build = ["data", "build", "--config", _resolve(cfg.samples, base), "--logs", *map(str, logs), str(dagger_logs),
+    build = ["data", "build", "--config", resolve_config_name(cfg.samples, base), "--logs", *map(str, logs), str(dagger_logs),
              "--out", str(samples_d1)]
-    train = _train_stage("DAgger round 1: train", runs["vqbet_dagger1"], samples_d1, _resolve(cfg.vqbet.config, base),
+    train = _train_stage("DAgger round 1: train", runs["vqbet_dagger1"], samples_d1, resolve_config_name(cfg.vqbet.config, base),
                          [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}", f"train.repeat={{dagger: {d.repeat}}}",
                           *d.overrides], background=True, reads=(runs["vqbet"],), kernels=cfg.vqbet.kernels)
     return [Stage("DAgger round 1: drive", drive, dagger_logs, "scenes.json", (runs["vqbet"],)),
@@ -96,10 +96,10 @@ def _evaluation_stages(cfg: DemoConfig, out: Path, base: Path, samples: Path, ru
     """Behaviour probes, the open-loop report on the test split and closed-loop driving (and the DAgger round's)."""
     learned = {"vqbet": runs["vqbet"], "mlp": runs["mlp"]}
     probes = ["eval", "probes", *_planners(learned), "--out", str(out / "probes"),
-              "--config", _resolve(cfg.probes.config, base), "--no-progress"]
+              "--config", resolve_config_name(cfg.probes.config, base), "--no-progress"]
     with_d1 = {**learned, "cv": None, **({"vqbet_dagger1": runs["vqbet_dagger1"]} if "vqbet_dagger1" in runs else {})}
     open_loop = ["eval", "open-loop", "--data", str(samples), "--split", "test", "--out", str(out / "open_loop"),
-                 "--config", _resolve(cfg.open_loop.config, base), "--samples", str(cfg.open_loop.samples),
+                 "--config", resolve_config_name(cfg.open_loop.config, base), "--samples", str(cfg.open_loop.samples),
                  *_planners(with_d1)]
     stages = [Stage("behaviour probes", probes, out / "probes", "metrics.json", tuple(learned.values())),
               Stage("open-loop evaluation", open_loop, out / "open_loop", "metrics.json",
@@ -130,14 +130,14 @@ def _hard_closed_loop_stages(cfg: DemoConfig, out: Path, base: Path, samples: Pa
     if s.scenarios:
         command = ["eval", "scenarios", "--suite", s.suite, *[a for n in s.scenarios for a in ("--scenario", n)],
                    *learned, "--data", str(samples), "--episodes", str(s.episodes), "--seed", str(s.seed),
-                   "--out", str(out / "scenarios"), "--config", _resolve(cfg.closed_loop.config, base),
+                   "--out", str(out / "scenarios"), "--config", resolve_config_name(cfg.closed_loop.config, base),
                    "--workers", str(s.workers), "--no-progress"]
         stages.append(Stage("scenario suite (slice)", command, out / "scenarios", "metrics.json", reads))
     r = cfg.replay
     if r.episodes:
         command = ["eval", "replay", "--logs", *map(str, logs), "--data", str(samples), "--split", "test", *learned,
                    "--mode", r.mode, "--horizon-s", str(r.horizon_s), "--episodes", str(r.episodes),
-                   "--out", str(out / "replay"), "--config", _resolve(cfg.closed_loop.config, base),
+                   "--out", str(out / "replay"), "--config", resolve_config_name(cfg.closed_loop.config, base),
                    "--workers", str(r.workers)]
         stages.append(Stage(f"log replay ({r.mode}, test scenes)", command, out / "replay", "metrics.json",
                             (*reads, *logs)))
@@ -156,7 +156,7 @@ def _train_stage(name: str, run_dir: Path, samples: Path, config: str, overrides
 def _record_command(command: str, stage: SourceStage, seed: int, out: Path, base: Path) -> list[str]:
     """`drivebet data record-highway / record-sumo` arguments of one recording stage."""
     count = "--episodes" if command == "record-highway" else "--scenes"
-    return ["data", command, "--config", _resolve(stage.config, base), count, str(stage.count), "--seed", str(seed),
+    return ["data", command, "--config", resolve_config_name(stage.config, base), count, str(stage.count), "--seed", str(seed),
             "--workers", str(stage.workers), "--out", str(out), *_set_args(stage.overrides)]
 
 
@@ -164,7 +164,7 @@ def _closed_loop_command(cfg: DemoConfig, base: Path, planners: list[str], sampl
     """`drivebet eval closed-loop` of the given ``--planner`` arguments on the demo's seeded episodes."""
     c = cfg.closed_loop
     return ["eval", "closed-loop", *planners, "--data", str(samples), "--env", c.env, "--episodes", str(c.episodes),
-            "--seed", str(c.seed), "--out", str(out), "--config", _resolve(c.config, base), "--workers", str(c.workers),
+            "--seed", str(c.seed), "--out", str(out), "--config", resolve_config_name(c.config, base), "--workers", str(c.workers),
             *(["--video"] if c.video else []), *_set_args(c.overrides)]
 
 
@@ -183,8 +183,9 @@ def _set_args(overrides: list[str]) -> list[str]:
     return [a for o in overrides for a in ("--set", o)]
 
 
-def _resolve(name: str, base: Path) -> str:
-    """A config named in the demo config: relative to the demo config's folder, else configs/."""
+def resolve_config_name(name: str, base: Path) -> str:
+    """A config named in a demo or pipeline file: as given where that path exists, else relative to the file's
+    folder ``base``, else configs/."""
     p = Path(name)
     if p.is_absolute() or p.is_file():
         return str(p)
