@@ -9,9 +9,9 @@ from functools import partial
 from typing import Any
 
 import numpy as np
-from highway_env.road.lane import StraightLane
 
 from data_tools.highway.env import SIM_DT
+from data_tools.highway.fast_road import lane_coordinates
 from drivebet.config import require
 
 
@@ -175,12 +175,11 @@ def _neighbours_anticipating(road: Any, horizon_s: float, vehicle: Any, lane_ind
     s = lane.local_coordinates(vehicle.position)[0]
     s_front = np.inf if front is None else lane.local_coordinates(front.position)[0]
     s_rear = -np.inf if rear is None else lane.local_coordinates(rear.position)[0]
-    for v in _near_lane(road.vehicles, lane, s_rear, s_front):
-        if v is vehicle or v is front or v is rear:
+    for v, (_, s_v, lat_v, _) in zip(road.vehicles, lane_coordinates(road, lane, road.vehicles), strict=True):
+        if v is vehicle or v is front or v is rear or not (s_rear < s_v < s_front):
             continue
-        s_v, lat_v = lane.local_coordinates(v.position)
         half = 0.5 * lane.width_at(s_v)
-        if not (s_rear < s_v < s_front) or abs(lat_v) > 3.0 * half:
+        if abs(lat_v) > 3.0 * half:
             continue
         across = v.speed * np.sin(v.heading - lane.heading_at(s_v))
         if abs(lat_v + horizon_s * across) > half:
@@ -190,15 +189,3 @@ def _neighbours_anticipating(road: Any, horizon_s: float, vehicle: Any, lane_ind
         else:
             rear, s_rear = v, s_v
     return front, rear
-
-
-def _near_lane(vehicles: list, lane: Any, lo: float, hi: float) -> list:
-    """Those of ``vehicles`` (in order) that may lie between ``lo`` and ``hi`` m along ``lane`` and within 1.5 widths
-    of its centre: on a StraightLane (not a SineLane) one projection of all positions at once, kept with 1 mm to
-    spare (the caller tests each exactly, with the lane's own ``local_coordinates``); on any other lane all of them."""
-    if type(lane) is not StraightLane or not vehicles:  # a SineLane: another lateral coordinate
-        return vehicles
-    d = np.array([v.position for v in vehicles]) - lane.start
-    s, lat = d @ lane.direction, d @ lane.direction_lateral
-    keep = (s > lo - 1e-3) & (s < hi + 1e-3) & (np.abs(lat) <= 1.5 * lane.width + 1e-3)
-    return [vehicles[i] for i in np.flatnonzero(keep)]
