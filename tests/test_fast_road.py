@@ -17,6 +17,7 @@ from data_tools.highway.record import HighwayRecordConfig, record_episode
 from drivebet.config import default_config_path, load_config
 
 ORIGINAL_SEARCH = fast_road.ORIGINAL["neighbour_vehicles"]
+ORIGINAL_DISTANCE = fast_road.ORIGINAL["lane_distance_to"]
 
 
 @pytest.fixture
@@ -32,12 +33,16 @@ def _lane_indices(road):
 
 
 def _assert_same_answers(road):
-    """For every vehicle and every lane of the road: drivebet's search answers highway-env's."""
+    """For every vehicle and every lane of the road: drivebet's search answers highway-env's, and the distances
+    along the lane to every other vehicle and object are highway-env's to the bit."""
     lanes = _lane_indices(road)
     for v in road.vehicles:
         for lane_index in [None, *lanes]:
             assert fast_road.neighbour_vehicles(road, v, lane_index) == ORIGINAL_SEARCH(road, v, lane_index), \
                 (v, lane_index)
+        for lane in [None, *(road.network.get_lane(i) for i in lanes)]:
+            mine = [fast_road.lane_distance_to(v, u, lane) for u in road.vehicles + road.objects]
+            assert mine == [ORIGINAL_DISTANCE(v, u, lane) for u in road.vehicles + road.objects]
 
 
 @pytest.mark.parametrize("env_id", ["highway-fast-v0", "merge-v0", LANE_DROP])

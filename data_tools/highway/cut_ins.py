@@ -172,9 +172,9 @@ def _neighbours_anticipating(road: Any, horizon_s: float, vehicle: Any, lane_ind
     if not lane_index:
         return front, rear
     lane = road.network.get_lane(lane_index)
-    s = lane.local_coordinates(vehicle.position)[0]
-    s_front = np.inf if front is None else lane.local_coordinates(front.position)[0]
-    s_rear = -np.inf if rear is None else lane.local_coordinates(rear.position)[0]
+    s = lane_coordinates(road, lane, [vehicle])[0][1]
+    s_front = np.inf if front is None else lane_coordinates(road, lane, [front])[0][1]
+    s_rear = -np.inf if rear is None else lane_coordinates(road, lane, [rear])[0][1]
     for v, (_, s_v, lat_v, _) in zip(road.vehicles, lane_coordinates(road, lane, road.vehicles), strict=True):
         if v is vehicle or v is front or v is rear or not (s_rear < s_v < s_front):
             continue

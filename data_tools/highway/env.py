@@ -30,7 +30,7 @@ import highway_env  # noqa: E402,F401  (registers the envs with gymnasium)
 from data_tools.highway.fast_road import install as _install_fast_road  # noqa: E402
 from data_tools.highway.lane_drop import ENV_ID as LANE_DROP  # noqa: E402  (registers drivebet's lane drop)
 
-_install_fast_road()  # highway-env's neighbour search and collision loop, same answers, less time (fast_road.py)
+_install_fast_road()  # highway-env's neighbour search, gaps and collision loop: same answers, less time
 
 SIM_HZ = 10
 SIM_DT = 1.0 / SIM_HZ

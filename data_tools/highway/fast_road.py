@@ -1,19 +1,21 @@
-"""highway-env's two hot loops, with the same answers in less time: ``Road.neighbour_vehicles`` and ``Road.step``.
+"""highway-env's hot loops, with the same answers in less time: ``Road.neighbour_vehicles``, ``Road.step`` and
+``RoadObject.lane_distance_to``.
 
 Profiled while recording (docs/results/2026-12-24-pipeline-and-demo-time.md), highway-env's neighbour search is
 ~30 % of a simulation step: every IDM's leader, MOBIL's gaps and the expert's checks (~23 searches a step on
 highway-fast-v0) each project every vehicle onto the lanes asked about with ``lane.local_coordinates``, although a
-vehicle's coordinates on a lane change only when it moves. ``neighbour_vehicles`` here keeps, on each road, each
+vehicle's coordinates on a lane change only when it moves. ``lane_coordinates`` here keeps, on each road, each
 lane's coordinates of each vehicle with the position they were computed at, and recomputes them when the position
-differs (a plain comparison of two floats): the lane's own ``local_coordinates`` / ``on_lane`` of the same
-position, so every number and every decision is highway-env's. ``step`` skips the collision pairs whose distance
-rules a contact out by more than a millimetre (one numpy distance matrix instead of ~200 ``_is_colliding`` calls),
-leaving highway-env's test, in highway-env's order, to all the others: a skipped pair is one its spherical
-pre-check would have returned from with no effect.
+differs (a comparison of two floats): the lane's own ``local_coordinates`` / ``on_lane`` of the same position, so
+every number and every decision is highway-env's. The search and IDM's gap (``lane_distance_to``) read it.
+``step`` skips the collision pairs whose distance rules a contact out by more than a millimetre (one numpy distance
+matrix instead of ~200 ``_is_colliding`` calls), leaving highway-env's test, in highway-env's order, to all the
+others: a skipped pair is one its spherical pre-check would have returned from with no effect.
 
 ``install()`` (run on import of ``data_tools.highway.env``, where every drivebet highway-env simulation is made)
-puts both on highway-env's ``Road`` class; ``ORIGINAL`` keeps highway-env's. tests/test_fast_road.py checks the
-answers against highway-env's on every road drivebet simulates, and that recordings keep their bytes.
+puts the three on highway-env's classes; ``ORIGINAL`` keeps highway-env's. tests/test_fast_road.py checks the
+answers against highway-env's on every road drivebet simulates, and that recordings keep their bytes;
+``python -m data_tools.highway.bench --against-highway-env N`` times both.
 """
 
 from __future__ import annotations
@@ -22,9 +24,10 @@ from typing import Any
 
 import numpy as np
 from highway_env.road.road import Road
-from highway_env.vehicle.objects import Landmark
+from highway_env.vehicle.objects import Landmark, RoadObject
 
-ORIGINAL = {"neighbour_vehicles": Road.neighbour_vehicles, "step": Road.step}
+ORIGINAL = {"neighbour_vehicles": Road.neighbour_vehicles, "step": Road.step,
+            "lane_distance_to": RoadObject.lane_distance_to}
 
 # a pair is left to highway-env's own test unless its distance exceeds the pre-check's bound by this much, m
 # (the matrix's square roots may round differently from numpy.linalg.norm's in the last bit)
@@ -104,7 +107,7 @@ def neighbour_vehicles(self: Any, vehicle: Any, lane_index: Any = None) -> tuple
     if not lane_index:
         return None, None
     lane = self.network.get_lane(lane_index)
-    s = lane.local_coordinates(vehicle.position)[0]
+    s = lane_coordinates(self, lane, [vehicle])[0][1]
     s_front = s_rear = None
     v_front = v_rear = None
     lanes_offsets = _search_lanes(self, lane_index, lane)
@@ -154,13 +157,29 @@ def step(self: Any, dt: float) -> None:
             vehicle.handle_collisions(others[j], dt)  # j < n: a later vehicle, else an object, as highway-env
 
 
+def lane_distance_to(self: Any, other: Any, lane: Any = None) -> float:
+    """highway-env's ``RoadObject.lane_distance_to`` (``other``'s longitudinal coordinate on ``lane``, default this
+    object's lane, less this object's; IDM's gap to its leader) from the road's memoised coordinates."""
+    if not other:
+        return np.nan
+    if not lane:
+        assert self.lane is not None
+        lane = self.lane
+    if self.road is None:
+        return ORIGINAL["lane_distance_to"](self, other, lane)
+    theirs, mine = lane_coordinates(self.road, lane, [other, self])
+    return theirs[1] - mine[1]
+
+
 def install() -> None:
-    """Put the two on highway-env's ``Road`` (idempotent)."""
+    """Put the three on highway-env's ``Road`` and ``RoadObject`` (idempotent)."""
     Road.neighbour_vehicles = neighbour_vehicles
     Road.step = step
+    RoadObject.lane_distance_to = lane_distance_to
 
 
 def uninstall() -> None:
-    """highway-env's own two back (benchmarks and the equality tests)."""
+    """highway-env's own three back (benchmarks and the equality tests)."""
     Road.neighbour_vehicles = ORIGINAL["neighbour_vehicles"]
     Road.step = ORIGINAL["step"]
+    RoadObject.lane_distance_to = ORIGINAL["lane_distance_to"]
