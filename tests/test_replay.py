@@ -292,3 +292,27 @@ def test_episodes_are_spread_over_the_selection_first_and_last_included():
     assert spread(items, 4) == [0, 3, 6, 9] and spread(items, 2) == [0, 9]
     with pytest.raises(ConfigError, match="11 asked, the selection holds 10"):
         spread(items, 11)
+
+
+def test_the_leader_search_box_keeps_every_leader(highway_log, follower_log, monkeypatch):
+    """Reactive replay with the ego braking to a standstill (its followers must find it, and the cars behind them
+    their leaders): testing only the pairs inside each agent's path box gives every agent the very states of
+    testing every pair, step for step."""
+    import eval.replay.idm as idm
+
+    def agents_of(log, episode, mode="reactive"):
+        states = []
+        run_episode(Stopping(ObservationConfig()), source(log, mode), 0, episode, CFG,
+                    on_step=lambda world, *_: states.append(world.agents()[0].copy()))
+        return np.array(states)
+
+    episodes = ((highway_log, 0), (highway_log, 1), (highway_log, 2), (follower_log, 0))
+    runs = {}
+    for box in (True, False):
+        monkeypatch.setattr(idm, "LEADER_BOX", box)
+        runs[box] = [agents_of(log, episode) for log, episode in episodes]
+    for (log, episode), fast, every in zip(episodes, runs[True], runs[False], strict=True):
+        assert np.array_equal(fast, every)
+        logged = agents_of(log, episode, "non-reactive")
+        n = min(len(fast), len(logged))
+        assert not np.array_equal(fast[:n], logged[:n])   # some agent left its log: leaders were found, braked for

@@ -74,6 +74,9 @@ from drivebet.road_search import run_starts
 
 IDM_MODELS = ("idm", "idm+")
 _SPAN = 1e7   # m: longer than any path, so (agent, arc) search keys of different agents never mix
+# test only the (agent, object) pairs whose object lies in the box around the agent's path samples (``_leaders``);
+# False tests them all: the same leaders, ~2x slower (the reference of tests/test_replay.py)
+LEADER_BOX = True
 
 
 @dataclass
@@ -253,22 +256,7 @@ class IDMAgents:
         offsets = (np.arange(round(cfg.lookahead_m / cfg.step_m)) + 0.5) * cfg.step_m       # (K,)
         p, h, _, on = self._at(np.repeat(act[:, None], len(offsets), axis=1),
                                self.s[act, None] + offsets[None, :])                        # (n, K, 2), (n, K)
-        c, sn = np.cos(h[a]), np.sin(h[a])                                                  # (P, K)
-        dx = objects[o, 0, None] - p[a, :, 0]
-        dy = objects[o, 1, None] - p[a, :, 1]
-        u = c * dx + sn * dy                                                                # along the path there
-        w = -sn * dx + c * dy                                                               # across it
-        seen = (np.abs(u) <= 0.5 * cfg.step_m) & (np.abs(w) <= 0.5 * (size[a, 1] + objects[o, 6])[:, None]) & on[a]
-        along = np.where(seen, offsets[None, :] + u, np.inf)
-        k = np.argmin(along, axis=1)                                                        # nearest path sample hit
-        pair = np.arange(len(a))
-        gap_p = along[pair, k] - 0.5 * (size[a, 0] + objects[o, 5])                         # inf where unseen
-        v_lead_p = speeds[o] * np.cos(objects[o, 2] - h[a, k])
-        order = np.lexsort((gap_p, a))
-        first = order[run_starts(a[order])]                                                 # each agent's leader
-        gap = np.full(len(act), np.inf)
-        v_lead = np.zeros(len(act))
-        gap[a[first]], v_lead[a[first]] = gap_p[first], v_lead_p[first]
+        gap, v_lead = self._leaders(act, objects, speeds, a, o, offsets, p, h, on)
         _, _, logged, _ = self._at(act, self.s[act])
         v0 = np.maximum(logged, cfg.min_desired_speed)
         v = self.v[act]
@@ -280,6 +268,43 @@ class IDMAgents:
         raw = np.minimum(free, 1.0 - interaction) if cfg.model == "idm+" else free - interaction
         accel[act] = np.clip(cfg.max_accel * raw, -cfg.max_decel, cfg.max_accel)
         return accel
+
+    def _leaders(self, act: np.ndarray, objects: np.ndarray, speeds: np.ndarray, a: np.ndarray, o: np.ndarray,
+                 offsets: np.ndarray, p: np.ndarray, h: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) bumper gap to and speed along the path of each active agent's leader (inf and 0: none) among the
+        candidate pairs ``a`` (into ``act``), ``o`` (into ``objects`` (M, 7), moving at ``speeds``), seen at the
+        path samples ``p`` (n, K, 2) with headings ``h`` (n, K) and ``on`` (n, K) the samples on the path.
+
+        A pair whose object lies outside the box around the agent's samples on the path, grown by what the
+        search allows (half a step along plus half the two widths across, 1 mm to spare), cannot be seen at any
+        sample, so only the others are tested: the leaders, and the order among ties, of testing them all."""
+        cfg = self.cfg
+        lo = np.where(on[..., None], p, np.inf).min(axis=1)                                # (n, 2); an agent with
+        hi = np.where(on[..., None], p, -np.inf).max(axis=1)                               # no sample on: empty
+        size = self.size[act]
+        if LEADER_BOX:
+            grow = 0.5 * cfg.step_m + 0.5 * (size[a, 1] + objects[o, 6]) + 1e-3
+            inside = np.all((objects[o, :2] >= lo[a] - grow[:, None]) & (objects[o, :2] <= hi[a] + grow[:, None]),
+                            axis=1)
+            a, o = a[inside], o[inside]
+        c, sn = np.cos(h[a]), np.sin(h[a])                                                  # (P, K)
+        dx = objects[o, 0, None] - p[a, :, 0]
+        dy = objects[o, 1, None] - p[a, :, 1]
+        u = c * dx + sn * dy                                                                # along the path there
+        w = -sn * dx + c * dy                                                               # across it
+        seen = (np.abs(u) <= 0.5 * cfg.step_m) & (np.abs(w) <= 0.5 * (size[a, 1] + objects[o, 6])[:, None]) & on[a]
+        along = np.where(seen, offsets[None, :] + u, np.inf)
+        k = np.argmin(along, axis=1)                                                        # nearest path sample hit
+        pair = np.arange(len(a))
+        gap_p = along[pair, k] - 0.5 * (size[a, 0] + objects[o, 5])                         # inf where unseen
+        v_lead_p = speeds[o] * np.cos(objects[o, 2] - h[a, k])
+        gap = np.full(len(act), np.inf)
+        v_lead = np.zeros(len(act))
+        if len(a):
+            order = np.lexsort((gap_p, a))
+            first = order[run_starts(a[order])]                                             # each agent's leader
+            gap[a[first]], v_lead[a[first]] = gap_p[first], v_lead_p[first]
+        return gap, v_lead
 
     def _merge_stops(self, act: np.ndarray, objects: np.ndarray, speeds: np.ndarray, a: np.ndarray, o: np.ndarray,
                      offsets: np.ndarray, on: np.ndarray) -> np.ndarray:
