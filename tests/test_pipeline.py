@@ -145,7 +145,7 @@ def test_the_planner_pipeline_runs_the_commands_of_issue_27s_rounds(tmp_path):
     labellers, the fine-tunes' starting runs and pool weights."""
     out = tmp_path / "pl"
     stages = {s.name: s for s in load_pipeline(default_config_path("pipelines/planner.yaml"), out)}
-    assert len(stages) == 76
+    assert len(stages) == 82
 
     def cmd(name):
         return shlex.join(stages[name].text)

@@ -2,7 +2,8 @@
 # Greedy command-conditioned VQ-BeT (+route) in three training seeds: the demo's recordings and the diverse ones
 # (2-5 lanes, densities 0.5-2.5, lane drops, merges, 40 SUMO scenes), then four DAgger rounds in the hard suite's
 # scenarios, each driven by the previous round's runs and labelled by the recorded teacher's rule, then the report
-# (probes, the suite, open loop on the demo's test scenes, log replay). Sessions 15-19 ran these commands by hand
+# (probes, the suite, open loop on the demo's test scenes and on new-seed SUMO and highway scenes, log replay).
+# Sessions 15-19 ran these commands by hand
 # (docs/results/2026-12-24-*.md, every figure there); this file is that chain with the same seeds and options.
 # Cost on a 2-core AMD EPYC without AVX-512 (2026-12-24, `--list` gives each stage's seconds once run):
 # recordings and builds about 32 min, the MLP and the three base trainings about 45 min, each DAgger round 40-60
@@ -158,3 +159,15 @@ stages:
       - {logset: highway, mode: non-reactive}
       - {logset: highway, mode: reactive}
     run: eval replay --logs ${out}/logs/${logset} --split test --data ${out}/samples/demo --planner vq+route=${out}/runs/r4 --mode ${mode} --episodes ${replay_episodes} --workers 2 --out ${out}/report/replay_${logset}_${mode}
+  # --- open loop on scenes of seeds no recording used: issue 27 asks SUMO's L2@3 s within 2x the new highway
+  # scenes' (the issue's first measure: 1.65 m on 4 new SUMO scenes against 0.25 m on 20 new highway-fast ones) ---
+  - name: "report: record SUMO, new seeds"
+    run: data record-sumo --config sumo.yaml --scenes 8 --seed 20000 --workers 2 --out ${out}/logs/sumo_new
+  - name: "report: record highway-env, new seeds"
+    run: data record-highway --config highway-fast.yaml --episodes 20 --seed 20100 --workers 2 --set anticipate_s=1.5 --out ${out}/logs/highway_new
+  - name: "report: build the new-seed scenes, ${logset}"
+    each: [{logset: sumo_new}, {logset: highway_new}]
+    run: data build --config samples-commands.yaml --set observation.lane_ends=true --split test --workers 2 --logs ${out}/logs/${logset} --out ${out}/samples/${logset}
+  - name: "report: open loop, ${logset}"
+    each: [{logset: sumo_new}, {logset: highway_new}]
+    run: eval open-loop --data ${out}/samples/${logset} --split test --planner vq=${out}/runs/r4 --planner cv --samples 6 --set command=free --out ${out}/report/open_loop_${logset}
