@@ -91,6 +91,19 @@ def test_lane_coordinates_are_the_lanes_own_on_a_sine_lane():
     assert on == lane.on_lane(car.position, s, lat, margin=1) and xy == car.position.tolist()
 
 
+def test_a_memo_of_another_lane_under_the_same_id_is_not_used():
+    """A deep-copied road carries its original's memo, keyed by the original lanes' ids; an id freed and reused by
+    another lane must not hand that lane the other's coordinates."""
+    env = make_env("highway-fast-v0", {}, seed=6)
+    road = env.unwrapped.road
+    lane, other = road.network.get_lane(("0", "1", 0)), road.network.get_lane(("0", "1", 1))
+    car = road.vehicles[1]
+    road._lane_memo = {id(lane): ({id(car): (car.position.tolist(), 999.0, 9.0, True)}, other)}
+    ((_, s, lat, on),) = fast_road.lane_coordinates(road, lane, [car])
+    assert (s, lat) == lane.local_coordinates(car.position) and on == lane.on_lane(car.position, s, lat, margin=1)
+    env.close()
+
+
 def _state(road):
     return [(v.position.tolist(), float(v.speed), float(v.heading), v.crashed, np.asarray(v.impact).tolist())
             for v in road.vehicles]

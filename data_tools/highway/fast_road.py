@@ -42,8 +42,8 @@ def lane_coordinates(road: Any, lane: Any, objs: list) -> list[tuple[list, float
     if memo is None:
         memo = road._lane_memo = {}
     per_lane = memo.get(id(lane))
-    if per_lane is None:
-        per_lane = memo[id(lane)] = ({}, lane)  # the lane is kept alive so that its id stays its own
+    if per_lane is None or per_lane[1] is not lane:  # a deep copy of the road holds its original's ids
+        per_lane = memo[id(lane)] = ({}, lane)       # the lane is kept alive so that its id stays its own
     entries = per_lane[0]
     out = []
     for v in objs:
