@@ -80,9 +80,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="wall time to run (s)")
     parser.add_argument("--config", default=None, help="recording config (default configs/highway.yaml)")
     parser.add_argument("--against-highway-env", type=int, default=0, metavar="N",
-                        help="record N episodes with highway-env's own neighbour search, gaps and collision loop and with "
-                             "drivebet's (fast_road), alternating; print both times, the ratio and whether the tables "
-                             "are equal")
+                        help="record N episodes with highway-env's own neighbour search, gaps and collision loop "
+                             "and with drivebet's (fast_road), alternating; print both times, the ratio and whether "
+                             "the tables are equal")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a recording config key (with --against-highway-env)")
     args = parser.parse_args()

@@ -40,14 +40,14 @@ def demo_stages(cfg: DemoConfig, out: Path, base: Path) -> list[Stage]:
     runs = {"vqbet": out / "runs" / "vqbet", "mlp": out / "runs" / "mlp"}
     stages = [
         *recordings,
-        Stage("build samples", ["data", "build", "--config", resolve_config_name(cfg.samples, base), "--logs", *map(str, logs),
-                                "--out", str(samples)], samples, "manifest.json", logs),
+        Stage("build samples", ["data", "build", "--config", resolve_config_name(cfg.samples, base),
+                                "--logs", *map(str, logs), "--out", str(samples)], samples, "manifest.json", logs),
         # every training runs at a fixed thread count (train.threads: the configs' 1, the demo's 2), so its bits
         # do not depend on the machine's cores or on the job beside it (the C kernels: on the CPU's instruction set)
-        _train_stage("train mlp", runs["mlp"], samples, resolve_config_name(cfg.mlp.config, base), cfg.mlp.overrides,
-                     background=cfg.side_by_side, kernels=cfg.mlp.kernels),
-        _train_stage("train vqbet", runs["vqbet"], samples, resolve_config_name(cfg.vqbet.config, base), cfg.vqbet.overrides,
-                     kernels=cfg.vqbet.kernels),
+        _train_stage("train mlp", runs["mlp"], samples, resolve_config_name(cfg.mlp.config, base),
+                     cfg.mlp.overrides, background=cfg.side_by_side, kernels=cfg.mlp.kernels),
+        _train_stage("train vqbet", runs["vqbet"], samples, resolve_config_name(cfg.vqbet.config, base),
+                     cfg.vqbet.overrides, kernels=cfg.vqbet.kernels),
     ]
     if cfg.dagger.episodes:
         runs["vqbet_dagger1"] = out / "runs" / "vqbet_dagger1"
@@ -79,11 +79,12 @@ def _dagger_stages(cfg: DemoConfig, out: Path, base: Path, logs: tuple[Path, ...
     drive = ["data", "dagger", "--planner", f"vqbet={runs['vqbet']}", "--env", cfg.closed_loop.env, "--episodes",
              str(d.episodes), "--seed", str(d.seed), "--label-every-s", str(d.label_every_s),
              "--anticipate-s", str(d.anticipate_s), "--out",
-             str(dagger_logs), "--config", resolve_config_name(cfg.closed_loop.config, base), "--workers", str(d.workers),
-             "--no-progress", *_set_args(d.label_overrides)]
-    build = ["data", "build", "--config", resolve_config_name(cfg.samples, base), "--logs", *map(str, logs), str(dagger_logs),
-             "--out", str(samples_d1)]
-    train = _train_stage("DAgger round 1: train", runs["vqbet_dagger1"], samples_d1, resolve_config_name(cfg.vqbet.config, base),
+             str(dagger_logs), "--config", resolve_config_name(cfg.closed_loop.config, base),
+             "--workers", str(d.workers), "--no-progress", *_set_args(d.label_overrides)]
+    build = ["data", "build", "--config", resolve_config_name(cfg.samples, base), "--logs", *map(str, logs),
+             str(dagger_logs), "--out", str(samples_d1)]
+    train = _train_stage("DAgger round 1: train", runs["vqbet_dagger1"], samples_d1,
+                         resolve_config_name(cfg.vqbet.config, base),
                          [*cfg.vqbet.overrides, f"train.init={runs['vqbet']}", f"train.repeat={{dagger: {d.repeat}}}",
                           *d.overrides], background=True, reads=(runs["vqbet"],), kernels=cfg.vqbet.kernels)
     return [Stage("DAgger round 1: drive", drive, dagger_logs, "scenes.json", (runs["vqbet"],)),
@@ -156,16 +157,16 @@ def _train_stage(name: str, run_dir: Path, samples: Path, config: str, overrides
 def _record_command(command: str, stage: SourceStage, seed: int, out: Path, base: Path) -> list[str]:
     """`drivebet data record-highway / record-sumo` arguments of one recording stage."""
     count = "--episodes" if command == "record-highway" else "--scenes"
-    return ["data", command, "--config", resolve_config_name(stage.config, base), count, str(stage.count), "--seed", str(seed),
-            "--workers", str(stage.workers), "--out", str(out), *_set_args(stage.overrides)]
+    return ["data", command, "--config", resolve_config_name(stage.config, base), count, str(stage.count),
+            "--seed", str(seed), "--workers", str(stage.workers), "--out", str(out), *_set_args(stage.overrides)]
 
 
 def _closed_loop_command(cfg: DemoConfig, base: Path, planners: list[str], samples: Path, out: Path) -> list[str]:
     """`drivebet eval closed-loop` of the given ``--planner`` arguments on the demo's seeded episodes."""
     c = cfg.closed_loop
     return ["eval", "closed-loop", *planners, "--data", str(samples), "--env", c.env, "--episodes", str(c.episodes),
-            "--seed", str(c.seed), "--out", str(out), "--config", resolve_config_name(c.config, base), "--workers", str(c.workers),
-            *(["--video"] if c.video else []), *_set_args(c.overrides)]
+            "--seed", str(c.seed), "--out", str(out), "--config", resolve_config_name(c.config, base),
+            "--workers", str(c.workers), *(["--video"] if c.video else []), *_set_args(c.overrides)]
 
 
 def _vqbet_drivers(select: int, run: Path) -> list[str]:

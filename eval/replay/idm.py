@@ -279,10 +279,10 @@ class IDMAgents:
         search allows (half a step along plus half the two widths across, 1 mm to spare), cannot be seen at any
         sample, so only the others are tested: the leaders, and the order among ties, of testing them all."""
         cfg = self.cfg
-        lo = np.where(on[..., None], p, np.inf).min(axis=1)                                # (n, 2); an agent with
-        hi = np.where(on[..., None], p, -np.inf).max(axis=1)                               # no sample on: empty
         size = self.size[act]
         if LEADER_BOX:
+            lo = np.where(on[..., None], p, np.inf).min(axis=1)                            # (n, 2); an agent with
+            hi = np.where(on[..., None], p, -np.inf).max(axis=1)                           # no sample on: empty
             grow = 0.5 * cfg.step_m + 0.5 * (size[a, 1] + objects[o, 6]) + 1e-3
             inside = np.all((objects[o, :2] >= lo[a] - grow[:, None]) & (objects[o, :2] <= hi[a] + grow[:, None]),
                             axis=1)
