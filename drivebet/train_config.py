@@ -72,6 +72,13 @@ class TrainConfig:
     # this probability (before command_dropout, which may still make it free): its keep target answers both, and
     # refused-wish labelling takes exactly the stay-behind-a-slow-leader states away from "keep"
     refused_keep: float = 0.0
+    # with encoder.use_command: each stage-2 keep sample whose target keeps the lane while a car stays alongside in
+    # the lane beside (``neighbours``: within 2 m bumper to bumper, closing < 1 m/s either way) trains told towards
+    # that lane with this probability (before command_dropout): the expert never changed into it, and hindsight
+    # commands tell left / right only where the change happened, so a planner told towards a blocked lane has
+    # seen almost only changes (drivebet.train.sampling.blocked_tells); needs samples with neighbours and lanes_ahead
+    blocked_told: float = 0.0
+    repeat_blocked: int = 1          # those blocked keep samples drawn this many times per epoch
     # encoder.use_command with command_free: each stage-2 sample's hindsight command (from the ego's future lane) is
     # replaced by "free" with this probability, a pure function of (seed, step) as the batches: one model that
     # plans freely under free and follows keep / left / right when given them
@@ -97,6 +104,8 @@ class TrainConfig:
         require(_is_count(self.repeat_closing), "repeat_closing", f"must be an integer >= 1, got {self.repeat_closing}")
         require(_is_count(self.repeat_refused), "repeat_refused", f"must be an integer >= 1, got {self.repeat_refused}")
         require(0.0 <= self.refused_keep <= 1.0, "refused_keep", f"must be in [0, 1], got {self.refused_keep}")
+        require(0.0 <= self.blocked_told <= 1.0, "blocked_told", f"must be in [0, 1], got {self.blocked_told}")
+        require(_is_count(self.repeat_blocked), "repeat_blocked", f"must be an integer >= 1, got {self.repeat_blocked}")
         require(0.0 <= self.command_dropout <= 1.0, "command_dropout", f"must be in [0, 1], got {self.command_dropout}")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
@@ -121,6 +130,8 @@ class RunConfig:
                 f"{self.model!r} is configured by {MODEL_KINDS[self.model].config}, not {type(self).__name__}")
         require(self.encoder.use_command or self.train.refused_keep == 0, "train.refused_keep",
                 f"is {self.train.refused_keep}, but encoder.use_command is false: the model reads no command")
+        require(self.encoder.use_command or self.train.blocked_told == 0, "train.blocked_told",
+                f"is {self.train.blocked_told}, but encoder.use_command is false: the model reads no command")
         require(not (self.encoder.use_command and not self.encoder.command_free and self.train.command_dropout > 0),
                 "train.command_dropout", f"is {self.train.command_dropout}, but encoder.command_free is false: there "
                 "is no free command to drop to (set train.command_dropout=0 or encoder.command_free=true)")

@@ -17,7 +17,13 @@ from drivebet.errors import ConfigError
 from drivebet.model.config import COMMAND_NAMES, FREE_COMMAND
 from drivebet.model.vqbet.model import VQBeT
 from drivebet.planner import planner_commands
-from drivebet.train.sampling import command_drops, refused_keeps
+from drivebet.train.sampling import (
+    blocked_samples,
+    blocked_sides,
+    blocked_tells,
+    command_drops,
+    refused_keeps,
+)
 from drivebet.train_config import RUN_VERSION, RunConfig, migrate_run, run_config
 
 TINY = default_config_path("tiny/vqbet.yaml")
@@ -98,6 +104,95 @@ def test_training_feeds_keep_to_refused_samples(known_log, tmp_path, monkeypatch
     seen.clear()
     tiny_vqbet(tmp_path / "s", tmp_path / "none", 20, "encoder.use_command=true", "train.command_dropout=0")
     assert len(seen) == 20 and any((s != COMMAND_NAMES.index("keep")).any() for s in seen)
+
+
+def _blocked_arrays(rows):
+    """Samples on a straight lane along x (lanes_ahead slot 0 at y = 0), one per row (command, target's 6 s lateral
+    offset, {slot: (gap, closing)} of observed neighbours)."""
+    B = len(rows)
+    ahead = np.zeros((B, 3, 20, 2), np.float32)
+    ahead[:, :, :, 0] = 10.0 * np.arange(1, 21)
+    target = np.zeros((B, 12, 3), np.float32)
+    target[:, :, 0] = 12.5 * np.arange(1, 13)
+    nb, nm = np.zeros((B, 6, 2), np.float32), np.zeros((B, 6), bool)
+    slots = ("ego_ahead", "ego_behind", "left_ahead", "left_behind", "right_ahead", "right_behind")
+    for b, (_, lateral, cars) in enumerate(rows):
+        target[b, :, 1] = lateral * np.arange(1, 13) / 12
+        for name, (gap, closing) in cars.items():
+            nb[b, slots.index(name)], nm[b, slots.index(name)] = (gap, closing), True
+    return {"command": np.array([r[0] for r in rows], np.int64), "target": target,
+            "target_mask": np.ones((B, 12), bool), "lanes_ahead": ahead, "lanes_ahead_mask": np.ones((B, 3, 20), bool),
+            "neighbours": nb, "neighbours_mask": nm}
+
+
+def test_blocked_sides_are_keep_samples_with_a_car_staying_alongside():
+    """Hand-made cases: a car alongside (bumper gap < 2 m, ahead or behind) closing < 1 m/s blocks its side; one
+    passing at 2 m/s, one 5 m ahead, a told sample, a target that changed lanes and a 6 s end 1.6 m off do not."""
+    rows = [(0, 0.0, {"left_ahead": (-1.0, 0.3)}),                             # overlapping, moving with the ego
+            (0, 0.2, {"right_behind": (1.5, -0.5)}),                           # just behind on the right
+            (0, 0.0, {"left_behind": (-3.0, 0.0), "right_ahead": (0.5, 0.9)}),  # both sides
+            (0, 0.0, {"left_ahead": (1.0, 2.0)}),                              # passing: clears within seconds
+            (0, 0.0, {"left_ahead": (5.0, 0.0), "ego_ahead": (-1.0, 0.0)}),     # 5 m ahead; an ego-lane slot
+            (0, 0.0, {"left_ahead": (2.0, 0.0)}),                              # exactly 2 m: not below the gap
+            (1, 0.0, {"left_ahead": (-1.0, 0.0)}),                             # told already (refused-wish)
+            (0, 3.8, {"left_ahead": (-1.0, 0.0)}),                             # its target changed lanes
+            (0, 1.6, {"right_ahead": (-1.0, 0.0)}),                            # 1.6 m off at 6 s: not kept
+            (0, 1.4, {"right_ahead": (-1.0, 0.0)})]                            # 1.4 m: kept
+    assert blocked_sides(_blocked_arrays(rows)).tolist() == [1, 2, 3, 0, 0, 0, 0, 0, 0, 2]
+    arrays = _blocked_arrays(rows)
+    del arrays["neighbours"]
+    with pytest.raises(ConfigError, match="train.blocked_told: S has no neighbours array"):
+        blocked_samples(arrays, "S", "train.blocked_told")
+
+
+def test_blocked_tells_draw_the_blocked_side_at_their_rate():
+    sides = np.array([0, 1, 2, 3] * 64, np.int8)
+    tells = np.stack([blocked_tells(0, step, sides, 0.4) for step in range(400)])     # (steps, batch)
+    assert not tells[:, sides == 0].any()
+    assert set(np.unique(tells[:, sides == 1])) == {0, 1} and set(np.unique(tells[:, sides == 2])) == {0, 2}
+    assert abs((tells[:, sides > 0] > 0).mean() - 0.4) < 0.01
+    both = tells[:, sides == 3]
+    assert abs((both == 1).sum() / (both > 0).sum() - 0.5) < 0.03                   # either side, evenly
+    assert np.array_equal(tells, np.stack([blocked_tells(0, step, sides, 0.4) for step in range(400)]))
+    assert not np.array_equal(blocked_tells(1, 0, sides, 0.4), tells[0])
+    assert blocked_tells(0, 0, sides, 0.0) is None and (blocked_tells(0, 0, sides, 1.0)[sides > 0] > 0).all()
+    with pytest.raises(ConfigError, match="blocked_told"):
+        load_config(TINY, RunConfig, ["encoder.use_command=true", "train.blocked_told=1.5"])
+    with pytest.raises(ConfigError, match="train.blocked_told.*reads no command"):
+        load_config(TINY, RunConfig, ["train.blocked_told=0.5"])
+
+
+def test_training_feeds_the_blocked_side_to_blocked_keep_samples(known_log, tmp_path, monkeypatch):
+    """train.blocked_told reaches the model: with every sample taken as blocked on the right and no dropout,
+    blocked_told 1 feeds "right" everywhere; the known scene's own blocked samples get theirs at rate 0.5."""
+    known_samples(known_log, tmp_path / "s")
+    real = blocked_samples
+    found = []
+    monkeypatch.setattr("drivebet.train.run.blocked_samples", lambda arrays, where, option: found.append(real(arrays, where, option))
+                        or np.full(len(arrays["command"]), 2, np.int8))
+    seen = _fed_commands(monkeypatch)
+    tiny_vqbet(tmp_path / "s", tmp_path / "all", 20, "encoder.use_command=true", "train.command_dropout=0",
+               "train.blocked_told=1.0")
+    assert len(seen) == 20 and all((s == COMMAND_NAMES.index("right")).all() for s in seen)
+    labels = load_samples(tmp_path / "s", "train")["command"]
+    assert len(found) == 1 and len(found[0]) == len(labels) and (found[0][labels != 0] == 0).all()
+
+
+def test_repeat_blocked_draws_the_blocked_keep_samples_that_many_times(known_log, tmp_path):
+    from drivebet.train.run import read_samples, train_pool
+
+    data = known_samples(known_log, tmp_path / "s")
+    samples = read_samples(data, 64)
+    n = len(samples.train["command"])
+    sides = np.zeros(n, np.int8)
+    sides[::3] = [1, 2, 3] * (len(sides[::3]) // 3) + [1, 2, 3][:len(sides[::3]) % 3]
+    cfg = load_config(TINY, RunConfig, ["encoder.use_command=true", "train.repeat_blocked=3"])
+    pool = train_pool(cfg, samples, data, 1, blocked=sides)
+    assert np.array_equal(np.bincount(pool, minlength=n), np.where(sides > 0, 3, 1))
+    found = blocked_sides(samples.train)            # computed when the caller has none: the known scene's own
+    assert np.array_equal(np.bincount(train_pool(cfg, samples, data, 1), minlength=n), np.where(found > 0, 3, 1))
+    with pytest.raises(ConfigError, match="repeat_blocked"):
+        load_config(TINY, RunConfig, ["train.repeat_blocked=0"])
 
 
 def test_a_command_conditioned_run_reloads_to_identical_plans_that_follow_the_command(runs):

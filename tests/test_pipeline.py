@@ -167,6 +167,7 @@ def test_the_planner_pipeline_runs_the_commands_of_issue_27s_rounds(tmp_path):
         ft = cmd(f"round {r}: fine-tune (3 seeds)")
         assert f"--init {out}/runs/{init} " in ft and f"train.repeat={{dagger: {repeat}}}" in ft, ft
         assert ("train.repeat_refused=10" in ft) == (r != "1")
+        assert ("train.blocked_told=1.0" in ft) == (r == "4")                 # session 22: the last round only
         build = stages[f"round {r}: build"].text
         assert build[build.index("--out") + 1] == f"{out}/samples/r{r}"
         assert f"glob:{out}/dagger/r[{''.join(str(i) for i in range(1, int(r) + 1))}]/*/*" in build

@@ -124,7 +124,8 @@ stages:
       train ${vq} --data ${out}/samples/r3 --out ${out}/runs/r3 --seeds 0 1 2 --init ${out}/runs/r1 --set 'train.repeat={dagger: 20}' ${finetune}
     env: {DRIVEBET_KERNELS: "1"}
   # --- round 4 (session 19): a stopped car driven free (no label where the expert stands), its fast approach told
-  # keep, drawn route commands; the DAgger pool drawn 10x (chosen on dev: closed-loop stopped-car, open loop) ---
+  # keep, drawn route commands; the DAgger pool drawn 10x (chosen on dev: closed-loop stopped-car, open loop); keep
+  # samples with a car staying alongside told towards it (train.blocked_told 1, session 22; chosen on the dev probes) ---
   - name: "round 4: DAgger stopped-car, seed ${S}"
     each: seeds
     run: data dagger --planner vq+route=${out}/runs/r3/seed-${S} --scenario stopped-car --episodes 20 --seed ${r4} ${dagger} --label-every-s 0.5 --out ${out}/dagger/r4/s${S}/stopped-car-free
@@ -142,6 +143,7 @@ stages:
   - name: "round 4: fine-tune (3 seeds)"
     run: >-
       train ${vq} --data ${out}/samples/r4 --out ${out}/runs/r4 --seeds 0 1 2 --init ${out}/runs/r1 --set 'train.repeat={dagger: 10}' ${finetune}
+      --set train.blocked_told=1.0
     env: {DRIVEBET_KERNELS: "1"}
   # --- the report (issue 27's done-when; every figure the worst of the three seeds) ---
   - name: "report: probes"

@@ -24,7 +24,7 @@ from drivebet.model.protocol import FitsData, PlannerModel, PolicyTargets, Stage
 from drivebet.model.registry import MODEL_KINDS, stage1_steps
 from drivebet.normalize import Normalizer
 from drivebet.samples import OBS_KEYS, observation_arrays
-from drivebet.train.sampling import batch_indices, command_drops, refused_keeps
+from drivebet.train.sampling import batch_indices, blocked_tells, command_drops, refused_keeps
 from drivebet.train_config import RunConfig
 
 
@@ -87,12 +87,13 @@ class Trainer:
 
     def fit(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
             state: dict[str, Any] | None, pool: np.ndarray | None = None,
-            refused: np.ndarray | None = None) -> dict[str, Any]:
+            refused: np.ndarray | None = None, blocked: np.ndarray | None = None) -> dict[str, Any]:
         """Run the steps from ``state``'s (None: step 0) to the end; ``pool``: the sample indices an epoch
         draws from (see ``sample_pool``; default each once); ``refused``: (N,) bool, the refused-wish train
-        samples (``refused_command``; needed for ``train.refused_keep``). Returns ``train``'s summary."""
+        samples (``refused_command``; needed for ``train.refused_keep``); ``blocked``: (N,) int8, the train
+        samples' ``blocked_sides`` (needed for ``train.blocked_told``). Returns ``train``'s summary."""
         self.pool = np.arange(train["target"].shape[0]) if pool is None else pool
-        self.refused = refused
+        self.refused, self.blocked = refused, blocked
         self.bs = min(self.tc.batch_size, len(self.pool))
         self.val_interval = self.tc.val_every or max(1, len(self.pool) // self.bs)
         self.t0 = time.perf_counter()
@@ -164,10 +165,12 @@ class Trainer:
         drops = self._command_drops(local, len(idx)) if stage == 2 else None
         keeps = (refused_keeps(self.tc.seed, local, self.refused[idx], self.tc.refused_keep)
                  if stage == 2 and self.refused is not None else None)
+        tells = (blocked_tells(self.tc.seed, local, self.blocked[idx], self.tc.blocked_told)
+                 if stage == 2 and self.blocked is not None else None)
         if stage == 2:                     # stage 1 runs on the whole batch everywhere (class docstring)
             idx = self.group.shard(idx)
-            drops, keeps = (None if m is None else torch.from_numpy(self.group.shard(m)).to(self.device)
-                            for m in (drops, keeps))
+            drops, keeps, tells = (None if m is None else torch.from_numpy(self.group.shard(m)).to(self.device)
+                                   for m in (drops, keeps, tells))
         weight = len(idx) / self.bs        # this process's share of the batch
         idx = torch.from_numpy(idx).to(self.device)
         scaler = self.scaler if stage == 2 else self.no_scaler
@@ -177,6 +180,8 @@ class Trainer:
             with autocast(self.device, self.precision):
                 extra = {"targets": {k: v[idx] for k, v in self.targets.items()}} if self.targets else {}
                 obs = {k: train[k][idx] for k in OBS_KEYS if k in train}
+                if tells is not None:      # a blocked keep sample -> told towards the blocked lane (train.blocked_told)
+                    obs["command"] = torch.where(tells > 0, tells, obs["command"])
                 if keeps is not None:      # a refused-wish command -> keep (train.refused_keep)
                     obs["command"] = obs["command"].masked_fill(keeps, COMMAND_NAMES.index("keep"))
                 if drops is not None:      # the hindsight command -> free (train.command_dropout)

@@ -28,7 +28,13 @@ from drivebet.normalize import (
 from drivebet.samples import ALL_ARRAYS, OBS_KEYS, TARGET_KEYS, load_samples, read_manifest, train_stats_of
 from drivebet.train.loop import Trainer
 from drivebet.train.resume import resume_state, warm_start
-from drivebet.train.sampling import closing_repeats, refused_repeats, refused_samples, sample_pool
+from drivebet.train.sampling import (
+    blocked_samples,
+    closing_repeats,
+    refused_repeats,
+    refused_samples,
+    sample_pool,
+)
 from drivebet.train_config import RunConfig
 
 
@@ -66,7 +72,10 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
         raise DataError(f"{out}: run folder exists and is not empty (pass --resume to continue it)")
     refused = (refused_samples(samples.train, str(data), "train.refused_keep") if cfg.train.refused_keep > 0
                else None)                  # computed once: the pool's repeats and the keep draws read the same
-    pool = train_pool(cfg, samples, data, world, refused)
+    blocked = (blocked_samples(samples.train, str(data), "train.blocked_told" if cfg.train.blocked_told > 0 else
+                               "train.repeat_blocked") if cfg.train.blocked_told > 0 or cfg.train.repeat_blocked > 1
+               else None)
+    pool = train_pool(cfg, samples, data, world, refused, blocked)
 
     group = distributed.join(device)
     group.barrier()                        # every process has checked the run folder before rank 0 writes to it
@@ -79,7 +88,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
                       device, precision, group)
     try:
         summary = trainer.fit(split_tensors(samples.train, normalizer), split_tensors(samples.val, normalizer),
-                              state, pool, refused)
+                              state, pool, refused, blocked)
         if group.main:
             write_run_list(out, finished=True)
     except BaseException:
@@ -125,13 +134,18 @@ def run_stats(cfg: RunConfig, samples: Samples, times: np.ndarray | None, frame:
 
 
 def train_pool(cfg: RunConfig, samples: Samples, data: Path, world: int,
-               refused: np.ndarray | None = None) -> np.ndarray:
-    """The sample indices an epoch draws from (``sample_pool`` with ``train.repeat``, ``train.repeat_closing`` and
-    ``train.repeat_refused``, per-sample factors multiplied; ``refused``: the train split's refused-wish samples
-    where already known); a ConfigError when a step's batch cannot be split over the ``world`` processes."""
+               refused: np.ndarray | None = None, blocked: np.ndarray | None = None) -> np.ndarray:
+    """The sample indices an epoch draws from (``sample_pool`` with ``train.repeat``, ``train.repeat_closing``,
+    ``train.repeat_refused`` and ``train.repeat_blocked``, per-sample factors multiplied; ``refused`` / ``blocked``:
+    the train split's refused-wish samples / ``blocked_sides`` where already known); a ConfigError when a step's
+    batch cannot be split over the ``world`` processes."""
     tc = cfg.train
+    if tc.repeat_blocked > 1 and blocked is None:
+        blocked = blocked_samples(samples.train, str(data), "train.repeat_blocked")
     per_sample = [r for r in (closing_repeats(samples.train, tc.repeat_closing, tc.closing_ttc_s, str(data)),
-                              refused_repeats(samples.train, tc.repeat_refused, str(data), refused)) if r is not None]
+                              refused_repeats(samples.train, tc.repeat_refused, str(data), refused),
+                              None if tc.repeat_blocked == 1 else np.where(blocked > 0, tc.repeat_blocked, 1))
+                  if r is not None]
     pool = sample_pool(samples.manifest, load_samples(data, "train", keys=["scene_index"])["scene_index"], tc.repeat,
                        str(data), np.prod(per_sample, axis=0) if per_sample else None)
     if min(tc.batch_size, len(pool)) < world:

@@ -16,6 +16,10 @@ REFUSED_MAX_OFFSET_M = 1.5  # m: a told-left / right target whose 6 s point lies
                             # kept its lane (a lane change ends one lane width, 3.5 - 4 m, off it)
 COMMAND_STREAM = 7     # the command-dropout draws' own stream, apart from the batches' permutations
 REFUSED_STREAM = 8     # the refused-keep draws' own stream (train.refused_keep)
+BLOCKED_STREAM = 9     # the blocked-told draws' own stream (train.blocked_told)
+BLOCKED_GAP_M = 2.0    # m: a car in the lane beside with a bumper gap below this (negative: the boxes overlap) ...
+BLOCKED_CLOSING_MPS = 1.0  # ... and closing slower than this either way stays beside the ego for seconds (at 1 m/s
+                           # a 5 m car alongside takes ~7 s to clear): that lane is blocked
 
 
 def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
@@ -39,27 +43,78 @@ def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, whe
 def refused_command(arrays: dict[str, np.ndarray]) -> np.ndarray:
     """(B,) bool: the sample is told left / right (``command`` 1 / 2) and its target keeps the ego's lane - a
     refused-wish command (``data build``'s ``refused_wish_commands``: "told to change, the lane is blocked, so
-    keep"). Kept = the target's last valid waypoint lies within ``REFUSED_MAX_OFFSET_M`` of the ego lane's centre
-    line ahead (``lanes_ahead`` slot 0, from the ego's own position, segments between valid points only)."""
+    keep"). Kept: ``kept_lane``."""
     command = np.asarray(arrays["command"])
     told = np.flatnonzero(command != 0)
     out = np.zeros(len(command), bool)
-    if len(told) == 0:
-        return out
-    target = np.asarray(arrays["target"][told], np.float64)
-    tmask = np.asarray(arrays["target_mask"][told], bool)
-    last = target[np.arange(len(told)), np.where(tmask.any(1), tmask.shape[1] - 1 - np.argmax(tmask[:, ::-1], 1), 0),
+    out[told] = kept_lane(arrays, told)
+    return out
+
+
+def kept_lane(arrays: dict[str, np.ndarray], rows: np.ndarray) -> np.ndarray:
+    """(len(rows),) bool: the target of each sample ``rows`` keeps the ego's lane - its last valid waypoint lies
+    within ``REFUSED_MAX_OFFSET_M`` of the ego lane's centre line ahead (``lanes_ahead`` slot 0, from the ego's own
+    position, segments between valid points only)."""
+    if len(rows) == 0:
+        return np.zeros(0, bool)
+    target = np.asarray(arrays["target"][rows], np.float64)
+    tmask = np.asarray(arrays["target_mask"][rows], bool)
+    last = target[np.arange(len(rows)), np.where(tmask.any(1), tmask.shape[1] - 1 - np.argmax(tmask[:, ::-1], 1), 0),
                   :2]
-    ahead = np.asarray(arrays["lanes_ahead"][told, 0], np.float64)
-    amask = np.asarray(arrays["lanes_ahead_mask"][told, 0], bool)
-    pts = np.concatenate([np.zeros((len(told), 1, 2)), ahead], 1)
-    valid = np.concatenate([np.ones((len(told), 1), bool), amask], 1)
+    ahead = np.asarray(arrays["lanes_ahead"][rows, 0], np.float64)
+    amask = np.asarray(arrays["lanes_ahead_mask"][rows, 0], bool)
+    pts = np.concatenate([np.zeros((len(rows), 1, 2)), ahead], 1)
+    valid = np.concatenate([np.ones((len(rows), 1), bool), amask], 1)
     a, ab = pts[:, :-1], pts[:, 1:] - pts[:, :-1]
     u = np.clip(((last[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0.0, 1.0)
     dist = np.linalg.norm(last[:, None] - (a + u[..., None] * ab), axis=-1)
     dist[~(valid[:, :-1] & valid[:, 1:])] = np.inf
-    out[told] = tmask.any(1) & (dist.min(1) <= REFUSED_MAX_OFFSET_M)
+    return tmask.any(1) & (dist.min(1) <= REFUSED_MAX_OFFSET_M)
+
+
+def blocked_sides(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """(B,) int8: 1 / 2 / 3 where a keep sample (``command`` 0, its target keeps the lane: ``kept_lane``) has the
+    lane to its left / right / both blocked - the nearest observed car ahead or behind in it (``neighbours`` slots
+    left / right ahead / behind) within ``BLOCKED_GAP_M`` bumper to bumper and closing slower than
+    ``BLOCKED_CLOSING_MPS`` either way: a car alongside that stays there. 0 elsewhere. Told to change into such a
+    lane the answer is the keep target the sample has (``train.blocked_told``)."""
+    command = np.asarray(arrays["command"])
+    nb = np.asarray(arrays["neighbours"][:, :, :2], np.float64)
+    mask = np.asarray(arrays["neighbours_mask"], bool)
+    beside = mask & (nb[..., 0] < BLOCKED_GAP_M) & (np.abs(nb[..., 1]) < BLOCKED_CLOSING_MPS)    # (B, 6)
+    slot = {name: i for i, name in enumerate(NEIGHBOUR_SLOTS)}
+    left = beside[:, slot["left_ahead"]] | beside[:, slot["left_behind"]]
+    right = beside[:, slot["right_ahead"]] | beside[:, slot["right_behind"]]
+    sides = (left * 1 + right * 2).astype(np.int8)
+    rows = np.flatnonzero((command == 0) & (sides > 0))
+    out = np.zeros(len(command), np.int8)
+    out[rows] = np.where(kept_lane(arrays, rows), sides[rows], 0)
     return out
+
+
+def blocked_samples(arrays: dict[str, np.ndarray], where: str, option: str) -> np.ndarray:
+    """``blocked_sides`` of a split, or a ConfigError naming ``option`` (the setting that needs it) and the first
+    array the samples at ``where`` lack."""
+    missing = [k for k in ("command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask", "neighbours",
+                           "neighbours_mask") if k not in arrays]
+    if missing:
+        raise ConfigError(f"{option}: {where} has no {missing[0]} array (build the samples with "
+                          "observation.lanes_ahead: true and observation.neighbours: true)")
+    return blocked_sides(arrays)
+
+
+def blocked_tells(seed: int, step: int, sides: np.ndarray, rate: float) -> np.ndarray | None:
+    """(batch,) int64: the command each of stage-2 ``step``'s batch positions trains under instead of its keep, 1
+    left / 2 right, 0 to leave it: a blocked keep sample (``sides``, its ``blocked_sides`` per position) is told
+    towards its blocked side with probability ``rate`` (both blocked: either, drawn evenly) - "told to change,
+    a car stays alongside in that lane, so keep" from states the expert simply kept its lane in, where a
+    refused-wish command (``train.refused_keep``) needs the expert to have wanted the change. A pure function of
+    (seed, step); None when ``rate`` is 0 (nothing drawn)."""
+    if rate <= 0.0:
+        return None
+    u = np.random.default_rng([seed, BLOCKED_STREAM, step]).random((2, len(sides)))
+    side = np.where(sides == 3, np.where(u[1] < 0.5, 1, 2), sides)
+    return np.where((sides > 0) & (u[0] < rate), side, 0).astype(np.int64)
 
 
 def refused_samples(arrays: dict[str, np.ndarray], where: str, option: str) -> np.ndarray:
