@@ -152,8 +152,6 @@ stages:
     run: eval open-loop --data ${out}/samples/demo_commands --split test --planner vq=${out}/runs/r4 --samples 6 --set command=free --out ${out}/report/open_loop_demo
   - name: "report: open loop, the new test split"
     run: eval open-loop --data ${out}/samples/r4 --split test --planner vq=${out}/runs/r4 --samples 6 --set command=free --out ${out}/report/open_loop_new
-  - name: "report: hard suite"
-    run: eval scenarios --suite hard --planner vq+route=${out}/runs/r4 --planner mlp=${out}/runs/mlp --episodes ${suite_episodes} --seed ${suite_seed} --workers 2 --no-progress --out ${out}/report/suite
   - name: "report: log replay, ${logset} ${mode}"
     each:
       - {logset: sumo, mode: non-reactive}
@@ -173,3 +171,6 @@ stages:
   - name: "report: open loop, ${logset}"
     each: [{logset: sumo_new}, {logset: highway_new}]
     run: eval open-loop --data ${out}/samples/${logset} --split test --planner vq=${out}/runs/r4 --planner cv --samples 6 --set command=free --out ${out}/report/open_loop_${logset}
+  # --- the hard suite last: the longest stage (about 40 min at 100 episodes), after every quicker figure ---
+  - name: "report: hard suite"
+    run: eval scenarios --suite hard --planner vq+route=${out}/runs/r4 --planner mlp=${out}/runs/mlp --episodes ${suite_episodes} --seed ${suite_seed} --workers 2 --no-progress --out ${out}/report/suite
