@@ -218,3 +218,35 @@ def test_the_dagger_only_stopped_approach_loads_by_path_and_is_not_in_the_suite(
     assert tuple(cfg.traffic_speed.speed_mps) == (20.0, 32.0) and cfg.traffic_speed.ego
     assert [type(h).__name__ for h in cfg.hazards()] == ["TrafficSpeedHazard", "StoppedCarHazard"]
     assert scenario.name not in {s.name for s in load_suite("hard")[1]}
+
+
+def test_the_alongside_car_stays_beside_in_its_lane_and_the_expert_waits_behind_the_leader():
+    """configs/dagger/alongside.yaml (DAgger-only): the drawn offset, speed and leader at the start; the car keeps its
+    lane; the expert, wanting past the slow leader, never enters the car's lane while the boxes overlap along it,
+    changes only once it is clear (in some of the episodes) and crashes in none."""
+    path = str(default_config_path("dagger/alongside.yaml"))
+    assert load_scenario(path).name not in {s.name for s in load_suite("hard")[1]}
+    changed = 0
+    for episode in range(3):
+        rows = []
+
+        def watch(world, *_, rows=rows):
+            e, ego = world.events[0], world.ego
+            lane = world.env.road.network.get_lane(e.car.lane_index)
+            rows.append((ego.lane_index, e.car.lane_index, float(lane.local_coordinates(e.car.position)[0]
+                                                                 - lane.local_coordinates(ego.position)[0]),
+                         float(e.leader.position[0] - ego.position[0]), float(ego.speed), float(e.leader.speed)))
+
+        log = drive(path, driver=ExpertDriver(CFG.expert, ObservationConfig()), episode=episode, on_step=watch)
+        event = log.events[0]
+        assert event["kind"] == "alongside" and event["fired"] and not log.crashed
+        ego_lane, car_lane, dx, lead_dx, v, v_lead = rows[0]
+        assert car_lane[2] == event["side"] and abs(car_lane[2] - ego_lane[2]) == 1
+        assert -8.0 <= event["offset_m"] <= 8.0 and abs(dx - event["offset_m"]) < 1.0
+        assert 25.0 <= event["leader_gap_m"] <= 45.0 and 4.0 <= event["leader_slower_mps"] <= 8.0
+        assert v_lead < v - 3.0 and lead_dx > 25.0
+        assert all(r[1] == car_lane for r in rows)                                  # it never changes lanes
+        overlap = [r for r in rows if abs(r[2]) < 5.0]                             # the car beside, boxes overlapping
+        assert overlap and all(r[0] != car_lane for r in overlap)
+        changed += any(r[0] != ego_lane for r in rows)
+    assert changed >= 1

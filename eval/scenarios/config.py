@@ -20,6 +20,7 @@ from drivebet.errors import ConfigError
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.world import HighwaySource
 from eval.scenarios.hazards import (
+    AlongsideHazard,
     CutInHazard,
     HardBrakeHazard,
     LaneDropHazard,
@@ -28,7 +29,8 @@ from eval.scenarios.hazards import (
     TrucksHazard,
 )
 
-HAZARD_KEYS = ("traffic_speed", "trucks", "stopped_car", "hard_brake", "cut_in", "lane_drop")  # the order they start in
+HAZARD_KEYS = ("traffic_speed", "trucks", "stopped_car", "hard_brake", "cut_in", "lane_drop",  # the order they
+               "alongside")                                                                  # start in
 
 
 @dataclass
@@ -45,6 +47,7 @@ class ScenarioConfig:
     hard_brake: HardBrakeHazard | None = None
     cut_in: CutInHazard | None = None
     lane_drop: LaneDropHazard | None = None
+    alongside: AlongsideHazard | None = None
 
     def __post_init__(self) -> None:
         require(self.env_id in SUPPORTED_ENVS, "env_id", f"unknown env (known: {', '.join(SUPPORTED_ENVS)})")
