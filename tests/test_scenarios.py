@@ -12,7 +12,7 @@ from drivebet.observation import ObservationConfig
 from eval.closed_loop.config import ClosedLoopConfig, MetricsConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode
-from eval.closed_loop.metrics import collision_at_fault, episode_metrics
+from eval.closed_loop.metrics import collision_at_fault, collision_kind, episode_metrics
 from eval.scenarios.config import load_scenario, load_suite
 from eval.scenarios.hazards import TruckVehicle
 
@@ -53,7 +53,7 @@ def test_cut_in_car_enters_the_ego_lane_at_the_drawn_time_gap_and_cv_hits_it():
     assert entered and entered[0] > event["fired_at_s"]                       # it crossed into the ego's lane
     assert log.crashed and log.crash_time > entered[0]                        # and the unreacting ego hit it
     m = episode_metrics(log, CFG.metrics)
-    assert m["at_fault"]                                                       # a front hit
+    assert m["at_fault"] and m["collision_kind"] == "front"                   # a front hit
 
 
 def test_hard_brake_leader_brakes_at_the_drawn_rate_to_the_drawn_speed():
@@ -141,7 +141,7 @@ def test_a_scenario_episode_repeats_exactly_and_another_episode_differs():
     assert a == b and a["events"] != c["events"]
 
 
-def test_at_fault_rule_only_a_rear_hit_keeping_lane_without_hard_braking_is_not_the_egos_fault():
+def test_at_fault_rule_a_rear_hit_without_hard_braking_or_a_car_moving_into_its_side_is_not_the_egos_fault():
     cfg = MetricsConfig()
     steady = np.array([[-2.0 * (10 - k), 0.0, 0.0, 20.0] for k in range(11)])          # 1 s at 20 m/s
     behind = np.array([-4.0, 0.0, 0.0, 25.0, 0.0, 5.0, 2.0])
@@ -150,9 +150,24 @@ def test_at_fault_rule_only_a_rear_hit_keeping_lane_without_hard_braking_is_not_
     assert not collision_at_fault(steady, 0.1, 0.0, behind, cfg)        # rear-ended keeping its lane
     assert collision_at_fault(steady, 0.1, 0.0, ahead, cfg)             # ran into the car ahead
     assert collision_at_fault(steady, 0.1, 0.0, beside, cfg)            # a side hit counts
+    assert collision_at_fault(steady, 0.1, 0.0, beside, cfg, 5.0)       # ... where the other car keeps its lane
+    into = beside.copy()
+    into[4] = -1.0                                                       # 1 m/s across to the right: onto the ego
+    assert not collision_at_fault(steady, 0.1, 0.0, into, cfg, 5.0)     # it changed lanes into the ego's side
+    assert collision_at_fault(steady, 0.1, 0.0, into, cfg)              # (no ego length: the rule is off)
+    away = beside.copy()
+    away[4] = 1.0
+    assert collision_at_fault(steady, 0.1, 0.0, away, cfg, 5.0)         # moving away: the ego swiped it
+    ahead_in = into.copy()
+    ahead_in[0] = 3.0                                                    # its centre ahead of the ego's front bumper
+    assert collision_at_fault(steady, 0.1, 0.0, ahead_in, cfg, 5.0)     # the ego ran into it: a front hit
+    right_in = into.copy()
+    right_in[1], right_in[4] = -1.8, 1.0                                 # from the right, moving left
+    assert not collision_at_fault(steady, 0.1, 0.0, right_in, cfg, 5.0)
     turning = steady.copy()
     turning[:, 2] = 0.05                                                 # 1 m/s across its lane
     assert collision_at_fault(turning, 0.1, 0.0, behind, cfg)           # cut in front of a follower
+    assert collision_at_fault(turning, 0.1, 0.0, into, cfg, 5.0)        # both changing lanes: counts
     braking = steady.copy()
     braking[:, 3] = 20.0 - 0.5 * np.arange(11)                           # -5 m/s^2: harder than the -4.05 bound
     assert collision_at_fault(braking, 0.1, 0.0, behind, cfg)           # a brake check
@@ -160,6 +175,10 @@ def test_at_fault_rule_only_a_rear_hit_keeping_lane_without_hard_braking_is_not_
     gentle[:, 3] = 20.0 - 0.3 * np.arange(11)                            # -3 m/s^2
     assert not collision_at_fault(gentle, 0.1, 0.0, behind, cfg)
     assert collision_at_fault(steady, 0.1, 0.0, None, cfg)
+    kinds = [collision_kind(st, 0.1, 0.0, p, cfg, 5.0) for st, p in (
+        (steady, behind), (braking, behind), (steady, ahead), (steady, beside), (steady, into), (steady, ahead_in),
+        (turning, into), (steady, None))]
+    assert kinds == ["rear", "rear_braking", "front", "side", "side_in", "front", "lane_change", "unknown"]
 
 
 def test_cli_writes_one_report_with_a_keep_rule_row_per_scenario(tmp_path, capsys):

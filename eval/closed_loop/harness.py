@@ -46,6 +46,7 @@ class EpisodeLog:
     (observation, planner, selection), simulating the world, and in the whole loop (logging
     included); end: "duration" | "crash" | "terminated"; env_id: the world source's name;
     partner: (7,) box (x, y, yaw, vx, vy, length, width) of the agent hit, None without a crash;
+    ego_size: (2,) the ego's length and width, m (None: unknown; the side rule of ``collision_at_fault`` then off);
     events: what the world's scripted events did.
     """
 
@@ -67,6 +68,7 @@ class EpisodeLog:
     road: Road | None = field(repr=False, default=None)
     partner: np.ndarray | None = None
     events: list[dict] = field(default_factory=list)
+    ego_size: np.ndarray | None = None
 
 
 def is_usable(plan: np.ndarray | None) -> bool:
@@ -175,11 +177,11 @@ def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, 
             end, crash_time = ("crash", round((step + 1) * SIM_DT, 6)) if world.crashed else ("terminated", crash_time)
             break
     wall_s = time.perf_counter() - start
-    partner, events = world.crash_partner(), world.events_log()
+    partner, events, ego_size = world.crash_partner(), world.events_log(), np.asarray(world.ego_size(), np.float64)
     world.close()
     states_arr = np.array(states)
     return EpisodeLog(driver=driver.name, env_id=source.name, episode=episode, env_seed=env_seed,
                       t=np.round(np.arange(len(states_arr)) * SIM_DT, 6), state=states_arr, ttc=np.array(ttcs),
                       crashed=world.crashed, crash_time=crash_time, replans=replans, fallbacks=fallbacks,
                       plan_s=plan_s, sim_s=sim_s, wall_s=wall_s, end=end, road=world.road,
-                      partner=partner, events=events)
+                      partner=partner, events=events, ego_size=ego_size)

@@ -120,24 +120,46 @@ def count_lane_changes(events: np.ndarray, hold_steps: int) -> int:
     return int(np.abs(np.diff(level[starts][keep])).sum())
 
 
-def collision_at_fault(states: np.ndarray, dt: float, lane_heading: float, partner: np.ndarray | None,
-                       cfg: MetricsConfig) -> bool:
-    """Whether a collision counts against the ego (METRICS.md: nuPlan's rule simplified to a highway).
+NOT_AT_FAULT = ("rear", "side_in")     # the collision kinds that do not count against the ego
+
+
+def collision_kind(states: np.ndarray, dt: float, lane_heading: float, partner: np.ndarray | None,
+                   cfg: MetricsConfig, ego_length: float | None = None) -> str:
+    """What kind of collision the ego had (METRICS.md's at-fault rule: nuPlan's simplified to a highway).
 
     ``states`` (K, 4) the ego's world x, y, yaw, speed every ``dt`` s up to the collision (the last row),
-    ``lane_heading`` the direction of its lane there (rad), ``partner`` the (7,) box it hit (None: unknown,
-    at fault). Not at fault only when it was hit from behind (the partner's centre behind the ego's) while
-    it kept its lane (speed across the lane <= ``at_fault_lane_keep_mps``) and did not brake harder than the
-    comfort bound ``min_lon_accel`` in the last ``at_fault_window_s`` s.
+    ``lane_heading`` the direction of its lane there (rad), ``partner`` the (7,) box x, y, yaw, vx, vy, length,
+    width it hit (None: ``"unknown"``), ``ego_length`` its length (m; None: no side rule). ``"lane_change"``: the
+    ego moved across its lane faster than ``at_fault_lane_keep_mps``. Otherwise, keeping its lane: ``"rear"``, hit
+    from behind (the partner's centre behind the ego's), or ``"rear_braking"`` where the ego braked harder than
+    the comfort bound ``min_lon_accel`` in the last ``at_fault_window_s`` s; ``"front"``, the partner's centre
+    ahead of its front bumper (or anywhere ahead of its centre without ``ego_length``); ``"side_in"``, hit from the
+    side by a partner moving across the lane towards it faster than ``at_fault_lane_keep_mps`` (a car changing
+    lanes into it: nuPlan's lateral collisions count only while the ego is in two lanes); ``"side"``, the rest.
+    The kinds in ``NOT_AT_FAULT`` are not the ego's fault.
     """
     x, y, yaw, speed = (float(v) for v in states[-1])
     if partner is None:
-        return True
+        return "unknown"
+    if abs(speed * np.sin(yaw - lane_heading)) > cfg.at_fault_lane_keep_mps:
+        return "lane_change"
     rel_x = np.cos(yaw) * (partner[0] - x) + np.sin(yaw) * (partner[1] - y)     # m ahead of the ego's centre
-    keeps_lane = abs(speed * np.sin(yaw - lane_heading)) <= cfg.at_fault_lane_keep_mps
-    recent = states[-(round(cfg.at_fault_window_s / dt) + 1):, 3]
-    braked = len(recent) > 1 and float(np.min(np.diff(recent))) / dt < cfg.min_lon_accel
-    return not (rel_x < 0.0 and keeps_lane and not braked)
+    if rel_x < 0.0:
+        recent = states[-(round(cfg.at_fault_window_s / dt) + 1):, 3]
+        braked = len(recent) > 1 and float(np.min(np.diff(recent))) / dt < cfg.min_lon_accel
+        return "rear_braking" if braked else "rear"
+    if ego_length is None or rel_x > 0.5 * ego_length:
+        return "front"
+    nx, ny = -np.sin(lane_heading), np.cos(lane_heading)                          # the lane's left normal
+    side = nx * (partner[0] - x) + ny * (partner[1] - y)                          # m left of the ego's centre
+    across = nx * partner[3] + ny * partner[4]                                    # partner's speed to the left
+    return "side_in" if -np.sign(side) * across > cfg.at_fault_lane_keep_mps else "side"
+
+
+def collision_at_fault(states: np.ndarray, dt: float, lane_heading: float, partner: np.ndarray | None,
+                       cfg: MetricsConfig, ego_length: float | None = None) -> bool:
+    """Whether a collision counts against the ego: its ``collision_kind`` is not in ``NOT_AT_FAULT``."""
+    return collision_kind(states, dt, lane_heading, partner, cfg, ego_length) not in NOT_AT_FAULT
 
 
 def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry | None = None) -> dict[str, Any]:
@@ -152,7 +174,8 @@ def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry 
     progress = float((np.diff(xy, axis=0) * direction).sum())
     events = lane_changes(geometry, xy[:, None], yaw[:, None], np.ones((len(xy), 1), dtype=bool))[:, 0]
     min_ttc = float(np.min(log.ttc))
-    at_fault = log.crashed and collision_at_fault(log.state, dt, float(lane["heading"][-1]), log.partner, cfg)
+    kind = (collision_kind(log.state, dt, float(lane["heading"][-1]), log.partner, cfg,
+                           None if log.ego_size is None else float(log.ego_size[0])) if log.crashed else None)
     return {
         "driver": log.driver,
         "env_id": log.env_id,
@@ -162,7 +185,8 @@ def episode_metrics(log: EpisodeLog, cfg: MetricsConfig, geometry: RoadGeometry 
         "duration_s": float(log.t[-1]),
         "collided": log.crashed,
         "collision_time_s": None if not log.crashed else round(float(log.crash_time), 6),
-        "at_fault": at_fault,
+        "at_fault": kind is not None and kind not in NOT_AT_FAULT,
+        "collision_kind": kind,
         "events": log.events,
         "off_road": bool((~on_road).any()),
         "off_road_s": float((~on_road).sum() * dt),

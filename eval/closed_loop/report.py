@@ -65,9 +65,9 @@ def markdown(result: dict[str, Any]) -> str:
         "## Conventions (METRICS.md, closed loop)",
         "",
         "- Collision: the world's box collision of the ego (highway-env's own in highway-env; oriented boxes at "
-        "10 Hz in log replay); rate over episodes, 95% Wilson score interval. At fault: every collision except "
-        "being hit from behind while keeping lane without braking harder than the comfort bound in the last 1 s "
-        "(nuPlan's rule simplified to a highway).",
+        "10 Hz in log replay); rate over episodes, 95% Wilson score interval. At fault: every collision except, "
+        "while keeping lane, being hit from behind without braking harder than the comfort bound in the last 1 s or "
+        "from the side by a car moving into the ego's lane (nuPlan's rule simplified to a highway).",
         "- Progress: distance travelled along the lane direction; off-road: the ego centre outside the union of "
         "lane polygons at any step.",
         "- Comfort (nuPlan bounds, Savitzky-Golay derivatives of the 10 Hz track): longitudinal acceleration in "

@@ -74,8 +74,8 @@ def markdown(result: dict[str, Any]) -> str:
                          f"| {a['mean_progress_m']:.0f} | {a['mean_progress_ratio']:.3f} "
                          f"| {100 * a['comfort_rate']:.0f}% | {100 * a['ttc_ok_rate']:.0f}% "
                          f"| {a['mean_lane_changes']:.2f} | {a['score']:.3f} |")
-    lines += ["", "At fault: every collision except being hit from behind while keeping lane without braking harder "
-              "than the comfort bound in the last 1 s. Score: METRICS.md's nuPlan-style closed-loop score against "
+    lines += ["", "At fault: every collision except, while keeping lane, being hit from behind without braking "
+              "harder than the comfort bound in the last 1 s or from the side by a car moving into the ego's lane. Score: METRICS.md's nuPlan-style closed-loop score against "
               "the expert's progress on the same episode.",
               "", "Files: `metrics.json` (every episode's figures and hazard log), `suite.png`"
               + (", videos: " + ", ".join(f"`{v}`" for v in result["videos"]) if result.get("videos") else "")
