@@ -19,8 +19,8 @@ from drivebet.config import default_config_path, load_config, require
 from drivebet.errors import ConfigError
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.world import HighwaySource
+from eval.scenarios.alongside import AlongsideHazard
 from eval.scenarios.hazards import (
-    AlongsideHazard,
     CutInHazard,
     HardBrakeHazard,
     LaneDropHazard,
