@@ -72,9 +72,8 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
         raise DataError(f"{out}: run folder exists and is not empty (pass --resume to continue it)")
     refused = (refused_samples(samples.train, str(data), "train.refused_keep") if cfg.train.refused_keep > 0
                else None)                  # computed once: the pool's repeats and the keep draws read the same
-    blocked = (blocked_samples(samples.train, str(data), "train.blocked_told" if cfg.train.blocked_told > 0 else
-                               "train.repeat_blocked") if cfg.train.blocked_told > 0 or cfg.train.repeat_blocked > 1
-               else None)
+    blocked = (blocked_samples(samples.train, str(data), "train.blocked_told") if cfg.train.blocked_told > 0
+               else None)                  # the pool finds them itself for train.repeat_blocked alone
     pool = train_pool(cfg, samples, data, world, refused, blocked)
 
     group = distributed.join(device)
