@@ -64,6 +64,10 @@ class TrainConfig:
     # with ``observation.neighbours``
     repeat_closing: int = 1
     closing_ttc_s: float = 6.0
+    # repeat_closing only for the closing-leader samples the expert braked in: command keep and a target that keeps
+    # the lane (``kept_lane``); the hindsight lane changes away from a closing leader stay drawn once, so the repeats
+    # teach "told keep behind a closing leader: brake" without also teaching "change lanes" under keep
+    closing_kept: bool = False
     # samples told left / right whose target keeps the ego's lane (refused-wish commands: the asked lane is blocked)
     # are drawn repeat_refused times per epoch: they are ~2 % of the samples and ~20 % of the told ones, and a
     # planner that sees few of them changes into a blocked lane when told to; needs samples with lanes_ahead
@@ -107,6 +111,8 @@ class TrainConfig:
         require(0.0 <= self.blocked_told <= 1.0, "blocked_told", f"must be in [0, 1], got {self.blocked_told}")
         require(_is_count(self.repeat_blocked), "repeat_blocked", f"must be an integer >= 1, got {self.repeat_blocked}")
         require(0.0 <= self.command_dropout <= 1.0, "command_dropout", f"must be in [0, 1], got {self.command_dropout}")
+        require(not self.closing_kept or self.repeat_closing > 1, "closing_kept",
+                "repeats only closing-leader samples: set train.repeat_closing > 1 with it")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
         require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")

@@ -21,6 +21,7 @@ from drivebet.train.sampling import (
     blocked_samples,
     blocked_sides,
     blocked_tells,
+    closing_repeats,
     command_drops,
     refused_keeps,
 )
@@ -143,6 +144,29 @@ def test_blocked_sides_are_keep_samples_with_a_car_staying_alongside():
     del arrays["neighbours"]
     with pytest.raises(ConfigError, match="train.blocked_told: S has no neighbours array"):
         blocked_samples(arrays, "S", "train.blocked_told")
+
+
+def test_closing_kept_repeats_only_the_closing_leaders_the_expert_braked_behind():
+    """train.closing_kept: of the closing-leader samples (20 m ahead closing at 5 m/s) only those told keep whose
+    target keeps the lane are repeated; the hindsight change away from the leader, a told one and a sample
+    without a closing leader are drawn once."""
+    rows = [(0, 0.0, {"ego_ahead": (20.0, 5.0)}),     # keep, braked in lane: repeated
+            (0, 3.8, {"ego_ahead": (20.0, 5.0)}),     # keep command but the target changed lanes
+            (1, 3.8, {"ego_ahead": (20.0, 5.0)}),     # told left, changed
+            (1, 0.0, {"ego_ahead": (20.0, 5.0)}),     # told left, kept (a refused wish): not a keep sample
+            (0, 0.0, {"ego_ahead": (50.0, 1.0)}),     # a leader far ahead: no closing leader
+            (0, 1.4, {"ego_ahead": (10.0, 4.0)})]     # 1.4 m off at 6 s: kept
+    arrays = _blocked_arrays(rows)
+    assert closing_repeats(arrays, 4, 6.0, "S").tolist() == [4, 4, 4, 4, 1, 4]
+    assert closing_repeats(arrays, 4, 6.0, "S", kept=True).tolist() == [4, 1, 1, 1, 1, 4]
+    assert closing_repeats(arrays, 1, 6.0, "S", kept=True) is None
+    del arrays["lanes_ahead"]
+    with pytest.raises(ConfigError, match="train.repeat_closing: S has no lanes_ahead array"):
+        closing_repeats(arrays, 4, 6.0, "S", kept=True)
+    assert closing_repeats(arrays, 4, 6.0, "S").tolist() == [4, 4, 4, 4, 1, 4]   # without kept: neighbours only
+    with pytest.raises(ConfigError, match="closing_kept.*repeat_closing > 1"):
+        load_config(TINY, RunConfig, ["train.closing_kept=true"])
+    assert load_config(TINY, RunConfig, ["train.closing_kept=true", "train.repeat_closing=3"]).train.closing_kept
 
 
 def test_blocked_tells_draw_the_blocked_side_at_their_rate():

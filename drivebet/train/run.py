@@ -141,7 +141,8 @@ def train_pool(cfg: RunConfig, samples: Samples, data: Path, world: int,
     tc = cfg.train
     if tc.repeat_blocked > 1 and blocked is None:
         blocked = blocked_samples(samples.train, str(data), "train.repeat_blocked")
-    per_sample = [r for r in (closing_repeats(samples.train, tc.repeat_closing, tc.closing_ttc_s, str(data)),
+    per_sample = [r for r in (closing_repeats(samples.train, tc.repeat_closing, tc.closing_ttc_s, str(data),
+                                              tc.closing_kept),
                               refused_repeats(samples.train, tc.repeat_refused, str(data), refused),
                               None if tc.repeat_blocked == 1 else np.where(blocked > 0, tc.repeat_blocked, 1))
                   if r is not None]

@@ -30,14 +30,25 @@ def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np
     return mask[:, slot] & (closing > CLOSING_MIN_MPS) & (gap < ttc_s * closing)
 
 
-def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, where: str) -> np.ndarray | None:
-    """Per-sample draw counts from ``train.repeat_closing`` (None when 1: every sample once)."""
+def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, where: str,
+                    kept: bool = False) -> np.ndarray | None:
+    """Per-sample draw counts from ``train.repeat_closing`` (None when 1: every sample once); ``kept``
+    (``train.closing_kept``): only the closing-leader samples told keep (``command`` 0) whose target keeps the
+    lane (``kept_lane``) - the expert braked behind the leader - are repeated."""
     if times == 1:
         return None
-    if "neighbours" not in arrays:
-        raise ConfigError(f"train.repeat_closing: {where} has no neighbours array (build the samples with "
-                          "observation.neighbours: true)")
-    return np.where(closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s), times, 1)
+    need = ("neighbours", "command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask") if kept else (
+        "neighbours",)
+    missing = [k for k in need if k not in arrays]
+    if missing:
+        raise ConfigError(f"train.repeat_closing: {where} has no {missing[0]} array (build the samples with "
+                          "observation.neighbours: true" + (" and observation.lanes_ahead: true" if kept else "") + ")")
+    closing = closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s)
+    if kept:
+        rows = np.flatnonzero(closing & (np.asarray(arrays["command"]) == 0))
+        closing = np.zeros(len(closing), bool)
+        closing[rows] = kept_lane(arrays, rows)
+    return np.where(closing, times, 1)
 
 
 def refused_command(arrays: dict[str, np.ndarray]) -> np.ndarray:
