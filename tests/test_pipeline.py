@@ -145,7 +145,7 @@ def test_the_planner_pipeline_runs_the_commands_of_issue_27s_rounds(tmp_path):
     labellers, the fine-tunes' starting runs and pool weights."""
     out = tmp_path / "pl"
     stages = {s.name: s for s in load_pipeline(default_config_path("pipelines/planner.yaml"), out)}
-    assert len(stages) == 82
+    assert len(stages) == 87
 
     def cmd(name):
         return shlex.join(stages[name].text)
@@ -163,11 +163,13 @@ def test_the_planner_pipeline_runs_the_commands_of_issue_27s_rounds(tmp_path):
     assert "--seed 19270" in drawn and "--set route.draw_rate=0.15" in drawn and "runs/r3/seed-2" in drawn
     fast = stages["round 4: DAgger stopped-fast told keep, seed 0"].argv
     assert fast[fast.index("--scenario") + 1] == str(default_config_path("dagger/stopped-fast.yaml"))
-    for r, init, repeat in (("1", "base", 20), ("2", "r1", 20), ("3", "r1", 20), ("4", "r1", 10)):
+    late = cmd("round 5: DAgger alongside-late, seed 1")
+    assert "runs/r4/seed-1" in late and "--seed 21600" in late and "--set route.draw_rate=1.0" in late
+    for r, init, repeat in (("1", "base", 20), ("2", "r1", 20), ("3", "r1", 20), ("4", "r1", 10), ("5", "r1", 10)):
         ft = cmd(f"round {r}: fine-tune (3 seeds)")
         assert f"--init {out}/runs/{init} " in ft and f"train.repeat={{dagger: {repeat}}}" in ft, ft
         assert ("train.repeat_refused=10" in ft) == (r != "1")
-        assert ("train.blocked_told=1.0" in ft) == (r == "4")                 # session 22: the last round only
+        assert ("train.blocked_told=1.0" in ft) == (r in "45")              # session 22: the last two rounds
         build = stages[f"round {r}: build"].text
         assert build[build.index("--out") + 1] == f"{out}/samples/r{r}"
         assert f"glob:{out}/dagger/r[{''.join(str(i) for i in range(1, int(r) + 1))}]/*/*" in build

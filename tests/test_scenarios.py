@@ -8,11 +8,13 @@ import pytest
 
 from drivebet.cli import main
 from drivebet.config import default_config_path, load_config
+from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig
 from eval.closed_loop.config import ClosedLoopConfig, MetricsConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.metrics import collision_at_fault, collision_kind, episode_metrics
+from eval.scenarios.alongside import AlongsideHazard
 from eval.scenarios.config import load_scenario, load_suite
 from eval.scenarios.hazards import TruckVehicle
 
@@ -218,7 +220,6 @@ def test_tracked_expert_on_an_empty_road_drives_the_experts_own_track():
 
 
 def test_expert_tracked_is_a_reference_where_the_expert_is_and_refused_elsewhere():
-    from drivebet.errors import ConfigError
     from eval.planner_spec import parse_planner_spec
 
     spec = parse_planner_spec("expert-tracked", expert=True)
@@ -269,3 +270,35 @@ def test_the_alongside_car_stays_beside_in_its_lane_and_the_expert_waits_behind_
         assert overlap and all(r[0] != car_lane for r in overlap)
         changed += any(r[0] != ego_lane for r in rows)
     assert changed >= 1
+
+
+def test_alongside_start_s_places_the_car_and_the_leader_late_relative_to_the_ego_then(tmp_path):
+    """alongside.start_s: nothing beside the ego before the drawn time; at it the car overlaps the ego along the
+    lane at its drawn offset and the leader closes in at its drawn speed difference, relative to the ego's state
+    then (DAgger labels only after the 2 s history: the closing, overlapping state must come after it)."""
+    text = default_config_path("dagger/alongside.yaml").read_text()
+    path = tmp_path / "late.yaml"
+    assert "offset_m: [-8.0, 8.0]" in text
+    path.write_text(text.replace("offset_m: [-8.0, 8.0]", "offset_m: [-3.0, -3.0]\n  start_s: [2.4, 2.4]"))
+    rows = []
+
+    def watch(world, *_):
+        e = world.events[0]
+        if e.car is None:
+            rows.append((world.time, None))
+            return
+        lane = world.env.road.network.get_lane(e.car.lane_index)
+        dx = float(lane.local_coordinates(e.car.position)[0] - lane.local_coordinates(world.ego.position)[0])
+        rows.append((world.time, (dx, float(world.ego.speed) - float(e.leader.speed))))
+
+    log = drive(str(path), duration_s=4.0, on_step=watch)
+    event = log.events[0]
+    assert event["fired"] and event["fired_at_s"] == pytest.approx(2.4, abs=0.11) and event["offset_m"] == -3.0
+    before = [r for r in rows if r[0] < 2.35]
+    after = [r for r in rows if r[1] is not None]
+    assert before and all(r[1] is None for r in before)
+    t_first, (dx, closing) = after[0]
+    assert t_first == pytest.approx(2.4, abs=0.11) and abs(dx + 3.0) < 1.0       # overlapping, 3 m behind
+    assert event["leader_slower_mps"] - 0.5 < closing < event["leader_slower_mps"] + 0.5
+    with pytest.raises(ConfigError, match="alongside.start_s"):
+        AlongsideHazard(start_s=(3.0, 1.0))

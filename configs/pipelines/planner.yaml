@@ -1,19 +1,20 @@
 # Issue 27's planner from a fresh clone: `drivebet pipeline configs/pipelines/planner.yaml --out planner`.
 # Greedy command-conditioned VQ-BeT (+route) in three training seeds: the demo's recordings and the diverse ones
-# (2-5 lanes, densities 0.5-2.5, lane drops, merges, 40 SUMO scenes), then four DAgger rounds in the hard suite's
-# scenarios, each driven by the previous round's runs and labelled by the recorded teacher's rule, then the report
+# (2-5 lanes, densities 0.5-2.5, lane drops, merges, 40 SUMO scenes), then five DAgger rounds in the hard suite's
+# scenarios (the fifth a DAgger-only one), each driven by the previous round's runs and labelled by the recorded teacher's rule, then the report
 # (probes, the suite, open loop on the demo's test scenes and on new-seed SUMO and highway scenes, log replay).
 # Sessions 15-19 ran these commands by hand
 # (docs/results/2026-12-24-*.md, every figure there); this file is that chain with the same seeds and options.
 # Cost on a 2-core AMD EPYC without AVX-512 (2026-12-24, `--list` gives each stage's seconds once run):
 # recordings and builds about 32 min, the MLP and the three base trainings about 45 min, each DAgger round 40-60
-# min (driving 30-50, build 1-4, three fine-tunes 8), the report about 60 min at 100 suite episodes: 5-6 h in all.
+# min (driving 30-50, build 1-4, three fine-tunes 8; round 5 about 25), the report about 60 min at 100 suite episodes: 5-6 h in all.
 # It resumes where it stopped; `--until TEXT` stops after a stage, `--var suite_episodes=30` sizes the report.
-description: issue 27's VQ-BeT planner (diverse data, four DAgger rounds, three seeds) and its report
+description: issue 27's VQ-BeT planner (diverse data, five DAgger rounds, three seeds) and its report
 vars:
   suite_episodes: 100       # per scenario of `eval scenarios --suite hard`
   suite_seed: 9600          # the report seed: never used to choose anything (issue 27's notes)
   replay_episodes: 40
+  report_round: r5          # the round whose runs and samples the report judges
   build: data build --config samples-commands.yaml --set observation.lane_ends=true --set keep_splits=${out}/samples/base --workers 2
   logs: ${out}/logs/highway ${out}/logs/highway_fast ${out}/logs/highway_events ${out}/logs/sumo ${out}/logs/diverse ${out}/logs/lanedrop ${out}/logs/merge ${out}/logs/sumo40
   vq: --config vqbet.yaml --set encoder.use_command=true --set train.threads=2
@@ -21,11 +22,11 @@ vars:
   dagger: --anticipate-s 1.5 --workers 2
 lists:
   # per training seed S: round 1's seeds (14000 + 1000 S, scenario +100 each) and episode counts (seed 0 drove
-  # more), rounds 2-4's seeds (17000 / 18000 / 19000 + 100 S)
+  # more), rounds 2-5's seeds (17000 / 18000 / 19000 / 21500 + 100 S)
   seeds:
-    - {S: 0, r1: 14000, ld: 60, dn: 30, mg: 30, hb: 40, ci: 40, r2: 17000, r3: 18000, r4: 19000}
-    - {S: 1, r1: 15000, ld: 40, dn: 20, mg: 20, hb: 30, ci: 30, r2: 17100, r3: 18100, r4: 19100}
-    - {S: 2, r1: 16000, ld: 40, dn: 20, mg: 20, hb: 30, ci: 30, r2: 17200, r3: 18200, r4: 19200}
+    - {S: 0, r1: 14000, ld: 60, dn: 30, mg: 30, hb: 40, ci: 40, r2: 17000, r3: 18000, r4: 19000, r5: 21500}
+    - {S: 1, r1: 15000, ld: 40, dn: 20, mg: 20, hb: 30, ci: 30, r2: 17100, r3: 18100, r4: 19100, r5: 21600}
+    - {S: 2, r1: 16000, ld: 40, dn: 20, mg: 20, hb: 30, ci: 30, r2: 17200, r3: 18200, r4: 19200, r5: 21700}
   seed0:                    # highway-v0's long episodes: seed 0 only (time)
     - {S: 0, r3: 18000, r4: 19000}
 stages:
@@ -145,20 +146,33 @@ stages:
       train ${vq} --data ${out}/samples/r4 --out ${out}/runs/r4 --seeds 0 1 2 --init ${out}/runs/r1 --set 'train.repeat={dagger: 10}' ${finetune}
       --set train.blocked_told=1.0
     env: {DRIVEBET_KERNELS: "1"}
+  # --- round 5 (session 23): round 4's runs told towards a lane with a car alongside while closing in on a slow
+  # leader (dagger/alongside-late.yaml: both placed 2-3 s in, after the history DAgger needs); round 4's fine-tune
+  # (chosen on the dev probes: lane_change_blocked 73 -> 77 %, worst seed 56 -> 69) ---
+  - name: "round 5: DAgger alongside-late, seed ${S}"
+    each: seeds
+    run: data dagger --planner vq+route=${out}/runs/r4/seed-${S} --scenario dagger/alongside-late.yaml --episodes 60 --seed ${r5} ${dagger} --label-every-s 0.5 --set route.draw_rate=1.0 --out ${out}/dagger/r5/s${S}/alongside-late
+  - name: "round 5: build"
+    run: ${build} --logs ${logs} glob:${out}/dagger/r[12345]/*/* --out ${out}/samples/r5
+  - name: "round 5: fine-tune (3 seeds)"
+    run: >-
+      train ${vq} --data ${out}/samples/r5 --out ${out}/runs/r5 --seeds 0 1 2 --init ${out}/runs/r1 --set 'train.repeat={dagger: 10}' ${finetune}
+      --set train.blocked_told=1.0
+    env: {DRIVEBET_KERNELS: "1"}
   # --- the report (issue 27's done-when; every figure the worst of the three seeds) ---
   - name: "report: probes"
-    run: eval probes --planner vq=${out}/runs/r4 --out ${out}/report/probes --no-progress
+    run: eval probes --planner vq=${out}/runs/${report_round} --out ${out}/report/probes --no-progress
   - name: "report: open loop, the demo's test scenes"
-    run: eval open-loop --data ${out}/samples/demo_commands --split test --planner vq=${out}/runs/r4 --samples 6 --set command=free --out ${out}/report/open_loop_demo
+    run: eval open-loop --data ${out}/samples/demo_commands --split test --planner vq=${out}/runs/${report_round} --samples 6 --set command=free --out ${out}/report/open_loop_demo
   - name: "report: open loop, the new test split"
-    run: eval open-loop --data ${out}/samples/r4 --split test --planner vq=${out}/runs/r4 --samples 6 --set command=free --out ${out}/report/open_loop_new
+    run: eval open-loop --data ${out}/samples/${report_round} --split test --planner vq=${out}/runs/${report_round} --samples 6 --set command=free --out ${out}/report/open_loop_new
   - name: "report: log replay, ${logset} ${mode}"
     each:
       - {logset: sumo, mode: non-reactive}
       - {logset: sumo, mode: reactive}
       - {logset: highway, mode: non-reactive}
       - {logset: highway, mode: reactive}
-    run: eval replay --logs ${out}/logs/${logset} --split test --data ${out}/samples/demo --planner vq+route=${out}/runs/r4 --mode ${mode} --episodes ${replay_episodes} --workers 2 --out ${out}/report/replay_${logset}_${mode}
+    run: eval replay --logs ${out}/logs/${logset} --split test --data ${out}/samples/demo --planner vq+route=${out}/runs/${report_round} --mode ${mode} --episodes ${replay_episodes} --workers 2 --out ${out}/report/replay_${logset}_${mode}
   # --- open loop on scenes of seeds no recording used: issue 27 asks SUMO's L2@3 s within 2x the new highway
   # scenes' (the issue's first measure: 1.65 m on 4 new SUMO scenes against 0.25 m on 20 new highway-fast ones) ---
   - name: "report: record SUMO, new seeds"
@@ -170,7 +184,7 @@ stages:
     run: data build --config samples-commands.yaml --set observation.lane_ends=true --split test --workers 2 --logs ${out}/logs/${logset} --out ${out}/samples/${logset}
   - name: "report: open loop, ${logset}"
     each: [{logset: sumo_new}, {logset: highway_new}]
-    run: eval open-loop --data ${out}/samples/${logset} --split test --planner vq=${out}/runs/r4 --planner cv --samples 6 --set command=free --out ${out}/report/open_loop_${logset}
+    run: eval open-loop --data ${out}/samples/${logset} --split test --planner vq=${out}/runs/${report_round} --planner cv --samples 6 --set command=free --out ${out}/report/open_loop_${logset}
   # --- the hard suite last: the longest stage (about 40 min at 100 episodes), after every quicker figure ---
   - name: "report: hard suite"
-    run: eval scenarios --suite hard --planner vq+route=${out}/runs/r4 --planner mlp=${out}/runs/mlp --episodes ${suite_episodes} --seed ${suite_seed} --workers 2 --no-progress --out ${out}/report/suite
+    run: eval scenarios --suite hard --planner vq+route=${out}/runs/${report_round} --planner mlp=${out}/runs/mlp --episodes ${suite_episodes} --seed ${suite_seed} --workers 2 --no-progress --out ${out}/report/suite
