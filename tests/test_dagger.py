@@ -335,3 +335,35 @@ def test_the_labeller_drops_a_standing_branch_unless_it_keeps_its_lane():
         labels[name] = len(labeller.scenes)
         env.close()
     assert labels == {"default": 0, "keep": 1}
+
+
+def test_a_vehicle_taken_off_the_road_never_lends_its_agent_id_to_a_later_one():
+    """DAgger's frames key agents by id(vehicle): a vehicle removed mid-episode (a hazard clearing room) stays held,
+    so none placed after it - even at a freed address - takes its agent id (the bug made round-5 labels differ
+    between two runs of the same seed)."""
+    import gc
+
+    import gymnasium as gym
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from eval.dagger import _Frames
+
+    env = gym.make("highway-fast-v0")
+    env.reset(seed=0)
+    road = env.unwrapped.road
+    frames = _Frames(road, {})
+    first = frames.rows(road.vehicles)["agent_id"].tolist()
+    gone = road.vehicles.pop()                     # off the road and dropped: only the frames could hold it now
+    gone_id = first[-1]
+    del gone
+    gc.collect()
+    later = []
+    for k in range(200):                           # new vehicles would land on the freed address without the hold
+        v = Vehicle(road, [10.0 * k, 0.0], speed=20.0)
+        road.vehicles.append(v)
+        later += frames.rows([v])["agent_id"].tolist()
+        road.vehicles.pop()
+        del v
+        gc.collect()
+    assert gone_id not in later and len(set(later)) == 200 and min(later) == max(first) + 1
+    env.close()
