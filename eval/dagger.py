@@ -43,6 +43,7 @@ import argparse
 from collections import deque
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -88,25 +89,24 @@ class _Frames:
     """Scene-log columns of the agents of one road (vehicles, static obstacles), one dict per frame, with stable
     agent ids."""
 
-    def __init__(self, road, agent_of: dict[int, int], held: list | None = None):
+    def __init__(self, road, agent_of: dict[Any, int]):
         self.lane_id_of = {key: i for i, key in enumerate(lane_keys(road))}
-        self.agent_of = agent_of  # id(vehicle) -> agent id
+        # vehicle -> agent id, keyed by the vehicle itself (identity hash): the dict holds every vehicle it numbered,
+        # so one taken off the road mid-episode (a hazard clearing room) is never freed and its address reused by a
+        # later one - keyed by id(vehicle), that one took the removed one's agent id (a teleporting agent, and bytes
+        # that depended on the allocator)
+        self.agent_of = agent_of
         self.next_id = max(agent_of.values(), default=-1) + 1
-        # every vehicle of agent_of, held: a vehicle taken off the road mid-episode (a hazard clearing room) is
-        # otherwise freed, and one placed after it may get its id() and so its agent id - a teleporting agent,
-        # and bytes that depend on the allocator (``held``: the vehicles behind a given agent_of)
-        self.held = list(held or [])
 
     def rows(self, vehicles: list) -> dict[str, np.ndarray]:
         """``vehicle_rows`` of ``vehicles`` plus their agent ids (a vehicle seen first gets the next id) and
         refused wishes (``refused_wishes``: the labelling expert's in a branch; 0 for the planner and traffic)."""
         for v in vehicles:
-            if id(v) not in self.agent_of:
-                self.agent_of[id(v)] = self.next_id
+            if v not in self.agent_of:
+                self.agent_of[v] = self.next_id
                 self.next_id += 1
-                self.held.append(v)
         cols = vehicle_rows(vehicles, self.lane_id_of)
-        cols["agent_id"] = np.array([self.agent_of[id(v)] for v in vehicles], dtype=np.int32)
+        cols["agent_id"] = np.array([self.agent_of[v] for v in vehicles], dtype=np.int32)
         cols["refused_wish"] = refused_wishes(vehicles)
         return cols
 
@@ -136,21 +136,20 @@ def branch_scene(world, history: list[dict[str, np.ndarray]], frames: _Frames, e
     drove by). ``wish`` (the expert's LEFT / RIGHT, 0 none): the expert starts wishing that lane change, as if it
     had drawn it (module docstring). The scene's ``seed`` and ``generator`` are left for the caller."""
     base = world.env
-    ego_id = frames.agent_of[id(base.vehicle)]
+    ego_id = frames.agent_of[base.vehicle]
     branch = world.branch()
     sim = branch.env
     if anticipate_s > 0:
         anticipate_cut_ins(sim.road, anticipate_s)
     # the copy's vehicles keep their agent ids: same list order as the original's at the branch
-    copies = road_agents(sim.road)
-    ids = {id(c): frames.agent_of[id(v)] for c, v in zip(copies, road_agents(base.road), strict=True)}
+    ids = {c: frames.agent_of[v] for c, v in zip(road_agents(sim.road), road_agents(base.road), strict=True)}
     expert = install_expert(sim, rng, expert_cfg)
     expert.since_change = timer = since_lane_change(history, ego_id, expert_cfg.min_interval_s)
     if wish:
         expert.wish = (int(wish), expert.clock + expert_cfg.wish_patience_s)
         expert.stats["wishes"] += 1
-    ids[id(expert)] = ego_id
-    future = _Frames(sim.road, ids, held=[*copies, expert])    # the replaced ego copy held too
+    ids[expert] = ego_id                   # the replaced ego copy stays a key: held, its address never reused
+    future = _Frames(sim.road, ids)
     rows = [dict(r) for r in history]      # copies: the frame numbers below are this branch's, not the caller's
     end, crash_frame = "duration", -1
     for _ in range(n_future):

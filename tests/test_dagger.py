@@ -94,7 +94,6 @@ def test_dagger_labelling_expert_takes_config_overrides(mlp_run, tmp_path):
 def test_an_anticipating_labeller_brakes_for_a_car_drifting_into_its_lane_before_it_arrives():
     # the recordings' teacher counts a car as in its lane once its offset, moved on anticipate_s at its speed
     # across, lies in the lane (record-highway anticipate_s); the labelling branch must drive by the same rule
-    import copy
 
     from highway_env.vehicle.kinematics import Vehicle
 
@@ -122,7 +121,7 @@ def test_an_anticipating_labeller_brakes_for_a_car_drifting_into_its_lane_before
                        discretionary_rate=(0.0, 0.0))
     speeds = {}
     for anticipate in (0.0, 1.5):
-        meta, df = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), cfg, np.random.default_rng(0), 10,
+        meta, df = branch_scene(HighwayWorld(env), list(history), frames, cfg, np.random.default_rng(0), 10,
                                 f"b{anticipate}", anticipate_s=anticipate)
         assert meta.extra["anticipate_s"] == anticipate
         speeds[anticipate] = df.query("agent_id == 0").sort_values("frame")["speed"].to_numpy()[21:]
@@ -176,8 +175,6 @@ def test_dagger_in_a_scenario_labels_under_its_hazard_which_goes_on_acting_in_th
 def test_a_keep_lane_labeller_brakes_behind_a_slow_car_the_default_one_passes(mlp_run, tmp_path):
     # 30 m behind a car 10 m/s slower, the lane beside free: the default expert (MOBIL) changes lanes within the
     # 6 s branch; --keep-lane's (ExpertConfig.keeping_lane) stays in its lane and slows to the car's speed
-    import copy
-
     from highway_env.vehicle.kinematics import Vehicle
 
     from data_tools.highway.env import make_env
@@ -200,7 +197,7 @@ def test_a_keep_lane_labeller_brakes_behind_a_slow_car_the_default_one_passes(ml
     assert keep.discretionary_rate == (0.0, 0.0) and keep.min_acc_gain == float("inf") and cfg.min_acc_gain == 0.2
     ego_rows = {}
     for name, c in (("default", cfg), ("keep", keep)):
-        _, df = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), c, np.random.default_rng(0),
+        _, df = branch_scene(HighwayWorld(env), list(history), frames, c, np.random.default_rng(0),
                              60, name)
         ego_rows[name] = df.query("agent_id == 0").sort_values("frame").iloc[21:]
     start_lane = int(ego_rows["keep"]["lane_id"].iloc[0])
@@ -221,8 +218,6 @@ def _middle_lane_branch(others: list[tuple[int, float, float]], wishes: dict[str
     (lane, m ahead, speed) the only other vehicles, ``steps`` long, once per ``wishes`` name -> wish; 21 planner
     frames of the start as its history and an expert of desired speed 25 m/s, no wishes or politeness of its own.
     Returns {name: (meta, the branch's scene-log rows)}."""
-    import copy
-
     from highway_env.vehicle.kinematics import Vehicle
 
     from data_tools.highway.env import make_env
@@ -247,7 +242,7 @@ def _middle_lane_branch(others: list[tuple[int, float, float]], wishes: dict[str
                        discretionary_rate=(0.0, 0.0))
     out = {}
     for name, wish in wishes.items():
-        out[name] = branch_scene(HighwayWorld(env), list(history), copy.deepcopy(frames), cfg,
+        out[name] = branch_scene(HighwayWorld(env), list(history), frames, cfg,
                                  np.random.default_rng(0), steps, name, wish=wish)
     assert "frame" not in history[0]  # the caller's rows are not written to
     env.close()

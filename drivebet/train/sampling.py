@@ -20,6 +20,7 @@ BLOCKED_STREAM = 9     # the blocked-told draws' own stream (train.blocked_told)
 BLOCKED_GAP_M = 2.0    # m: a car in the lane beside with a bumper gap below this (negative: the boxes overlap) ...
 BLOCKED_CLOSING_MPS = 1.0  # ... and closing slower than this either way stays beside the ego for seconds (at 1 m/s
                            # a 5 m car alongside takes ~7 s to clear): that lane is blocked
+_KEPT_ARRAYS = ("target", "target_mask", "lanes_ahead", "lanes_ahead_mask")   # what ``kept_lane`` reads
 
 
 def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
@@ -37,29 +38,36 @@ def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, whe
     lane (``kept_lane``) - the expert braked behind the leader - are repeated."""
     if times == 1:
         return None
-    need = ("neighbours", "command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask") if kept else (
-        "neighbours",)
-    missing = [k for k in need if k not in arrays]
-    if missing:
-        raise ConfigError(f"train.repeat_closing: {where} has no {missing[0]} array (build the samples with "
-                          "observation.neighbours: true" + (" and observation.lanes_ahead: true" if kept else "") + ")")
+    need, build = ((("neighbours", "command") + _KEPT_ARRAYS, "observation.neighbours: true and "
+                    "observation.lanes_ahead: true") if kept else (("neighbours",), "observation.neighbours: true"))
+    require_arrays(arrays, need, where, "train.repeat_closing", build)
     closing = closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s)
     if kept:
-        rows = np.flatnonzero(closing & (np.asarray(arrays["command"]) == 0))
-        closing = np.zeros(len(closing), bool)
-        closing[rows] = kept_lane(arrays, rows)
+        closing = kept_where(arrays, closing & (np.asarray(arrays["command"]) == 0))
     return np.where(closing, times, 1)
+
+
+def require_arrays(arrays: dict[str, np.ndarray], keys: tuple[str, ...], where: str, option: str, build: str) -> None:
+    """A ConfigError naming ``option`` (the setting that needs them) and the first of ``keys`` the samples at
+    ``where`` lack, with the ``build`` settings that write it."""
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ConfigError(f"{option}: {where} has no {missing[0]} array (build the samples with {build})")
+
+
+def kept_where(arrays: dict[str, np.ndarray], candidates: np.ndarray) -> np.ndarray:
+    """(B,) bool: the ``candidates`` (B,) whose target keeps the ego's lane (``kept_lane``, run on them only)."""
+    rows = np.flatnonzero(candidates)
+    out = np.zeros(len(candidates), bool)
+    out[rows] = kept_lane(arrays, rows)
+    return out
 
 
 def refused_command(arrays: dict[str, np.ndarray]) -> np.ndarray:
     """(B,) bool: the sample is told left / right (``command`` 1 / 2) and its target keeps the ego's lane - a
     refused-wish command (``data build``'s ``refused_wish_commands``: "told to change, the lane is blocked, so
     keep"). Kept: ``kept_lane``."""
-    command = np.asarray(arrays["command"])
-    told = np.flatnonzero(command != 0)
-    out = np.zeros(len(command), bool)
-    out[told] = kept_lane(arrays, told)
-    return out
+    return kept_where(arrays, np.asarray(arrays["command"]) != 0)
 
 
 def kept_lane(arrays: dict[str, np.ndarray], rows: np.ndarray) -> np.ndarray:
@@ -97,20 +105,14 @@ def blocked_sides(arrays: dict[str, np.ndarray]) -> np.ndarray:
     left = beside[:, slot["left_ahead"]] | beside[:, slot["left_behind"]]
     right = beside[:, slot["right_ahead"]] | beside[:, slot["right_behind"]]
     sides = (left * 1 + right * 2).astype(np.int8)
-    rows = np.flatnonzero((command == 0) & (sides > 0))
-    out = np.zeros(len(command), np.int8)
-    out[rows] = np.where(kept_lane(arrays, rows), sides[rows], 0)
-    return out
+    return np.where(kept_where(arrays, (command == 0) & (sides > 0)), sides, 0).astype(np.int8)
 
 
 def blocked_samples(arrays: dict[str, np.ndarray], where: str, option: str) -> np.ndarray:
     """``blocked_sides`` of a split, or a ConfigError naming ``option`` (the setting that needs it) and the first
     array the samples at ``where`` lack."""
-    missing = [k for k in ("command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask", "neighbours",
-                           "neighbours_mask") if k not in arrays]
-    if missing:
-        raise ConfigError(f"{option}: {where} has no {missing[0]} array (build the samples with "
-                          "observation.lanes_ahead: true and observation.neighbours: true)")
+    require_arrays(arrays, ("command",) + _KEPT_ARRAYS + ("neighbours", "neighbours_mask"), where, option,
+                   "observation.lanes_ahead: true and observation.neighbours: true")
     return blocked_sides(arrays)
 
 
@@ -131,10 +133,8 @@ def blocked_tells(seed: int, step: int, sides: np.ndarray, rate: float) -> np.nd
 def refused_samples(arrays: dict[str, np.ndarray], where: str, option: str) -> np.ndarray:
     """``refused_command`` of a split, or a ConfigError naming ``option`` (the setting that needs it) and the
     first array the samples at ``where`` lack."""
-    missing = [k for k in ("command", "target", "target_mask", "lanes_ahead", "lanes_ahead_mask") if k not in arrays]
-    if missing:
-        raise ConfigError(f"{option}: {where} has no {missing[0]} array (build the samples with "
-                          "observation.lanes_ahead: true and refused_wish_commands: true)")
+    require_arrays(arrays, ("command",) + _KEPT_ARRAYS, where, option,
+                   "observation.lanes_ahead: true and refused_wish_commands: true")
     return refused_command(arrays)
 
 

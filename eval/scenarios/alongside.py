@@ -73,9 +73,7 @@ class Alongside(HazardEvent):
         """The car beside and the leader, placed relative to the ego's state now."""
         c, ego = self.cfg, world.ego
         sides = world.env.road.network.side_lanes(ego.lane_index)
-        if not sides:
-            return
-        side = sides[min(self.side_pick, len(sides) - 1)]
+        side = sides[min(self.side_pick, len(sides) - 1)]     # the ego may have changed lanes before a late start
         offset, delta, gap, slower = self.draws
         v = float(ego.speed)
         lane = world.env.road.network.get_lane(ego.lane_index)
