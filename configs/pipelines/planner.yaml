@@ -7,7 +7,7 @@
 # (docs/results/2026-12-24-*.md, every figure there); this file is that chain with the same seeds and options.
 # Cost on a 2-core AMD EPYC without AVX-512 (2026-12-24, `--list` gives each stage's seconds once run):
 # recordings and builds about 32 min, the MLP and the three base trainings about 45 min, each DAgger round 40-60
-# min (driving 30-50, build 1-4, three fine-tunes 8; round 5 about 25), the report about 60 min at 100 suite episodes: 5-6 h in all.
+# min (driving 30-50, build 1-4, three fine-tunes 8; round 5 about 25), the report about 2 h at 100 suite episodes (the suite alone 110 min, 2026-12-25): 6-7 h in all.
 # It resumes where it stopped; `--until TEXT` stops after a stage, `--var suite_episodes=30` sizes the report.
 description: issue 27's VQ-BeT planner (diverse data, five DAgger rounds, three seeds) and its report
 vars:
@@ -185,6 +185,6 @@ stages:
   - name: "report: open loop, ${logset}"
     each: [{logset: sumo_new}, {logset: highway_new}]
     run: eval open-loop --data ${out}/samples/${logset} --split test --planner vq=${out}/runs/${report_round} --planner cv --samples 6 --set command=free --out ${out}/report/open_loop_${logset}
-  # --- the hard suite last: the longest stage (about 40 min at 100 episodes), after every quicker figure ---
+  # --- the hard suite last: the longest stage (6,601 s at 100 episodes on 2026-12-25), after every quicker figure ---
   - name: "report: hard suite"
     run: eval scenarios --suite hard --planner vq+route=${out}/runs/${report_round} --planner mlp=${out}/runs/mlp --episodes ${suite_episodes} --seed ${suite_seed} --workers 2 --no-progress --out ${out}/report/suite
