@@ -21,6 +21,7 @@ BLOCKED_GAP_M = 2.0    # m: a car in the lane beside with a bumper gap below thi
 BLOCKED_CLOSING_MPS = 1.0  # ... and closing slower than this either way stays beside the ego for seconds (at 1 m/s
                            # a 5 m car alongside takes ~7 s to clear): that lane is blocked
 _KEPT_ARRAYS = ("target", "target_mask", "lanes_ahead", "lanes_ahead_mask")   # what ``kept_lane`` reads
+_NEIGHBOUR_ARRAYS = ("neighbours", "neighbours_mask")                           # what ``closing_leader`` reads
 
 
 def closing_leader(neighbours: np.ndarray, mask: np.ndarray, ttc_s: float) -> np.ndarray:
@@ -38,8 +39,9 @@ def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, whe
     lane (``kept_lane``) - the expert braked behind the leader - are repeated."""
     if times == 1:
         return None
-    need, build = ((("neighbours", "command") + _KEPT_ARRAYS, "observation.neighbours: true and "
-                    "observation.lanes_ahead: true") if kept else (("neighbours",), "observation.neighbours: true"))
+    need, build = _NEIGHBOUR_ARRAYS, "observation.neighbours: true"
+    if kept:
+        need, build = need + ("command",) + _KEPT_ARRAYS, build + " and observation.lanes_ahead: true"
     require_arrays(arrays, need, where, "train.repeat_closing", build)
     closing = closing_leader(arrays["neighbours"], arrays["neighbours_mask"], ttc_s)
     if kept:
@@ -111,7 +113,7 @@ def blocked_sides(arrays: dict[str, np.ndarray]) -> np.ndarray:
 def blocked_samples(arrays: dict[str, np.ndarray], where: str, option: str) -> np.ndarray:
     """``blocked_sides`` of a split, or a ConfigError naming ``option`` (the setting that needs it) and the first
     array the samples at ``where`` lack."""
-    require_arrays(arrays, ("command",) + _KEPT_ARRAYS + ("neighbours", "neighbours_mask"), where, option,
+    require_arrays(arrays, ("command",) + _KEPT_ARRAYS + _NEIGHBOUR_ARRAYS, where, option,
                    "observation.lanes_ahead: true and observation.neighbours: true")
     return blocked_sides(arrays)
 
