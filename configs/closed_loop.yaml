@@ -38,6 +38,7 @@ planner:                    # learned planners without +selectK
   ensemble: 0.0             # weight of the previous plan where it overlaps the new one (0: off; 0.5 helped a
                             # model without lane/neighbour features, hurt the current one: see README)
   execute_s: 0.0            # s of each plan executed before planning again (0: replan at every replan_hz tick)
+  commit_s: 0.0             # s a lane change planned under free is held, the next replans told its side (0: off)
 select:                     # NAME+selectK=RUN: K sampled plans, scored, the best executed
   temperature: 1.0
   top_k: null

@@ -187,8 +187,12 @@ def cv_times(cfg: Any, dims: dict[str, int], observation: dict[str, Any] | None)
     """The waypoint times (T,) s a run whose ``plan_residual`` is "cv" (VQ-BeT's ``rvq.residual: cv``) plans
     against (None otherwise), from the run's horizon and its samples' observation config (``future_hz``; the
     builder's default if none)."""
-    if cfg.plan_residual != "cv":
-        return None
+    return future_times(dims, observation) if cfg.plan_residual == "cv" else None
+
+
+def future_times(dims: dict[str, int], observation: dict[str, Any] | None) -> np.ndarray:
+    """The target's waypoint times (T,) s after now, from the horizon and the samples' observation config
+    (``future_hz``; the builder's default if none)."""
     hz = float((observation or {}).get("future_hz", ObservationConfig.future_hz))
     return np.arange(1, dims["horizon"] + 1, dtype=np.float64) / hz
 

@@ -87,6 +87,12 @@ class TrainConfig:
     # replaced by "free" with this probability, a pure function of (seed, step) as the batches: one model that
     # plans freely under free and follows keep / left / right when given them
     command_dropout: float = 0.5
+    # stage 1 (VQ-BeT's RVQ-VAE) draws each train sample whose target's last waypoint lies more than braking_m behind
+    # constant velocity (the ego's speed times that waypoint's time) rvq_repeat_braking times per epoch: braking
+    # chunks are a few per cent of highway driving, and codebooks fitted on the plain draw reconstruct them metres
+    # too far (docs/results/2026-12-25-hard-suite-round5-and-codebook.md); the policy's draw is unchanged
+    rvq_repeat_braking: int = 1
+    braking_m: float = 20.0
     init: str | None = None          # warm start from this run folder: its weights, its normalisation stats and
                                      # its one-shot fits (RVQ codebooks, bins, merges); stage 1 is skipped
 
@@ -114,6 +120,11 @@ class TrainConfig:
         require(not self.closing_kept or self.repeat_closing > 1, "closing_kept",
                 "repeats only closing-leader samples: set train.repeat_closing > 1 with it")
         require(self.closing_ttc_s > 0, "closing_ttc_s", f"must be > 0 s, got {self.closing_ttc_s}")
+        require(_is_count(self.rvq_repeat_braking), "rvq_repeat_braking",
+                f"must be an integer >= 1, got {self.rvq_repeat_braking}")
+        require(self.braking_m > 0, "braking_m", f"must be > 0 m, got {self.braking_m}")
+        require(self.rvq_repeat_braking == 1 or not self.init, "rvq_repeat_braking",
+                "weights stage 1's draw, and a warm start (train.init) keeps its run's codebooks: drop one of them")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
         require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")
 
@@ -138,6 +149,8 @@ class RunConfig:
                 f"is {self.train.refused_keep}, but encoder.use_command is false: the model reads no command")
         require(self.encoder.use_command or self.train.blocked_told == 0, "train.blocked_told",
                 f"is {self.train.blocked_told}, but encoder.use_command is false: the model reads no command")
+        require(self.train.rvq_repeat_braking == 1 or MODEL_KINDS[self.model].stage1, "train.rvq_repeat_braking",
+                f"is {self.train.rvq_repeat_braking}, but {self.model!r} has no stage 1 (no codebook to fit)")
         require(not (self.encoder.use_command and not self.encoder.command_free and self.train.command_dropout > 0),
                 "train.command_dropout", f"is {self.train.command_dropout}, but encoder.command_free is false: there "
                 "is no free command to drop to (set train.command_dropout=0 or encoder.command_free=true)")

@@ -25,6 +25,7 @@ from eval.closed_loop.route import (
     LEFT,
     RIGHT,
     DrawnCommands,
+    LaneCommitment,
     RouteConfig,
     logged_route_command,
     route_command,
@@ -308,3 +309,69 @@ def test_dagger_with_drawn_commands_tells_the_planner_a_side_and_its_labeller_wi
                  "--set", "route.draw_rate=1.0"]) == 2
     assert "route.draw_rate: 1.0 draws commands for a +route planner" in capsys.readouterr().err
     assert not (tmp_path / "k").exists() and not (tmp_path / "n").exists()
+
+
+def test_a_lane_change_planned_under_free_is_held_until_the_ego_is_there_or_the_planner_refuses():
+    """highway-fast-v0, no traffic, the ego in the middle lane (lane 0 is left of lane 1): a plan ending in lane 0
+    made under free holds left; the hold ends once the ego is in lane 0, after hold_s, when a plan made told left
+    keeps its lane, or when the route says something else."""
+    world, _, _ = HighwaySource("highway-fast-v0", {"vehicles_count": 0, "lanes_count": 3}).make(0, 0)
+    try:
+        road, net = world.ego.lane_index[:2], world.env.road.network
+        put(world, road + (1,), 50.0)
+        clock, pose = _Clocked(world), np.asarray(world.ego_state()[:3], dtype=np.float64)
+
+        def plan_to(lane):
+            end = net.get_lane(road + (lane,)).position(200.0, 0.0)      # highway-env's y points right:
+            return np.array([[pose[0] + 20.0, pose[1], 0.0], [end[0], -end[1], 0.0]])   # the world's left
+
+        hold = LaneCommitment(4.0)
+        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND
+        hold.planned(clock, plan_to(1), pose, FREE_COMMAND, FREE_COMMAND)          # keeps its lane: nothing held
+        assert hold.side is None
+        hold.planned(clock, plan_to(0), pose, FREE_COMMAND, FREE_COMMAND)
+        assert hold.side == LEFT
+        for clock.time in (0.5, 3.9):
+            assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == LEFT
+        hold.planned(clock, plan_to(0), pose, LEFT, FREE_COMMAND)                  # still changing: held
+        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == LEFT
+        clock.time = 4.05                                                          # hold_s after the plan
+        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND and hold.side is None
+        hold.planned(clock, plan_to(2), pose, FREE_COMMAND, FREE_COMMAND)
+        assert hold.side == RIGHT and hold.command(clock, FREE_COMMAND, FREE_COMMAND) == RIGHT
+        hold.planned(clock, plan_to(1), pose, RIGHT, FREE_COMMAND)                 # told right, keeps: refused
+        assert hold.side is None and hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND
+        hold.planned(clock, plan_to(0), pose, FREE_COMMAND, FREE_COMMAND)
+        assert hold.command(clock, KEEP, FREE_COMMAND) == KEEP and hold.side is None   # the route's own command
+        hold.planned(clock, plan_to(0), pose, FREE_COMMAND, FREE_COMMAND)
+        put(world, road + (0,), 60.0)                                              # there: the hold ends
+        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND and hold.side is None
+        with pytest.raises(ConfigError, match="planner.commit_s"):
+            load_config(TINY_CL, ClosedLoopConfig, ["planner.commit_s=-1"])
+    finally:
+        world.close()
+
+
+def test_the_driver_tells_the_planner_the_side_its_own_lane_change_took(cmd_run, monkeypatch):
+    """Every plan the tiny run makes is replaced by one ending 4 m to its side: with planner.commit_s the replans
+    after the first are told that side; without it, free throughout; a run under sample-and-select holds none."""
+    seen: list[int] = []
+    real = Planner.plan
+
+    def sideways(self, obs, *args, **kwargs):
+        seen.append(int(np.asarray(obs["command"])[0]))
+        plan = real(self, obs, *args, **kwargs)
+        traj = plan.trajectories.copy()
+        traj[..., 1] = np.linspace(0.0, 4.0, traj.shape[2], dtype=np.float32)
+        return dataclasses.replace(plan, trajectories=traj)
+
+    monkeypatch.setattr(Planner, "plan", sideways)
+    base = dataclasses.replace(load_config(TINY_CL, ClosedLoopConfig), duration_s=2.0)
+    held = dataclasses.replace(base, planner=dataclasses.replace(base.planner, commit_s=4.0))
+    source = HighwaySource("highway-fast-v0", {"vehicles_count": 0, "lanes_count": 3})
+    run_episode(make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd"), held), source, 0, 0, held)
+    assert len(seen) == 4 and seen[0] == FREE_COMMAND and seen[1] in (LEFT, RIGHT) and len(set(seen[1:])) == 1
+    seen.clear()
+    run_episode(make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd"), base), source, 0, 0, base)
+    assert seen == [FREE_COMMAND] * 4
+    assert make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd", select_k=2), held).commit is None

@@ -12,6 +12,7 @@ from drivebet.config import default_config_path, load_config
 from drivebet.errors import ConfigError
 from drivebet.train import train
 from drivebet.train.sampling import (
+    braking_repeats,
     closing_leader,
     closing_repeats,
     refused_command,
@@ -144,3 +145,35 @@ def test_refused_commands_are_told_samples_that_keep_their_lane():
     assert refused_repeats(missing, 5, "S", np.array([True, False])).tolist() == [5, 1]   # given: not recomputed
     with pytest.raises(ConfigError, match="repeat_refused"):
         _cfg("train.repeat_refused=0")
+
+
+def test_braking_targets_are_drawn_more_often_in_stage_1_only(tmp_path):
+    # 12 waypoints at 0.5 s; ego at 20 m/s: constant velocity ends at 120 m (6 s). Ends 90 m (30 m short: braking),
+    # 110 m (10 m short), a target valid to waypoint 4 (2 s, cv 40 m) ending 15 m (25 m short), and one all masked
+    target = np.zeros((4, 12, 3), np.float32)
+    target[:, :, 0] = np.linspace(0, 1, 12, dtype=np.float32)[None] * np.array([[90.0], [110.0], [0.0], [0.0]])
+    target[2, 3, 0] = 15.0
+    mask = np.ones((4, 12), bool)
+    mask[2, 4:] = False
+    mask[3] = False
+    ego = np.zeros((4, 11), np.float32)
+    ego[:, 0] = 20.0
+    arrays = {"target": target, "target_mask": mask, "ego_state": ego}
+    times = np.arange(1, 13) / 2.0
+    assert braking_repeats(arrays, 1, 20.0, times, "S") is None
+    assert braking_repeats(arrays, 5, 20.0, times, "S").tolist() == [5, 1, 5, 1]
+    assert braking_repeats(arrays, 5, 5.0, times, "S").tolist() == [5, 5, 5, 1]
+    with pytest.raises(ConfigError, match="train.rvq_repeat_braking: S has no ego_state array"):
+        braking_repeats({"target": target, "target_mask": mask}, 5, 20.0, times, "S")
+    with pytest.raises(ConfigError, match="rvq_repeat_braking.*warm start"):
+        _cfg("train.rvq_repeat_braking=3", "train.init=RUN")
+    with pytest.raises(ConfigError, match="rvq_repeat_braking.*no stage 1"):
+        load_config(default_config_path("mlp.yaml"), RunConfig, ["train.rvq_repeat_braking=3"])
+    with pytest.raises(ConfigError, match="braking_m"):
+        _cfg("train.braking_m=0")
+    # through training: the codebooks move with the weight (the option reaches stage 1)
+    data = synthetic_samples(tmp_path / "a", 300, 64, seed=1)
+    train(_cfg(), data, tmp_path / "plain")
+    train(_cfg("train.rvq_repeat_braking=20", "train.braking_m=0.5"), data, tmp_path / "braking")
+    plain, braking = (load_file(tmp_path / r / "model.safetensors") for r in ("plain", "braking"))
+    assert not torch.equal(plain["rvq.decoder.0.weight"], braking["rvq.decoder.0.weight"])

@@ -87,12 +87,15 @@ class Trainer:
 
     def fit(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor],
             state: dict[str, Any] | None, pool: np.ndarray | None = None,
-            refused: np.ndarray | None = None, blocked: np.ndarray | None = None) -> dict[str, Any]:
+            refused: np.ndarray | None = None, blocked: np.ndarray | None = None,
+            stage1_pool: np.ndarray | None = None) -> dict[str, Any]:
         """Run the steps from ``state``'s (None: step 0) to the end; ``pool``: the sample indices an epoch
         draws from (see ``sample_pool``; default each once); ``refused``: (N,) bool, the refused-wish train
         samples (``refused_command``; needed for ``train.refused_keep``); ``blocked``: (N,) int8, the train
-        samples' ``blocked_sides`` (needed for ``train.blocked_told``). Returns ``train``'s summary."""
+        samples' ``blocked_sides`` (needed for ``train.blocked_told``); ``stage1_pool``: stage 1's own pool
+        (``train.rvq_repeat_braking``; default ``pool``). Returns ``train``'s summary."""
         self.pool = np.arange(train["target"].shape[0]) if pool is None else pool
+        self.stage1_pool = self.pool if stage1_pool is None else stage1_pool
         self.refused, self.blocked = refused, blocked
         self.bs = min(self.tc.batch_size, len(self.pool))
         self.val_interval = self.tc.val_every or max(1, len(self.pool) // self.bs)
@@ -161,7 +164,8 @@ class Trainer:
             self.targets = (policy_targets(cast(PolicyTargets, self.model), train["target"], train["target_mask"])
                             if self.kind.policy_targets else {})
         t_step, c_step = time.perf_counter(), time.process_time()
-        idx = self.pool[batch_indices(self.tc.seed, stage, local, len(self.pool), self.bs)]
+        pool = self.stage1_pool if stage == 1 else self.pool
+        idx = pool[batch_indices(self.tc.seed, stage, local, len(pool), self.bs)]
         drops = self._command_drops(local, len(idx)) if stage == 2 else None
         keeps = (refused_keeps(self.tc.seed, local, self.refused[idx], self.tc.refused_keep)
                  if stage == 2 and self.refused is not None else None)

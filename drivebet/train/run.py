@@ -20,6 +20,7 @@ from drivebet.normalize import (
     check_layout,
     cv_times,
     feature_dims,
+    future_times,
     plan_frame,
     plan_key,
     plan_stats,
@@ -30,6 +31,7 @@ from drivebet.train.loop import Trainer
 from drivebet.train.resume import resume_state, warm_start
 from drivebet.train.sampling import (
     blocked_samples,
+    braking_repeats,
     closing_repeats,
     refused_repeats,
     refused_samples,
@@ -75,6 +77,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
     blocked = (blocked_samples(samples.train, str(data), "train.blocked_told") if cfg.train.blocked_told > 0
                else None)                  # the pool finds them itself for train.repeat_blocked alone
     pool = train_pool(cfg, samples, data, world, refused, blocked)
+    stage1_pool = braking_pool(cfg, samples, data, pool, header.get("observation"))
 
     group = distributed.join(device)
     group.barrier()                        # every process has checked the run folder before rank 0 writes to it
@@ -87,7 +90,7 @@ def train(cfg: RunConfig, data: str | Path, out: str | Path, resume: bool = Fals
                       device, precision, group)
     try:
         summary = trainer.fit(split_tensors(samples.train, normalizer), split_tensors(samples.val, normalizer),
-                              state, pool, refused, blocked)
+                              state, pool, refused, blocked, stage1_pool)
         if group.main:
             write_run_list(out, finished=True)
     except BaseException:
@@ -152,6 +155,15 @@ def train_pool(cfg: RunConfig, samples: Samples, data: Path, world: int,
         raise ConfigError(f"train.batch_size: {min(tc.batch_size, len(pool))} samples per step cannot be "
                           f"split over {world} processes")
     return pool
+
+
+def braking_pool(cfg: RunConfig, samples: Samples, data: Path, pool: np.ndarray,
+                 observation: dict[str, Any] | None) -> np.ndarray | None:
+    """Stage 1's own pool: ``pool`` with the braking targets' draws multiplied by ``train.rvq_repeat_braking``
+    (``braking_repeats``); None where that is 1 (stage 1 draws from ``pool``)."""
+    braking = braking_repeats(samples.train, cfg.train.rvq_repeat_braking, cfg.train.braking_m,
+                              future_times(samples.dims, observation), str(data))
+    return None if braking is None else np.repeat(pool, braking[pool])   # every entry W times: counts multiply
 
 
 def load_split(data: Path, split: str, limit: int | None) -> dict[str, np.ndarray]:

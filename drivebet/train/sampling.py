@@ -49,6 +49,24 @@ def closing_repeats(arrays: dict[str, np.ndarray], times: int, ttc_s: float, whe
     return np.where(closing, times, 1)
 
 
+def braking_repeats(arrays: dict[str, np.ndarray], times: int, braking_m: float, waypoint_s: np.ndarray,
+                    where: str) -> np.ndarray | None:
+    """Per-sample stage-1 draw counts from ``train.rvq_repeat_braking`` (None when 1: every sample once): a
+    sample whose target's last valid waypoint (at ``waypoint_s`` (T,) s) lies more than ``braking_m`` behind
+    constant velocity, ``ego_state`` speed x that time, is drawn ``times`` times; a sample with no valid
+    waypoint once."""
+    if times == 1:
+        return None
+    require_arrays(arrays, ("target", "target_mask", "ego_state"), where, "train.rvq_repeat_braking",
+                   "the default observation")
+    mask = np.asarray(arrays["target_mask"], dtype=bool)
+    last = mask.shape[1] - 1 - np.argmax(mask[:, ::-1], axis=1)
+    ahead = np.asarray(arrays["target"][np.arange(len(mask)), last, 0], dtype=np.float64)
+    speed = np.asarray(arrays["ego_state"][:, 0], dtype=np.float64)
+    short = speed * np.asarray(waypoint_s, dtype=np.float64)[last] - ahead
+    return np.where(mask.any(axis=1) & (short > braking_m), times, 1)
+
+
 def require_arrays(arrays: dict[str, np.ndarray], keys: tuple[str, ...], where: str, option: str, build: str) -> None:
     """A ConfigError naming ``option`` (the setting that needs them) and the first of ``keys`` the samples at
     ``where`` lack, with the ``build`` settings that write it."""

@@ -81,11 +81,13 @@ class PlannerConfig:
     hysteresis: float = 0.0         # log-odds bonus for the primary code chosen at the last replan (VQ-BeT)
     ensemble: float = 0.0           # weight of the previous plan where it overlaps the new one (0: off)
     execute_s: float = 0.0          # s of each plan executed before planning again (<= the replan interval: every replan)
+    commit_s: float = 0.0           # s a lane change planned under free is held, told that side (0: off; route.py)
 
     def __post_init__(self) -> None:
         require(self.temperature > 0, "planner.temperature", "must be > 0")
         require(self.hysteresis >= 0, "planner.hysteresis", "must be >= 0")
         require(0.0 <= self.ensemble < 1.0, "planner.ensemble", "must be in [0, 1)")
+        require(self.commit_s >= 0, "planner.commit_s", "must be >= 0 s")
         require(0.0 <= self.execute_s <= 6.0, "planner.execute_s", "must be in [0, 6] s (the plan's horizon)")
         require(self.top_k is None or self.top_k >= 1, "planner.top_k", "must be >= 1 or null")
 

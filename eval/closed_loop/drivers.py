@@ -22,7 +22,7 @@ from eval.closed_loop.config import PlannerConfig, SelectConfig, TrackerConfig
 from eval.closed_loop.ensemble import blend_with_previous
 from eval.closed_loop.frames import ego_to_world, world_to_ego
 from eval.closed_loop.lane_plan import distances_at
-from eval.closed_loop.route import DrawnCommands, RouteConfig, free_command, route_command
+from eval.closed_loop.route import DrawnCommands, LaneCommitment, RouteConfig, free_command, route_command
 from eval.closed_loop.select import (
     brake_along,
     check_times,
@@ -147,7 +147,9 @@ class PlannerDriver(TrackingDriver):
     (keep: it has no future to derive one from), which would forbid every lane change; a run with only the 3
     hindsight commands still gets it, as before. With ``route`` (``--planner NAME+route``) the command comes
     from the route at every replan instead (``eval.closed_loop.route``: left / right where the route changes
-    lanes, or drawn ones with ``route.draw_rate``, else that free or keep).
+    lanes, or drawn ones with ``route.draw_rate``, else that free or keep). With ``planner.commit_s`` a run
+    told free, left and right (not under select) has its own lane changes held where that command is free
+    (``eval.closed_loop.route.LaneCommitment``).
     """
 
     def __init__(self, planner, obs_cfg: ObservationConfig, planner_cfg: PlannerConfig,
@@ -170,6 +172,9 @@ class PlannerDriver(TrackingDriver):
         # what the route's free is for this run (a ConfigError naming the planner when it reads no command)
         self._free = None if route is None else free_command(planner, label or self.name)
         self.draws: DrawnCommands | None = None   # this episode's drawn commands (route.draw_rate > 0)
+        commands = planner_commands(planner)      # planner.commit_s: only a run told free, left and right holds
+        holds = planner_cfg.commit_s > 0 and {"free", "left", "right"} <= set(commands) and select_k <= 0
+        self.commit = LaneCommitment(planner_cfg.commit_s) if holds else None
 
     def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """Observation from the world -> the planner's plan (or the best of K sampled ones).
@@ -180,14 +185,21 @@ class PlannerDriver(TrackingDriver):
         snap = snapshot(world, track)
         if replan == 0 and self.route is not None and self.route.draw_rate > 0:
             self.draws = DrawnCommands(self.route, seed)
-        obs = build_observation(snap, world.geometry, self.obs_cfg, self.command_now(world))
+        if replan == 0 and self.commit is not None:
+            self.commit.side = None
+        told = self.command_now(world)
+        obs = build_observation(snap, world.geometry, self.obs_cfg, told)
         sample_seed = plan_seed(seed, replan)
         if self.select_k <= 0:
             now = world.time
             if replan > 0 and now - self._planned_at < self.planner_cfg.execute_s - 1e-6:
                 return Decision(trajectory=None, keep=True)
             self._planned_at = now
-            return Decision(trajectory=self._own_plan(obs, snap.ego_track[0, -1, :3], replan, sample_seed, now))
+            pose = snap.ego_track[0, -1, :3]
+            plan = self._own_plan(obs, pose, replan, sample_seed, now)
+            if self.commit is not None and told is not None:
+                self.commit.planned(world, ego_to_world(plan, pose), pose, int(told[0]), FREE_COMMAND)
+            return Decision(trajectory=plan)
         plans, probs = propose(self.planner, obs, self.select_k, self.select_cfg, sample_seed)
         pose = snap.ego_track[0, -1, :3]
         agents = snap.agents[0]
@@ -223,9 +235,13 @@ class PlannerDriver(TrackingDriver):
         """(1,) int64 the command handed to the planner now: the route's (``route_command``, free as the run
         takes it) with a route, else the fixed one (None: the observation builder's keep)."""
         if self.route is None:
-            return self.command
-        command = route_command(world, self.route, float(self.times[-1]), self.draws)
-        return np.array([self._free if command == FREE_COMMAND else command])
+            command = self.command
+        else:
+            told = route_command(world, self.route, float(self.times[-1]), self.draws)
+            command = np.array([self._free if told == FREE_COMMAND else told])
+        if self.commit is None or command is None:
+            return command
+        return np.array([self.commit.command(world, int(command[0]), FREE_COMMAND)])
 
     def _own_plan(self, obs: dict[str, np.ndarray], pose: np.ndarray, replan: int, seed: int,
                   now: float) -> np.ndarray:

@@ -180,6 +180,46 @@ class DrawnCommands:
         return self.side
 
 
+class LaneCommitment:
+    """A planner's own lane changes held (``planner.commit_s`` > 0): once a plan made under free changes lanes,
+    the next replans are told that side until the ego is a lane to that side of where that plan began,
+    ``hold_s`` s have passed, or a plan made under the told side keeps its lane (the planner refuses: the lane is
+    blocked). A free planner that decides afresh at every replan can turn back half-way through a lane change
+    and end behind the braking leader it was leaving; ``side`` is the side held now (LEFT / RIGHT) or None."""
+
+    def __init__(self, hold_s: float):
+        self.hold_s = hold_s
+        self.side: int | None = None
+        self._until = 0.0
+        self._from = np.zeros(3)                   # the ego's pose when the lane-changing plan was made
+
+    def command(self, world: Any, command: int, free: int) -> int:
+        """The command to hand over now: the held side where ``command`` (the route's, as the run takes it) is
+        ``free``; any other command of the route ends the hold and is handed over as it is."""
+        if command != free:
+            self.side = None
+        if self.side is None:
+            return command
+        moved = lanes_moved(world.geometry, self._from, world.ego_state())
+        if float(world.time) > self._until or (moved > 0 if self.side == LEFT else moved < 0):
+            self.side = None
+            return command
+        return self.side
+
+    def planned(self, world: Any, plan: np.ndarray, pose: np.ndarray, told: int, free: int) -> None:
+        """After a plan ``plan`` (T, >= 3: world x, y, yaw) made at ego pose ``pose`` under command ``told``:
+        hold its side when it changes lanes under ``free``; end the hold when a plan under the held side does not
+        change lanes to it."""
+        moved = lanes_moved(world.geometry, pose, plan[-1])
+        side = LEFT if moved > 0 else RIGHT if moved < 0 else None
+        if self.side is not None and told == self.side:
+            if side != self.side:
+                self.side = None
+        elif told == free and side is not None:
+            self.side, self._until = side, float(world.time) + self.hold_s
+            self._from = np.asarray(pose[:3], dtype=np.float64).copy()
+
+
 def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float, draws: DrawnCommands | None = None) -> int:
     """The route's command id now (module docstring): from the log of a ``LoggedWorld`` over ``cfg.horizon_s``
     (None: ``plan_horizon_s``) s, else from the lane graph of the world's road; where that is free, the one
