@@ -90,7 +90,8 @@ class TrainConfig:
     # stage 1 (VQ-BeT's RVQ-VAE) draws each train sample whose target's last waypoint lies more than braking_m behind
     # constant velocity (the ego's speed times that waypoint's time) rvq_repeat_braking times per epoch: braking
     # chunks are a few per cent of highway driving, and codebooks fitted on the plain draw reconstruct them metres
-    # too far (docs/results/2026-12-25-hard-suite-round5-and-codebook.md); the policy's draw is unchanged
+    # too far (docs/results/2026-12-25-braking-codebook-and-commit.md); the policy's draw is unchanged, and a warm
+    # start (train.init), which keeps its run's codebooks and skips stage 1 as it skips rvq_steps, does not use it
     rvq_repeat_braking: int = 1
     braking_m: float = 20.0
     init: str | None = None          # warm start from this run folder: its weights, its normalisation stats and
@@ -123,8 +124,6 @@ class TrainConfig:
         require(_is_count(self.rvq_repeat_braking), "rvq_repeat_braking",
                 f"must be an integer >= 1, got {self.rvq_repeat_braking}")
         require(self.braking_m > 0, "braking_m", f"must be > 0 m, got {self.braking_m}")
-        require(self.rvq_repeat_braking == 1 or not self.init, "rvq_repeat_braking",
-                "weights stage 1's draw, and a warm start (train.init) keeps its run's codebooks: drop one of them")
         bad = {k: v for k, v in self.repeat.items() if not _is_count(v)}
         require(not bad, "repeat", f"each source's repeat count must be an integer >= 1, got {bad}")
 

@@ -165,8 +165,6 @@ def test_braking_targets_are_drawn_more_often_in_stage_1_only(tmp_path):
     assert braking_repeats(arrays, 5, 5.0, times, "S").tolist() == [5, 5, 5, 1]
     with pytest.raises(ConfigError, match="train.rvq_repeat_braking: S has no ego_state array"):
         braking_repeats({"target": target, "target_mask": mask}, 5, 20.0, times, "S")
-    with pytest.raises(ConfigError, match="rvq_repeat_braking.*warm start"):
-        _cfg("train.rvq_repeat_braking=3", "train.init=RUN")
     with pytest.raises(ConfigError, match="rvq_repeat_braking.*no stage 1"):
         load_config(default_config_path("mlp.yaml"), RunConfig, ["train.rvq_repeat_braking=3"])
     with pytest.raises(ConfigError, match="braking_m"):
@@ -177,3 +175,8 @@ def test_braking_targets_are_drawn_more_often_in_stage_1_only(tmp_path):
     train(_cfg("train.rvq_repeat_braking=20", "train.braking_m=0.5"), data, tmp_path / "braking")
     plain, braking = (load_file(tmp_path / r / "model.safetensors") for r in ("plain", "braking"))
     assert not torch.equal(plain["rvq.decoder.0.weight"], braking["rvq.decoder.0.weight"])
+    # a warm start skips stage 1 and keeps its run's codebooks whatever the weight says
+    train(_cfg(f"train.init={tmp_path / 'braking'}", "train.rvq_repeat_braking=20", "train.steps=1"), data,
+          tmp_path / "warm")
+    warm = load_file(tmp_path / "warm" / "model.safetensors")
+    assert torch.equal(warm["rvq.decoder.0.weight"], braking["rvq.decoder.0.weight"])
