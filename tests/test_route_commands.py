@@ -326,26 +326,26 @@ def test_a_lane_change_planned_under_free_is_held_until_the_ego_is_there_or_the_
             return np.array([[pose[0] + 20.0, pose[1], 0.0], [end[0], -end[1], 0.0]])   # the world's left
 
         hold = LaneCommitment(4.0)
-        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND
-        hold.planned(clock, plan_to(1), pose, FREE_COMMAND, FREE_COMMAND)          # keeps its lane: nothing held
+        assert hold.command(clock, FREE_COMMAND) == FREE_COMMAND
+        hold.planned(clock, plan_to(1), pose, FREE_COMMAND)          # keeps its lane: nothing held
         assert hold.side is None
-        hold.planned(clock, plan_to(0), pose, FREE_COMMAND, FREE_COMMAND)
+        hold.planned(clock, plan_to(0), pose, FREE_COMMAND)
         assert hold.side == LEFT
         for clock.time in (0.5, 3.9):
-            assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == LEFT
-        hold.planned(clock, plan_to(0), pose, LEFT, FREE_COMMAND)                  # still changing: held
-        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == LEFT
+            assert hold.command(clock, FREE_COMMAND) == LEFT
+        hold.planned(clock, plan_to(0), pose, LEFT)                  # still changing: held
+        assert hold.command(clock, FREE_COMMAND) == LEFT
         clock.time = 4.05                                                          # hold_s after the plan
-        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND and hold.side is None
-        hold.planned(clock, plan_to(2), pose, FREE_COMMAND, FREE_COMMAND)
-        assert hold.side == RIGHT and hold.command(clock, FREE_COMMAND, FREE_COMMAND) == RIGHT
-        hold.planned(clock, plan_to(1), pose, RIGHT, FREE_COMMAND)                 # told right, keeps: refused
-        assert hold.side is None and hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND
-        hold.planned(clock, plan_to(0), pose, FREE_COMMAND, FREE_COMMAND)
-        assert hold.command(clock, KEEP, FREE_COMMAND) == KEEP and hold.side is None   # the route's own command
-        hold.planned(clock, plan_to(0), pose, FREE_COMMAND, FREE_COMMAND)
+        assert hold.command(clock, FREE_COMMAND) == FREE_COMMAND and hold.side is None
+        hold.planned(clock, plan_to(2), pose, FREE_COMMAND)
+        assert hold.side == RIGHT and hold.command(clock, FREE_COMMAND) == RIGHT
+        hold.planned(clock, plan_to(1), pose, RIGHT)                 # told right, keeps: refused
+        assert hold.side is None and hold.command(clock, FREE_COMMAND) == FREE_COMMAND
+        hold.planned(clock, plan_to(0), pose, FREE_COMMAND)
+        assert hold.command(clock, KEEP) == KEEP and hold.side is None   # the route's own command
+        hold.planned(clock, plan_to(0), pose, FREE_COMMAND)
         put(world, road + (0,), 60.0)                                              # there: the hold ends
-        assert hold.command(clock, FREE_COMMAND, FREE_COMMAND) == FREE_COMMAND and hold.side is None
+        assert hold.command(clock, FREE_COMMAND) == FREE_COMMAND and hold.side is None
         with pytest.raises(ConfigError, match="planner.commit_s"):
             load_config(TINY_CL, ClosedLoopConfig, ["planner.commit_s=-1"])
     finally:

@@ -167,12 +167,13 @@ class PlannerDriver(TrackingDriver):
         self._previous: tuple[np.ndarray, np.ndarray, float] | None = None
         self._code: int | None = None
         self._planned_at = 0.0      # s since reset of the last plan of its own (planner.execute_s)
-        self.command = np.array([FREE_COMMAND]) if "free" in planner_commands(planner) else None   # (class docstring)
+        commands = planner_commands(planner)
+        self.command = np.array([FREE_COMMAND]) if "free" in commands else None   # (class docstring)
         self.route = route
         # what the route's free is for this run (a ConfigError naming the planner when it reads no command)
         self._free = None if route is None else free_command(planner, label or self.name)
         self.draws: DrawnCommands | None = None   # this episode's drawn commands (route.draw_rate > 0)
-        commands = planner_commands(planner)      # planner.commit_s: only a run told free, left and right holds
+        # planner.commit_s: only a run told free, left and right holds its lane changes
         holds = planner_cfg.commit_s > 0 and {"free", "left", "right"} <= set(commands) and select_k <= 0
         self.commit = LaneCommitment(planner_cfg.commit_s) if holds else None
 
@@ -190,18 +191,17 @@ class PlannerDriver(TrackingDriver):
         told = self.command_now(world)
         obs = build_observation(snap, world.geometry, self.obs_cfg, told)
         sample_seed = plan_seed(seed, replan)
+        pose = snap.ego_track[0, -1, :3]
         if self.select_k <= 0:
             now = world.time
             if replan > 0 and now - self._planned_at < self.planner_cfg.execute_s - 1e-6:
                 return Decision(trajectory=None, keep=True)
             self._planned_at = now
-            pose = snap.ego_track[0, -1, :3]
             plan = self._own_plan(obs, pose, replan, sample_seed, now)
-            if self.commit is not None and told is not None:
-                self.commit.planned(world, ego_to_world(plan, pose), pose, int(told[0]), FREE_COMMAND)
+            if self.commit is not None:        # a run that holds reads free: told is never None
+                self.commit.planned(world, ego_to_world(plan, pose), pose, int(told[0]))
             return Decision(trajectory=plan)
         plans, probs = propose(self.planner, obs, self.select_k, self.select_cfg, sample_seed)
-        pose = snap.ego_track[0, -1, :3]
         agents = snap.agents[0]
         sc = self.select_cfg
         finite = np.isfinite(plans).all(axis=(1, 2))
@@ -241,7 +241,7 @@ class PlannerDriver(TrackingDriver):
             command = np.array([self._free if told == FREE_COMMAND else told])
         if self.commit is None or command is None:
             return command
-        return np.array([self.commit.command(world, int(command[0]), FREE_COMMAND)])
+        return np.array([self.commit.command(world, int(command[0]))])
 
     def _own_plan(self, obs: dict[str, np.ndarray], pose: np.ndarray, replan: int, seed: int,
                   now: float) -> np.ndarray:

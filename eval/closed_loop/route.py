@@ -143,18 +143,41 @@ def logged_route_command(geometry: RoadGeometry, logged: np.ndarray, ego: np.nda
     return LEFT if net > 0 else RIGHT
 
 
-class DrawnCommands:
+class SideHold:
+    """A side (LEFT / RIGHT) told for a while: ``side`` (None: nothing held) until the ego is a lane to that side of
+    the pose where the hold began or ``hold_s`` s have passed (``held``). Drawn commands and a planner's own lane
+    changes (``LaneCommitment``) hold their sides this way."""
+
+    def __init__(self, hold_s: float):
+        self.hold_s = hold_s
+        self.side: int | None = None
+        self._until = 0.0
+        self._from = np.zeros(3)                   # the ego's pose when the hold began
+
+    def hold(self, side: int, now: float, pose: np.ndarray) -> None:
+        """Hold ``side`` from world time ``now`` and ego pose ``pose`` (>= 3,: x, y, yaw) on."""
+        self.side, self._until, self._from = side, now + self.hold_s, np.asarray(pose[:3], dtype=np.float64).copy()
+
+    def held(self, world: Any) -> int | None:
+        """The side still held now, or None (the hold over: the ego is there, or ``hold_s`` has passed)."""
+        if self.side is not None:
+            moved = lanes_moved(world.geometry, self._from, world.ego_state())
+            there = moved > 0 if self.side == LEFT else moved < 0
+            if float(world.time) > self._until or there:
+                self.side = None
+        return self.side
+
+
+class DrawnCommands(SideHold):
     """One episode's drawn left / right commands (module docstring), seeded by the episode's ``seed``.
     ``side`` is the command drawn now (LEFT / RIGHT) or None."""
 
     STREAM = 0x64726177            # the draws' own random stream of the episode seed
 
     def __init__(self, cfg: RouteConfig, seed: int):
-        self.rate, self.hold_s, self.reach = cfg.draw_rate, cfg.draw_hold_s, cfg.lane_end_m
+        super().__init__(cfg.draw_hold_s)
+        self.rate, self.reach = cfg.draw_rate, cfg.lane_end_m
         self.rng = np.random.default_rng([int(seed), self.STREAM])
-        self.side: int | None = None
-        self._until = 0.0
-        self._told_at = np.zeros(3)                # the ego's pose when the command was drawn
         self._last: float | None = None            # world time of the last call
 
     def __call__(self, world: Any) -> int:
@@ -163,61 +186,44 @@ class DrawnCommands:
         now, state = float(world.time), world.ego_state()
         elapsed = 0.0 if self._last is None else max(now - self._last, 0.0)
         self._last = now
-        if self.side is not None:
-            moved = lanes_moved(world.geometry, self._told_at, state)
-            there = moved > 0 if self.side == LEFT else moved < 0
-            if now <= self._until and not there:
-                return self.side
-            self.side = None
+        if self.held(world) is not None:
+            return self.side
         if self.rng.random() >= 1.0 - np.exp(-self.rate * elapsed):
             return FREE_COMMAND
         _, left, right = _lane_ends_at(world.geometry, state, self.reach)     # 0: no lane on that side
         sides = [side for side, length in ((LEFT, left), (RIGHT, right)) if length > 0]
         if not sides:
             return FREE_COMMAND
-        self.side = sides[int(self.rng.integers(len(sides)))]
-        self._until, self._told_at = now + self.hold_s, np.asarray(state[:3], dtype=np.float64).copy()
+        self.hold(sides[int(self.rng.integers(len(sides)))], now, state)
         return self.side
 
 
-class LaneCommitment:
-    """A planner's own lane changes held (``planner.commit_s`` > 0): once a plan made under free changes lanes,
-    the next replans are told that side until the ego is a lane to that side of where that plan began,
-    ``hold_s`` s have passed, or a plan made under the told side keeps its lane (the planner refuses: the lane is
-    blocked). A free planner that decides afresh at every replan can turn back half-way through a lane change
-    and end behind the braking leader it was leaving; ``side`` is the side held now (LEFT / RIGHT) or None."""
+class LaneCommitment(SideHold):
+    """A free planner's own lane changes held (``planner.commit_s`` > 0): once a plan made under free changes
+    lanes, the next replans are told that side until the hold is over (``SideHold``: the ego is a lane to that side
+    of where that plan began, or ``hold_s`` s have passed), or a plan made under the told side keeps its lane (the
+    planner refuses: the lane is blocked). A free planner that decides afresh at every replan can turn back
+    half-way through a lane change and end behind the braking leader it was leaving."""
 
-    def __init__(self, hold_s: float):
-        self.hold_s = hold_s
-        self.side: int | None = None
-        self._until = 0.0
-        self._from = np.zeros(3)                   # the ego's pose when the lane-changing plan was made
-
-    def command(self, world: Any, command: int, free: int) -> int:
+    def command(self, world: Any, command: int) -> int:
         """The command to hand over now: the held side where ``command`` (the route's, as the run takes it) is
-        ``free``; any other command of the route ends the hold and is handed over as it is."""
-        if command != free:
+        free; any other command of the route ends the hold and is handed over as it is."""
+        if command != FREE_COMMAND:
             self.side = None
-        if self.side is None:
-            return command
-        moved = lanes_moved(world.geometry, self._from, world.ego_state())
-        if float(world.time) > self._until or (moved > 0 if self.side == LEFT else moved < 0):
-            self.side = None
-            return command
-        return self.side
+        side = self.held(world)
+        return command if side is None else side
 
-    def planned(self, world: Any, plan: np.ndarray, pose: np.ndarray, told: int, free: int) -> None:
+    def planned(self, world: Any, plan: np.ndarray, pose: np.ndarray, told: int) -> None:
         """After a plan ``plan`` (T, >= 3: world x, y, yaw) made at ego pose ``pose`` under command ``told``:
-        hold its side when it changes lanes under ``free``; end the hold when a plan under the held side does not
+        hold its side when it changes lanes under free; end the hold when a plan under the held side does not
         change lanes to it."""
         moved = lanes_moved(world.geometry, pose, plan[-1])
         side = LEFT if moved > 0 else RIGHT if moved < 0 else None
         if self.side is not None and told == self.side:
             if side != self.side:
                 self.side = None
-        elif told == free and side is not None:
-            self.side, self._until = side, float(world.time) + self.hold_s
-            self._from = np.asarray(pose[:3], dtype=np.float64).copy()
+        elif told == FREE_COMMAND and side is not None:
+            self.hold(side, float(world.time), pose)
 
 
 def route_command(world: Any, cfg: RouteConfig, plan_horizon_s: float, draws: DrawnCommands | None = None) -> int:
