@@ -78,18 +78,34 @@ def run_to_end(argv: list[str]) -> tuple[int, float, str]:
     return r.returncode, time.perf_counter() - t0, (r.stderr.strip().splitlines() or [""])[-1]
 
 
-def run_and_kill(argv: list[str], after_s: float) -> bool:
-    """Start a command in its own process group and SIGKILL the group after ``after_s``; True if it was
-    still running (killed), False if it had already finished."""
+def run_and_kill(argv: list[str], after_s: float) -> tuple[bool, float]:
+    """Start a command in its own process group and SIGKILL the group after ``after_s``: (True if it was still
+    running (killed), False if it had already finished; the seconds it ran)."""
+    t0 = time.perf_counter()
     proc = subprocess.Popen(argv, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     try:
         proc.wait(timeout=after_s)
-        return False
+        return False, time.perf_counter() - t0
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-        return True
+        return True, time.perf_counter() - t0
+
+
+def kill_at_fraction(argv: list[str], out: Path, fraction: float, seconds: float,
+                     tries: int = 3) -> tuple[bool, float]:
+    """Kill a run at ``fraction`` of its length, estimated as ``seconds`` (the reference run's). A run that
+    finishes first measured its own length (the machine's load changed since the reference): it is removed
+    and run again, killed at ``fraction`` of that length, up to ``tries`` runs in all. Returns (killed, the
+    latest length estimate)."""
+    for _ in range(tries):
+        shutil.rmtree(out, ignore_errors=True)
+        killed, ran = run_and_kill(argv, fraction * seconds)
+        if killed:
+            return True, seconds
+        seconds = ran
+    return False, seconds
 
 
 def _files(folder: Path) -> dict[str, bytes]:
@@ -165,15 +181,17 @@ def drill(d: Drill, work: Path, moments: int, seed: int) -> dict[str, int]:
     ref = work / "ref"
     counts = {"moments": 0, "killed": 0, "finished_before_kill": 0, "rerun_ok": 0, "rerun_differs": 0,
               "rerun_failed": 0, "accepted_half_written": 0, "stale": 0}
-    code, seconds, last = run_to_end(_argv(d, ref / d.name, ref))
+    code, reference, last = run_to_end(_argv(d, ref / d.name, ref))
+    seconds = reference                      # the run's length as last measured
     if code != 0:
         raise SystemExit(f"{d.name}: reference run failed ({code}): {last}")
     rng = np.random.default_rng([seed, sum(map(ord, d.name))])
-    for i, at in enumerate(rng.uniform(0.05, 0.9, moments) * seconds):
+    for i, fraction in enumerate(rng.uniform(0.05, 0.9, moments)):
         out = work / f"{d.name}-{i}"
-        shutil.rmtree(out, ignore_errors=True)
         counts["moments"] += 1
-        counts["killed" if run_and_kill(_argv(d, out, ref), at) else "finished_before_kill"] += 1
+        killed, seconds = kill_at_fraction(_argv(d, out, ref), out, fraction, seconds)
+        at = fraction * seconds
+        counts["killed" if killed else "finished_before_kill"] += 1
         if accepted_half_written(d.kind, out, ref / d.name):
             counts["accepted_half_written"] += 1
             print(f"  {d.name} kill {i} at {at:.2f} s: a half-written output reads as complete", file=sys.stderr)
@@ -191,7 +209,7 @@ def drill(d: Drill, work: Path, moments: int, seed: int) -> dict[str, int]:
             counts["stale"] += 1
             print(f"  {d.name} kill {i} at {at:.2f} s: stale temporaries {stale}", file=sys.stderr)
         shutil.rmtree(out, ignore_errors=True)
-    counts["reference_s"] = round(seconds, 1)
+    counts["reference_s"] = round(reference, 1)
     return counts
 
 

@@ -36,6 +36,17 @@ def test_build_killed_at_seeded_moments_reruns_to_the_same_bytes(known_log, tmp_
     assert counts["rerun_ok"] == 2 and counts["accepted_half_written"] == 0 and counts["stale"] == 0
 
 
+def test_a_kill_moment_past_the_end_of_a_faster_run_is_retried_at_that_runs_own_length(tmp_path):
+    # the reference took 20 s (a loaded machine); this run takes ~1 s: the kill at half of 20 s comes too late,
+    # so the drill measures the run and kills the next one at half of its own length
+    drills = _drills()
+    marker = tmp_path / "out"
+    argv = [sys.executable, "-c", f"import time, pathlib; pathlib.Path({str(marker)!r}).mkdir(); time.sleep(1.0)"]
+    killed, seconds = drills.kill_at_fraction(argv, marker, 0.5, 20.0)
+    assert killed and 0.9 < seconds < 10.0
+    assert not drills.kill_at_fraction(argv, marker, 0.5, 20.0, tries=1)[0]     # one try: too late, as before
+
+
 def _dead_pid() -> int:
     p = subprocess.Popen([sys.executable, "-c", "pass"])
     p.wait()
