@@ -16,12 +16,14 @@ A spec is one of
 (DiTFlow's Euler steps: ``ditflow@10=runs/ditflow``), ``NAME+selectK`` drives closed-loop
 sample-and-select over K plans (kinds that sample: ``MODEL_KINDS[kind].samples``;
 ``vqbet+select8=runs/vqbet``), ``NAME+route`` hands a command-conditioned run (``encoder.use_command``) the
-route's command at every replan instead of free (``eval.closed_loop.route``; ``vqcmd+route=runs/vqcmd``); both
-only where a command drives closed loop. The label is ``NAME[@STEPS][+selectK][+route]``.
+route's command at every replan instead of free (``eval.closed_loop.route``; ``vqcmd+route=runs/vqcmd``),
+``NAME+commitS`` holds a command-conditioned run's own lane changes for up to S s (``planner.commit_s`` for this
+planner only, ``+commit0`` off: one call compares both; not with +selectK); these three only where a command drives
+closed loop. The label is ``NAME[@STEPS][+selectK][+route][+commitS]``.
 
 A seed group (a folder with ``seeds.json``, ``drivebet train --seeds``: ``drivebet.seed_group``) stands for its
 runs: ``NAME=GROUP`` (or ``GROUP``, named after its folder) expands into one spec per seed run, in the file's
-order, each with the options given, labelled ``NAME[@STEPS][+selectK][+route]#S`` (``vq#0``, ``vq+select8#2``).
+order, each with the options given, labelled ``NAME[@STEPS][+selectK][+route][+commitS]#S`` (``vq#0``, ``vq+select8#2``).
 ``#`` appears in no other label; ``eval.seeds`` groups the labels back (``vq+select8``) for the reports'
 spread rows. A command that takes one planner (``data dagger``) refuses a group.
 """
@@ -47,9 +49,11 @@ EXPERTS = ("expert", "expert-tracked")   # references that only a command drivin
 RUNTIMES = ("torch", "onnx")         # --runtime: Planner.load's backend
 SPEC_HELP = ("NAME=RUN (kind from RUN/config.json), RUN (named after its folder), or a reference: cv"
              "{expert}; options on the name: NAME@STEPS (DiTFlow integration steps){select}; repeatable")
-ROUTE_HELP = ", NAME+route (a command-conditioned run told the route's left / right where it changes lanes)"
+ROUTE_HELP = (", NAME+route (a command-conditioned run told the route's left / right where it changes lanes), "
+              "NAME+commitS (its own lane changes held up to S s: planner.commit_s for this planner)")
 _NAME = re.compile(r"[A-Za-z0-9_.:-]+")
-_OPTION = re.compile(r"@(?P<steps>\d+)|\+select(?P<select>\d+)|\+(?P<route>route)")
+_OPTION = re.compile(r"@(?P<steps>\d+)|\+select(?P<select>\d+)|\+(?P<route>route)"
+                     r"|\+commit(?P<commit>\d+(?:\.\d+)?)")
 
 
 def spec_help(expert: bool = False, select: bool = False) -> str:
@@ -76,8 +80,9 @@ class PlannerSpec:
     """A planner as a command names it: ``name`` (the label's base), ``kind`` (a ``MODEL_KINDS`` kind, ``cv``
     or ``expert``), ``run`` (the run folder of a learned kind, else None), ``steps`` (integration steps, or
     None for the run's own), ``select_k`` (closed-loop sample-and-select plans; 0 = off) and ``route`` (the
-    route's commands handed over in closed loop), ``seed`` (the ``train.seed`` of a seed group's run, None
-    outside a group). ``text`` is the spec as written, for error messages."""
+    route's commands handed over in closed loop), ``commit_s`` (s its own lane changes are held in closed loop:
+    ``planner.commit_s`` for this planner; None: the config's), ``seed`` (the ``train.seed`` of a seed group's
+    run, None outside a group). ``text`` is the spec as written, for error messages."""
 
     name: str
     kind: str
@@ -87,6 +92,7 @@ class PlannerSpec:
     text: str = ""
     route: bool = False
     seed: int | None = None
+    commit_s: float | None = None
 
     def __post_init__(self) -> None:
         where = f"--planner {self.text or self.label!r}"
@@ -105,6 +111,10 @@ class PlannerSpec:
         if self.route and self.is_reference:
             raise ConfigError(f"{where}: +route hands a command-conditioned run the route's commands; {self.kind} "
                               f"reads none")
+        if self.commit_s is not None and (self.is_reference or self.select_k or not self.commit_s >= 0):
+            raise ConfigError(f"{where}: +commit{self.commit_s:g} holds a command-conditioned run's own lane changes "
+                              f"(S >= 0 s), without +selectK; {self.kind}{' +select' if self.select_k else ''} "
+                              f"cannot take it")
 
     @property
     def is_reference(self) -> bool:
@@ -113,9 +123,10 @@ class PlannerSpec:
 
     @property
     def label(self) -> str:
-        """The planner's name in reports: ``NAME[@STEPS][+selectK][+route][#SEED]``."""
+        """The planner's name in reports: ``NAME[@STEPS][+selectK][+route][+commitS][#SEED]``."""
         return (self.name + ("" if self.steps is None else f"@{self.steps}")
                 + (f"+select{self.select_k}" if self.select_k else "") + ("+route" if self.route else "")
+                + ("" if self.commit_s is None else f"+commit{self.commit_s:g}")
                 + ("" if self.seed is None else f"#{self.seed}"))
 
     @property
@@ -172,19 +183,21 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
     if not target or (sep and not head):
         raise ConfigError(f"{where}: expected NAME=RUN, RUN, or one of {list(REFERENCES)}")
     name, options = re.match(r"([^@+]*)(.*)", head).groups()
-    steps, select_k, route = None, 0, False
+    steps, select_k, route, commit = None, 0, False, None
     for part in re.finditer(r"[@+][^@+]*", options):
         m = _OPTION.fullmatch(part.group())
         if m is None:
-            raise ConfigError(f"{where}: option {part.group()!r} is neither @STEPS nor +selectK nor +route")
+            raise ConfigError(f"{where}: option {part.group()!r} is none of @STEPS, +selectK, +route, +commitS")
         if m["steps"] is not None:
             steps = int(m["steps"])
         elif m["route"] is not None:
             route = True
+        elif m["commit"] is not None:
+            commit = float(m["commit"])
         else:
             select_k = int(m["select"])
-    if (select_k or route) and not select:
-        option = f"+select{select_k}" if select_k else "+route"
+    if (select_k or route or commit is not None) and not select:
+        option = f"+select{select_k}" if select_k else "+route" if route else f"+commit{commit:g}"
         raise ConfigError(f"{where}: {option} is a closed-loop option (eval closed-loop, eval scenarios, "
                           f"eval replay, bench closed-loop, data dagger); this command does not drive")
     if _is_run(target):
@@ -206,7 +219,7 @@ def parse_planner_spec(text: str, *, expert: bool = False, select: bool = False)
     if "#" in name:
         raise ConfigError(f"{where}: folder name {name!r} holds '#', which marks a seed group's runs in labels; "
                           f"name it with NAME=RUN")
-    return PlannerSpec(name, kind, run, steps, select_k, text, route)
+    return PlannerSpec(name, kind, run, steps, select_k, text, route, commit_s=commit)
 
 
 def _split(text: str) -> tuple[str, str, str]:

@@ -52,6 +52,13 @@ def test_each_form_gives_its_label_kind_and_options(runs):
     assert (sel.label, sel.select_k, sel.kind) == ("vqbet+select8", 8, "vqbet")
     assert DriverSpec.of(sel, "samples").label == "vqbet+select8"
     assert DriverSpec.of(both).planner == PlannerSpec("flow", "ditflow", ditflow, 4, 8)
+    held = parse_planner_spec(f"v+commit2.5+route={vqbet}", select=True)
+    assert (held.label, held.commit_s, held.route) == ("v+route+commit2.5", 2.5, True)
+    assert DriverSpec.of(held).label == "v+route+commit2.5" and DriverSpec.of(held).commit_s == 2.5
+    assert parse_planner_spec(f"v+commit0={vqbet}", select=True).label == "v+commit0"   # off for this one
+    assert parse_planner_spec(f"v={vqbet}", select=True).commit_s is None                 # the config's
+    with pytest.raises(ConfigError, match=r"v\+commit4: \+commit holds .* reads \[\]"):
+        DriverSpec.of(parse_planner_spec(f"v+commit4={vqbet}", select=True), str(runs["samples"])).check()
 
 
 def test_a_run_folder_named_like_a_reference_is_still_reachable(runs, tmp_path, monkeypatch):
@@ -70,7 +77,11 @@ def test_a_run_folder_named_like_a_reference_is_still_reachable(runs, tmp_path, 
     ("v+select4={vqbet}", False, False, "+select4 is a closed-loop option"),
     ("cv@3=cv", False, False, "which a cv planner does not take"),
     ("expert", False, False, "this command cannot drive the highway-env expert"),
-    ("x@fast={vqbet}", False, False, "option '@fast' is neither @STEPS nor +selectK"),
+    ("x@fast={vqbet}", False, False, "option '@fast' is none of @STEPS, +selectK, +route, +commitS"),
+    ("v+commit4={vqbet}", False, False, "+commit4 is a closed-loop option"),
+    ("c+commit4=cv", True, False, "+commit4 holds a command-conditioned run's own lane changes"),
+    ("v+select4+commit4={vqbet}", True, False, "without +selectK"),
+    ("v+commit-1={vqbet}", True, False, "option '+commit-1' is none of"),
     ("a b={vqbet}", False, False, "name 'a b' must be letters"),
     ("={vqbet}", False, False, "expected NAME=RUN, RUN"),
 ])

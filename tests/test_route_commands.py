@@ -371,7 +371,18 @@ def test_the_driver_tells_the_planner_the_side_its_own_lane_change_took(cmd_run,
     source = HighwaySource("highway-fast-v0", {"vehicles_count": 0, "lanes_count": 3})
     run_episode(make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd"), held), source, 0, 0, held)
     assert len(seen) == 4 and seen[0] == FREE_COMMAND and seen[1] in (LEFT, RIGHT) and len(set(seen[1:])) == 1
+    first = list(seen)
     seen.clear()
     run_episode(make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd"), base), source, 0, 0, base)
     assert seen == [FREE_COMMAND] * 4
     assert make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd", select_k=2), held).commit is None
+    # +commitS (the spec's commit_s) sets it for one planner: on, over a config without it, as held; off (0) over one
+    seen.clear()
+    spec = DriverSpec("vqbet", str(cmd_run), name="cmd", commit_s=4.0)
+    driver = make_driver(spec, base)
+    assert spec.label == "cmd+commit4" and driver.name.endswith("+commit4") and driver.commit.hold_s == 4.0
+    run_episode(driver, source, 0, 0, base)
+    assert seen == first
+    seen.clear()
+    run_episode(make_driver(DriverSpec("vqbet", str(cmd_run), name="cmd", commit_s=0.0), held), source, 0, 0, held)
+    assert seen == [FREE_COMMAND] * 4

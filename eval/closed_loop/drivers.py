@@ -176,6 +176,7 @@ class PlannerDriver(TrackingDriver):
         # planner.commit_s: only a run told free, left and right holds its lane changes
         holds = planner_cfg.commit_s > 0 and {"free", "left", "right"} <= set(commands) and select_k <= 0
         self.commit = LaneCommitment(planner_cfg.commit_s) if holds else None
+        self.name += f"+commit{planner_cfg.commit_s:g}" if holds else ""
 
     def decide(self, world: World, track: EgoTrack, replan: int, seed: int) -> Decision:
         """Observation from the world -> the planner's plan (or the best of K sampled ones).

@@ -9,6 +9,7 @@ them (``timing``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,7 @@ from drivebet.errors import ConfigError, DataError
 from drivebet.io import read_json_object
 from drivebet.observation import ObservationConfig, observation_features
 from drivebet.parallel import Backend, Task, raise_failures, run_tasks
+from drivebet.planner import planner_commands
 from drivebet.samples import read_manifest, stored_observation
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
@@ -35,7 +37,8 @@ TIMING_KEYS = ("plan_s", "sim_s", "wall_s")  # wall-clock, kept out of the (repr
 class DriverSpec:
     """What to drive: a ``--planner`` spec's ``kind`` (expert, cv or a model kind), ``run`` folder,
     ``select_k`` (sample-and-select with K plans; 0 = off), ``steps`` (integration steps; None = the
-    run's own), ``route`` (the route's commands handed over: ``eval.closed_loop.route``) and ``name`` (the
+    run's own), ``route`` (the route's commands handed over: ``eval.closed_loop.route``), ``commit_s`` (this
+    planner's ``planner.commit_s``; None: the config's) and ``name`` (the
     label's base, default the kind), ``seed`` (a seed group's run: its train.seed), plus the samples folder ``data`` that
     holds the run's observation config when the run folder lacks it, and the ``runtime`` running the
     network (``Planner.load``'s backend). ``DriverSpec.of`` makes one from a parsed ``PlannerSpec``."""
@@ -49,6 +52,7 @@ class DriverSpec:
     runtime: str = "torch"
     route: bool = False
     seed: int | None = None
+    commit_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.runtime not in RUNTIMES:
@@ -62,17 +66,18 @@ class DriverSpec:
         if planner.is_reference:
             return cls(planner.kind, name="" if planner.name == planner.kind else planner.name)
         return cls(planner.kind, planner.run, data, planner.select_k, planner.name, planner.steps, runtime,
-                   planner.route, planner.seed)
+                   planner.route, planner.seed, planner.commit_s)
 
     @property
     def planner(self) -> PlannerSpec:
         """The planner spec this driver drives."""
         return PlannerSpec(self.name or self.kind, self.kind, self.run, self.steps, self.select_k,
-                           route=self.route, seed=self.seed)
+                           route=self.route, seed=self.seed, commit_s=self.commit_s)
 
     @property
     def label(self) -> str:
-        """The driver's name in reports: ``NAME[@STEPS][+selectK][+route][#SEED]`` (NAME default the kind)."""
+        """The driver's name in reports: ``NAME[@STEPS][+selectK][+route][+commitS][#SEED]`` (NAME default the
+        kind)."""
         return self.planner.label
 
     def check(self) -> None:
@@ -83,6 +88,10 @@ class DriverSpec:
             planner = self.planner.build(runtime=self.runtime)
             if self.route:
                 free_command(planner, self.label)
+            if self.commit_s and not {"free", "left", "right"} <= set(planner_commands(planner)):
+                raise ConfigError(f"--planner {self.label}: +commit holds a planner's own lane changes by telling it "
+                                  f"left / right after a plan under free; run {self.run} reads "
+                                  f"{list(planner_commands(planner))}")
             observation_config(self.run, self.data)
 
 
@@ -132,7 +141,8 @@ def make_driver(spec: DriverSpec, cfg: ClosedLoopConfig):
     if planner.name != spec.kind:
         raise ConfigError(f"--planner {spec.label}: run {spec.run} holds a {planner.name!r} model, not {spec.kind!r}")
     obs_cfg, _ = observation_config(spec.run, spec.data)
-    return PlannerDriver(planner, obs_cfg, cfg.planner, cfg.select, spec.select_k,
+    planner_cfg = cfg.planner if spec.commit_s is None else dataclasses.replace(cfg.planner, commit_s=spec.commit_s)
+    return PlannerDriver(planner, obs_cfg, planner_cfg, cfg.select, spec.select_k,
                          cfg.route if spec.route else None, spec.label)
 
 
