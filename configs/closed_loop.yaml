@@ -4,6 +4,7 @@ replan_hz: 2                # planner calls per second (divides 10)
 duration_s: null            # s per episode; null: the env's own "duration" (highway-fast-v0 30 s, highway-v0 40 s)
 default_duration_s: 40.0    # s, for envs without a "duration" (merge-v0 also ends past the ramp)
 torch_threads: 1            # per process, so figures do not depend on --workers
+steady_past: false          # ego history before the episode (highway-env has none): masked; true: driven back steadily
 env:                        # highway-env config overrides (unknown keys are rejected)
   common: {}                # for every env
   per_env: {}               # e.g. {highway-v0: {vehicles_count: 30}}
@@ -28,6 +29,7 @@ tracker:                    # pure pursuit + P control on speed, inside the plan
   max_decel: 6.0            # m/s^2
   max_steering: 0.5         # rad
   max_jerk: 4.0             # m/s^3: the acceleration command changes at most this fast per step (0: unlimited)
+  max_lat_accel: 0.0        # m/s^2: steered curvature at most max_lat_accel / v^2 (0: unlimited)
 fallback:
   decel: 4.0                # m/s^2: a NaN/inf or empty plan is replaced by braking in lane at this rate
 planner:                    # learned planners without +selectK

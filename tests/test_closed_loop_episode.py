@@ -12,8 +12,9 @@ from drivebet.observation import ObservationConfig
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, Decision, ExpertDriver
 from eval.closed_loop.evaluate import DriverSpec, evaluate
-from eval.closed_loop.harness import run_episode
+from eval.closed_loop.harness import log_stride, run_episode, start_track
 from eval.closed_loop.metrics import aggregate, episode_metrics
+from eval.closed_loop.world import HighwaySource
 
 TINY = default_config_path("tiny/closed_loop.yaml")
 
@@ -106,3 +107,26 @@ def test_expert_episode_is_the_recorded_scene():
     log = run_episode(ExpertDriver(cfg.expert, ObservationConfig()), rec.env_id, 7, 0, cfg)
     ego = df[df["agent_id"] == meta.recorded_ego].sort_values("frame")
     np.testing.assert_array_equal(log.state, ego[["x", "y", "yaw", "speed"]].to_numpy())
+
+
+def test_steady_past_gives_a_highway_env_ego_the_history_of_driving_steadily_into_the_episode():
+    obs = ObservationConfig()                                    # 2 s of history, a pose every 0.1 s
+    n, stride = obs.track_len, log_stride(obs)
+    world, _, _ = HighwaySource("highway-fast-v0", {"vehicles_count": 0}).make(0, 0)
+    try:
+        world.start()
+        now = world.ego_state()
+        assert start_track(world, obs, stride).arrays()[1].tolist() == [False] * (n - 1) + [True]
+        states, mask = start_track(world, obs, stride, steady_past=True).arrays()
+        assert n == 21 and mask.all() and np.array_equal(states[-1], now)
+        back = (n - 1 - np.arange(n - 1)) * obs.dt                # s before now, oldest first: 2.0 .. 0.1
+        heading = np.array([np.cos(now[2]), np.sin(now[2])])
+        assert np.allclose(states[:-1, :2], now[:2] - back[:, None] * now[3] * heading, atol=1e-9)
+        assert np.allclose(states[:-1, 2:], now[2:])              # same heading and speed
+        # a world with a short logged past (a replay's): the steady poses go before its oldest one
+        logged = np.array([[10.0, 1.0, 0.0, 20.0], [12.0, 1.0, 0.0, 20.0]])
+        short = type("Short", (), {"history": lambda self, k: logged, "ego_state": lambda self: now})()
+        states, mask = start_track(short, obs, stride, steady_past=True).arrays()
+        assert mask.all() and np.array_equal(states[-3:-1], logged) and np.allclose(states[-4], [8.0, 1.0, 0.0, 20.0])
+    finally:
+        world.close()

@@ -160,3 +160,25 @@ def test_jerk_limited_tracker_keeps_the_nuplan_jerk_and_accel_bounds():
     # the same replans without the jerk limit (and with the old 3 m/s^2 cap) break the jerk bound
     _, states = drive_alternating_plans(TrackerConfig(max_accel=3.0, max_jerk=0.0))
     assert not comfort(states, SIM_DT, bounds)["within"]["lon_jerk"]
+
+
+def test_max_lat_accel_bounds_the_lateral_acceleration_of_a_sharp_lane_change():
+    # a plan 2.2 m to the left after 12 m (the expert's own lane change at a start): pure pursuit alone steers
+    # v^2 * 2 y / d^2 ~ 625 * 2 * 2 / 123 ~ 20 m/s^2 of lateral acceleration at 25 m/s; with the bound, 4
+    env = make_env("highway-fast-v0", {"vehicles_count": 0}, seed=0)
+    ego = install_tracking_ego(env, TrackerConfig())
+    ego.speed = SPEED
+    pose = ego.world_pose
+    plan = np.array([[12.1, 2.2, 0.17], [24.0, 3.45, 0.07], [36.2, 3.85, 0.02], [48.4, 3.96, 0.0]])
+    ref = reference_from_plan(ego_to_world(plan, pose), pose, SPEED, 0.5)
+    free, _ = control(ref, pose, SPEED, 0.0, ego.LENGTH, TrackerConfig())
+    bounded, _ = control(ref, pose, SPEED, 0.0, ego.LENGTH, TrackerConfig(max_lat_accel=4.0))
+    yaw0 = -ego.heading
+    ego.action = {"steering": -bounded, "acceleration": 0.0}
+    ego.step(0.1)
+    lateral = ego.speed * (-ego.heading - yaw0) / 0.1            # v * yaw rate, the comfort metric's
+    assert 3.8 < lateral <= 4.0 + 1e-6
+    assert free > 4 * bounded > 0                                   # unbounded: over 16 m/s^2, same side
+    with pytest.raises(Exception, match="tracker.max_lat_accel"):
+        TrackerConfig(max_lat_accel=-1.0)
+    env.close()

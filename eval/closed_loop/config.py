@@ -51,9 +51,11 @@ class TrackerConfig:
     max_decel: float = 6.0          # m/s^2, a positive number
     max_steering: float = 0.5       # rad, front wheel angle
     max_jerk: float = 4.0           # m/s^3, the acceleration command changes at most this fast (0: unlimited)
+    max_lat_accel: float = 0.0      # m/s^2, the path curvature steered at most max_lat_accel / v^2 (0: unlimited)
 
     def __post_init__(self) -> None:
         require(self.max_jerk >= 0, "tracker.max_jerk", "must be >= 0")
+        require(self.max_lat_accel >= 0, "tracker.max_lat_accel", "must be >= 0")
         require(self.lookahead_min > 0, "tracker.lookahead_min", "must be > 0")
         require(self.lookahead_time >= 0, "tracker.lookahead_time", "must be >= 0")
         require(self.speed_gain > 0, "tracker.speed_gain", "must be > 0")
@@ -183,6 +185,7 @@ class ClosedLoopConfig:
     duration_s: float | None = None  # episode length; None: the env's own "duration" (else default_duration_s)
     default_duration_s: float = 40.0  # for envs without a "duration" key (merge-v0 ends past the ramp)
     torch_threads: int = 1          # per process, so results do not depend on --workers
+    steady_past: bool = False       # ego history before a world's past (highway-env: all of it): driven back steadily
     env: EnvConfig = field(default_factory=EnvConfig)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)

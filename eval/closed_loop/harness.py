@@ -107,12 +107,22 @@ def log_stride(obs_cfg) -> int:
     return stride
 
 
-def start_track(world: World, obs_cfg, stride: int) -> EgoTrack:
+def start_track(world: World, obs_cfg, stride: int, steady_past: bool = False) -> EgoTrack:
     """The ego track at the start: the world's logged past (a replay's; none in highway-env) every
-    ``stride`` steps, then the ego's state now."""
+    ``stride`` steps, then the ego's state now. With ``steady_past`` the poses before the oldest one (all of
+    them in highway-env, which spawns the ego at its speed in a lane) are that state driven back at its speed
+    and heading instead of masked: the past of a car that drove steadily into the episode."""
     track = EgoTrack(obs_cfg.track_len)
     past = world.history((obs_cfg.track_len - 1) * stride)      # oldest first
-    for past_state in past[::-1][stride - 1::stride][::-1]:
+    kept = past[::-1][stride - 1::stride][::-1]
+    if steady_past:
+        first = kept[0] if len(kept) else world.ego_state()
+        back = np.arange(obs_cfg.track_len - 1 - len(kept), 0, -1) * stride * SIM_DT      # s before ``first``
+        steady = np.repeat(np.asarray(first, dtype=np.float64)[None, :4], len(back), axis=0)
+        steady[:, 0] -= back * first[3] * np.cos(first[2])
+        steady[:, 1] -= back * first[3] * np.sin(first[2])
+        kept = np.concatenate([steady, kept]) if len(kept) else steady
+    for past_state in kept:
         track.push(past_state)
     track.push(world.ego_state())
     return track
@@ -145,7 +155,7 @@ def run_episode(driver, source: str | WorldSource, run_seed: int, episode: int, 
     world, env_seed, expert_seed = source.make(run_seed, episode, render=render)
     driver.install(world, cfg.tracker, expert_seed)
     world.start()
-    track = start_track(world, obs_cfg, stride)
+    track = start_track(world, obs_cfg, stride, cfg.steady_past)
     times = np.arange(1, obs_cfg.future_steps + 1) / obs_cfg.future_hz
     state = world.ego_state()
     states, ttcs = [state], [world.leader_ttc()]

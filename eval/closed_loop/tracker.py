@@ -106,7 +106,9 @@ def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: fl
     error, which the P term handles. With ``previous_accel`` (the last command, m/s^2) and
     ``cfg.max_jerk`` > 0 the command moves from it by at most ``max_jerk * dt`` (``dt`` s
     per step): a replan's new speed profile would otherwise step the acceleration, the
-    jerk the comfort metric measures.
+    jerk the comfort metric measures. With ``cfg.max_lat_accel`` > 0 the arc's curvature is clipped to
+    ``max_lat_accel / v^2``: the bicycle's lateral acceleration v * yaw rate is v^2 times the centre's path
+    curvature, so a plan that moves sideways faster than that is followed at that lateral acceleration (later).
     """
     lookahead = max(cfg.lookahead_min, cfg.lookahead_time * max(speed, 0.0))
     s_ego, _ = project_on_path(ref.path, ref.s, pose[:2])
@@ -115,7 +117,11 @@ def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: fl
     c, s = np.cos(pose[2]), np.sin(pose[2])
     local_y = -s * dx + c * dy
     dist2 = max(dx * dx + dy * dy, _EPS)
-    steering = steering_for_curvature(2.0 * local_y / dist2, length)
+    curvature = 2.0 * local_y / dist2
+    if cfg.max_lat_accel > 0:
+        bound = cfg.max_lat_accel / max(speed * speed, _EPS)
+        curvature = float(np.clip(curvature, -bound, bound))
+    steering = steering_for_curvature(curvature, length)
     steering = float(np.clip(steering, -cfg.max_steering, cfg.max_steering))
     accel = cfg.speed_gain * (speed_target(ref, t + cfg.speed_preview) - speed)
     if previous_accel is not None and cfg.max_jerk > 0:
