@@ -30,6 +30,7 @@ tracker:                    # pure pursuit + P control on speed, inside the plan
   max_steering: 0.5         # rad
   max_jerk: 4.0             # m/s^3: the acceleration command changes at most this fast per step (0: unlimited)
   max_lat_accel: 0.0        # m/s^2: steered curvature at most max_lat_accel / v^2 (0: unlimited)
+  emergency_decel: 0.0      # m/s^2: braking harder than this skips the jerk limit on its way down (0: always limited)
 fallback:
   decel: 4.0                # m/s^2: a NaN/inf or empty plan is replaced by braking in lane at this rate
 planner:                    # learned planners without +selectK

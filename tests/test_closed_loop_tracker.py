@@ -120,6 +120,16 @@ def test_control_moves_the_acceleration_by_at_most_max_jerk_dt():
     assert braking == pytest.approx(-1.6)
     _, capped = control(ref, pose, 20.0, 0.0, 5.0, cfg, previous_accel=2.9, dt=0.1)
     assert capped == pytest.approx(3.0)
+    # emergency_decel: a command braking harder than it drops at once (a stop 10 m ahead from 20 m/s: -6 capped)
+    stop = reference_from_plan(np.stack([np.minimum(2.0 * np.arange(1, 13), 10.0), np.zeros(12), np.zeros(12)], 1),
+                               np.zeros(3), 20.0, 0.5)
+    _, ramped = control(stop, pose, 20.0, 0.0, 5.0, cfg, previous_accel=0.0, dt=0.1)
+    _, at_once = control(stop, pose, 20.0, 0.0, 5.0, TrackerConfig(max_accel=3.0, max_jerk=4.0, emergency_decel=4.05),
+                         previous_accel=0.0, dt=0.1)
+    assert ramped == pytest.approx(-0.4) and at_once == pytest.approx(-6.0)
+    _, rising = control(ref, pose, 20.0, 0.0, 5.0, TrackerConfig(max_accel=3.0, max_jerk=4.0, emergency_decel=4.05),
+                        previous_accel=-6.0, dt=0.1)
+    assert rising == pytest.approx(-5.6)                       # its way back up stays limited
     # max_jerk 0 turns the limit off
     _, off = control(ref, pose, 20.0, 0.0, 5.0, TrackerConfig(max_accel=3.0, max_jerk=0.0), previous_accel=0.0, dt=0.1)
     assert off == pytest.approx(3.0)

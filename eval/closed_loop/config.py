@@ -52,10 +52,12 @@ class TrackerConfig:
     max_steering: float = 0.5       # rad, front wheel angle
     max_jerk: float = 4.0           # m/s^3, the acceleration command changes at most this fast (0: unlimited)
     max_lat_accel: float = 0.0      # m/s^2, the path curvature steered at most max_lat_accel / v^2 (0: unlimited)
+    emergency_decel: float = 0.0    # m/s^2, braking harder than this is not jerk-limited (0: always limited)
 
     def __post_init__(self) -> None:
         require(self.max_jerk >= 0, "tracker.max_jerk", "must be >= 0")
         require(self.max_lat_accel >= 0, "tracker.max_lat_accel", "must be >= 0")
+        require(self.emergency_decel >= 0, "tracker.emergency_decel", "must be >= 0")
         require(self.lookahead_min > 0, "tracker.lookahead_min", "must be > 0")
         require(self.lookahead_time >= 0, "tracker.lookahead_time", "must be >= 0")
         require(self.speed_gain > 0, "tracker.speed_gain", "must be > 0")

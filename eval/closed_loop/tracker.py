@@ -106,7 +106,10 @@ def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: fl
     error, which the P term handles. With ``previous_accel`` (the last command, m/s^2) and
     ``cfg.max_jerk`` > 0 the command moves from it by at most ``max_jerk * dt`` (``dt`` s
     per step): a replan's new speed profile would otherwise step the acceleration, the
-    jerk the comfort metric measures. With ``cfg.max_lat_accel`` > 0 the arc's curvature is clipped to
+    jerk the comfort metric measures. With ``cfg.emergency_decel`` > 0 a command braking harder than that (the
+    plan brakes beyond the comfort bound: comfort is lost anyway) is not jerk-limited on its way down: from 28 m/s
+    the 4 m/s^3 ramp to -6 m/s^2 took 1.5 s, and the tracked expert hit a stopped car its rollout stopped 11 m short
+    of. With ``cfg.max_lat_accel`` > 0 the arc's curvature is clipped to
     ``max_lat_accel / v^2``: the bicycle's lateral acceleration v * yaw rate is v^2 times the centre's path
     curvature, so a plan that moves sideways faster than that is followed at that lateral acceleration (later).
     """
@@ -124,8 +127,9 @@ def control(ref: Reference, pose: np.ndarray, speed: float, t: float, length: fl
     steering = steering_for_curvature(curvature, length)
     steering = float(np.clip(steering, -cfg.max_steering, cfg.max_steering))
     accel = cfg.speed_gain * (speed_target(ref, t + cfg.speed_preview) - speed)
+    emergency = 0 < cfg.emergency_decel < -accel
     if previous_accel is not None and cfg.max_jerk > 0:
         step = cfg.max_jerk * dt
-        accel = float(np.clip(accel, previous_accel - step, previous_accel + step))
+        accel = float(np.clip(accel, -np.inf if emergency else previous_accel - step, previous_accel + step))
     accel = float(np.clip(accel, -cfg.max_decel, cfg.max_accel))
     return steering, accel
