@@ -174,7 +174,7 @@ class PlannerDriver(TrackingDriver):
         self._free = None if route is None else free_command(planner, label or self.name)
         self.draws: DrawnCommands | None = None   # this episode's drawn commands (route.draw_rate > 0)
         # planner.commit_s: only a run told free, left and right holds its lane changes
-        holds = planner_cfg.commit_s > 0 and {"free", "left", "right"} <= set(commands) and select_k <= 0
+        holds = planner_cfg.commit_s > 0 and LaneCommitment.fits(commands) and select_k <= 0
         self.commit = LaneCommitment(planner_cfg.commit_s) if holds else None
         self.name += f"+commit{planner_cfg.commit_s:g}" if holds else ""
 

@@ -26,7 +26,7 @@ from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, ExpertDriver, PlannerDriver, TrackedExpertDriver
 from eval.closed_loop.harness import run_episode, source_of
 from eval.closed_loop.metrics import aggregate, episode_metrics
-from eval.closed_loop.route import free_command
+from eval.closed_loop.route import LaneCommitment, free_command
 from eval.closed_loop.world import WorldSource
 from eval.planner_spec import RUNTIMES, PlannerSpec
 
@@ -88,10 +88,10 @@ class DriverSpec:
             planner = self.planner.build(runtime=self.runtime)
             if self.route:
                 free_command(planner, self.label)
-            if self.commit_s and not {"free", "left", "right"} <= set(planner_commands(planner)):
+            commands = planner_commands(planner)
+            if self.commit_s and not LaneCommitment.fits(commands):
                 raise ConfigError(f"--planner {self.label}: +commit holds a planner's own lane changes by telling it "
-                                  f"left / right after a plan under free; run {self.run} reads "
-                                  f"{list(planner_commands(planner))}")
+                                  f"left / right after a plan under free; run {self.run} reads {list(commands)}")
             observation_config(self.run, self.data)
 
 

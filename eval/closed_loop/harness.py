@@ -32,6 +32,7 @@ from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import Decision
 from eval.closed_loop.frames import ego_to_world
 from eval.closed_loop.lane_plan import distances_at
+from eval.closed_loop.select import rollout_constant_velocity
 from eval.closed_loop.tracker import reference_from_plan
 from eval.closed_loop.world import EgoTrack, HighwaySource, World, WorldSource
 
@@ -116,12 +117,11 @@ def start_track(world: World, obs_cfg, stride: int, steady_past: bool = False) -
     past = world.history((obs_cfg.track_len - 1) * stride)      # oldest first
     kept = past[::-1][stride - 1::stride][::-1]
     if steady_past:
-        first = kept[0] if len(kept) else world.ego_state()
-        back = np.arange(obs_cfg.track_len - 1 - len(kept), 0, -1) * stride * SIM_DT      # s before ``first``
-        steady = np.repeat(np.asarray(first, dtype=np.float64)[None, :4], len(back), axis=0)
-        steady[:, 0] -= back * first[3] * np.cos(first[2])
-        steady[:, 1] -= back * first[3] * np.sin(first[2])
-        kept = np.concatenate([steady, kept]) if len(kept) else steady
+        x, y, yaw, speed = (kept[0] if len(kept) else world.ego_state())[:4]
+        back = np.arange(obs_cfg.track_len - 1 - len(kept), 0, -1) * stride * SIM_DT      # s before that state
+        row = np.array([[x, y, yaw, speed * np.cos(yaw), speed * np.sin(yaw), 0.0, 0.0]])
+        steady = rollout_constant_velocity(row, -back)[0, :, :3]                          # x, y, yaw
+        kept = np.concatenate([np.column_stack([steady, np.full(len(back), speed)]), kept])
     for past_state in kept:
         track.push(past_state)
     track.push(world.ego_state())

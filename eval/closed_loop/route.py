@@ -205,6 +205,12 @@ class LaneCommitment(SideHold):
     planner refuses: the lane is blocked). A free planner that decides afresh at every replan can turn back
     half-way through a lane change and end behind the braking leader it was leaving."""
 
+    @staticmethod
+    def fits(commands: tuple[str, ...] | list[str]) -> bool:
+        """Whether a planner reading ``commands`` (``planner_commands``) can hold its lane changes: it is told
+        free to decide and left / right to hold."""
+        return {"free", "left", "right"} <= set(commands)
+
     def command(self, world: Any, command: int) -> int:
         """The command to hand over now: the held side where ``command`` (the route's, as the run takes it) is
         free; any other command of the route ends the hold and is handed over as it is."""
