@@ -30,7 +30,8 @@ tracker:                    # pure pursuit + P control on speed, inside the plan
   max_steering: 0.5         # rad
   max_jerk: 4.0             # m/s^3: the acceleration command changes at most this fast per step (0: unlimited)
   max_lat_accel: 0.0        # m/s^2: steered curvature at most max_lat_accel / v^2 (0: unlimited)
-  emergency_decel: 0.0      # m/s^2: braking harder than this skips the jerk limit on its way down (0: always limited)
+  emergency_decel: 4.05     # m/s^2: braking harder than this skips the jerk limit on its way down (0: always limited;
+                            # nuPlan's comfort bound: such a plan has lost comfort anyway)
 fallback:
   decel: 4.0                # m/s^2: a NaN/inf or empty plan is replaced by braking in lane at this rate
 planner:                    # learned planners without +selectK
@@ -71,6 +72,7 @@ metrics:
   max_abs_lon_jerk: 4.13    # m/s^3
   derivative_window: 15     # samples at 10 Hz (Savitzky-Golay, as nuPlan)
   derivative_order: 2
+  comfort_edges: skip       # the first / last 0.7 s not judged (no centred window); fit: nuPlan's edge polynomial
   ttc_threshold: 0.95       # s
   min_progress_ratio: 0.2   # of the expert's progress on the same seed
   weight_progress: 5.0

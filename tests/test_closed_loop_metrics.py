@@ -1,5 +1,7 @@
 """Closed-loop figures: Wilson interval, nuPlan-style score, comfort derivatives, lane changes, progress."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -75,6 +77,32 @@ def test_comfort_bounds():
     c = comfort(turning, 0.1, CFG)
     assert c["within"]["yaw_rate"] and not c["within"]["lat_accel"]
     assert c["max_abs_lat_accel"] == pytest.approx(6.25)
+
+
+def test_comfort_judges_a_manoeuvre_at_the_start_as_it_judges_it_later():
+    # 4 m/s^2 to the left for 1 s, then 4 to the right (0.16 rad/s at 25 m/s): begun at t = 0 and 3 s in
+    t = np.arange(80) * 0.1
+    rate = np.where(t < 1.0, 0.16, np.where(t < 2.0, -0.16, 0.0))
+    yaw = np.concatenate([[0.0], np.cumsum(rate[:-1] * 0.1)])
+    at_start = _track(np.full(80, 25.0), yaw)
+    later = _track(np.full(80, 25.0), np.concatenate([np.zeros(30), yaw[:50]]))
+    skip = comfort(at_start, 0.1, CFG)          # the default: the first / last half-window are not judged
+    assert skip["within"]["lat_accel"]
+    assert skip["max_abs_lat_accel"] == pytest.approx(comfort(later, 0.1, CFG)["max_abs_lat_accel"])
+    assert skip["max_abs_lat_accel"] == pytest.approx(3.2571428571, abs=1e-6)  # the centred window's 4 -> 3.26
+    fit = comfort(at_start, 0.1, dataclasses.replace(CFG, comfort_edges="fit"))
+    assert not fit["within"]["lat_accel"] and fit["max_abs_lat_accel"] > 7.0   # the first window's polynomial
+    # a 0.3 s stab of the brake at the start (a spawn too close to a leader) is seen only by windows holding it at
+    # their edge (3.8 m/s^3, within); the same stab 2 s in by a centred one (4.5, over)
+    speed = np.full(60, 25.0)
+    speed[1:4] -= 0.6 * np.arange(1, 4)
+    speed[4:] = speed[3]
+    assert comfort(_track(speed, np.zeros(60)), 0.1, CFG)["within"]["lon_jerk"]
+    late = np.concatenate([np.full(20, 25.0), speed[:40]])
+    assert not comfort(_track(late, np.zeros(60)), 0.1, CFG)["within"]["lon_jerk"]
+    # braking at -5 m/s^2 from t = 0 for 5 s is still found
+    braking = comfort(_track(25.0 - 5.0 * np.arange(50) * 0.1, np.zeros(50)), 0.1, CFG)
+    assert braking["min_lon_accel"] == pytest.approx(-5.0) and not braking["within"]["lon_accel"]
 
 
 def test_lane_change_count_ignores_short_wobbles():

@@ -266,6 +266,9 @@ def test_select_keeps_its_lane_when_a_car_cuts_into_the_target_lane():
     # The lane change is 2 m/s faster, so it wins whenever it looks collision-free; executed, it meets
     # the car finishing its own lane change in the middle lane.
     cfg = tiny_cfg(5.0)
+    # the braking this test times is the jerk-limited ramp; with emergency_decel's harder braking the headway opens
+    # and the ego moves over behind the car at 2.5 s instead of 3.5 s (no collision either way)
+    cfg.tracker = dataclasses.replace(cfg.tracker, emergency_decel=0.0)
     merge = CutInBeside(TwoModePlanner(4.0, greedy_mode=1), ObservationConfig(), cfg.planner, cfg.select, 0)
     assert run_episode(merge, "highway-fast-v0", 0, 0, cfg).crashed
     chosen = []
@@ -275,6 +278,6 @@ def test_select_keeps_its_lane_when_a_car_cuts_into_the_target_lane():
     assert not log.crashed and log.end == "duration"
     # while the car cuts in (3 s), every replan keeps the lane: an even sample, or (from index 4) one of
     # them braked, which opens the 1 s headway to the car; past it the middle lane behind the car is free
-    # (with the tracker's jerk limit the braking ramps in, and the ego moves over behind the car at 3 s)
+    # (with the tracker's jerk limit the braking ramps in from 0, and the ego moves over behind the car at 3.5 s)
     assert all(c % 2 == 0 for c in chosen[:30]) and 4 in chosen
     assert log.state[30, 1] == pytest.approx(log.state[0, 1], abs=0.3)   # still in its lane

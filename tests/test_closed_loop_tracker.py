@@ -109,7 +109,7 @@ def test_control_moves_the_acceleration_by_at_most_max_jerk_dt():
     # a plan at 30 m/s for an ego at 20 m/s: P control alone asks 2 * 10 = 20 -> max_accel 3 m/s^2
     wp = np.stack([15.0 * np.arange(1, 13), np.zeros(12), np.zeros(12)], axis=1)
     ref = reference_from_plan(wp, np.zeros(3), 30.0, 0.5)
-    cfg = TrackerConfig(max_accel=3.0, max_jerk=4.0)
+    cfg = TrackerConfig(max_accel=3.0, max_jerk=4.0, emergency_decel=0.0)   # the jerk limit alone
     pose = np.zeros(3)
     _, free = control(ref, pose, 20.0, 0.0, 5.0, cfg)
     assert free == pytest.approx(3.0)
@@ -156,15 +156,24 @@ def drive_alternating_plans(cfg: TrackerConfig) -> tuple[np.ndarray, np.ndarray]
 
 
 def test_tracking_ego_never_steps_its_acceleration_by_more_than_max_jerk_dt():
-    commands, _ = drive_alternating_plans(TrackerConfig(max_jerk=4.0))
+    commands, _ = drive_alternating_plans(TrackerConfig(max_jerk=4.0, emergency_decel=0.0))
     steps = np.abs(np.diff(commands))
     assert steps.max() <= 4.0 * SIM_DT + 1e-9
     assert steps.max() == pytest.approx(4.0 * SIM_DT)   # the limit was reached, so it was what held
 
 
+def test_a_spawned_tracking_ego_ramps_from_zero_and_brakes_at_once_for_an_emergency():
+    # the defaults: the ego is spawned at constant speed, so its first command is 0 + max_jerk * dt (the plan at 30
+    # m/s asks for max_accel); the stop in 10 m at the second replan asks -6, beyond emergency_decel 4.05: at once
+    commands, _ = drive_alternating_plans(TrackerConfig())
+    assert commands[0] == pytest.approx(4.0 * SIM_DT)
+    assert commands[5] == pytest.approx(-6.0)
+    assert np.all(np.diff(commands[:5]) <= 4.0 * SIM_DT + 1e-9)
+
+
 def test_jerk_limited_tracker_keeps_the_nuplan_jerk_and_accel_bounds():
     bounds = MetricsConfig()
-    _, states = drive_alternating_plans(TrackerConfig())
+    _, states = drive_alternating_plans(TrackerConfig(emergency_decel=0.0))   # the jerk limit alone
     verdict = comfort(states, SIM_DT, bounds)["within"]
     assert verdict["lon_jerk"] and verdict["lon_accel"]
     # the same replans without the jerk limit (and with the old 3 m/s^2 cap) break the jerk bound

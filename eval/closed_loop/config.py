@@ -52,7 +52,7 @@ class TrackerConfig:
     max_steering: float = 0.5       # rad, front wheel angle
     max_jerk: float = 4.0           # m/s^3, the acceleration command changes at most this fast (0: unlimited)
     max_lat_accel: float = 0.0      # m/s^2, the path curvature steered at most max_lat_accel / v^2 (0: unlimited)
-    emergency_decel: float = 0.0    # m/s^2, braking harder than this is not jerk-limited (0: always limited)
+    emergency_decel: float = 4.05   # m/s^2, braking harder than this is not jerk-limited (0: always limited)
 
     def __post_init__(self) -> None:
         require(self.max_jerk >= 0, "tracker.max_jerk", "must be >= 0")
@@ -137,6 +137,7 @@ class MetricsConfig:
     max_abs_lon_jerk: float = 4.13  # m/s^3
     derivative_window: int = 15     # samples (10 Hz) of the Savitzky-Golay derivative filter, as nuPlan
     derivative_order: int = 2
+    comfort_edges: str = "skip"     # first / last half-window: "skip" (not judged) or "fit" (nuPlan's edge polynomial)
     ttc_threshold: float = 0.95     # s
     min_progress_ratio: float = 0.2  # of the expert's progress on the same seed
     weight_progress: float = 5.0
@@ -153,6 +154,7 @@ class MetricsConfig:
                 "must be an odd number >= 3")
         require(0 <= self.derivative_order < self.derivative_window, "metrics.derivative_order",
                 "must be >= 0 and < derivative_window")
+        require(self.comfort_edges in ("skip", "fit"), "metrics.comfort_edges", "must be 'skip' or 'fit'")
         require(self.derivative_order >= 2, "metrics.derivative_order", "jerk needs order >= 2")
         require(self.ttc_threshold > 0, "metrics.ttc_threshold", "must be > 0")
         require(self.lane_change_hold_s >= 0, "metrics.lane_change_hold_s", "must be >= 0")

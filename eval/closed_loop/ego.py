@@ -25,7 +25,7 @@ class PlanTrackingVehicle(Vehicle):
         self.tracker = tracker or TrackerConfig()
         self.reference: Reference | None = None
         self.plan_elapsed = 0.0  # s since the reference's anchor
-        self.accel_command: float | None = None  # m/s^2, the last acceleration commanded (jerk limit)
+        self.accel_command = 0.0  # m/s^2, the last acceleration commanded (jerk limit): spawned at constant speed
         self._step_dt = SIM_DT    # s, the simulation step (updated by step())
 
     @classmethod

@@ -79,7 +79,10 @@ def comfort(state: np.ndarray, dt: float, cfg: MetricsConfig) -> dict[str, Any]:
 
     Longitudinal acceleration = d speed/dt, jerk = d^2 speed/dt^2, yaw rate = d yaw/dt
     (unwrapped), lateral acceleration = speed * yaw rate. Comfortable = every sample within
-    bounds. Returns the extremes and the verdict.
+    bounds. Returns the extremes and the verdict. With ``cfg.comfort_edges`` "skip" only the samples
+    a centred window fits are judged (all but the first and last half-window, 0.7 s each); "fit"
+    judges those too, from the first / last window's polynomial (scipy's ``mode="interp"``, nuPlan's),
+    which read a 4 m/s^2 lane change begun at t = 0 as 7.3 and the spawn's braking as the ego's (session 27).
     """
     w, o = cfg.derivative_window, cfg.derivative_order
     speed = state[:, 3]
@@ -87,6 +90,9 @@ def comfort(state: np.ndarray, dt: float, cfg: MetricsConfig) -> dict[str, Any]:
     jerk = savgol_derivative(speed, dt, w, o, 2)
     yaw_rate = savgol_derivative(np.unwrap(state[:, 2]), dt, w, o, 1)
     lat_acc = speed * yaw_rate
+    if cfg.comfort_edges == "skip" and len(state) >= w:   # judged only where the filter's centred window fits
+        keep = slice(w // 2, len(state) - w // 2)
+        lon_acc, jerk, yaw_rate, lat_acc = lon_acc[keep], jerk[keep], yaw_rate[keep], lat_acc[keep]
     ok = {
         "lon_accel": bool(np.all((lon_acc >= cfg.min_lon_accel) & (lon_acc <= cfg.max_lon_accel))),
         "lat_accel": bool(np.all(np.abs(lat_acc) <= cfg.max_abs_lat_accel)),
