@@ -15,9 +15,11 @@ from drivebet.errors import ConfigError
 from drivebet.observation import ObservationConfig
 from eval.closed_loop.config import ClosedLoopConfig
 from eval.closed_loop.drivers import ConstantVelocityDriver, Decision
+from eval.closed_loop.frames import ego_to_world
 from eval.closed_loop.harness import run_episode
 from eval.closed_loop.lane_plan import distances_at
 from eval.closed_loop.metrics import aggregate, episode_metrics
+from eval.closed_loop.tracker import reference_from_plan
 from eval.replay.drivers import LogDriver, LoggedPlanDriver
 from eval.replay.episodes import ReplayConfig, load_scene, replay_episodes
 from eval.replay.evaluate import evaluate_replay
@@ -126,6 +128,19 @@ def test_scripted_crash_in_replay_is_counted(stopped_car_log):
         assert not reference["collided"]          # the logged driver changed lanes in time
         agg = aggregate([m], {0: reference["progress_m"]}, CFG.metrics)
         assert agg["collisions"] == 1 and m["score"]["score"] == 0.0
+
+
+def test_the_replay_ego_ramps_its_first_command_from_the_logged_acceleration(stopped_car_log):
+    # the jerk limit starts from the logged ego's acceleration into its start (here constant speed: 0), as the
+    # highway-env ego's from its spawn: a plan 5 m/s faster asks for max_accel (2.2) and gets 0 + max_jerk * dt
+    world, _, _ = source(stopped_car_log, "non-reactive").make(0, 0)
+    world.install_tracker(CFG.tracker)
+    pose, v0 = world.ego_state()[:3], float(world.ego_state()[3])
+    times = np.arange(1, 13) * 0.5
+    plan = ego_to_world(world.lane_plan(distances_at(times, v0 + 5.0, 0.0)), pose)
+    world.follow(reference_from_plan(plan, pose, v0, 0.5))
+    world.step()
+    assert world.ego_state()[3] - v0 == pytest.approx(CFG.tracker.max_jerk * 0.1 * 0.1)
 
 
 def test_reactive_agents_brake_for_a_stopped_ego(follower_log):

@@ -77,9 +77,17 @@ class ReplayWorld:
         self._tracker: TrackerConfig | None = None
         self._reference: Reference | None = None
         self._elapsed = 0.0                          # s since the reference's anchor
-        self._accel: float | None = None             # the last acceleration command (jerk limit)
+        self._accel = self._logged_accel(frame)      # the last acceleration command (jerk limit): the log's now
         self._crashed = False
         self._partner: np.ndarray | None = None
+
+    def _logged_accel(self, frame: int) -> float:
+        """The logged ego's acceleration into ``frame`` (m/s^2; 0 where the frame before is not usable): the tracker's
+        jerk limit starts from it, as the highway-env ego's starts from its spawn at constant speed."""
+        if frame == 0 or not self.scene.usable(self.ego_col)[frame - 1]:
+            return 0.0
+        speed = self.scene.dense.state[frame - 1:frame + 1, self.ego_col, 3].astype(np.float64)
+        return float(speed[1] - speed[0]) / SIM_DT
 
     @property
     def time(self) -> float:
